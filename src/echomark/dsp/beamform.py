@@ -1,0 +1,167 @@
+"""Far-field delay-and-sum beamforming in the frequency domain, with exact fractional delays.
+
+A plane wave from unit direction ``u`` reaches microphone ``m`` (at ``p_m``) earlier than the
+array centre by ``a_m = p_m . u / c``. Delaying channel ``m`` by ``a_m`` aligns it with the
+centre; in the frequency domain that is a factor ``exp(-2j pi f a_m)`` at every bin, exact for
+any fractional delay (the vendor rounds delays to whole samples at 450 kHz).
+
+Only the call band is processed (beamforming outside it would add noise and cost). The steered
+spectra ``B[d, k] = (1/M) sum_m X[m, k] exp(-2j pi f_k a_dm)`` are computed by a numba kernel that
+walks the frequency bins with a complex phase recurrence (one multiply per bin instead of a
+sine and a cosine) and vectorises over microphones; this is the stage no library provides at
+this speed (acoular's time-domain beamformer is the peer; see ``benchmarks/frontend.py``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+from ..sensor.geometry import ArrayGeometry
+from .grids import Directions
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _das_band(xr, xi, z0r, z0i, sr, si, scale, out, first):  # pragma: no cover - compiled
+    # xr, xi: (K, M) float32 band spectra; z0, s: (D, M) phase at the first bin and per-bin step.
+    # Bin k goes to out[d, (first + k) % L]; the rest of out is zeroed (see dsp.envelope).
+    K, M = xr.shape
+    D = z0r.shape[0]
+    L = out.shape[1]
+    for d in numba.prange(D):
+        for j in range(L):
+            out[d, j] = 0
+
+        zr = z0r[d].copy()
+        zi = z0i[d].copy()
+        stepr = sr[d]
+        stepi = si[d]
+        for k in range(K):
+            accr = np.float32(0.0)
+            acci = np.float32(0.0)
+            for m in range(M):
+                a = xr[k, m]
+                b = xi[k, m]
+                c = zr[m]
+                e = zi[m]
+                accr += a * c - b * e
+                acci += a * e + b * c
+                zr[m] = c * stepr[m] - e * stepi[m]
+                zi[m] = c * stepi[m] + e * stepr[m]
+            out[d, (first + k) % L] = complex(accr * scale, acci * scale)
+
+
+class DelayAndSum:
+    """Band-limited, far-field delay-and-sum beamformer for one FFT size.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+        Only enabled microphones are summed.
+    directions : Directions
+    fs_hz : float
+    n_fft : int
+        FFT length of the channel spectra.
+    band_hz : (float, float)
+        Frequencies processed; bins outside are dropped.
+    speed_of_sound_m_s : float
+
+    Attributes
+    ----------
+    bins : slice of rfft bins processed; ``freqs_hz`` their frequencies.
+    """
+
+    def __init__(self, geometry: ArrayGeometry, directions: Directions, *, fs_hz: float, n_fft: int,
+                 band_hz: tuple[float, float], speed_of_sound_m_s: float):
+        lo, hi = band_hz
+        if not 0 <= lo < hi <= fs_hz / 2:
+            raise InputError(f"band {lo:.0f}-{hi:.0f} Hz is not within 0..fs/2")
+        df = fs_hz / n_fft
+        k0, k1 = int(np.ceil(lo / df)), int(np.floor(hi / df)) + 1
+        self.geometry = geometry
+        self.directions = directions
+        self.fs_hz = float(fs_hz)
+        self.n_fft = int(n_fft)
+        self.bins = slice(k0, k1)
+        self.freqs_hz = np.arange(k0, k1) * df
+        self.channels = geometry.enabled_channels
+        self.speed_of_sound_m_s = float(speed_of_sound_m_s)
+        self.advance_s = directions.unit @ geometry.positions_m[self.channels].T / speed_of_sound_m_s  # (D, M)
+        z0 = np.exp(-2j * np.pi * self.freqs_hz[0] * self.advance_s)
+        step = np.exp(-2j * np.pi * df * self.advance_s)
+        self._z0r, self._z0i = z0.real.astype(np.float32), z0.imag.astype(np.float32)
+        self._sr, self._si = step.real.astype(np.float32), step.imag.astype(np.float32)
+
+    @property
+    def n_bins(self) -> int:
+        return self.freqs_hz.size
+
+    def prepare(self, band_spectra, channel_weights=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """Split band spectra (n_bins, n_channels) into the kernel's input: real, imaginary, scale.
+
+        ``channel_weights`` (n_channels,) of 0/1 excludes channels (e.g. dead ones); the sum is
+        normalised by the number of channels used.
+        """
+        x = np.asarray(band_spectra)
+        if x.shape != (self.n_bins, self.geometry.n_channels):
+            raise InputError(f"band spectra must have shape (bins, channels) = {(self.n_bins, self.geometry.n_channels)}, "
+                             f"got {x.shape}")
+        if self.channels.size != self.geometry.n_channels:
+            x = x[:, self.channels]
+        scale = 1.0 / self.channels.size
+        if channel_weights is not None:
+            w = np.asarray(channel_weights, np.float32)[self.channels]
+            if not w.any():
+                raise InputError("every enabled channel has zero weight")
+            x = x * w
+            scale = 1.0 / float(w.sum())
+        return np.ascontiguousarray(x.real, np.float32), np.ascontiguousarray(x.imag, np.float32), scale
+
+    def beamform(self, band_spectra, channel_weights=None, *, fold: int | None = None) -> np.ndarray:
+        """Steered spectra for every direction.
+
+        Parameters
+        ----------
+        band_spectra : complex array (n_bins, n_channels), or the tuple from :meth:`prepare`
+            Channel spectra over :attr:`bins` (all channels of the geometry, in order).
+        channel_weights : array (n_channels,), optional
+            0/1 weights, e.g. to exclude dead channels.
+        fold : int, optional
+            Return (D, fold) with bin ``k`` of the rfft at column ``k % fold`` and zeros elsewhere:
+            the input of :func:`echomark.dsp.envelope.analytic_envelope` (saves a copy).
+
+        Returns
+        -------
+        complex64 array (D, n_bins), or (D, fold)
+        """
+        xr, xi, scale = band_spectra if isinstance(band_spectra, tuple) else self.prepare(band_spectra, channel_weights)
+        if fold is None:
+            out = np.empty((len(self.directions), self.n_bins), np.complex64)
+            first = 0
+        else:
+            if fold < self.n_bins:
+                raise InputError(f"cannot fold {self.n_bins} bins into {fold}")
+            out = np.empty((len(self.directions), fold), np.complex64)
+            first = self.bins.start % fold
+        _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first)
+        return out
+
+    def steer(self, band_spectra, azimuth_deg: float, elevation_deg: float = 0.0, channel_weights=None) -> np.ndarray:
+        """Steered spectrum (n_bins,) toward one direction, any direction (not only the grid's)."""
+        from .grids import unit_vectors
+
+        xr, xi, scale = band_spectra if isinstance(band_spectra, tuple) else self.prepare(band_spectra, channel_weights)
+        adv = geometry_advance(self.geometry.positions_m[self.channels], unit_vectors(azimuth_deg, elevation_deg),
+                               self.speed_of_sound_m_s)[None, :]
+        z0 = np.exp(-2j * np.pi * self.freqs_hz[0] * adv)
+        step = np.exp(-2j * np.pi * (self.fs_hz / self.n_fft) * adv)
+        out = np.empty((1, self.n_bins), np.complex64)
+        _das_band(xr, xi, z0.real.astype(np.float32), z0.imag.astype(np.float32),
+                  step.real.astype(np.float32), step.imag.astype(np.float32), np.float32(scale), out, 0)
+        return out[0]
+
+
+def geometry_advance(positions_m: np.ndarray, unit: np.ndarray, speed_of_sound_m_s: float) -> np.ndarray:
+    """How much earlier (s) a plane wave from ``unit`` reaches each position than the origin."""
+    return positions_m @ np.asarray(unit, dtype=np.float64) / speed_of_sound_m_s

@@ -1,0 +1,121 @@
+"""Steering-direction grids: the 2D azimuth fan and the equal-area frontal hemisphere."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+
+
+def unit_vectors(azimuth_deg, elevation_deg) -> np.ndarray:
+    """Unit vectors (..., 3) for azimuth (toward +y) and elevation (toward +z), x forward."""
+    az = np.deg2rad(np.asarray(azimuth_deg, dtype=np.float64))
+    el = np.deg2rad(np.asarray(elevation_deg, dtype=np.float64))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+
+
+def angles_of(u) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth_deg, elevation_deg) of vectors (..., 3)."""
+    u = np.asarray(u, dtype=np.float64)
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    return np.rad2deg(np.arctan2(u[..., 1], u[..., 0])), np.rad2deg(np.arcsin(np.clip(u[..., 2], -1, 1)))
+
+
+@dataclass(frozen=True)
+class Directions:
+    """A set of steering directions.
+
+    Attributes
+    ----------
+    azimuth_deg, elevation_deg : arrays (D,)
+    kind : "2d" or "3d"
+    spacing_deg : typical angular distance between neighbouring directions
+    """
+
+    azimuth_deg: np.ndarray
+    elevation_deg: np.ndarray
+    kind: str
+    spacing_deg: float
+
+    def __len__(self) -> int:
+        return self.azimuth_deg.size
+
+    @cached_property
+    def unit(self) -> np.ndarray:
+        """Unit vectors (D, 3)."""
+        return unit_vectors(self.azimuth_deg, self.elevation_deg)
+
+    @cached_property
+    def _tree(self) -> cKDTree:
+        return cKDTree(self.unit)
+
+    def neighbours(self, radius_deg: float) -> list[np.ndarray]:
+        """For each direction, the indices of the directions within ``radius_deg`` (itself included)."""
+        chord = 2 * np.sin(np.deg2rad(radius_deg) / 2)
+        return [np.asarray(n, dtype=np.intp) for n in self._tree.query_ball_point(self.unit, chord + 1e-12)]
+
+    def gaussian_kernel(self, sigma_deg: float) -> sparse.csr_matrix:
+        """Row-normalised sparse Gaussian weights over angular distance (cut at 3 sigma)."""
+        if sigma_deg <= 0:
+            return sparse.identity(len(self), format="csr", dtype=np.float32)
+        pairs = self._tree.query_pairs(2 * np.sin(np.deg2rad(3 * sigma_deg) / 2), output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(len(self))])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(len(self))])
+        cosang = np.clip(np.einsum("ij,ij->i", self.unit[i], self.unit[j]), -1, 1)
+        ang = np.rad2deg(np.arccos(cosang))
+        w = np.exp(-0.5 * (ang / sigma_deg) ** 2)
+        k = sparse.csr_matrix((w, (i, j)), shape=(len(self), len(self)))
+        k = sparse.diags(1.0 / np.asarray(k.sum(axis=1)).ravel()) @ k
+        return k.astype(np.float32).tocsr()
+
+
+def fan_2d(n: int = 181, *, azimuth_min_deg: float = -90.0, azimuth_max_deg: float = 90.0,
+           elevation_deg: float = 0.0) -> Directions:
+    """A fan of ``n`` azimuths (both ends included) at one elevation.
+
+    Examples
+    --------
+    >>> fan_2d(181).azimuth_deg[[0, 90, 180]].tolist()
+    [-90.0, 0.0, 90.0]
+    """
+    if n < 2:
+        raise InputError(f"a 2D fan needs at least 2 directions, got {n}")
+    az = np.linspace(azimuth_min_deg, azimuth_max_deg, n)
+    return Directions(az, np.full(n, float(elevation_deg)), "2d", float(az[1] - az[0]))
+
+
+def hemisphere_3d(n: int = 1000) -> Directions:
+    """``n`` directions covering the frontal hemisphere (x > 0) with equal area each.
+
+    A Fibonacci lattice around the x axis: x is spaced uniformly in (0, 1) (by Archimedes'
+    hat-box theorem, equal steps in x enclose equal areas), the angle about x advances by the
+    golden angle. Every direction represents 2 pi / n steradians.
+    """
+    if n < 10:
+        raise InputError(f"a 3D grid needs at least 10 directions, got {n}")
+    i = np.arange(n)
+    x = (i + 0.5) / n
+    psi = i * np.pi * (3.0 - np.sqrt(5.0))
+    rho = np.sqrt(1 - x**2)
+    u = np.stack([x, rho * np.cos(psi), rho * np.sin(psi)], axis=1)
+    az, el = angles_of(u)
+    return Directions(az, el, "3d", float(np.rad2deg(np.sqrt(2 * np.pi / n))))
+
+
+def parse_grid(spec: str) -> Directions:
+    """``"2d:181"`` or ``"3d:1000"`` -> :class:`Directions`."""
+    try:
+        kind, n = spec.lower().split(":")
+        n = int(n)
+    except ValueError:
+        raise InputError(f"grid {spec!r} is not understood", "use 2d:N (azimuth fan) or 3d:N (hemisphere)") from None
+    if kind == "2d":
+        return fan_2d(n)
+    if kind == "3d":
+        return hemisphere_3d(n)
+    raise InputError(f"grid kind {kind!r} is not understood", "use 2d:N or 3d:N")

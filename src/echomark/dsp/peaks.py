@@ -1,0 +1,214 @@
+"""Smoothing of the energyscape and weighted-centroid peak detection: the echo candidates.
+
+Threshold rule (documented in the README): the noise floor is the median of the smoothed
+energyscape over all directions and ranges (echoes occupy a small fraction of the image, so
+the median is the level of noise plus diffuse clutter). A candidate is a local maximum over
+``+/- peak_radius_deg`` in angle and ``+/- peak_range_m`` in range that is at least
+``threshold_db`` above the noise floor, within ``dynamic_range_db`` (60 dB) of the image's
+maximum (which matters only for noise-free data), and not more than ``sidelobe_db`` (8 dB) below
+a stronger candidate at a similar range (``+/- peak_range_m``): the last test rejects the side
+lobes of a strong echo, which delay-and-sum with this sparse 32-element array puts only
+10-12 dB below the main lobe (its price: a real echo 8 dB weaker than another one within 5 cm
+of range is missed).
+Its position is the weighted centroid of the samples above half its height in that
+neighbourhood: range and unit direction, averaged with weights (value - peak / 2).
+``snr_db`` is the peak over the noise floor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numba
+import numpy as np
+
+from .grids import Directions, angles_of
+
+
+@dataclass(frozen=True)
+class Echo:
+    """An echo candidate found in the energyscape."""
+
+    range_m: float
+    azimuth_deg: float
+    elevation_deg: float
+    strength: float
+    snr_db: float
+
+    def to_dict(self) -> dict:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+@numba.njit(inline="always")
+def _med5(a, b, c, d, e):  # pragma: no cover - compiled
+    # Branch-free median of five: the median of e and the middle two of the pairs' min/max.
+    f = max(min(a, b), min(c, d))
+    g = min(max(a, b), max(c, d))
+    return max(min(e, f), min(max(e, f), g))
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _median_gauss_rows(x, k, taps):  # pragma: no cover - compiled
+    # Per row: running median of odd length k (edges replicated), then correlation with the
+    # symmetric taps (edges replicated). Fused and branch-free for k = 5 because
+    # scipy.ndimage's generic median filter is ~20x slower for these tiny windows.
+    n_rows, n = x.shape
+    h = k // 2
+    g = taps.size // 2
+    out = np.empty_like(x)
+    for i in numba.prange(n_rows):
+        pad = np.empty(n + 2 * h, x.dtype)
+        for j in range(n + 2 * h):
+            pad[j] = x[i, min(max(j - h, 0), n - 1)]
+        med = np.empty(n + 2 * g, x.dtype)
+        if k == 5:
+            for j in range(n):
+                med[g + j] = _med5(pad[j], pad[j + 1], pad[j + 2], pad[j + 3], pad[j + 4])
+        elif k == 1:
+            for j in range(n):
+                med[g + j] = pad[j]
+        else:
+            buf = np.empty(k, x.dtype)
+            for j in range(n):
+                for t in range(k):
+                    v = pad[j + t]
+                    p = t
+                    while p > 0 and buf[p - 1] > v:  # insertion sort of k values
+                        buf[p] = buf[p - 1]
+                        p -= 1
+                    buf[p] = v
+                med[g + j] = buf[h]
+        for j in range(g):
+            med[j] = med[g]
+            med[n + g + j] = med[n + g - 1]
+        for j in range(n):
+            acc = np.float32(0.0)
+            for t in range(taps.size):
+                acc += taps[t] * med[j + t]
+            out[i, j] = acc
+    return out
+
+
+def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins: int = 5,
+                       sigma_bins: float = 2.0, sigma_deg: float = 1.0, kernel=None) -> np.ndarray:
+    """Median filter along range, then Gaussian smoothing along range and across directions.
+
+    The median (``median_bins`` range bins, odd) removes impulsive outliers; the Gaussian in
+    range has ``sigma_bins`` (cut at 3 sigma); the Gaussian in angle (``sigma_deg``) uses the
+    angular distance between directions, so the same code serves the 2D fan and unstructured 3D
+    grids. ``kernel`` may pass a precomputed ``directions.gaussian_kernel(sigma_deg)``.
+    """
+    if median_bins < 1 or median_bins % 2 == 0:
+        raise ValueError(f"median_bins must be odd and positive, got {median_bins}")
+    if sigma_bins > 0:
+        g = int(np.ceil(3 * sigma_bins))
+        taps = np.exp(-0.5 * (np.arange(-g, g + 1) / sigma_bins) ** 2)
+        taps = (taps / taps.sum()).astype(np.float32)
+    else:
+        taps = np.ones(1, np.float32)
+    out = _median_gauss_rows(np.ascontiguousarray(image, dtype=np.float32), int(median_bins), taps)
+    if sigma_deg > 0:
+        k = kernel if kernel is not None else directions.gaussian_kernel(sigma_deg)
+        out = np.asarray(k @ out, dtype=np.float32)
+    return out
+
+
+@numba.njit(cache=True)
+def _candidates(img, thr, neighbours, w):  # pragma: no cover - compiled
+    # Local maxima along range above thr that nothing within +/- w range bins in the angular
+    # neighbourhood exceeds.
+    n_dir, n = img.shape
+    cd = []
+    cr = []
+    for d in range(n_dir):
+        for j in range(1, n - 1):
+            v = img[d, j]
+            if v <= thr or v < img[d, j - 1] or v < img[d, j + 1]:
+                continue
+            ok = True
+            lo = max(0, j - w)
+            hi = min(n, j + w + 1)
+            for q in range(neighbours.shape[1]):
+                row = neighbours[d, q]
+                for jj in range(lo, hi):
+                    if img[row, jj] > v:
+                        ok = False
+                        break
+                if not ok:
+                    break
+            if ok:
+                cd.append(d)
+                cr.append(j)
+    return np.array(cd, np.int64), np.array(cr, np.int64)
+
+
+def noise_floor_of(image: np.ndarray) -> float:
+    """Median of the image, from a regular subsample of at most ~40k values (fast, unbiased enough)."""
+    flat = image.ravel()
+    step = max(1, flat.size // 40000)
+    return float(np.median(flat[::step]))
+
+
+def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
+                threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
+                peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
+                neighbours: np.ndarray | None = None, noise_floor: float | None = None) -> list[Echo]:
+    """Weighted-centroid peaks of a (smoothed) energyscape (D, R), strongest first.
+
+    See the module docstring for the rule. ``neighbours`` may pass a precomputed
+    ``padded_neighbours(directions.neighbours(peak_radius_deg))``.
+    """
+    image = np.asarray(image, dtype=np.float32)
+    n_dir, n_rng = image.shape
+    if noise_floor is None:
+        noise_floor = noise_floor_of(image)
+    floor = max(noise_floor, float(np.finfo(np.float32).tiny))
+    dr = float(range_m[1] - range_m[0]) if range_m.size > 1 else 1.0
+    w = max(1, int(round(peak_range_m / dr)))
+    thr = max(floor * 10 ** (threshold_db / 20), float(image.max()) * 10 ** (-dynamic_range_db / 20))
+    if neighbours is None:
+        neighbours = padded_neighbours(directions.neighbours(peak_radius_deg))
+    cand_d, cand_r = _candidates(image, np.float32(thr), neighbours, w)
+    if cand_d.size == 0:
+        return []
+    vals = image[cand_d, cand_r]
+    order = np.argsort(-vals, kind="stable")
+    cand_d, cand_r, vals = cand_d[order], cand_r[order], vals[order]
+    unit = directions.unit
+    cos_radius = np.cos(np.deg2rad(peak_radius_deg))
+    kept: list[int] = []
+    for i in range(vals.size):
+        # plateaus and near-duplicates: keep the first (strongest) within a neighbourhood
+        if any(abs(int(cand_r[i]) - int(cand_r[j])) <= w and unit[cand_d[i]] @ unit[cand_d[j]] >= cos_radius
+               for j in kept):
+            continue
+        # side lobes: far weaker than a kept peak at a similar range
+        if any(abs(int(cand_r[i]) - int(cand_r[j])) <= w and vals[i] < vals[j] * 10 ** (-sidelobe_db / 20)
+               for j in kept):
+            continue
+        kept.append(i)
+        if len(kept) >= max_echoes:
+            break
+    echoes = []
+    for i in kept:
+        d, r = int(cand_d[i]), int(cand_r[i])
+        nb = np.unique(neighbours[d])
+        lo, hi = max(0, r - w), min(n_rng, r + w + 1)
+        patch = image[nb, lo:hi].astype(np.float64)
+        wts = np.clip(patch - 0.5 * vals[i], 0.0, None)
+        total = wts.sum()
+        rng = float((wts.sum(axis=0) @ range_m[lo:hi]) / total)
+        u = wts.sum(axis=1) @ unit[nb]
+        az, el = angles_of(u)
+        echoes.append(Echo(rng, float(az), float(el), float(vals[i]), float(20 * np.log10(vals[i] / floor))))
+    return echoes
+
+
+def padded_neighbours(neighbours: list[np.ndarray]) -> np.ndarray:
+    """Neighbour lists as one (D, K) array, short rows padded with the direction itself."""
+    k = max(len(n) for n in neighbours)
+    out = np.empty((len(neighbours), k), np.intp)
+    for d, n in enumerate(neighbours):
+        out[d, : len(n)] = n
+        out[d, len(n):] = d
+    return out

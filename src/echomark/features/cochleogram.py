@@ -1,0 +1,96 @@
+"""The cochleogram of one echo: gammatone band energies in time frames, a 40 x 106 image.
+
+Window, framing, compression and normalisation (defaults; all in :class:`CochleogramConfig`):
+
+* window: the steered, matched-filtered signal from ``pre_s`` = 0.5 ms before the echo's time
+  of flight (``2 r / c``) to 1.64 ms after it (963 samples at 450 kHz: the echo and the
+  reverberation inside the dish), with 5 % Tukey ramps; filters start from rest;
+* framing: 106 frames of 18 samples (40 us), hop 9 samples (20 us, 50 % overlap), Hann-weighted
+  mean of the squared filter output;
+* compression: ``10 log10(energy)``;
+* normalisation: relative to the image's maximum, floored at ``-floor_db`` = -60 dB and mapped
+  to [0, 1] (1 = the strongest cell). Absolute level is dropped on purpose: it depends on range,
+  source level and aim, not on the landmark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import windows
+
+from ..errors import InputError
+from .gammatone import GammatoneBank
+
+
+@dataclass(frozen=True)
+class CochleogramConfig:
+    """How a cochleogram is cut and scaled (see the module docstring)."""
+
+    n_filters: int = 40
+    f_low_hz: float = 20e3
+    f_high_hz: float = 110e3
+    n_frames: int = 106
+    frame_samples: int = 18
+    hop_samples: int = 9
+    pre_s: float = 0.5e-3
+    taper_fraction: float = 0.05
+    floor_db: float = 60.0
+
+    @property
+    def window_samples(self) -> int:
+        return (self.n_frames - 1) * self.hop_samples + self.frame_samples
+
+    def window_start(self, echo_time_s: float, fs_hz: float) -> int:
+        """Index of the window's first sample for an echo arriving at ``echo_time_s``."""
+        return int(round((echo_time_s - self.pre_s) * fs_hz))
+
+
+def frame_energy(y: np.ndarray, cfg: CochleogramConfig) -> np.ndarray:
+    """Hann-weighted mean square of ``y`` (F, n) in ``cfg.n_frames`` frames: (F, n_frames)."""
+    w = windows.hann(cfg.frame_samples, sym=False)
+    w = w / w.sum()
+    starts = np.arange(cfg.n_frames) * cfg.hop_samples
+    idx = starts[:, None] + np.arange(cfg.frame_samples)[None, :]
+    return (y[:, idx] ** 2) @ w
+
+
+def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
+    """dB re the maximum, floored at -floor_db and mapped to [0, 1]."""
+    peak = energy.max()
+    if not peak > 0:
+        return np.zeros(energy.shape, np.float32)
+    db = 10 * np.log10(np.maximum(energy / peak, 10 ** (-floor_db / 10)))
+    return ((db + floor_db) / floor_db).astype(np.float32)
+
+
+def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
+                bank: GammatoneBank | None = None) -> np.ndarray:
+    """Cochleogram (n_filters, n_frames) float32 of a windowed echo signal.
+
+    Parameters
+    ----------
+    window : array (config.window_samples,)
+        The echo signal (e.g. from :meth:`echomark.frontend.FrontEndResult.echo_window`).
+    fs_hz : float
+    config : CochleogramConfig
+    bank : GammatoneBank, optional
+        A prebuilt bank matching ``fs_hz`` and ``config`` (saves building it per call).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).standard_normal(CochleogramConfig().window_samples)
+    >>> cochleogram(x, fs_hz=450e3).shape
+    (40, 106)
+    """
+    x = np.asarray(window, dtype=np.float64)
+    if x.shape != (config.window_samples,):
+        raise InputError(f"cochleogram window must have {config.window_samples} samples, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise InputError("cochleogram window contains NaN or Inf")
+    if bank is None:
+        bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
+    x = x * windows.tukey(x.size, config.taper_fraction)
+    return compress(frame_energy(bank.filter(x), config), config.floor_db)

@@ -1,0 +1,152 @@
+"""Gammatone filter bank on the ERB-rate scale (Glasberg & Moore), as in the common MATLAB bank.
+
+* ERB-rate: ``E(f) = 21.4 log10(1 + 0.00437 f)``; centre frequencies equally spaced in E, both
+  ends included, in ascending order.
+* Bandwidth: ``b = 1.019 * ERB(fc)`` with ``ERB(f) = 24.7 (1 + 0.00437 f)``.
+* Each filter is the 4th-order gammatone realised as a cascade of four second-order sections:
+  the impulse-invariant digitisation of Slaney (Apple TR #35, 1993), whose four sections share
+  the poles ``exp((-2 pi b +/- 2j pi fc) / fs)`` and differ in their zeros. The gain is set so
+  that the response at ``fc`` is exactly 0 dB.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+
+ERB_Q = 1 / 0.00437  # Glasberg & Moore: ERB(f) = 24.7 (1 + f / 228.8...)
+ERB_MIN_HZ = 24.7
+ERB_RATE_SCALE = 21.4
+BANDWIDTH_FACTOR = 1.019
+
+
+def erb_rate(f_hz):
+    """ERB-rate (number of ERBs below f): ``21.4 log10(1 + 0.00437 f)``."""
+    return ERB_RATE_SCALE * np.log10(1 + 0.00437 * np.asarray(f_hz, dtype=np.float64))
+
+
+def erb_rate_inverse(e):
+    return (10 ** (np.asarray(e, dtype=np.float64) / ERB_RATE_SCALE) - 1) / 0.00437
+
+
+def erb_bandwidth(f_hz):
+    """Equivalent rectangular bandwidth ``24.7 (1 + 0.00437 f)`` in Hz."""
+    return ERB_MIN_HZ * (1 + 0.00437 * np.asarray(f_hz, dtype=np.float64))
+
+
+def erb_centre_frequencies(f_low_hz: float, f_high_hz: float, n: int) -> np.ndarray:
+    """``n`` centre frequencies equally spaced on the ERB-rate scale, both ends included, ascending.
+
+    Examples
+    --------
+    >>> fc = erb_centre_frequencies(20e3, 110e3, 40)
+    >>> fc[0], fc[-1]
+    (20000.0, 110000.0)
+    """
+    if not 0 < f_low_hz < f_high_hz or n < 2:
+        raise InputError(f"need 0 < f_low < f_high and n >= 2, got {f_low_hz}, {f_high_hz}, {n}")
+    fc = erb_rate_inverse(np.linspace(erb_rate(f_low_hz), erb_rate(f_high_hz), n))
+    fc[0], fc[-1] = f_low_hz, f_high_hz  # exact ends despite rounding
+    return fc
+
+
+def _slaney_sos(fc: float, fs: float) -> np.ndarray:
+    """Four second-order sections (4, 6) of one gammatone filter, gain 1 at fc."""
+    T = 1.0 / fs
+    B = 2 * np.pi * BANDWIDTH_FACTOR * erb_bandwidth(fc)
+    arg = 2 * np.pi * fc * T
+    decay = np.exp(B * T)
+    cos_term = 2 * T * np.cos(arg) / decay
+    sin_term = 2 * T * np.sin(arg) / decay
+    r_plus, r_minus = np.sqrt(3 + 2**1.5), np.sqrt(3 - 2**1.5)
+    a1 = [-(cos_term + r_plus * sin_term) / 2, -(cos_term - r_plus * sin_term) / 2,
+          -(cos_term + r_minus * sin_term) / 2, -(cos_term - r_minus * sin_term) / 2]
+    den = [1.0, -2 * np.cos(arg) / decay, np.exp(-2 * B * T)]
+    sos = np.array([[T, a, 0.0, *den] for a in a1])
+    z = np.exp(1j * arg)
+    h = np.prod([(s[0] + s[1] / z + s[2] / z**2) / (s[3] + s[4] / z + s[5] / z**2) for s in sos])
+    sos[:, :3] /= np.abs(h) ** 0.25  # spread the normalisation over the sections
+    return sos
+
+
+@numba.njit(fastmath=False, cache=True)
+def _bank_filter(x, sos):  # pragma: no cover - compiled
+    # x: (n,) float64; sos: (F, S, 6). Direct form II transposed, all filters side by side.
+    F, S = sos.shape[0], sos.shape[1]
+    n = x.size
+    out = np.empty((F, n), np.float64)
+    s1 = np.zeros((S, F))
+    s2 = np.zeros((S, F))
+    v = np.empty(F)
+    for t in range(n):
+        for f in range(F):
+            v[f] = x[t]
+        for s in range(S):
+            for f in range(F):
+                b0 = sos[f, s, 0]
+                b1 = sos[f, s, 1]
+                b2 = sos[f, s, 2]
+                a1 = sos[f, s, 4]
+                a2 = sos[f, s, 5]
+                xin = v[f]
+                y = b0 * xin + s1[s, f]
+                s1[s, f] = b1 * xin - a1 * y + s2[s, f]
+                s2[s, f] = b2 * xin - a2 * y
+                v[f] = y
+        for f in range(F):
+            out[f, t] = v[f]
+    return out
+
+
+@dataclass(frozen=True)
+class GammatoneBank:
+    """A gammatone filter bank.
+
+    Parameters
+    ----------
+    fs_hz : float
+    f_low_hz, f_high_hz : float
+        Lowest and highest centre frequency (both included).
+    n_filters : int
+
+    Examples
+    --------
+    >>> bank = GammatoneBank(fs_hz=450e3)
+    >>> bank.sos.shape
+    (40, 4, 6)
+    """
+
+    fs_hz: float = 450e3
+    f_low_hz: float = 20e3
+    f_high_hz: float = 110e3
+    n_filters: int = 40
+
+    def __post_init__(self):
+        if self.f_high_hz >= self.fs_hz / 2:
+            raise InputError(f"highest centre frequency {self.f_high_hz} Hz is not below Nyquist ({self.fs_hz / 2} Hz)")
+
+    @cached_property
+    def centre_frequencies_hz(self) -> np.ndarray:
+        return erb_centre_frequencies(self.f_low_hz, self.f_high_hz, self.n_filters)
+
+    @cached_property
+    def bandwidths_hz(self) -> np.ndarray:
+        """1.019 ERB(fc): the gammatone bandwidth parameter b."""
+        return BANDWIDTH_FACTOR * erb_bandwidth(self.centre_frequencies_hz)
+
+    @cached_property
+    def sos(self) -> np.ndarray:
+        """Second-order sections (n_filters, 4, 6) in scipy's [b0 b1 b2 a0 a1 a2] layout."""
+        return np.stack([_slaney_sos(fc, self.fs_hz) for fc in self.centre_frequencies_hz])
+
+    def filter(self, x) -> np.ndarray:
+        """Filter a 1-D signal through every filter: (n_filters, n)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 1:
+            raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
+        return _bank_filter(np.ascontiguousarray(x), self.sos)

@@ -1,0 +1,266 @@
+"""The front end: recording -> matched filter -> delay-and-sum -> energyscape -> echo candidates,
+and, for any echo, the steered signal and its cochleogram.
+
+>>> from echomark.frontend import FrontEnd
+>>> from echomark.sensor import Recording
+>>> import numpy as np
+>>> fe = FrontEnd(grid="2d:181")
+>>> rec = Recording(np.random.default_rng(0).standard_normal((32, 16384)) * 1e-3, 450e3)
+>>> res = fe.process(rec)
+>>> res.energyscape.shape
+(181, 1181)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from scipy import fft as sfft
+
+from .dsp.beamform import DelayAndSum
+from .dsp.envelope import analytic_envelope, lowpass_decimate
+from .dsp.grids import Directions, parse_grid
+from .dsp.matched_filter import call_spectrum
+from .dsp.peaks import Echo, find_echoes, noise_floor_of, padded_neighbours, smooth_energyscape
+from .errors import InputError
+from .features.cochleogram import CochleogramConfig, cochleogram
+from .features.gammatone import GammatoneBank
+from .sensor.call import Call
+from .sensor.geometry import ArrayGeometry, ertis_v3d1
+from .sensor.recording import ChannelHealth, Recording, check_channels
+
+#: the analytic envelope is formed at fs / ENVELOPE_Q, then low-passed and decimated by 2
+ENVELOPE_Q = 5
+
+
+@dataclass
+class _Plan:
+    """Everything that depends only on the recording length: FFT size, beamformer, range axis."""
+
+    n_samples: int
+    n_used: int
+    n_fft: int
+    das: DelayAndSum
+    mf: np.ndarray  # matched-filter transfer function over the band bins
+    range_m: np.ndarray
+    range_index: np.ndarray  # indices into the decimated envelope
+
+
+@dataclass
+class FrontEndResult:
+    """What the front end found in one recording.
+
+    Attributes
+    ----------
+    energyscape : float32 (D, R)
+        Envelope after the 1 kHz low-pass, at 45 kHz, before smoothing.
+    smoothed : float32 (D, R)
+        After median + Gaussian smoothing: what peaks are picked from.
+    range_m : (R,)
+        True range of each column (time of flight * c / 2).
+    directions : Directions
+    echoes : list of Echo, strongest first.
+    noise_floor : float
+        Median of ``smoothed``; the reference of ``snr_db``.
+    health : ChannelHealth
+    excluded_channels : channels left out of beamforming.
+    """
+
+    energyscape: np.ndarray
+    smoothed: np.ndarray
+    range_m: np.ndarray
+    directions: Directions
+    echoes: list[Echo]
+    noise_floor: float
+    health: ChannelHealth
+    excluded_channels: tuple[int, ...]
+    frontend: "FrontEnd" = field(repr=False)
+    _band: tuple = field(repr=False)  # DelayAndSum.prepare() output
+    _plan: _Plan = field(repr=False)
+    _weights: np.ndarray | None = field(repr=False)
+
+    def steer(self, azimuth_deg: float, elevation_deg: float = 0.0) -> np.ndarray:
+        """The matched-filtered, band-limited, beamformed signal toward one direction.
+
+        Returns float32 (n_used,) at the recording's rate; sample n is time n / fs (range
+        ``n c / (2 fs)``). Valid up to the range axis' end.
+        """
+        plan = self._plan
+        b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
+        full = np.zeros(plan.n_fft // 2 + 1, np.complex64)
+        full[plan.das.bins] = b
+        return sfft.irfft(full, plan.n_fft)[: plan.n_used].astype(np.float32)
+
+    def echo_window(self, echo: Echo | None = None, *, range_m: float | None = None,
+                    azimuth_deg: float | None = None, elevation_deg: float = 0.0) -> np.ndarray:
+        """The steered signal windowed around an echo (see :class:`CochleogramConfig`)."""
+        if echo is not None:
+            range_m, azimuth_deg, elevation_deg = echo.range_m, echo.azimuth_deg, echo.elevation_deg
+        if range_m is None or azimuth_deg is None:
+            raise InputError("give an echo, or range_m and azimuth_deg")
+        fe = self.frontend
+        cfg = fe.cochleogram_config
+        start = cfg.window_start(2 * range_m / fe.speed_of_sound_m_s, fe.fs_hz)
+        stop = start + cfg.window_samples
+        if start < 0 or stop > self._plan.n_used:
+            lo = (cfg.pre_s * fe.fs_hz) * fe.speed_of_sound_m_s / (2 * fe.fs_hz)
+            hi = (self._plan.n_used - cfg.window_samples + cfg.pre_s * fe.fs_hz) * fe.speed_of_sound_m_s / (2 * fe.fs_hz)
+            raise InputError(f"range {range_m:.3f} m is outside what this recording can window ({lo:.3f}-{hi:.3f} m)")
+        return self.steer(azimuth_deg, elevation_deg)[start:stop]
+
+    def cochleogram(self, echo: Echo | None = None, **where) -> np.ndarray:
+        """The 40 x 106 cochleogram of an echo (or of ``range_m=, azimuth_deg=, elevation_deg=``)."""
+        fe = self.frontend
+        return cochleogram(self.echo_window(echo, **where), fs_hz=fe.fs_hz, config=fe.cochleogram_config,
+                           bank=fe.gammatone_bank)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary: echoes, noise floor, channel health."""
+        return {
+            "echoes": [e.to_dict() for e in self.echoes],
+            "noise_floor": float(self.noise_floor),
+            "grid": {"kind": self.directions.kind, "n_directions": len(self.directions)},
+            "range_m": [float(self.range_m[0]), float(self.range_m[-1])],
+            "dead_channels": list(self.health.dead),
+            "clipped_channels": list(self.health.clipped),
+            "excluded_channels": list(self.excluded_channels),
+        }
+
+
+class FrontEnd:
+    """The paper's pre-processing, configured once and applied to many recordings.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry, default eRTIS v3D1
+    call : Call, default the eRTIS call (2.5 ms, 80 -> 25 kHz hyperbolic)
+    fs_hz : float, default 450 kHz
+    temperature_c : float, default 20 (speed of sound 343.2 m/s); or give ``speed_of_sound_m_s``
+    grid : str or Directions, default ``"2d:181"`` (azimuth -90..90 deg); ``"3d:N"`` for the hemisphere
+    range_min_m, range_max_m : float, default 0.5 and 5.0
+    band_margin_hz : float, default 5 kHz beyond the call band on each side
+    envelope_cutoff_hz : float, default 1 kHz
+    median_bins, smooth_sigma_bins, smooth_sigma_deg : smoothing (see :func:`smooth_energyscape`)
+    threshold_db, sidelobe_db, dynamic_range_db, peak_radius_deg, peak_range_m, max_echoes : peak picking (see
+        :func:`echomark.dsp.peaks.find_echoes`)
+    exclude_bad_channels : bool, default False
+        Leave dead and clipped channels out of beamforming (they are always reported).
+    cochleogram_config : CochleogramConfig
+    """
+
+    def __init__(self, *, geometry: ArrayGeometry | None = None, call: Call | None = None, fs_hz: float = 450e3,
+                 temperature_c: float = 20.0, speed_of_sound_m_s: float | None = None,
+                 grid: str | Directions = "2d:181", range_min_m: float = 0.5, range_max_m: float = 5.0,
+                 band_margin_hz: float = 5e3, envelope_cutoff_hz: float = 1e3,
+                 median_bins: int = 5, smooth_sigma_bins: float = 2.0, smooth_sigma_deg: float = 1.0,
+                 threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
+                 peak_radius_deg: float = 6.0,
+                 peak_range_m: float = 0.05, max_echoes: int = 64, exclude_bad_channels: bool = False,
+                 cochleogram_config: CochleogramConfig = CochleogramConfig()):
+        from .sensor.call import speed_of_sound
+
+        self.geometry = geometry or ertis_v3d1()
+        self.fs_hz = float(fs_hz)
+        self.call = call or Call.default(self.fs_hz)
+        if abs(self.call.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+            raise InputError(f"call sampled at {self.call.fs_hz} Hz but the front end runs at {self.fs_hz} Hz")
+        self.speed_of_sound_m_s = float(speed_of_sound_m_s or speed_of_sound(temperature_c))
+        self.directions = parse_grid(grid) if isinstance(grid, str) else grid
+        if not 0 <= range_min_m < range_max_m:
+            raise InputError(f"need 0 <= range_min_m < range_max_m, got {range_min_m}, {range_max_m}")
+        self.range_min_m, self.range_max_m = float(range_min_m), float(range_max_m)
+        self.band_hz = (max(self.call.f_low_hz - band_margin_hz, 0.0), min(self.call.f_high_hz + band_margin_hz,
+                                                                            self.fs_hz / 2))
+        if self.band_hz[1] - self.band_hz[0] >= 0.9 * self.fs_hz / ENVELOPE_Q:
+            raise InputError(f"band {self.band_hz} is too wide for the envelope rate fs/{ENVELOPE_Q}")
+        self.envelope_cutoff_hz = float(envelope_cutoff_hz)
+        self.envelope_fs_hz = self.fs_hz / (2 * ENVELOPE_Q)
+        self.smoothing = dict(median_bins=int(median_bins), sigma_bins=float(smooth_sigma_bins),
+                              sigma_deg=float(smooth_sigma_deg))
+        self.peak_params = dict(threshold_db=float(threshold_db), sidelobe_db=float(sidelobe_db),
+                                dynamic_range_db=float(dynamic_range_db),
+                                peak_radius_deg=float(peak_radius_deg), peak_range_m=float(peak_range_m),
+                                max_echoes=int(max_echoes))
+        self.exclude_bad_channels = bool(exclude_bad_channels)
+        self.cochleogram_config = cochleogram_config
+        self._plans: dict[int, _Plan] = {}
+
+    @classmethod
+    def for_recording(cls, rec: Recording, **kwargs) -> "FrontEnd":
+        """A front end matching a recording's geometry, call, rate and temperature."""
+        kwargs.setdefault("temperature_c", rec.temperature_c)
+        return cls(geometry=rec.geometry, call=rec.call, fs_hz=rec.fs_hz, **kwargs)
+
+    @cached_property
+    def gammatone_bank(self) -> GammatoneBank:
+        c = self.cochleogram_config
+        return GammatoneBank(self.fs_hz, c.f_low_hz, c.f_high_hz, c.n_filters)
+
+    @cached_property
+    def _smoothing_kernel(self):
+        return self.directions.gaussian_kernel(self.smoothing["sigma_deg"])
+
+    @cached_property
+    def _neighbours(self):
+        return padded_neighbours(self.directions.neighbours(self.peak_params["peak_radius_deg"]))
+
+    def plan(self, n_samples: int) -> _Plan:
+        """The FFT size, beamformer and range axis for recordings of ``n_samples``."""
+        if n_samples in self._plans:
+            return self._plans[n_samples]
+        c, fs = self.speed_of_sound_m_s, self.fs_hz
+        n_call = self.call.samples.size
+        guard_s = 1e-3  # room for the envelope low-pass and the cochleogram window past range_max
+        n_used = min(n_samples, int(np.ceil((2 * self.range_max_m / c + guard_s) * fs)) + n_call)
+        step = 2 * ENVELOPE_Q
+        n_fft = step * sfft.next_fast_len(-(-(n_used + n_call) // step), real=True)
+        das = DelayAndSum(self.geometry, self.directions, fs_hz=fs, n_fft=n_fft, band_hz=self.band_hz,
+                          speed_of_sound_m_s=c)
+        mf = (call_spectrum(self.call, n_fft)[das.bins]).astype(np.complex64)
+        fe = self.envelope_fs_hz
+        first = int(np.ceil(2 * self.range_min_m / c * fe - 1e-9))
+        last_time = (n_used - n_call) / fs
+        last = int(np.floor(min(2 * self.range_max_m / c, last_time) * fe + 1e-9))
+        if last <= first:
+            raise InputError(f"a recording of {n_samples} samples ({n_samples / fs * 1e3:.1f} ms) does not reach "
+                             f"range_min_m = {self.range_min_m} m", "record longer or lower range_min_m")
+        idx = np.arange(first, last + 1)
+        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
+        self._plans[n_samples] = plan
+        return plan
+
+    def band_spectra(self, signals: np.ndarray, plan: _Plan) -> np.ndarray:
+        """Matched-filtered channel spectra over the band bins: (n_bins, channels) complex64."""
+        x = np.asarray(signals[:, : plan.n_used], dtype=np.float32)
+        spec = sfft.rfft(x, plan.n_fft, axis=1, workers=-1)[:, plan.das.bins]
+        return np.ascontiguousarray((spec * plan.mf).T)
+
+    def process(self, recording: Recording | np.ndarray) -> FrontEndResult:
+        """Run the front end on one recording (a :class:`Recording` or an array (C, N) at ``fs_hz``)."""
+        rec = recording if isinstance(recording, Recording) else Recording(recording, self.fs_hz, self.geometry,
+                                                                          self.call)
+        if rec.n_channels != self.geometry.n_channels:
+            raise InputError(f"recording has {rec.n_channels} channels, the front end's layout "
+                             f"{self.geometry.n_channels}", source=rec.source)
+        if abs(rec.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+            raise InputError(f"recording at {rec.fs_hz} Hz, front end at {self.fs_hz} Hz", source=rec.source)
+        health = check_channels(rec.signals)
+        weights, excluded = None, ()
+        if self.exclude_bad_channels and health.bad:
+            excluded = tuple(k for k in health.bad if self.geometry.enabled[k])
+            weights = np.ones(rec.n_channels, np.float32)
+            weights[list(excluded)] = 0.0
+        plan = self.plan(rec.n_samples)
+        band = plan.das.prepare(self.band_spectra(rec.signals, plan), weights)
+        folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
+        env = analytic_envelope(folded, ENVELOPE_Q)
+        env = lowpass_decimate(env, self.fs_hz / ENVELOPE_Q, cutoff_hz=self.envelope_cutoff_hz, decimation=2)
+        image = np.ascontiguousarray(env[:, plan.range_index], dtype=np.float32)
+        smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
+        noise = noise_floor_of(smoothed)
+        echoes = find_echoes(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
+                             noise_floor=noise, **self.peak_params)
+        return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
+                              self, band, plan, weights)

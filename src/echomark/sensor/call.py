@@ -1,0 +1,198 @@
+"""The emitted call (FM sweeps, or a measured call from a file) and the speed of sound."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+#: The eRTIS default call: 2.5 ms hyperbolic down-sweep 80 -> 25 kHz, 10 % Hann taper at each end.
+DEFAULT_CALL = dict(f_start_hz=80e3, f_end_hz=25e3, duration_s=2.5e-3, shape="hyperbolic", taper_fraction=0.1)
+
+
+def speed_of_sound(temperature_c: float = 20.0) -> float:
+    """Speed of sound in dry air, m/s, from temperature (ideal gas, 331.3 m/s at 0 degC).
+
+    Examples
+    --------
+    >>> round(speed_of_sound(20.0), 1)
+    343.2
+    """
+    t = float(temperature_c)
+    if not np.isfinite(t) or t <= -273.15:
+        raise InputError(f"temperature {temperature_c} degC is not physical")
+    return 331.3 * np.sqrt(1.0 + t / 273.15)
+
+
+def _edge_taper(n: int, taper_fraction: float) -> np.ndarray:
+    """Hann ramps over the first and last ``taper_fraction`` of the samples."""
+    w = np.ones(n)
+    m = int(round(taper_fraction * n))
+    if m > 0:
+        ramp = 0.5 - 0.5 * np.cos(np.pi * (np.arange(m) + 0.5) / m)
+        w[:m] = ramp
+        w[n - m:] = ramp[::-1]
+    return w
+
+
+def fm_sweep(
+    *,
+    f_start_hz: float,
+    f_end_hz: float,
+    duration_s: float,
+    fs_hz: float,
+    shape: str = "hyperbolic",
+    taper_fraction: float = 0.1,
+) -> np.ndarray:
+    """An FM sweep sampled at ``fs_hz``, amplitude 1, tapered at both ends.
+
+    Parameters
+    ----------
+    f_start_hz, f_end_hz : float
+        Instantaneous frequency at the start and end; either direction.
+    duration_s : float
+        Length of the sweep.
+    fs_hz : float
+        Sample rate.
+    shape : {"hyperbolic", "linear"}
+        ``hyperbolic``: the period 1/f is linear in time (the vendor's sweep);
+        ``linear``: the frequency is linear in time.
+    taper_fraction : float
+        Fraction of samples at each end covered by a Hann ramp (0 to 0.5).
+
+    Examples
+    --------
+    >>> s = fm_sweep(f_start_hz=80e3, f_end_hz=25e3, duration_s=2.5e-3, fs_hz=450e3)
+    >>> s.shape
+    (1125,)
+    """
+    for name, v in (("f_start_hz", f_start_hz), ("f_end_hz", f_end_hz), ("duration_s", duration_s), ("fs_hz", fs_hz)):
+        if not np.isfinite(v) or v <= 0:
+            raise InputError(f"{name} must be positive, got {v}")
+    nyq = fs_hz / 2
+    if max(f_start_hz, f_end_hz) >= nyq:
+        raise InputError(f"sweep reaches {max(f_start_hz, f_end_hz):.0f} Hz, at or above Nyquist ({nyq:.0f} Hz)")
+    if not 0 <= taper_fraction <= 0.5:
+        raise InputError(f"taper_fraction must be within [0, 0.5], got {taper_fraction}")
+    n = int(round(duration_s * fs_hz))
+    if n < 2:
+        raise InputError(f"a {duration_s * 1e3:.3f} ms call at {fs_hz:.0f} Hz has fewer than two samples")
+    t = np.arange(n) / fs_hz
+    f0, f1, T = float(f_start_hz), float(f_end_hz), float(duration_s)
+    if shape == "linear":
+        phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / T * t**2)
+    elif shape == "hyperbolic":
+        if f0 == f1:
+            phase = 2 * np.pi * f0 * t
+        else:
+            # 1/f(t) = a + b t  =>  phase = 2 pi / b * ln(1 + b t / a)
+            a, b = 1.0 / f0, (1.0 / f1 - 1.0 / f0) / T
+            phase = 2 * np.pi / b * np.log1p(b * t / a)
+    else:
+        raise InputError(f"unknown sweep shape {shape!r}", "use 'hyperbolic' or 'linear'")
+    return np.sin(phase) * _edge_taper(n, taper_fraction)
+
+
+@dataclass(frozen=True)
+class Call:
+    """The emitted call as sampled at the recording rate, with the band it occupies.
+
+    Use :meth:`sweep` for a synthetic FM sweep, :meth:`default` for the eRTIS default and
+    :func:`load_call` for a measured call.
+    """
+
+    samples: np.ndarray
+    fs_hz: float
+    f_low_hz: float
+    f_high_hz: float
+    description: dict
+
+    def __post_init__(self):
+        s = np.asarray(self.samples, dtype=np.float64)
+        if s.ndim != 1 or s.size < 2 or not np.all(np.isfinite(s)) or not np.any(s):
+            raise InputError("a call must be a finite, non-zero 1-D array of at least two samples")
+        if not 0 < self.f_low_hz < self.f_high_hz <= self.fs_hz / 2:
+            raise InputError(
+                f"call band {self.f_low_hz:.0f}-{self.f_high_hz:.0f} Hz is not within (0, fs/2 = {self.fs_hz / 2:.0f}]"
+            )
+        s.setflags(write=False)
+        object.__setattr__(self, "samples", s)
+
+    @property
+    def duration_s(self) -> float:
+        return self.samples.size / self.fs_hz
+
+    @classmethod
+    def sweep(cls, *, f_start_hz, f_end_hz, duration_s, fs_hz, shape="hyperbolic", taper_fraction=0.1) -> "Call":
+        """A synthetic FM sweep (see :func:`fm_sweep`)."""
+        s = fm_sweep(
+            f_start_hz=f_start_hz, f_end_hz=f_end_hz, duration_s=duration_s, fs_hz=fs_hz,
+            shape=shape, taper_fraction=taper_fraction,
+        )
+        desc = dict(kind="sweep", f_start_hz=float(f_start_hz), f_end_hz=float(f_end_hz),
+                    duration_s=float(duration_s), shape=shape, taper_fraction=float(taper_fraction))
+        return cls(s, float(fs_hz), min(f_start_hz, f_end_hz), max(f_start_hz, f_end_hz), desc)
+
+    @classmethod
+    def default(cls, fs_hz: float = 450e3) -> "Call":
+        """The eRTIS default call (2.5 ms, 80 -> 25 kHz hyperbolic, 10 % Hann taper)."""
+        return cls.sweep(fs_hz=fs_hz, **DEFAULT_CALL)
+
+    @classmethod
+    def from_description(cls, desc: dict, fs_hz: float, samples=None) -> "Call":
+        """Rebuild a call from :attr:`description` (as stored in recordings)."""
+        if desc.get("kind") == "sweep":
+            return cls.sweep(fs_hz=fs_hz, **{k: desc[k] for k in DEFAULT_CALL})
+        if samples is None:
+            raise InputError("a measured call needs its samples")
+        return cls(np.asarray(samples), fs_hz, float(desc["f_low_hz"]), float(desc["f_high_hz"]), dict(desc))
+
+
+def _estimate_band(samples: np.ndarray, fs_hz: float, level_db: float = -20.0) -> tuple[float, float]:
+    spec = np.abs(np.fft.rfft(samples, n=max(4096, 2 * samples.size)))
+    f = np.fft.rfftfreq(max(4096, 2 * samples.size), 1 / fs_hz)
+    above = np.flatnonzero(spec >= spec.max() * 10 ** (level_db / 20))
+    return float(max(f[above[0]], f[1])), float(f[above[-1]])
+
+
+def load_call(path, *, fs_hz: float | None = None, band_hz: tuple[float, float] | None = None) -> Call:
+    """Load a measured call.
+
+    ``.npy`` (1-D float array; needs ``fs_hz``), ``.npz`` (arrays ``call`` and ``fs_hz``) or
+    ``.wav``. The band defaults to where the spectrum is within 20 dB of its peak.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    try:
+        if ext == ".npy":
+            samples = np.load(path, allow_pickle=False)
+        elif ext == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                if "call" not in z:
+                    raise InputError("NPZ call file needs an array named 'call'", source=str(path))
+                samples = z["call"]
+                if "fs_hz" in z:
+                    fs_hz = float(z["fs_hz"])
+        elif ext == ".wav":
+            from scipy.io import wavfile
+
+            fs_file, samples = wavfile.read(path)
+            fs_hz = float(fs_file)
+            samples = samples.astype(np.float64)
+        else:
+            raise InputError(f"unknown call file type {ext!r}", "use .npy, .npz or .wav", str(path))
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot read call file: {exc}", source=str(path)) from None
+    if fs_hz is None:
+        raise InputError("the sample rate of a .npy call is unknown", "pass fs_hz", str(path))
+    samples = np.asarray(samples, dtype=np.float64).squeeze()
+    if samples.ndim != 1 or samples.size < 2 or not np.all(np.isfinite(samples)) or not samples.any():
+        raise InputError("the call must be a finite, non-zero 1-D array", source=str(path))
+    lo, hi = band_hz if band_hz is not None else _estimate_band(samples, fs_hz)
+    desc = dict(kind="measured", source=str(path), f_low_hz=float(lo), f_high_hz=float(hi))
+    return Call(samples, float(fs_hz), float(lo), float(hi), desc)

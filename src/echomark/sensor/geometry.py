@@ -1,0 +1,183 @@
+"""Microphone-array geometry.
+
+Axes follow the vendor: x forward (boresight), y left, z up, metres, origin at the centre
+of the microphone aperture. Azimuth is positive toward +y, elevation positive toward +z.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+_V3D1_RESOURCE = "ertis_v3d1_microphones.csv"
+
+
+@dataclass(frozen=True)
+class ArrayGeometry:
+    """Positions of the microphones and of the emitter.
+
+    Parameters
+    ----------
+    positions_m : array (M, 3)
+        Microphone positions in metres (x forward, y left, z up). Row ``k`` is channel ``k``
+        (for eRTIS sensors: PDM bit ``k``).
+    enabled : array (M,) of bool, optional
+        Which microphones take part in beamforming. Disabled channels stay in the recording
+        (channel numbering never shifts) but get zero weight.
+    emitter_m : array (3,), optional
+        Emitter position; ranges are measured from it. Default: the array centre.
+    name : str
+        A label for reports.
+    """
+
+    positions_m: np.ndarray
+    enabled: np.ndarray | None = None
+    emitter_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    name: str = "custom"
+
+    def __post_init__(self):
+        pos = np.asarray(self.positions_m, dtype=np.float64)
+        if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
+            raise InputError(
+                f"microphone positions must have shape (M, 3), got {pos.shape}",
+                "give one row of x, y, z in metres per microphone",
+            )
+        if not np.all(np.isfinite(pos)):
+            raise InputError("microphone positions contain NaN or Inf")
+        enabled = np.ones(pos.shape[0], bool) if self.enabled is None else np.asarray(self.enabled, bool)
+        if enabled.shape != (pos.shape[0],):
+            raise InputError(f"'enabled' must have one flag per microphone ({pos.shape[0]}), got {enabled.shape}")
+        if not enabled.any():
+            raise InputError("every microphone is disabled", "enable at least one channel")
+        emitter = np.asarray(self.emitter_m, dtype=np.float64).reshape(3)
+        pos.setflags(write=False)
+        enabled.setflags(write=False)
+        emitter.setflags(write=False)
+        object.__setattr__(self, "positions_m", pos)
+        object.__setattr__(self, "enabled", enabled)
+        object.__setattr__(self, "emitter_m", emitter)
+
+    @property
+    def n_channels(self) -> int:
+        """Number of channels, enabled or not."""
+        return self.positions_m.shape[0]
+
+    @property
+    def enabled_channels(self) -> np.ndarray:
+        """Indices of the enabled channels."""
+        return np.flatnonzero(self.enabled)
+
+    @property
+    def aperture_m(self) -> float:
+        """Largest distance between two enabled microphones."""
+        p = self.positions_m[self.enabled]
+        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        return float(d.max())
+
+    def with_disabled(self, channels) -> "ArrayGeometry":
+        """A copy with the given channels disabled (in addition to those already disabled)."""
+        channels = np.atleast_1d(np.asarray(channels, dtype=int))
+        if channels.size and (channels.min() < 0 or channels.max() >= self.n_channels):
+            raise InputError(
+                f"cannot disable channels {channels.tolist()}: valid channels are 0..{self.n_channels - 1}"
+            )
+        enabled = self.enabled.copy()
+        enabled[channels] = False
+        return ArrayGeometry(self.positions_m, enabled, self.emitter_m, self.name)
+
+    @classmethod
+    def from_csv(cls, path, *, name: str | None = None) -> "ArrayGeometry":
+        """Read a layout from CSV.
+
+        Two column schemas are understood (lines starting with ``#`` are comments):
+
+        * the vendor's board layout ``channel,col0_mm,col1_mm``: col0 maps to +y, col1 to +z,
+          the columns are centred on their means (the vendor's own convention);
+        * explicit coordinates ``channel,x_mm,y_mm,z_mm`` (any of the three may be missing and
+          then reads as 0), taken as they are.
+
+        An optional ``enabled`` column (1/0 or true/false) disables microphones.
+        """
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise InputError(f"cannot read layout file: {exc.strerror}", source=str(path)) from None
+        return cls._parse_csv(text, source=str(path), name=name or path.stem)
+
+    @classmethod
+    def _parse_csv(cls, text: str, *, source: str, name: str) -> "ArrayGeometry":
+        lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        if len(lines) < 2:
+            raise InputError("layout CSV has no data rows", "expected a header line and one row per microphone", source)
+        reader = csv.DictReader(io.StringIO("\n".join(lines)))
+        cols = [c.strip() for c in (reader.fieldnames or [])]
+        reader.fieldnames = cols
+        if "channel" not in cols:
+            raise InputError(f"layout CSV needs a 'channel' column, found {cols}", source=source)
+        vendor = {"col0_mm", "col1_mm"} <= set(cols)
+        explicit = bool({"x_mm", "y_mm", "z_mm"} & set(cols))
+        if not (vendor or explicit):
+            raise InputError(
+                f"layout CSV columns {cols} are not understood",
+                "use channel,col0_mm,col1_mm (vendor board layout) or channel,x_mm,y_mm,z_mm",
+                source,
+            )
+        rows = []
+        try:
+            for row in reader:
+                ch = int(row["channel"])
+                if vendor:
+                    xyz = (0.0, float(row["col0_mm"]), float(row["col1_mm"]))
+                else:
+                    xyz = tuple(float(row.get(k) or 0.0) for k in ("x_mm", "y_mm", "z_mm"))
+                en = str(row.get("enabled", "1")).strip().lower() not in ("0", "false", "no")
+                rows.append((ch, xyz, en))
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"layout CSV has a malformed row: {exc}", source=source) from None
+        channels = sorted(r[0] for r in rows)
+        if channels != list(range(len(rows))):
+            raise InputError(
+                "layout CSV channels must be 0..M-1, each exactly once",
+                f"got {channels[:8]}{'...' if len(channels) > 8 else ''}",
+                source,
+            )
+        rows.sort(key=lambda r: r[0])
+        pos = np.array([r[1] for r in rows]) * 1e-3
+        if vendor:
+            pos[:, 1:] -= pos[:, 1:].mean(axis=0)
+        return cls(pos, np.array([r[2] for r in rows]), name=name)
+
+    def to_csv(self, path) -> None:
+        """Write the layout as ``channel,x_mm,y_mm,z_mm,enabled``."""
+        with open(path, "w", newline="") as fh:
+            fh.write("channel,x_mm,y_mm,z_mm,enabled\n")
+            for k, (p, en) in enumerate(zip(self.positions_m * 1e3, self.enabled)):
+                fh.write(f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{int(en)}\n")
+
+
+def ertis_v3d1() -> ArrayGeometry:
+    """The eRTIS v3D1 layout: 32 MEMS microphones, ~67 mm aperture, centred, emitter at the centre.
+
+    Examples
+    --------
+    >>> g = ertis_v3d1()
+    >>> g.n_channels
+    32
+    """
+    text = resources.files("echomark.sensor.data").joinpath(_V3D1_RESOURCE).read_text()
+    return ArrayGeometry._parse_csv(text, source=_V3D1_RESOURCE, name="ertis-v3d1")
+
+
+def load_layout(spec: str | None) -> ArrayGeometry:
+    """A geometry from a CLI-style spec: ``None`` or ``"ertis-v3d1"`` for the built-in, else a CSV path."""
+    if spec is None or spec == "ertis-v3d1":
+        return ertis_v3d1()
+    return ArrayGeometry.from_csv(spec)

@@ -1,0 +1,343 @@
+"""Recordings: 32-channel PCM with its sample rate, geometry, call and provenance.
+
+Readers for the vendor's ``.bin`` (PDM), echomark's own HDF5 format and plain NumPy arrays,
+all validated at the boundary, and a check for dead and clipped channels.
+
+HDF5 layout (``format = "echomark-recording"``, ``format_version = 1``)::
+
+    /signals              float32 (channels, samples)
+      attrs: fs_hz, temperature_c, speed_of_sound_m_s
+    /geometry/positions_m float64 (channels, 3)
+    /geometry/enabled     bool (channels,)
+    /geometry/emitter_m   float64 (3,)
+    /call/samples         float64 (n,)     attrs: description (JSON)
+    /provenance           attrs: JSON-serialisable metadata (code version, creator, scene...)
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+from .call import Call, speed_of_sound
+from .geometry import ArrayGeometry, ertis_v3d1
+from .pdm import PCM_FS_HZ, decode_pdm, read_pdm_file
+
+FORMAT_NAME = "echomark-recording"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ChannelHealth:
+    """Per-channel diagnosis of a recording.
+
+    ``dead``: channels with (near) zero variance or far below the others (-40 dB re median RMS);
+    ``clipped``: channels with more than ``clip_fraction`` of samples at full scale.
+    """
+
+    rms: np.ndarray
+    dead: tuple[int, ...]
+    clipped: tuple[int, ...]
+
+    @property
+    def bad(self) -> tuple[int, ...]:
+        return tuple(sorted(set(self.dead) | set(self.clipped)))
+
+    @property
+    def ok(self) -> bool:
+        return not self.bad
+
+    def describe(self) -> str:
+        parts = []
+        if self.dead:
+            parts.append(f"dead channels {list(self.dead)}")
+        if self.clipped:
+            parts.append(f"clipped channels {list(self.clipped)}")
+        return ", ".join(parts) if parts else "all channels healthy"
+
+
+@numba.njit(parallel=True, cache=True)
+def _channel_stats(x, rail):  # pragma: no cover - compiled
+    # One pass per channel: RMS about the mean, peak |x|, samples at or beyond the rail.
+    C, N = x.shape
+    rms = np.empty(C)
+    peak = np.empty(C)
+    near = np.empty(C, np.int64)
+    for c in numba.prange(C):
+        s = 0.0
+        s2 = 0.0
+        p = 0.0
+        k = 0
+        for t in range(N):
+            v = float(x[c, t])
+            s += v
+            s2 += v * v
+            a = abs(v)
+            p = max(p, a)
+            if rail >= 0 and a >= rail:
+                k += 1
+        m = s / N
+        rms[c] = np.sqrt(max(s2 / N - m * m, 0.0))
+        peak[c] = p
+        near[c] = k
+    return rms, peak, near
+
+
+def check_channels(
+    signals: np.ndarray,
+    *,
+    full_scale: float | None = 1.0,
+    dead_db: float = -40.0,
+    clip_fraction: float = 0.001,
+) -> ChannelHealth:
+    """Find dead and clipped channels.
+
+    Parameters
+    ----------
+    signals : array (C, N)
+    full_scale : float or None
+        Level at which a channel clips. ``None``: each channel's own peak (a channel whose
+        peak value is held by many samples is clipped).
+    dead_db : float
+        A channel whose RMS is this far below the median channel RMS is dead.
+    clip_fraction : float
+        Fraction of samples at (or within 0.1 % of) full scale above which a channel is clipped.
+    """
+    x = np.ascontiguousarray(signals, dtype=np.float32)
+    rms, peak, n_near = _channel_stats(x, np.float32(0.999 * full_scale if full_scale is not None else -1.0))
+    ref = np.median(rms)
+    if ref == 0:
+        dead = tuple(int(k) for k in np.flatnonzero(rms == 0)) if rms.max() > 0 else tuple(range(x.shape[0]))
+    else:
+        dead = tuple(int(k) for k in np.flatnonzero(rms < ref * 10 ** (dead_db / 20)))
+    if full_scale is None:  # a channel's own peak held by many samples
+        n_near = np.sum(np.abs(x) >= 0.999 * peak[:, None], axis=1)
+    at_rail = n_near / x.shape[1]
+    clipped = tuple(int(k) for k in np.flatnonzero((at_rail > clip_fraction) & (peak > 0)) if int(k) not in dead)
+    return ChannelHealth(rms=rms, dead=dead, clipped=clipped)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One measurement: signals (channels, samples) at ``fs_hz``, with what is needed to process it.
+
+    Sample 0 is the start of the emission; ranges are measured from there.
+    """
+
+    signals: np.ndarray
+    fs_hz: float
+    geometry: ArrayGeometry = field(default_factory=ertis_v3d1)
+    call: Call | None = None
+    temperature_c: float = 20.0
+    provenance: dict = field(default_factory=dict)
+    source: str | None = None
+
+    def __post_init__(self):
+        src = self.source
+        x = np.asarray(self.signals)
+        if x.dtype.kind not in "fiu":
+            raise InputError(f"signals must be numeric, got dtype {x.dtype}", source=src)
+        if x.ndim != 2:
+            raise InputError(
+                f"signals must have shape (channels, samples), got {x.shape}",
+                "store one row per microphone",
+                src,
+            )
+        if x.shape[0] > x.shape[1]:
+            raise InputError(
+                f"signals of shape {x.shape} look transposed (more channels than samples)",
+                "pass an array of shape (channels, samples)",
+                src,
+            )
+        if x.shape[1] < 64:
+            raise InputError(f"only {x.shape[1]} samples per channel: the recording is truncated", source=src)
+        if not np.isfinite(self.fs_hz) or self.fs_hz <= 0:
+            raise InputError(f"sample rate must be positive, got {self.fs_hz}", source=src)
+        if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
+            bad = np.unique(np.nonzero(~np.isfinite(x))[0])
+            raise InputError(f"signals contain NaN or Inf (channels {bad.tolist()[:10]})",
+                             "repair or drop the recording", src)
+        if x.shape[0] != self.geometry.n_channels:
+            raise InputError(
+                f"{x.shape[0]} channels but the layout {self.geometry.name!r} has {self.geometry.n_channels} microphones",
+                "pass the matching layout (--layout FILE.csv)",
+                src,
+            )
+        if x.dtype.kind in "iu":
+            x = x.astype(np.float32) / float(np.iinfo(x.dtype).max)
+        object.__setattr__(self, "signals", np.ascontiguousarray(x, dtype=np.float32))
+        object.__setattr__(self, "fs_hz", float(self.fs_hz))
+        if self.call is None:
+            object.__setattr__(self, "call", Call.default(self.fs_hz))
+        elif abs(self.call.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+            raise InputError(f"call sampled at {self.call.fs_hz} Hz, recording at {self.fs_hz} Hz", source=src)
+
+    @property
+    def n_channels(self) -> int:
+        return self.signals.shape[0]
+
+    @property
+    def n_samples(self) -> int:
+        return self.signals.shape[1]
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples / self.fs_hz
+
+    @property
+    def speed_of_sound_m_s(self) -> float:
+        return speed_of_sound(self.temperature_c)
+
+    def health(self, **kwargs) -> ChannelHealth:
+        """Dead and clipped channels (see :func:`check_channels`)."""
+        return check_channels(self.signals, **kwargs)
+
+    def without_bad_channels(self, health: ChannelHealth | None = None) -> "Recording":
+        """A copy whose geometry disables the dead and clipped channels."""
+        health = health or self.health()
+        if not health.bad:
+            return self
+        geometry = self.geometry.with_disabled(list(health.bad))
+        return Recording(self.signals, self.fs_hz, geometry, self.call, self.temperature_c,
+                         dict(self.provenance, excluded_channels=list(health.bad)), self.source)
+
+
+def save_recording(path, rec: Recording, *, compression: str | None = "gzip") -> None:
+    """Write a recording in echomark's HDF5 format (atomically: a ``.partial`` file renamed when complete)."""
+    import h5py
+
+    from .. import __version__
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        d = f.create_dataset("signals", data=rec.signals, compression=compression)
+        d.attrs["fs_hz"] = rec.fs_hz
+        d.attrs["temperature_c"] = rec.temperature_c
+        d.attrs["speed_of_sound_m_s"] = rec.speed_of_sound_m_s
+        g = f.create_group("geometry")
+        g.attrs["name"] = rec.geometry.name
+        g["positions_m"] = rec.geometry.positions_m
+        g["enabled"] = rec.geometry.enabled
+        g["emitter_m"] = rec.geometry.emitter_m
+        c = f.create_group("call")
+        c["samples"] = rec.call.samples
+        c.attrs["description"] = json.dumps(rec.call.description)
+        c.attrs["f_low_hz"] = rec.call.f_low_hz
+        c.attrs["f_high_hz"] = rec.call.f_high_hz
+        p = f.create_group("provenance")
+        p.attrs["echomark_version"] = __version__
+        for k, v in rec.provenance.items():
+            p.attrs[k] = json.dumps(v)
+    tmp.replace(path)
+
+
+def _read_h5(path: Path) -> Recording:
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"not a readable HDF5 file ({exc})", "is the file complete?", str(path)) from None
+    with f:
+        if f.attrs.get("format") != FORMAT_NAME:
+            raise InputError("HDF5 file is not an echomark recording (no format attribute)",
+                             "write recordings with echomark.sensor.save_recording", str(path))
+        if int(f.attrs.get("format_version", 0)) > FORMAT_VERSION:
+            raise InputError(f"recording format version {f.attrs['format_version']} is newer than this echomark",
+                             "upgrade echomark", str(path))
+        try:
+            sig = f["signals"]
+            signals = sig[()]
+            fs = float(sig.attrs["fs_hz"])
+            temperature = float(sig.attrs.get("temperature_c", 20.0))
+            geometry = ArrayGeometry(f["geometry/positions_m"][()], f["geometry/enabled"][()],
+                                     f["geometry/emitter_m"][()], str(f["geometry"].attrs.get("name", "custom")))
+            desc = json.loads(f["call"].attrs["description"])
+            call = Call.from_description(desc, fs, f["call/samples"][()])
+            prov = {k: json.loads(v) for k, v in f["provenance"].attrs.items() if k != "echomark_version"}
+            prov["echomark_version"] = str(f["provenance"].attrs.get("echomark_version", "?"))
+        except KeyError as exc:
+            raise InputError(f"echomark recording lacks {exc}", "the file is damaged or incomplete", str(path)) from None
+    return Recording(signals, fs, geometry, call, temperature, prov, str(path))
+
+
+def load_recording(
+    path,
+    *,
+    fs_hz: float | None = None,
+    geometry: ArrayGeometry | None = None,
+    call: Call | None = None,
+    temperature_c: float | None = None,
+) -> Recording:
+    """Load a recording, with the type taken from the extension.
+
+    * ``.bin``: vendor PDM words (bare or one serial frame), decoded to 450 kHz;
+    * ``.h5`` / ``.hdf5``: echomark recording (geometry, call and temperature from the file
+      unless overridden);
+    * ``.npy`` / ``.npz``: float array (channels, samples); needs ``fs_hz`` (an ``.npz`` may hold
+      ``signals`` and ``fs_hz``).
+
+    Raises :class:`echomark.errors.InputError` with the file name and a fix on bad input.
+    """
+    path = Path(path)
+    src = str(path)
+    if not path.exists():
+        raise InputError("file not found", source=src)
+    ext = path.suffix.lower()
+    if ext == ".bin":
+        if fs_hz is not None and abs(fs_hz - PCM_FS_HZ) > 1e-6:
+            raise InputError(f"a .bin decodes to {PCM_FS_HZ:.0f} Hz; --fs-hz {fs_hz} does not apply", source=src)
+        words, index = read_pdm_file(path)
+        geometry = geometry or ertis_v3d1()
+        pcm = decode_pdm(words, n_channels=geometry.n_channels, source=src)
+        prov = {"source_format": "pdm-bin", "n_words": int(words.size)}
+        if index is not None:
+            prov["frame_index"] = index
+        return Recording(pcm, PCM_FS_HZ, geometry, call, 20.0 if temperature_c is None else temperature_c, prov, src)
+    if ext in (".h5", ".hdf5"):
+        rec = _read_h5(path)
+        if fs_hz is not None and abs(fs_hz - rec.fs_hz) > 1e-6 * rec.fs_hz:
+            raise InputError(f"file says fs = {rec.fs_hz} Hz but --fs-hz {fs_hz} was given", source=src)
+        if geometry is not None or call is not None or temperature_c is not None:
+            rec = Recording(rec.signals, rec.fs_hz, geometry or rec.geometry, call or rec.call,
+                            rec.temperature_c if temperature_c is None else temperature_c, rec.provenance, src)
+        return rec
+    if ext in (".npy", ".npz"):
+        try:
+            if ext == ".npy":
+                arr = np.load(path, allow_pickle=False)
+            else:
+                with np.load(path, allow_pickle=False) as z:
+                    keys = list(z.keys())
+                    key = "signals" if "signals" in keys else (keys[0] if len(keys) == 1 else None)
+                    if key is None:
+                        raise InputError(f"NPZ holds {keys}; cannot tell which is the recording",
+                                         "name the array 'signals'", src)
+                    arr = z[key]
+                    if fs_hz is None and "fs_hz" in keys:
+                        fs_hz = float(z["fs_hz"])
+        except InputError:
+            raise
+        except (ValueError, OSError, EOFError) as exc:
+            raise InputError(f"not a readable NumPy file ({exc})", "is the file complete? object arrays are refused",
+                             src) from None
+        if fs_hz is None:
+            raise InputError("the sample rate of a NumPy recording is unknown", "pass --fs-hz (e.g. --fs-hz 450000)", src)
+        return Recording(arr, fs_hz, geometry or ertis_v3d1(), call, 20.0 if temperature_c is None else temperature_c,
+                         {"source_format": ext[1:]}, src)
+    raise InputError(f"unknown recording type {ext!r}", "use .bin (vendor PDM), .h5 (echomark) or .npy/.npz", src)
+
+
+def warn_bad_channels(rec: Recording, health: ChannelHealth) -> None:
+    """Issue a warning naming bad channels (they are never silently used)."""
+    if health.bad:
+        warnings.warn(f"{rec.source or 'recording'}: {health.describe()}", stacklevel=3)
