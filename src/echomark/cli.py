@@ -1,0 +1,189 @@
+"""The ``echomark`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import EchomarkError, InputError
+
+
+def _parse_call_hz(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--call-hz wants F_START:F_END in Hz (e.g. 80000:25000), got {text!r}") from None
+    return a, b
+
+
+def _add_input(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="recording: .bin (vendor PDM), .h5 (echomark), .npy/.npz (channels x samples)")
+    p.add_argument("--fs-hz", type=float, help="sample rate of .npy/.npz input (e.g. 450000)")
+    p.add_argument("--layout", default=None, help="ertis-v3d1 (default) or a layout CSV")
+    p.add_argument("--call-hz", type=_parse_call_hz, help="sweep F_START:F_END in Hz (default 80000:25000)")
+    p.add_argument("--call-ms", type=float, help="sweep duration in ms (default 2.5)")
+    p.add_argument("--call-shape", choices=["hyperbolic", "linear"], help="sweep shape (default hyperbolic)")
+    p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
+    p.add_argument("--temperature-c", type=float, help="air temperature (sets the speed of sound; default 20)")
+    p.add_argument("--grid", default="2d:181", help="2d:N azimuth fan (default 2d:181) or 3d:N hemisphere")
+    p.add_argument("--range-window-m", default="0.5:5", help="ranges imaged, MIN:MAX in metres (default 0.5:5)")
+    p.add_argument("--exclude-bad-channels", action="store_true", help="leave dead/clipped channels out of beamforming")
+
+
+def _load(args):
+    from .sensor.call import DEFAULT_CALL, Call, load_call
+    from .sensor.geometry import load_layout
+    from .sensor.recording import load_recording
+
+    geometry = load_layout(args.layout) if args.layout else None
+    rec = load_recording(args.recording, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
+    call = None
+    if args.call_file:
+        call = load_call(args.call_file, fs_hz=rec.fs_hz)
+        if abs(call.fs_hz - rec.fs_hz) > 1e-6 * rec.fs_hz:
+            raise InputError(f"call file is sampled at {call.fs_hz} Hz, the recording at {rec.fs_hz} Hz",
+                             source=args.call_file)
+    elif args.call_hz or args.call_ms or args.call_shape:
+        f0, f1 = args.call_hz or (DEFAULT_CALL["f_start_hz"], DEFAULT_CALL["f_end_hz"])
+        call = Call.sweep(f_start_hz=f0, f_end_hz=f1, duration_s=(args.call_ms or 2.5) * 1e-3, fs_hz=rec.fs_hz,
+                          shape=args.call_shape or "hyperbolic", taper_fraction=DEFAULT_CALL["taper_fraction"])
+    if call is not None:
+        from .sensor.recording import Recording
+
+        rec = Recording(rec.signals, rec.fs_hz, rec.geometry, call, rec.temperature_c, rec.provenance, rec.source)
+    return rec
+
+
+def _frontend(args, rec):
+    from .frontend import FrontEnd
+
+    try:
+        lo, hi = (float(v) for v in args.range_window_m.split(":"))
+    except ValueError:
+        raise InputError(f"--range-window-m wants MIN:MAX in metres, got {args.range_window_m!r}") from None
+    return FrontEnd.for_recording(rec, grid=args.grid, range_min_m=lo, range_max_m=hi,
+                                  exclude_bad_channels=args.exclude_bad_channels)
+
+
+def _process(args):
+    rec = _load(args)
+    result = _frontend(args, rec).process(rec)
+    if not result.health.ok:
+        action = "excluded from beamforming" if result.excluded_channels else "used (pass --exclude-bad-channels)"
+        print(f"echomark: warning: {rec.source}: {result.health.describe()}; {action}", file=sys.stderr)
+    return rec, result
+
+
+def cmd_echoes(args) -> int:
+    rec, result = _process(args)
+    if args.json:
+        out = {"recording": rec.source, "fs_hz": rec.fs_hz, "n_samples": rec.n_samples, **result.to_dict()}
+        print(json.dumps(out))
+        return 0
+    print(f"{rec.source}: {len(result.echoes)} echo candidates ({result.directions.kind}, "
+          f"{len(result.directions)} directions, {result.range_m[0]:.2f}-{result.range_m[-1]:.2f} m)")
+    print(f"{'#':>3} {'range_m':>8} {'azimuth':>8} {'elevation':>9} {'strength':>10} {'snr_db':>7}")
+    for i, e in enumerate(result.echoes):
+        print(f"{i:>3} {e.range_m:8.3f} {e.azimuth_deg:8.1f} {e.elevation_deg:9.1f} {e.strength:10.3g} {e.snr_db:7.1f}")
+    return 0
+
+
+def cmd_image(args) -> int:
+    from .plotting import plot_energyscape
+
+    _, result = _process(args)
+    plot_energyscape(result, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_cochleogram(args) -> int:
+    _, result = _process(args)
+    coch = result.cochleogram(range_m=args.range_m_echo, azimuth_deg=args.azimuth_deg, elevation_deg=args.elevation_deg)
+    out = Path(args.out)
+    if out.suffix.lower() == ".npy":
+        np.save(out, coch)
+    elif out.suffix.lower() == ".png":
+        from .plotting import plot_cochleogram
+
+        plot_cochleogram(coch, out, title=f"{args.range_m_echo:.2f} m, {args.azimuth_deg:.1f} deg",
+                         centre_frequencies_hz=result.frontend.gammatone_bank.centre_frequencies_hz)
+    else:
+        raise InputError(f"unknown output type {out.suffix!r}", "use .png or .npy", str(out))
+    print(f"wrote {out} ({coch.shape[0]} x {coch.shape[1]})")
+    return 0
+
+
+def cmd_example(args) -> int:
+    from .sensor.pdm import pcm_to_pdm, write_pdm_file
+    from .sensor.recording import save_recording
+    from .simulate.points import PointReflector, point_reflector_recording
+
+    reflectors = [PointReflector(1.20, -30.0, 0.0, 0.02), PointReflector(2.00, 10.0, 0.0, 0.01),
+                  PointReflector(3.10, 35.0, 0.0, 0.006)]
+    rec = point_reflector_recording(reflectors, noise_rms=0.005, seed=args.seed)
+    out = Path(args.out)
+    ext = out.suffix.lower()
+    if ext == ".h5":
+        save_recording(out, rec)
+    elif ext == ".bin":
+        write_pdm_file(out, pcm_to_pdm(rec.signals))
+    elif ext == ".npy":
+        np.save(out, rec.signals)
+    else:
+        raise InputError(f"unknown output type {ext!r}", "use .h5, .bin or .npy", str(out))
+    print(f"wrote {out}: point reflectors at")
+    for r in reflectors:
+        print(f"  range {r.range_m:.3f} m, azimuth {r.azimuth_deg:+.1f} deg, elevation {r.elevation_deg:+.1f} deg")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="echomark", description=__doc__)
+    p.add_argument("--version", action="version", version=f"echomark {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("echoes", help="echo candidates of a recording, strongest first")
+    _add_input(e)
+    e.add_argument("--json", action="store_true", help="one JSON object with a list 'echoes'")
+    e.set_defaults(func=cmd_echoes)
+
+    i = sub.add_parser("image", help="the energyscape with the candidates marked, as PNG")
+    _add_input(i)
+    i.add_argument("--out", required=True, help="output PNG")
+    i.set_defaults(func=cmd_image)
+
+    c = sub.add_parser("cochleogram", help="cochleogram (40 x 106) of the echo at a range and direction")
+    _add_input(c)
+    c.add_argument("--range-m", dest="range_m_echo", type=float, required=True, help="echo range in metres")
+    c.add_argument("--azimuth-deg", type=float, required=True)
+    c.add_argument("--elevation-deg", type=float, default=0.0)
+    c.add_argument("--out", required=True, help="output .png or .npy")
+    c.set_defaults(func=cmd_cochleogram)
+
+    x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
+    x.add_argument("out")
+    x.add_argument("--seed", type=int, default=0)
+    x.set_defaults(func=cmd_example)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            return args.func(args)
+    except EchomarkError as exc:
+        print(f"echomark: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

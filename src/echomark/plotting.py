@@ -1,0 +1,65 @@
+"""Figures: the energyscape with echo candidates, and cochleograms (matplotlib, no screen needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_energyscape(result, out, *, dynamic_range_db: float = 40.0) -> None:
+    """Energyscape in dB re its maximum: range vs azimuth (2D grid) or azimuth vs elevation (3D)."""
+    plt = _plt()
+    img = result.smoothed
+    db = 20 * np.log10(np.maximum(img / img.max(), 10 ** (-dynamic_range_db / 20)))
+    d = result.directions
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    if d.kind == "2d":
+        m = ax.pcolormesh(d.azimuth_deg, result.range_m, db.T, shading="nearest", cmap="magma",
+                          vmin=-dynamic_range_db, vmax=0)
+        ax.set_xlabel("azimuth (deg, + = left)")
+        ax.set_ylabel("range (m)")
+        for k, e in enumerate(result.echoes):
+            ax.plot(e.azimuth_deg, e.range_m, "c+", ms=10, mew=1.5)
+            ax.annotate(str(k), (e.azimuth_deg, e.range_m), color="c", xytext=(4, 4), textcoords="offset points")
+    else:
+        m = ax.scatter(d.azimuth_deg, d.elevation_deg, c=db.max(axis=1), cmap="magma", s=12,
+                       vmin=-dynamic_range_db, vmax=0)
+        ax.set_xlabel("azimuth (deg)")
+        ax.set_ylabel("elevation (deg)")
+        for k, e in enumerate(result.echoes):
+            ax.plot(e.azimuth_deg, e.elevation_deg, "c+", ms=10, mew=1.5)
+            ax.annotate(f"{k}: {e.range_m:.2f} m", (e.azimuth_deg, e.elevation_deg), color="c", xytext=(4, 4),
+                        textcoords="offset points", fontsize=8)
+    fig.colorbar(m, ax=ax, label="dB re max")
+    ax.set_title(f"energyscape, {len(result.echoes)} echo candidates")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def plot_cochleogram(coch, out, *, title: str = "", centre_frequencies_hz=None, frame_s: float = 20e-6) -> None:
+    """A cochleogram image: band (centre frequency) vs time frame."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
+    n_bands, n_frames = coch.shape
+    extent = [0, n_frames * frame_s * 1e3, 0, n_bands]
+    m = ax.imshow(coch, origin="lower", aspect="auto", extent=extent, cmap="viridis", vmin=0, vmax=1)
+    if centre_frequencies_hz is not None:
+        ticks = np.arange(0, n_bands, 8)
+        ax.set_yticks(ticks + 0.5)
+        ax.set_yticklabels([f"{centre_frequencies_hz[t] / 1e3:.0f}" for t in ticks])
+        ax.set_ylabel("centre frequency (kHz)")
+    ax.set_xlabel("time in window (ms)")
+    ax.set_title(f"cochleogram {title}")
+    fig.colorbar(m, ax=ax, label="normalised level")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
