@@ -176,11 +176,18 @@ def sigma_delta_modulate(x) -> np.ndarray:
 
 
 def pcm_to_pdm(pcm, *, fs_hz: float = PCM_FS_HZ) -> np.ndarray:
-    """PCM at 450 kHz (C, N) -> PDM words: interpolate by 10, then sigma-delta modulate."""
+    """PCM at 450 kHz (C, N) -> PDM words: interpolate by 10, then sigma-delta modulate.
+
+    The stream is padded with silence to a whole number of 32,768-word blocks (N = 16,384 gives
+    exactly the default 163,840 words).
+    """
     if fs_hz != PCM_FS_HZ:
         raise InputError(f"PDM encoding needs PCM at {PCM_FS_HZ:.0f} Hz, got {fs_hz}")
     pcm = np.atleast_2d(np.asarray(pcm, dtype=np.float64))
     up = signal.resample_poly(pcm, DECIMATION, 1, axis=1)
+    pad = -up.shape[1] % WORD_BLOCK
+    if pad:
+        up = np.pad(up, ((0, 0), (0, pad)))
     return encode_pdm(sigma_delta_modulate(up))
 
 

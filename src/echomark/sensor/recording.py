@@ -149,9 +149,9 @@ class Recording:
                 "store one row per microphone",
                 src,
             )
-        if x.shape[0] > x.shape[1]:
+        if x.shape[1] == self.geometry.n_channels and x.shape[0] != self.geometry.n_channels:
             raise InputError(
-                f"signals of shape {x.shape} look transposed (more channels than samples)",
+                f"signals of shape {x.shape} look transposed (one column per microphone)",
                 "pass an array of shape (channels, samples)",
                 src,
             )

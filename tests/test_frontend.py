@@ -1,0 +1,150 @@
+"""The front end against point reflectors made from the call delayed exactly per microphone."""
+
+import numpy as np
+import pytest
+from scipy import fft as sfft
+from scipy.signal import hilbert
+
+from echomark import FrontEnd
+from echomark.dsp.beamform import DelayAndSum
+from echomark.dsp.envelope import analytic_envelope, fold_band, lowpass_decimate
+from echomark.dsp.grids import angles_of, fan_2d, hemisphere_3d
+from echomark.errors import InputError
+from echomark.sensor import ertis_v3d1
+from echomark.simulate import PointReflector, point_reflector_recording
+
+
+def _match(echoes, truth, tol_r, tol_deg):
+    """For each true reflector, the nearest echo; asserts it lies within the tolerances."""
+    found = []
+    for t in truth:
+        u = t.position_m / t.range_m
+        best = min(echoes, key=lambda e: abs(e.range_m - t.range_m)
+                   + 0.05 * np.rad2deg(np.arccos(np.clip(u @ _unit(e), -1, 1))))
+        ang = np.rad2deg(np.arccos(np.clip(u @ _unit(best), -1, 1)))
+        assert abs(best.range_m - t.range_m) <= tol_r, (t, best)
+        assert ang <= tol_deg, (t, best, ang)
+        found.append(best)
+    return found
+
+
+def _unit(e):
+    from echomark.dsp.grids import unit_vectors
+
+    return unit_vectors(e.azimuth_deg, e.elevation_deg)
+
+
+def test_das_kernel_matches_the_exact_steered_sum():
+    g = ertis_v3d1()
+    d = fan_2d(7)
+    rng = np.random.default_rng(0)
+    das = DelayAndSum(g, d, fs_hz=450e3, n_fft=4000, band_hz=(20e3, 85e3), speed_of_sound_m_s=343.0)
+    x = (rng.standard_normal((das.n_bins, 32)) + 1j * rng.standard_normal((das.n_bins, 32))).astype(np.complex64)
+    ref = np.einsum("km,dkm->dk", x.astype(np.complex128),
+                    np.exp(-2j * np.pi * das.freqs_hz[None, :, None] * das.advance_s[:, None, :])) / 32
+    got = das.beamform(x)
+    assert np.max(np.abs(got - ref)) / np.max(np.abs(ref)) < 1e-4
+    assert np.allclose(das.steer(x, d.azimuth_deg[2]), got[2], rtol=0, atol=1e-4 * np.abs(ref).max())
+
+
+def test_analytic_envelope_at_reduced_rate_equals_hilbert_magnitude():
+    rng = np.random.default_rng(1)
+    n, q, fs = 4000, 5, 450e3
+    spec = np.zeros(n // 2 + 1, complex)
+    k0, k1 = int(20e3 / fs * n), int(85e3 / fs * n)
+    spec[k0:k1] = rng.standard_normal(k1 - k0) + 1j * rng.standard_normal(k1 - k0)
+    x = sfft.irfft(spec, n)
+    env = analytic_envelope(fold_band(spec[None, k0:k1].astype(np.complex64), k0, n // q), q)[0]
+    ref = np.abs(hilbert(x))[::q]
+    assert np.max(np.abs(env - ref)) < 1e-5 * ref.max()
+
+
+def test_envelope_lowpass_is_zero_phase_and_minus_3_db_at_cutoff():
+    fs, n = 90e3, 9000
+    t = np.arange(n) / fs
+    pulse = np.exp(-0.5 * ((t - 0.05) / 20e-6) ** 2)  # a narrow bump at 50 ms
+    y = lowpass_decimate(pulse[None], fs, cutoff_hz=1e3, decimation=2)[0]
+    t2 = np.arange(y.size) * 2 / fs
+    assert abs(np.sum(t2 * y) / np.sum(y) - 0.05) < 1e-7  # centroid unchanged: no delay
+    tone = np.cos(2 * np.pi * 1e3 * t)
+    yt = lowpass_decimate(tone[None], fs, cutoff_hz=1e3, decimation=2)[0]
+    assert 20 * np.log10(np.abs(yt[1000:-1000]).max()) == pytest.approx(-3.01, abs=0.05)
+
+
+def test_range_is_true_after_every_filter(fe2d):
+    rec = point_reflector_recording([PointReflector(2.000, 0.0)])
+    echoes = fe2d.process(rec).echoes
+    assert abs(echoes[0].range_m - 2.000) <= 0.005
+    assert abs(echoes[0].azimuth_deg) <= 0.5
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_2d_point_reflectors_at_0_db_snr_per_channel(fe2d, call_rms, seed):
+    rng = np.random.default_rng(100 + seed)
+    truth = [PointReflector(r, a) for r, a in zip(rng.uniform(0.8, 4.5, 4), [-60.0, -20.0, 15.0, 55.0])]
+    # 0 dB per channel: white noise power equals the echo's mean power over the call
+    rec = point_reflector_recording(truth, noise_rms=call_rms, seed=seed)
+    res = fe2d.process(rec)
+    assert len(res.echoes) == len(truth)  # nothing spurious in 0.5-5 m
+    _match(res.echoes, truth, tol_r=0.01, tol_deg=1.0)
+    assert min(e.snr_db for e in res.echoes) > 20
+
+
+def test_3d_point_reflectors_at_0_db_snr_per_channel(fe3d, call_rms):
+    truth = [PointReflector(1.3, -25.0, 15.0), PointReflector(2.2, 30.0, -10.0), PointReflector(3.4, 5.0, 30.0)]
+    rec = point_reflector_recording(truth, noise_rms=call_rms, seed=7)
+    res = fe3d.process(rec)
+    _match(res.echoes, truth, tol_r=0.01, tol_deg=2.0)
+
+
+def test_two_equal_reflectors_15_deg_apart_are_resolved(fe2d):
+    truth = [PointReflector(2.5, -7.5), PointReflector(2.5, 7.5)]
+    res = fe2d.process(point_reflector_recording(truth, noise_rms=0.05, seed=3))
+    near = [e for e in res.echoes if abs(e.range_m - 2.5) < 0.05]
+    assert len(near) == 2
+    assert sorted(round(e.azimuth_deg) for e in near) == pytest.approx([-7.5, 7.5], abs=1.5)
+
+
+def test_noise_only_gives_no_echoes(fe2d):
+    rng = np.random.default_rng(5)
+    res = fe2d.process(0.01 * rng.standard_normal((32, 16384)).astype(np.float32))
+    assert res.echoes == []
+
+
+def test_steered_signal_is_the_aligned_matched_filter_output(fe2d, call):
+    rec = point_reflector_recording([PointReflector(1.5, 20.0, 0.0, 1.0)])
+    res = fe2d.process(rec)
+    y = res.steer(20.0)
+    k = int(np.argmax(np.abs(hilbert(y))))
+    assert abs(k / 450e3 * fe2d.speed_of_sound_m_s / 2 - 1.5) < 0.001
+    assert np.abs(hilbert(y)).max() == pytest.approx(1.0, rel=0.05)  # unit echo -> unit peak
+    w = res.echo_window(res.echoes[0])
+    assert w.shape == (fe2d.cochleogram_config.window_samples,)
+    c = res.cochleogram(res.echoes[0])
+    assert c.shape == (40, 106) and c.dtype == np.float32 and c.max() == 1.0 and c.min() >= 0.0
+
+
+def test_excluding_a_dead_channel(call_rms):
+    rec = point_reflector_recording([PointReflector(2.0, -10.0, 0.0, 0.2)], noise_rms=0.02 * call_rms, seed=2)
+    x = rec.signals.copy()
+    x[6] = 0.0
+    fe = FrontEnd(exclude_bad_channels=True)
+    res = fe.process(x)
+    assert res.health.dead == (6,) and res.excluded_channels == (6,)
+    assert abs(res.echoes[0].range_m - 2.0) < 0.01 and abs(res.echoes[0].azimuth_deg + 10) < 1
+
+
+def test_grids():
+    d = hemisphere_3d(1000)
+    assert len(d) == 1000 and np.all(d.unit[:, 0] > 0)
+    # equal area: the fraction of directions within 60 deg of boresight is the cap's area fraction, 1/2
+    assert np.mean(d.unit[:, 0] >= 0.5) == pytest.approx(0.5, abs=0.002)
+    az, el = angles_of(d.unit)
+    assert np.allclose(az, d.azimuth_deg) and np.allclose(el, d.elevation_deg)
+    with pytest.raises(InputError):
+        FrontEnd(grid="4d:10")
+
+
+def test_recording_too_short_for_the_range_window():
+    with pytest.raises(InputError, match="range_min_m"):
+        FrontEnd(range_min_m=4.0, range_max_m=5.0).process(np.zeros((32, 2000), np.float32))
