@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import pytest
+
+from echomark.cli import main
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    assert main(["example", str(d / "scene.h5")]) == 0
+    return d
+
+
+def test_echoes_json_lists_the_example_reflectors(example, capsys):
+    capsys.readouterr()
+    assert main(["echoes", str(example / "scene.h5"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    echoes = out["echoes"]
+    assert {"range_m", "azimuth_deg", "elevation_deg", "strength", "snr_db"} <= set(echoes[0])
+    got = sorted((round(e["range_m"], 2), round(e["azimuth_deg"])) for e in echoes)
+    assert got == [(1.2, -30), (2.0, 10), (3.1, 35)]
+    assert [e["strength"] for e in echoes] == sorted([e["strength"] for e in echoes], reverse=True)
+
+
+def test_vendor_bin_with_a_custom_call_flag_and_3d_grid(tmp_path, capsys):
+    assert main(["example", str(tmp_path / "m.bin")]) == 0
+    capsys.readouterr()
+    assert main(["echoes", str(tmp_path / "m.bin"), "--call-hz", "80000:25000", "--call-ms", "2.5",
+                 "--grid", "3d:1500", "--json"]) == 0
+    echoes = json.loads(capsys.readouterr().out)["echoes"]
+    assert any(abs(e["range_m"] - 2.0) < 0.01 and abs(e["azimuth_deg"] - 10) < 2 and abs(e["elevation_deg"]) < 2
+               for e in echoes)
+
+
+def test_image_and_cochleogram_outputs(example):
+    assert main(["image", str(example / "scene.h5"), "--out", str(example / "img.png")]) == 0
+    assert (example / "img.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["cochleogram", str(example / "scene.h5"), "--range-m", "2.0", "--azimuth-deg", "10",
+                 "--out", str(example / "c.npy")]) == 0
+    c = np.load(example / "c.npy", allow_pickle=False)
+    assert c.shape == (40, 106) and c.dtype == np.float32
+    assert main(["cochleogram", str(example / "scene.h5"), "--range-m", "2.0", "--azimuth-deg", "10",
+                 "--out", str(example / "c.png")]) == 0
+
+
+def test_bad_input_is_a_one_line_error_not_a_traceback(tmp_path, capsys):
+    (tmp_path / "t.bin").write_bytes(b"\0" * 1000)
+    assert main(["echoes", str(tmp_path / "t.bin")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("echomark: error:") and "t.bin" in err and "Traceback" not in err
+    np.save(tmp_path / "x.npy", np.zeros((32, 5000), np.float32))
+    assert main(["echoes", str(tmp_path / "x.npy")]) == 2
+    assert "--fs-hz" in capsys.readouterr().err
+
+
+def test_dead_channel_is_reported(tmp_path, capsys):
+    from echomark.simulate import PointReflector, point_reflector_recording
+
+    rec = point_reflector_recording([PointReflector(2.0, 0.0, 0.0, 0.1)], noise_rms=0.01, seed=0)
+    x = rec.signals.copy()
+    x[3] = 0
+    np.save(tmp_path / "d.npy", x)
+    assert main(["echoes", str(tmp_path / "d.npy"), "--fs-hz", "450000", "--json", "--exclude-bad-channels"]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["dead_channels"] == [3] and out["excluded_channels"] == [3]
+    assert "dead channels [3]" in cap.err
