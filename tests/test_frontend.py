@@ -148,3 +148,16 @@ def test_grids():
 def test_recording_too_short_for_the_range_window():
     with pytest.raises(InputError, match="range_min_m"):
         FrontEnd(range_min_m=4.0, range_max_m=5.0).process(np.zeros((32, 2000), np.float32))
+
+
+def test_fused_envelope_equals_the_fft_reference_path():
+    from echomark.dsp.envelope import envelope_at, gaussian_lowpass_taps
+
+    rng = np.random.default_rng(4)
+    n, q, fs = 16000, 5, 450e3
+    k0, k1 = int(20e3 / fs * n), int(85e3 / fs * n)
+    band = (rng.standard_normal((3, k1 - k0)) + 1j * rng.standard_normal((3, k1 - k0))).astype(np.complex64)
+    ref = lowpass_decimate(analytic_envelope(fold_band(band, k0, n // q), q), fs / q, cutoff_hz=1e3, decimation=2)
+    got = envelope_at(fold_band(band, k0, n // q), q, taps=gaussian_lowpass_taps(1e3, fs / q), decimation=2,
+                      first=131, count=1180)
+    assert np.max(np.abs(got - ref[:, 131:1311])) < 1e-4 * ref.max()

@@ -20,7 +20,7 @@ import numpy as np
 from scipy import fft as sfft
 
 from .dsp.beamform import DelayAndSum
-from .dsp.envelope import analytic_envelope, lowpass_decimate
+from .dsp.envelope import envelope_at, gaussian_lowpass_taps
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, find_echoes, noise_floor_of, padded_neighbours, smooth_energyscape
@@ -199,6 +199,10 @@ class FrontEnd:
         return GammatoneBank(self.fs_hz, c.f_low_hz, c.f_high_hz, c.n_filters)
 
     @cached_property
+    def _lowpass_taps(self):
+        return gaussian_lowpass_taps(self.envelope_cutoff_hz, self.fs_hz / ENVELOPE_Q)
+
+    @cached_property
     def _smoothing_kernel(self):
         return self.directions.gaussian_kernel(self.smoothing["sigma_deg"])
 
@@ -255,9 +259,8 @@ class FrontEnd:
         plan = self.plan(rec.n_samples)
         band = plan.das.prepare(self.band_spectra(rec.signals, plan), weights)
         folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
-        env = analytic_envelope(folded, ENVELOPE_Q)
-        env = lowpass_decimate(env, self.fs_hz / ENVELOPE_Q, cutoff_hz=self.envelope_cutoff_hz, decimation=2)
-        image = np.ascontiguousarray(env[:, plan.range_index], dtype=np.float32)
+        image = envelope_at(folded, ENVELOPE_Q, taps=self._lowpass_taps, decimation=2,
+                            first=int(plan.range_index[0]), count=plan.range_index.size)
         smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
         noise = noise_floor_of(smoothed)
         echoes = find_echoes(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,

@@ -16,6 +16,7 @@ Window, framing, compression and normalisation (defaults; all in :class:`Cochleo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.signal import windows
@@ -47,13 +48,28 @@ class CochleogramConfig:
         return int(round((echo_time_s - self.pre_s) * fs_hz))
 
 
+@lru_cache(maxsize=8)
+def _frame_weights(frame_samples: int) -> np.ndarray:
+    w = windows.hann(frame_samples, sym=False)
+    return w / w.sum()
+
+
+@lru_cache(maxsize=8)
+def _taper(n: int, fraction: float) -> np.ndarray:
+    return windows.tukey(n, fraction)
+
+
 def frame_energy(y: np.ndarray, cfg: CochleogramConfig) -> np.ndarray:
     """Hann-weighted mean square of ``y`` (F, n) in ``cfg.n_frames`` frames: (F, n_frames)."""
-    w = windows.hann(cfg.frame_samples, sym=False)
-    w = w / w.sum()
-    starts = np.arange(cfg.n_frames) * cfg.hop_samples
+    w = _frame_weights(cfg.frame_samples)
+    p = y * y
+    hop, n_frames = cfg.hop_samples, cfg.n_frames
+    if cfg.frame_samples == 2 * hop:  # 50 % overlap: weight each hop block once per half-window
+        blocks = p[:, : (n_frames + 1) * hop].reshape(p.shape[0], n_frames + 1, hop)
+        return blocks[:, :-1] @ w[:hop] + blocks[:, 1:] @ w[hop:]
+    starts = np.arange(n_frames) * hop
     idx = starts[:, None] + np.arange(cfg.frame_samples)[None, :]
-    return (y[:, idx] ** 2) @ w
+    return p[:, idx] @ w
 
 
 def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
@@ -92,5 +108,5 @@ def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = Cochleogram
         raise InputError("cochleogram window contains NaN or Inf")
     if bank is None:
         bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
-    x = x * windows.tukey(x.size, config.taper_fraction)
+    x = x * _taper(x.size, config.taper_fraction)
     return compress(frame_energy(bank.filter(x), config), config.floor_db)

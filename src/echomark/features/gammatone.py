@@ -74,29 +74,26 @@ def _slaney_sos(fc: float, fs: float) -> np.ndarray:
     return sos
 
 
-@numba.njit(fastmath=False, cache=True)
-def _bank_filter(x, sos):  # pragma: no cover - compiled
-    # x: (n,) float64; sos: (F, S, 6). Direct form II transposed, all filters side by side.
-    F, S = sos.shape[0], sos.shape[1]
+@numba.njit(fastmath=True, cache=True)
+def _bank_filter(x, coef):  # pragma: no cover - compiled
+    # x: (n,) float64; coef: (S, 5, F) = b0, b1, b2, a1, a2 of section s for every filter, laid
+    # out so that the innermost loop runs over filters (SIMD across the bank).
+    S, F = coef.shape[0], coef.shape[2]
     n = x.size
     out = np.empty((F, n), np.float64)
     s1 = np.zeros((S, F))
     s2 = np.zeros((S, F))
     v = np.empty(F)
     for t in range(n):
+        xt = x[t]
         for f in range(F):
-            v[f] = x[t]
+            v[f] = xt
         for s in range(S):
             for f in range(F):
-                b0 = sos[f, s, 0]
-                b1 = sos[f, s, 1]
-                b2 = sos[f, s, 2]
-                a1 = sos[f, s, 4]
-                a2 = sos[f, s, 5]
                 xin = v[f]
-                y = b0 * xin + s1[s, f]
-                s1[s, f] = b1 * xin - a1 * y + s2[s, f]
-                s2[s, f] = b2 * xin - a2 * y
+                y = coef[s, 0, f] * xin + s1[s, f]
+                s1[s, f] = coef[s, 1, f] * xin - coef[s, 3, f] * y + s2[s, f]
+                s2[s, f] = coef[s, 2, f] * xin - coef[s, 4, f] * y
                 v[f] = y
         for f in range(F):
             out[f, t] = v[f]
@@ -144,9 +141,14 @@ class GammatoneBank:
         """Second-order sections (n_filters, 4, 6) in scipy's [b0 b1 b2 a0 a1 a2] layout."""
         return np.stack([_slaney_sos(fc, self.fs_hz) for fc in self.centre_frequencies_hz])
 
+    @cached_property
+    def _coef(self) -> np.ndarray:
+        sos = self.sos
+        return np.ascontiguousarray(sos[:, :, [0, 1, 2, 4, 5]].transpose(1, 2, 0))
+
     def filter(self, x) -> np.ndarray:
-        """Filter a 1-D signal through every filter: (n_filters, n)."""
+        """Filter a 1-D signal through every filter (from rest): (n_filters, n)."""
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 1:
             raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
-        return _bank_filter(np.ascontiguousarray(x), self.sos)
+        return _bank_filter(np.ascontiguousarray(x), self._coef)
