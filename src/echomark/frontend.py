@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from time import perf_counter
 
 import numpy as np
 from scipy import fft as sfft
@@ -81,40 +82,74 @@ class FrontEndResult:
     _plan: _Plan = field(repr=False)
     _weights: np.ndarray | None = field(repr=False)
 
-    def steer(self, azimuth_deg: float, elevation_deg: float = 0.0) -> np.ndarray:
-        """The matched-filtered, band-limited, beamformed signal toward one direction.
+    def steer(self, azimuth_deg, elevation_deg=0.0) -> np.ndarray:
+        """The matched-filtered, band-limited, beamformed signal toward one or more directions.
 
-        Returns float32 (n_used,) at the recording's rate; sample n is time n / fs (range
-        ``n c / (2 fs)``). Valid up to the range axis' end.
+        Returns float32 (n_used,) for one direction, (n_directions, n_used) for arrays, at the
+        recording's rate; sample n is time n / fs (range ``n c / (2 fs)``). Valid up to the range
+        axis' end.
         """
         plan = self._plan
         b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
-        full = np.zeros(plan.n_fft // 2 + 1, np.complex64)
-        full[plan.das.bins] = b
-        return sfft.irfft(full, plan.n_fft)[: plan.n_used].astype(np.float32)
+        full = np.zeros(b.shape[:-1] + (plan.n_fft // 2 + 1,), np.complex64)
+        full[..., plan.das.bins] = b
+        return sfft.irfft(full, plan.n_fft, axis=-1)[..., : plan.n_used].astype(np.float32)
+
+    def _window_starts(self, ranges_m) -> np.ndarray:
+        fe = self.frontend
+        cfg = fe.cochleogram_config
+        starts = np.array([cfg.window_start(2 * r / fe.speed_of_sound_m_s, fe.fs_hz) for r in ranges_m], int)
+        bad = (starts < 0) | (starts + cfg.window_samples > self._plan.n_used)
+        if bad.any():
+            to_m = fe.speed_of_sound_m_s / (2 * fe.fs_hz)
+            lo = cfg.pre_s * fe.fs_hz * to_m
+            hi = (self._plan.n_used - cfg.window_samples + cfg.pre_s * fe.fs_hz) * to_m
+            raise InputError(f"range {np.asarray(ranges_m)[bad][0]:.3f} m is outside what this recording can "
+                             f"window ({lo:.3f}-{hi:.3f} m)")
+        return starts
+
+    def echo_windows(self, echoes=None, *, range_m=None, azimuth_deg=None, elevation_deg=0.0) -> np.ndarray:
+        """Steered signals windowed around echoes (see :class:`CochleogramConfig`): (n, window_samples).
+
+        Give a list of :class:`Echo`, or arrays ``range_m``, ``azimuth_deg`` (and ``elevation_deg``).
+        """
+        if echoes is not None:
+            range_m = [e.range_m for e in echoes]
+            azimuth_deg = [e.azimuth_deg for e in echoes]
+            elevation_deg = [e.elevation_deg for e in echoes]
+        if range_m is None or azimuth_deg is None:
+            raise InputError("give echoes, or range_m and azimuth_deg")
+        range_m, azimuth_deg, elevation_deg = np.broadcast_arrays(np.atleast_1d(range_m), np.atleast_1d(azimuth_deg),
+                                                                  np.atleast_1d(elevation_deg))
+        n_win = self.frontend.cochleogram_config.window_samples
+        if range_m.size == 0:
+            return np.zeros((0, n_win), np.float32)
+        starts = self._window_starts(range_m)
+        sig = self.steer(azimuth_deg, elevation_deg)
+        return sig[np.arange(range_m.size)[:, None], starts[:, None] + np.arange(n_win)[None, :]]
 
     def echo_window(self, echo: Echo | None = None, *, range_m: float | None = None,
                     azimuth_deg: float | None = None, elevation_deg: float = 0.0) -> np.ndarray:
-        """The steered signal windowed around an echo (see :class:`CochleogramConfig`)."""
+        """The steered signal windowed around one echo: (window_samples,)."""
         if echo is not None:
-            range_m, azimuth_deg, elevation_deg = echo.range_m, echo.azimuth_deg, echo.elevation_deg
-        if range_m is None or azimuth_deg is None:
-            raise InputError("give an echo, or range_m and azimuth_deg")
+            return self.echo_windows([echo])[0]
+        return self.echo_windows(range_m=range_m, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg)[0]
+
+    def cochleograms(self, echoes=None, **where) -> np.ndarray:
+        """Cochleograms (n, 40, 106) of several echoes, steered in one batch."""
         fe = self.frontend
-        cfg = fe.cochleogram_config
-        start = cfg.window_start(2 * range_m / fe.speed_of_sound_m_s, fe.fs_hz)
-        stop = start + cfg.window_samples
-        if start < 0 or stop > self._plan.n_used:
-            lo = (cfg.pre_s * fe.fs_hz) * fe.speed_of_sound_m_s / (2 * fe.fs_hz)
-            hi = (self._plan.n_used - cfg.window_samples + cfg.pre_s * fe.fs_hz) * fe.speed_of_sound_m_s / (2 * fe.fs_hz)
-            raise InputError(f"range {range_m:.3f} m is outside what this recording can window ({lo:.3f}-{hi:.3f} m)")
-        return self.steer(azimuth_deg, elevation_deg)[start:stop]
+        windows = self.echo_windows(echoes, **where)
+        out = np.empty((windows.shape[0], fe.cochleogram_config.n_filters, fe.cochleogram_config.n_frames),
+                       np.float32)
+        for i, w in enumerate(windows):
+            out[i] = cochleogram(w, fs_hz=fe.fs_hz, config=fe.cochleogram_config, bank=fe.gammatone_bank)
+        return out
 
     def cochleogram(self, echo: Echo | None = None, **where) -> np.ndarray:
         """The 40 x 106 cochleogram of an echo (or of ``range_m=, azimuth_deg=, elevation_deg=``)."""
-        fe = self.frontend
-        return cochleogram(self.echo_window(echo, **where), fs_hz=fe.fs_hz, config=fe.cochleogram_config,
-                           bank=fe.gammatone_bank)
+        if echo is not None:
+            return self.cochleograms([echo])[0]
+        return self.cochleograms(**where)[0]
 
     def to_dict(self) -> dict:
         """JSON-ready summary: echoes, noise floor, channel health."""
@@ -241,8 +276,19 @@ class FrontEnd:
         spec = sfft.rfft(x, plan.n_fft, axis=1, workers=-1)[:, plan.das.bins]
         return np.ascontiguousarray((spec * plan.mf).T)
 
-    def process(self, recording: Recording | np.ndarray) -> FrontEndResult:
-        """Run the front end on one recording (a :class:`Recording` or an array (C, N) at ``fs_hz``)."""
+    def process(self, recording: Recording | np.ndarray, *, timings: dict | None = None) -> FrontEndResult:
+        """Run the front end on one recording (a :class:`Recording` or an array (C, N) at ``fs_hz``).
+
+        ``timings``, if given, receives the seconds spent in each stage (for ``benchmarks/``).
+        """
+        clock = [perf_counter()]
+
+        def lap(name):
+            if timings is not None:
+                now = perf_counter()
+                timings[name] = timings.get(name, 0.0) + now - clock[0]
+                clock[0] = now
+
         rec = recording if isinstance(recording, Recording) else Recording(recording, self.fs_hz, self.geometry,
                                                                           self.call)
         if rec.n_channels != self.geometry.n_channels:
@@ -257,13 +303,19 @@ class FrontEnd:
             weights = np.ones(rec.n_channels, np.float32)
             weights[list(excluded)] = 0.0
         plan = self.plan(rec.n_samples)
+        lap("validate")
         band = plan.das.prepare(self.band_spectra(rec.signals, plan), weights)
+        lap("matched_filter")
         folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
+        lap("beamform")
         image = envelope_at(folded, ENVELOPE_Q, taps=self._lowpass_taps, decimation=2,
                             first=int(plan.range_index[0]), count=plan.range_index.size)
+        lap("envelope")
         smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
+        lap("smooth")
         noise = noise_floor_of(smoothed)
         echoes = find_echoes(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
                              noise_floor=noise, **self.peak_params)
+        lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
                               self, band, plan, weights)

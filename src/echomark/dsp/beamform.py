@@ -147,21 +147,21 @@ class DelayAndSum:
         _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first)
         return out
 
-    def steer(self, band_spectra, azimuth_deg: float, elevation_deg: float = 0.0, channel_weights=None) -> np.ndarray:
-        """Steered spectrum (n_bins,) toward one direction, any direction (not only the grid's)."""
+    def steer(self, band_spectra, azimuth_deg, elevation_deg=0.0, channel_weights=None) -> np.ndarray:
+        """Steered spectra toward any directions (not only the grid's).
+
+        ``azimuth_deg`` and ``elevation_deg`` are scalars or equal-length arrays; returns
+        (n_bins,) for a scalar direction, else (n_directions, n_bins), complex64.
+        """
         from .grids import unit_vectors
 
         xr, xi, scale = band_spectra if isinstance(band_spectra, tuple) else self.prepare(band_spectra, channel_weights)
-        adv = geometry_advance(self.geometry.positions_m[self.channels], unit_vectors(azimuth_deg, elevation_deg),
-                               self.speed_of_sound_m_s)[None, :]
+        scalar = np.ndim(azimuth_deg) == 0 and np.ndim(elevation_deg) == 0
+        az, el = np.broadcast_arrays(np.atleast_1d(azimuth_deg), np.atleast_1d(elevation_deg))
+        adv = unit_vectors(az, el) @ self.geometry.positions_m[self.channels].T / self.speed_of_sound_m_s
         z0 = np.exp(-2j * np.pi * self.freqs_hz[0] * adv)
         step = np.exp(-2j * np.pi * (self.fs_hz / self.n_fft) * adv)
-        out = np.empty((1, self.n_bins), np.complex64)
+        out = np.empty((az.size, self.n_bins), np.complex64)
         _das_band(xr, xi, z0.real.astype(np.float32), z0.imag.astype(np.float32),
                   step.real.astype(np.float32), step.imag.astype(np.float32), np.float32(scale), out, 0)
-        return out[0]
-
-
-def geometry_advance(positions_m: np.ndarray, unit: np.ndarray, speed_of_sound_m_s: float) -> np.ndarray:
-    """How much earlier (s) a plane wave from ``unit`` reaches each position than the origin."""
-    return positions_m @ np.asarray(unit, dtype=np.float64) / speed_of_sound_m_s
+        return out[0] if scalar else out
