@@ -161,3 +161,20 @@ def test_fused_envelope_equals_the_fft_reference_path():
     got = envelope_at(fold_band(band, k0, n // q), q, taps=gaussian_lowpass_taps(1e3, fs / q), decimation=2,
                       first=131, count=1180)
     assert np.max(np.abs(got - ref[:, 131:1311])) < 1e-4 * ref.max()
+
+
+def test_side_lobes_are_rejected_but_a_weak_echo_beside_a_strong_one_is_kept(fe2d):
+    strong, weak = PointReflector(2.5, -20.0), PointReflector(2.52, 20.0, 0.0, 10 ** (-15 / 20))
+    res = fe2d.process(point_reflector_recording([strong, weak], noise_rms=0.02, seed=3))
+    assert len(res.echoes) == 2
+    _match(res.echoes, [strong, weak], tol_r=0.01, tol_deg=3.0)
+    # the cruder level rule loses the weak one
+    level = FrontEnd(sidelobe_rule="level").process(point_reflector_recording([strong, weak], noise_rms=0.02, seed=3))
+    assert len(level.echoes) == 1
+
+
+@pytest.mark.parametrize("az, el", [(-70.0, 0.0), (40.0, 25.0), (0.0, -45.0), (75.0, -10.0)])
+def test_one_reflector_gives_one_echo_in_3d(fe3d, az, el):
+    res = fe3d.process(point_reflector_recording([PointReflector(2.0, az, el, 0.2)], noise_rms=0.01, seed=9))
+    assert len(res.echoes) == 1
+    _match(res.echoes, [PointReflector(2.0, az, el)], tol_r=0.01, tol_deg=2.0)

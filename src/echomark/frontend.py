@@ -21,7 +21,7 @@ import numpy as np
 from scipy import fft as sfft
 
 from .dsp.beamform import DelayAndSum
-from .dsp.envelope import envelope_at, gaussian_lowpass_taps
+from .dsp.envelope import envelope_at, fold_band, gaussian_lowpass_taps
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, find_echoes, noise_floor_of, padded_neighbours, smooth_energyscape
@@ -47,6 +47,8 @@ class _Plan:
     mf: np.ndarray  # matched-filter transfer function over the band bins
     range_m: np.ndarray
     range_index: np.ndarray  # indices into the decimated envelope
+    psf_band: np.ndarray  # matched-filter output of a unit echo at psf_index, every channel (bins, M)
+    psf_index: int  # its time, in energyscape samples
 
 
 @dataclass
@@ -180,6 +182,11 @@ class FrontEnd:
     median_bins, smooth_sigma_bins, smooth_sigma_deg : smoothing (see :func:`smooth_energyscape`)
     threshold_db, sidelobe_db, dynamic_range_db, peak_radius_deg, peak_range_m, max_echoes : peak picking (see
         :func:`echomark.dsp.peaks.find_echoes`)
+    sidelobe_rule : "psf" (default) or "level"
+        ``"psf"``: a candidate is a side lobe when it is no more than ``sidelobe_margin_db`` above
+        what the stronger echoes at a similar range put there through their point-spread functions
+        (the array's response to each, computed through the same beamformer and envelope, summed).
+        ``"level"``: the cruder rule of :func:`find_echoes` (``sidelobe_db`` below a stronger one).
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
@@ -192,7 +199,8 @@ class FrontEnd:
                  median_bins: int = 5, smooth_sigma_bins: float = 2.0, smooth_sigma_deg: float = 1.0,
                  threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
                  peak_radius_deg: float = 6.0,
-                 peak_range_m: float = 0.05, max_echoes: int = 64, exclude_bad_channels: bool = False,
+                 peak_range_m: float = 0.05, max_echoes: int = 64, sidelobe_rule: str = "psf",
+                 sidelobe_margin_db: float = 3.0, exclude_bad_channels: bool = False,
                  cochleogram_config: CochleogramConfig = CochleogramConfig()):
         from .sensor.call import speed_of_sound
 
@@ -218,6 +226,10 @@ class FrontEnd:
                                 dynamic_range_db=float(dynamic_range_db),
                                 peak_radius_deg=float(peak_radius_deg), peak_range_m=float(peak_range_m),
                                 max_echoes=int(max_echoes))
+        if sidelobe_rule not in ("psf", "level"):
+            raise InputError(f"sidelobe_rule must be 'psf' or 'level', got {sidelobe_rule!r}")
+        self.sidelobe_rule = sidelobe_rule
+        self.sidelobe_margin_db = float(sidelobe_margin_db)
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
         self._plans: dict[int, _Plan] = {}
@@ -266,7 +278,11 @@ class FrontEnd:
             raise InputError(f"a recording of {n_samples} samples ({n_samples / fs * 1e3:.1f} ms) does not reach "
                              f"range_min_m = {self.range_min_m} m", "record longer or lower range_min_m")
         idx = np.arange(first, last + 1)
-        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
+        psf_index = n_fft // (4 * step)
+        pulse = np.abs(sfft.rfft(self.call.samples, n_fft)[das.bins]) ** 2 / np.dot(self.call.samples, self.call.samples)
+        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * psf_index * step / fs)
+        psf_band = np.repeat(pulse[:, None], self.geometry.n_channels, axis=1).astype(np.complex64)
+        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx, psf_band, psf_index)
         self._plans[n_samples] = plan
         return plan
 
@@ -314,8 +330,53 @@ class FrontEnd:
         smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
         lap("smooth")
         noise = noise_floor_of(smoothed)
+        params = dict(self.peak_params)
+        if self.sidelobe_rule == "psf":
+            params.update(sidelobe_db=None, max_echoes=4 * params["max_echoes"])
         echoes = find_echoes(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
-                             noise_floor=noise, **self.peak_params)
+                             noise_floor=noise, **params)
+        if self.sidelobe_rule == "psf":
+            echoes = self._reject_sidelobes(echoes, plan, weights)[: self.peak_params["max_echoes"]]
         lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
                               self, band, plan, weights)
+
+    def point_spread(self, plan: _Plan, source_unit, target_units, weights=None) -> np.ndarray:
+        """Energyscape level at target directions for a unit echo from ``source_unit``, re its own peak.
+
+        Computed through the same beamformer, envelope and low-pass as the energyscape.
+        """
+        das = plan.das
+        adv = das.advances(np.atleast_2d(target_units)) - das.advances(source_unit)
+        adv = np.vstack([adv, np.zeros((1, adv.shape[1]))])
+        steered = das.steer_advances(das.prepare(plan.psf_band, weights), adv)
+        w = int(np.ceil(self.peak_params["peak_range_m"] * 2 / self.speed_of_sound_m_s * self.envelope_fs_hz))
+        env = envelope_at(fold_band(steered, das.bins.start, plan.n_fft // ENVELOPE_Q), ENVELOPE_Q,
+                          taps=self._lowpass_taps, decimation=2, first=plan.psf_index - w, count=2 * w + 1)
+        peak = env.max(axis=1)
+        return peak[:-1] / peak[-1]
+
+    def _reject_sidelobes(self, echoes: list[Echo], plan: _Plan, weights) -> list[Echo]:
+        if len(echoes) < 2:
+            return echoes
+        from .dsp.grids import unit_vectors
+
+        rng = np.array([e.range_m for e in echoes])
+        strength = np.array([e.strength for e in echoes])
+        units = unit_vectors([e.azimuth_deg for e in echoes], [e.elevation_deg for e in echoes])
+        margin = 10 ** (self.sidelobe_margin_db / 20)
+        # side lobes of several echoes at one range add up (coherently at worst): the prediction at
+        # each candidate is the amplitude sum over the stronger echoes kept so far.
+        predicted = np.zeros(len(echoes))
+        alive = np.ones(len(echoes), bool)
+        for i in range(len(echoes)):  # strongest first
+            if not alive[i]:
+                continue
+            if strength[i] <= predicted[i] * margin:
+                alive[i] = False
+                continue
+            near = np.flatnonzero(alive & (np.arange(len(echoes)) > i)
+                                  & (np.abs(rng - rng[i]) <= self.peak_params["peak_range_m"]))
+            if near.size:
+                predicted[near] += strength[i] * self.point_spread(plan, units[i], units[near], weights)
+        return [e for e, a in zip(echoes, alive) if a]

@@ -155,13 +155,22 @@ class DelayAndSum:
         """
         from .grids import unit_vectors
 
-        xr, xi, scale = band_spectra if isinstance(band_spectra, tuple) else self.prepare(band_spectra, channel_weights)
         scalar = np.ndim(azimuth_deg) == 0 and np.ndim(elevation_deg) == 0
         az, el = np.broadcast_arrays(np.atleast_1d(azimuth_deg), np.atleast_1d(elevation_deg))
-        adv = unit_vectors(az, el) @ self.geometry.positions_m[self.channels].T / self.speed_of_sound_m_s
+        out = self.steer_advances(band_spectra, self.advances(unit_vectors(az, el)), channel_weights)
+        return out[0] if scalar else out
+
+    def advances(self, unit) -> np.ndarray:
+        """How much earlier (s) a plane wave from each unit vector (n, 3) reaches each used mic: (n, M)."""
+        return np.atleast_2d(unit) @ self.geometry.positions_m[self.channels].T / self.speed_of_sound_m_s
+
+    def steer_advances(self, band_spectra, advance_s, channel_weights=None) -> np.ndarray:
+        """Delay-and-sum with explicit per-microphone advances (n, M): (n, n_bins) complex64."""
+        xr, xi, scale = band_spectra if isinstance(band_spectra, tuple) else self.prepare(band_spectra, channel_weights)
+        adv = np.atleast_2d(advance_s)
         z0 = np.exp(-2j * np.pi * self.freqs_hz[0] * adv)
         step = np.exp(-2j * np.pi * (self.fs_hz / self.n_fft) * adv)
-        out = np.empty((az.size, self.n_bins), np.complex64)
+        out = np.empty((adv.shape[0], self.n_bins), np.complex64)
         _das_band(xr, xi, z0.real.astype(np.float32), z0.imag.astype(np.float32),
                   step.real.astype(np.float32), step.imag.astype(np.float32), np.float32(scale), out, 0)
-        return out[0] if scalar else out
+        return out

@@ -5,11 +5,10 @@ energyscape over all directions and ranges (echoes occupy a small fraction of th
 the median is the level of noise plus diffuse clutter). A candidate is a local maximum over
 ``+/- peak_radius_deg`` in angle and ``+/- peak_range_m`` in range that is at least
 ``threshold_db`` above the noise floor, within ``dynamic_range_db`` (60 dB) of the image's
-maximum (which matters only for noise-free data), and not more than ``sidelobe_db`` (8 dB) below
-a stronger candidate at a similar range (``+/- peak_range_m``): the last test rejects the side
-lobes of a strong echo, which delay-and-sum with this sparse 32-element array puts only
-10-12 dB below the main lobe (its price: a real echo 8 dB weaker than another one within 5 cm
-of range is missed).
+maximum (which matters only for noise-free data), and, unless ``sidelobe_db`` is None, not more
+than ``sidelobe_db`` below a stronger candidate at a similar range (``+/- peak_range_m``): a crude
+side-lobe test (delay-and-sum with this sparse array leaves side lobes 6-12 dB down). The front
+end replaces it by a point-spread-function test (see ``FrontEnd(sidelobe_rule=...)``).
 Its position is the weighted centroid of the samples above half its height in that
 neighbourhood: range and unit direction, averaged with weights (value - peak / 2).
 ``snr_db`` is the peak over the noise floor.
@@ -150,7 +149,7 @@ def noise_floor_of(image: np.ndarray) -> float:
 
 
 def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
-                threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
+                threshold_db: float = 12.0, sidelobe_db: float | None = 8.0, dynamic_range_db: float = 60.0,
                 peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
                 neighbours: np.ndarray | None = None, noise_floor: float | None = None) -> list[Echo]:
     """Weighted-centroid peaks of a (smoothed) energyscape (D, R), strongest first.
@@ -183,7 +182,8 @@ def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, 
                for j in kept):
             continue
         # side lobes: far weaker than a kept peak at a similar range
-        if any(abs(int(cand_r[i]) - int(cand_r[j])) <= w and vals[i] < vals[j] * 10 ** (-sidelobe_db / 20)
+        if sidelobe_db is not None and any(
+                abs(int(cand_r[i]) - int(cand_r[j])) <= w and vals[i] < vals[j] * 10 ** (-sidelobe_db / 20)
                for j in kept):
             continue
         kept.append(i)
