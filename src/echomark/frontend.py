@@ -24,7 +24,7 @@ from .dsp.beamform import DelayAndSum
 from .dsp.envelope import envelope_at, fold_band, gaussian_lowpass_taps
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
-from .dsp.peaks import Echo, find_echoes, noise_floor_of, padded_neighbours, smooth_energyscape
+from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
 from .errors import InputError
 from .features.cochleogram import CochleogramConfig, cochleogram
 from .features.gammatone import GammatoneBank
@@ -47,8 +47,6 @@ class _Plan:
     mf: np.ndarray  # matched-filter transfer function over the band bins
     range_m: np.ndarray
     range_index: np.ndarray  # indices into the decimated envelope
-    psf_band: np.ndarray  # matched-filter output of a unit echo at psf_index, every channel (bins, M)
-    psf_index: int  # its time, in energyscape samples
 
 
 @dataclass
@@ -278,11 +276,7 @@ class FrontEnd:
             raise InputError(f"a recording of {n_samples} samples ({n_samples / fs * 1e3:.1f} ms) does not reach "
                              f"range_min_m = {self.range_min_m} m", "record longer or lower range_min_m")
         idx = np.arange(first, last + 1)
-        psf_index = n_fft // (4 * step)
-        pulse = np.abs(sfft.rfft(self.call.samples, n_fft)[das.bins]) ** 2 / np.dot(self.call.samples, self.call.samples)
-        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * psf_index * step / fs)
-        psf_band = np.repeat(pulse[:, None], self.geometry.n_channels, axis=1).astype(np.complex64)
-        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx, psf_band, psf_index)
+        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
         self._plans[n_samples] = plan
         return plan
 
@@ -333,50 +327,63 @@ class FrontEnd:
         params = dict(self.peak_params)
         if self.sidelobe_rule == "psf":
             params.update(sidelobe_db=None, max_echoes=4 * params["max_echoes"])
-        echoes = find_echoes(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
-                             noise_floor=noise, **params)
+        cand = peak_candidates(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
+                               noise_floor=noise, **params)
         if self.sidelobe_rule == "psf":
-            echoes = self._reject_sidelobes(echoes, plan, weights)[: self.peak_params["max_echoes"]]
+            keep = self._reject_sidelobes(plan.range_m[cand[1]], cand[2], self.directions.unit[cand[0]], weights)
+            cand = tuple(a[keep][: self.peak_params["max_echoes"]] for a in cand)
+        echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
+                                 peak_range_m=self.peak_params["peak_range_m"], noise_floor=noise)
         lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
                               self, band, plan, weights)
 
-    def point_spread(self, plan: _Plan, source_unit, target_units, weights=None) -> np.ndarray:
-        """Energyscape level at target directions for a unit echo from ``source_unit``, re its own peak.
+    @cached_property
+    def _psf_plan(self):
+        # The point-spread function of a compressed pulse needs only a few milliseconds of time
+        # axis, so it is computed on its own short FFT (same band, same filters): ~8x cheaper.
+        step = 2 * ENVELOPE_Q
+        n_fft = step * sfft.next_fast_len(-(-int(np.ceil(4e-3 * self.fs_hz + self.call.samples.size)) // step),
+                                          real=True)
+        das = DelayAndSum(self.geometry, self.directions[:1], fs_hz=self.fs_hz, n_fft=n_fft, band_hz=self.band_hz,
+                          speed_of_sound_m_s=self.speed_of_sound_m_s)
+        index = n_fft // (4 * step)  # pulse a quarter into the record, in energyscape samples
+        s = self.call.samples
+        pulse = np.abs(sfft.rfft(s, n_fft)[das.bins]) ** 2 / np.dot(s, s)
+        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * index * step / self.fs_hz)
+        band = np.repeat(pulse[:, None], self.geometry.n_channels, axis=1).astype(np.complex64)
+        return das, band, index
+
+    def point_spread(self, source_unit, target_units, weights=None) -> np.ndarray:
+        """Energyscape level at target directions for a lone echo from ``source_unit``, re its own peak.
 
         Computed through the same beamformer, envelope and low-pass as the energyscape.
         """
-        das = plan.das
+        das, band, index = self._psf_plan
         adv = das.advances(np.atleast_2d(target_units)) - das.advances(source_unit)
         adv = np.vstack([adv, np.zeros((1, adv.shape[1]))])
-        steered = das.steer_advances(das.prepare(plan.psf_band, weights), adv)
+        steered = das.steer_advances(das.prepare(band, weights), adv)
         w = int(np.ceil(self.peak_params["peak_range_m"] * 2 / self.speed_of_sound_m_s * self.envelope_fs_hz))
-        env = envelope_at(fold_band(steered, das.bins.start, plan.n_fft // ENVELOPE_Q), ENVELOPE_Q,
-                          taps=self._lowpass_taps, decimation=2, first=plan.psf_index - w, count=2 * w + 1)
+        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // ENVELOPE_Q), ENVELOPE_Q,
+                          taps=self._lowpass_taps, decimation=2, first=index - w, count=2 * w + 1)
         peak = env.max(axis=1)
         return peak[:-1] / peak[-1]
 
-    def _reject_sidelobes(self, echoes: list[Echo], plan: _Plan, weights) -> list[Echo]:
-        if len(echoes) < 2:
-            return echoes
-        from .dsp.grids import unit_vectors
-
-        rng = np.array([e.range_m for e in echoes])
-        strength = np.array([e.strength for e in echoes])
-        units = unit_vectors([e.azimuth_deg for e in echoes], [e.elevation_deg for e in echoes])
+    def _reject_sidelobes(self, rng: np.ndarray, strength: np.ndarray, units: np.ndarray, weights) -> np.ndarray:
+        """Keep-mask over candidates sorted strongest first (see ``sidelobe_rule``)."""
+        n = rng.size
+        alive = np.ones(n, bool)
         margin = 10 ** (self.sidelobe_margin_db / 20)
         # side lobes of several echoes at one range add up (coherently at worst): the prediction at
         # each candidate is the amplitude sum over the stronger echoes kept so far.
-        predicted = np.zeros(len(echoes))
-        alive = np.ones(len(echoes), bool)
-        for i in range(len(echoes)):  # strongest first
+        predicted = np.zeros(n)
+        for i in range(n):
             if not alive[i]:
                 continue
             if strength[i] <= predicted[i] * margin:
                 alive[i] = False
                 continue
-            near = np.flatnonzero(alive & (np.arange(len(echoes)) > i)
-                                  & (np.abs(rng - rng[i]) <= self.peak_params["peak_range_m"]))
+            near = np.flatnonzero(alive & (np.arange(n) > i) & (np.abs(rng - rng[i]) <= self.peak_params["peak_range_m"]))
             if near.size:
-                predicted[near] += strength[i] * self.point_spread(plan, units[i], units[near], weights)
-        return [e for e, a in zip(echoes, alive) if a]
+                predicted[near] += strength[i] * self.point_spread(units[i], units[near], weights)
+        return alive

@@ -45,6 +45,11 @@ class Directions:
     def __len__(self) -> int:
         return self.azimuth_deg.size
 
+    def __getitem__(self, index) -> "Directions":
+        """A subset of the directions (same kind and nominal spacing)."""
+        return Directions(np.atleast_1d(self.azimuth_deg[index]), np.atleast_1d(self.elevation_deg[index]), self.kind,
+                          self.spacing_deg)
+
     @cached_property
     def unit(self) -> np.ndarray:
         """Unit vectors (D, 3)."""

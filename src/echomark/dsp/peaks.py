@@ -148,6 +148,81 @@ def noise_floor_of(image: np.ndarray) -> float:
     return float(np.median(flat[::step]))
 
 
+@numba.njit(cache=True)
+def _suppress(cd, cr, vals, unit, w, cos_radius, sidelobe_ratio, max_keep):  # pragma: no cover - compiled
+    # Greedy non-maximum suppression over candidates sorted strongest first: drop one within
+    # (angle radius, +/- w bins) of a kept one, or (if sidelobe_ratio > 0) below ratio x a kept one
+    # within +/- w bins.
+    keep = np.zeros(cd.size, np.bool_)
+    kept = np.empty(cd.size, np.int64)
+    n_kept = 0
+    for i in range(cd.size):
+        ok = True
+        for q in range(n_kept):
+            j = kept[q]
+            if abs(cr[i] - cr[j]) > w:
+                continue
+            dot = unit[cd[i], 0] * unit[cd[j], 0] + unit[cd[i], 1] * unit[cd[j], 1] + unit[cd[i], 2] * unit[cd[j], 2]
+            if dot >= cos_radius or vals[i] < vals[j] * sidelobe_ratio:
+                ok = False
+                break
+        if ok:
+            keep[i] = True
+            kept[n_kept] = i
+            n_kept += 1
+            if n_kept >= max_keep:
+                break
+    return keep
+
+
+def peak_candidates(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
+                    threshold_db: float = 12.0, sidelobe_db: float | None = 8.0, dynamic_range_db: float = 60.0,
+                    peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
+                    neighbours: np.ndarray | None = None, noise_floor: float | None = None):
+    """Peaks of a (smoothed) energyscape as grid indices, strongest first, before centroiding.
+
+    Returns ``(direction_index, range_index, value)`` arrays; see :func:`find_echoes`.
+    """
+    image = np.asarray(image, dtype=np.float32)
+    if noise_floor is None:
+        noise_floor = noise_floor_of(image)
+    floor = max(noise_floor, float(np.finfo(np.float32).tiny))
+    w = _range_halfwidth(range_m, peak_range_m)
+    thr = max(floor * 10 ** (threshold_db / 20), float(image.max()) * 10 ** (-dynamic_range_db / 20))
+    if neighbours is None:
+        neighbours = padded_neighbours(directions.neighbours(peak_radius_deg))
+    cand_d, cand_r = _candidates(image, np.float32(thr), neighbours, w)
+    vals = image[cand_d, cand_r]
+    order = np.argsort(-vals, kind="stable")
+    cand_d, cand_r, vals = cand_d[order], cand_r[order], vals[order]
+    ratio = 0.0 if sidelobe_db is None else 10 ** (-sidelobe_db / 20)
+    keep = _suppress(cand_d, cand_r, vals, directions.unit, w, np.cos(np.deg2rad(peak_radius_deg)), ratio,
+                     max_echoes)
+    return cand_d[keep], cand_r[keep], vals[keep]
+
+
+def _range_halfwidth(range_m, peak_range_m) -> int:
+    dr = float(range_m[1] - range_m[0]) if range_m.size > 1 else 1.0
+    return max(1, int(round(peak_range_m / dr)))
+
+
+def centroid_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, cand_d, cand_r, vals, *,
+                    neighbours: np.ndarray, peak_range_m: float, noise_floor: float) -> list[Echo]:
+    """Weighted-centroid positions (weights: value minus half the peak) of peaks from :func:`peak_candidates`."""
+    w = _range_halfwidth(range_m, peak_range_m)
+    floor = max(noise_floor, float(np.finfo(np.float32).tiny))
+    n_rng = image.shape[1]
+    echoes = []
+    for d, r, v in zip(cand_d.tolist(), cand_r.tolist(), vals.tolist()):
+        nb = np.unique(neighbours[d])
+        lo, hi = max(0, r - w), min(n_rng, r + w + 1)
+        wts = np.clip(image[nb, lo:hi].astype(np.float64) - 0.5 * v, 0.0, None)
+        rng = float((wts.sum(axis=0) @ range_m[lo:hi]) / wts.sum())
+        az, el = angles_of(wts.sum(axis=1) @ directions.unit[nb])
+        echoes.append(Echo(rng, float(az), float(el), float(v), float(20 * np.log10(v / floor))))
+    return echoes
+
+
 def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
                 threshold_db: float = 12.0, sidelobe_db: float | None = 8.0, dynamic_range_db: float = 60.0,
                 peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
@@ -157,51 +232,16 @@ def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, 
     See the module docstring for the rule. ``neighbours`` may pass a precomputed
     ``padded_neighbours(directions.neighbours(peak_radius_deg))``.
     """
-    image = np.asarray(image, dtype=np.float32)
-    n_dir, n_rng = image.shape
     if noise_floor is None:
-        noise_floor = noise_floor_of(image)
-    floor = max(noise_floor, float(np.finfo(np.float32).tiny))
-    dr = float(range_m[1] - range_m[0]) if range_m.size > 1 else 1.0
-    w = max(1, int(round(peak_range_m / dr)))
-    thr = max(floor * 10 ** (threshold_db / 20), float(image.max()) * 10 ** (-dynamic_range_db / 20))
+        noise_floor = noise_floor_of(np.asarray(image))
     if neighbours is None:
         neighbours = padded_neighbours(directions.neighbours(peak_radius_deg))
-    cand_d, cand_r = _candidates(image, np.float32(thr), neighbours, w)
-    if cand_d.size == 0:
-        return []
-    vals = image[cand_d, cand_r]
-    order = np.argsort(-vals, kind="stable")
-    cand_d, cand_r, vals = cand_d[order], cand_r[order], vals[order]
-    unit = directions.unit
-    cos_radius = np.cos(np.deg2rad(peak_radius_deg))
-    kept: list[int] = []
-    for i in range(vals.size):
-        # plateaus and near-duplicates: keep the first (strongest) within a neighbourhood
-        if any(abs(int(cand_r[i]) - int(cand_r[j])) <= w and unit[cand_d[i]] @ unit[cand_d[j]] >= cos_radius
-               for j in kept):
-            continue
-        # side lobes: far weaker than a kept peak at a similar range
-        if sidelobe_db is not None and any(
-                abs(int(cand_r[i]) - int(cand_r[j])) <= w and vals[i] < vals[j] * 10 ** (-sidelobe_db / 20)
-               for j in kept):
-            continue
-        kept.append(i)
-        if len(kept) >= max_echoes:
-            break
-    echoes = []
-    for i in kept:
-        d, r = int(cand_d[i]), int(cand_r[i])
-        nb = np.unique(neighbours[d])
-        lo, hi = max(0, r - w), min(n_rng, r + w + 1)
-        patch = image[nb, lo:hi].astype(np.float64)
-        wts = np.clip(patch - 0.5 * vals[i], 0.0, None)
-        total = wts.sum()
-        rng = float((wts.sum(axis=0) @ range_m[lo:hi]) / total)
-        u = wts.sum(axis=1) @ unit[nb]
-        az, el = angles_of(u)
-        echoes.append(Echo(rng, float(az), float(el), float(vals[i]), float(20 * np.log10(vals[i] / floor))))
-    return echoes
+    d, r, v = peak_candidates(image, range_m, directions, threshold_db=threshold_db, sidelobe_db=sidelobe_db,
+                              dynamic_range_db=dynamic_range_db, peak_radius_deg=peak_radius_deg,
+                              peak_range_m=peak_range_m, max_echoes=max_echoes, neighbours=neighbours,
+                              noise_floor=noise_floor)
+    return centroid_echoes(np.asarray(image, np.float32), range_m, directions, d, r, v, neighbours=neighbours,
+                           peak_range_m=peak_range_m, noise_floor=noise_floor)
 
 
 def padded_neighbours(neighbours: list[np.ndarray]) -> np.ndarray:
