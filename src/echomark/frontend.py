@@ -26,7 +26,7 @@ from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
 from .errors import InputError
-from .features.cochleogram import CochleogramConfig, cochleogram
+from .features.cochleogram import CochleogramConfig, cochleograms
 from .features.gammatone import GammatoneBank
 from .sensor.call import Call
 from .sensor.geometry import ArrayGeometry, ertis_v3d1
@@ -87,7 +87,7 @@ class FrontEndResult:
 
         Returns float32 (n_used,) for one direction, (n_directions, n_used) for arrays, at the
         recording's rate; sample n is time n / fs (range ``n c / (2 fs)``). Valid up to the range
-        axis' end.
+        axis' end plus a cochleogram window.
         """
         plan = self._plan
         b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
@@ -99,11 +99,12 @@ class FrontEndResult:
         fe = self.frontend
         cfg = fe.cochleogram_config
         starts = np.array([cfg.window_start(2 * r / fe.speed_of_sound_m_s, fe.fs_hz) for r in ranges_m], int)
-        bad = (starts < 0) | (starts + cfg.window_samples > self._plan.n_used)
+        n_valid = self._plan.n_used - fe.call.samples.size + 1  # lags with a whole call of signal after them
+        bad = (starts < 0) | (starts + cfg.window_samples > n_valid)
         if bad.any():
             to_m = fe.speed_of_sound_m_s / (2 * fe.fs_hz)
             lo = cfg.pre_s * fe.fs_hz * to_m
-            hi = (self._plan.n_used - cfg.window_samples + cfg.pre_s * fe.fs_hz) * to_m
+            hi = (n_valid - cfg.window_samples + cfg.pre_s * fe.fs_hz) * to_m
             raise InputError(f"range {np.asarray(ranges_m)[bad][0]:.3f} m is outside what this recording can "
                              f"window ({lo:.3f}-{hi:.3f} m)")
         return starts
@@ -138,12 +139,8 @@ class FrontEndResult:
     def cochleograms(self, echoes=None, **where) -> np.ndarray:
         """Cochleograms (n, 40, 106) of several echoes, steered in one batch."""
         fe = self.frontend
-        windows = self.echo_windows(echoes, **where)
-        out = np.empty((windows.shape[0], fe.cochleogram_config.n_filters, fe.cochleogram_config.n_frames),
-                       np.float32)
-        for i, w in enumerate(windows):
-            out[i] = cochleogram(w, fs_hz=fe.fs_hz, config=fe.cochleogram_config, bank=fe.gammatone_bank)
-        return out
+        return cochleograms(self.echo_windows(echoes, **where), fs_hz=fe.fs_hz, config=fe.cochleogram_config,
+                            bank=fe.gammatone_bank)
 
     def cochleogram(self, echo: Echo | None = None, **where) -> np.ndarray:
         """The 40 x 106 cochleogram of an echo (or of ``range_m=, azimuth_deg=, elevation_deg=``)."""
@@ -261,10 +258,13 @@ class FrontEnd:
             return self._plans[n_samples]
         c, fs = self.speed_of_sound_m_s, self.fs_hz
         n_call = self.call.samples.size
-        guard_s = 1e-3  # room for the envelope low-pass and the cochleogram window past range_max
+        post_s = (self.cochleogram_config.window_samples / fs - self.cochleogram_config.pre_s)
+        guard_s = max(post_s, 0.6e-3) + 0.1e-3  # the cochleogram window and the low-pass past range_max
         n_used = min(n_samples, int(np.ceil((2 * self.range_max_m / c + guard_s) * fs)) + n_call)
         step = 2 * ENVELOPE_Q
-        n_fft = step * sfft.next_fast_len(-(-(n_used + n_call) // step), real=True)
+        # n_used already holds a call's length past the last lag needed: the circular correlation
+        # is exact up to there for any n_fft >= n_used.
+        n_fft = step * sfft.next_fast_len(-(-n_used // step), real=True)
         das = DelayAndSum(self.geometry, self.directions, fs_hz=fs, n_fft=n_fft, band_hz=self.band_hz,
                           speed_of_sound_m_s=c)
         mf = (call_spectrum(self.call, n_fft)[das.bins]).astype(np.complex64)
@@ -314,7 +314,8 @@ class FrontEnd:
             weights[list(excluded)] = 0.0
         plan = self.plan(rec.n_samples)
         lap("validate")
-        band = plan.das.prepare(self.band_spectra(rec.signals, plan), weights)
+        spec = sfft.rfft(rec.signals[:, : plan.n_used], plan.n_fft, axis=1, workers=-1)
+        band = plan.das.prepare_filtered(spec, plan.mf, weights)
         lap("matched_filter")
         folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
         lap("beamform")

@@ -52,6 +52,22 @@ def _das_band(xr, xi, z0r, z0i, sr, si, scale, out, first):  # pragma: no cover 
             out[d, (first + k) % L] = complex(accr * scale, acci * scale)
 
 
+@numba.njit(parallel=True, cache=True)
+def _filter_split(spec, k0, h, channels, weights):  # pragma: no cover - compiled
+    # (C, bins) rfft -> real and imaginary (K, M) of spec[channels, k0 + k] * h[k] * weights[m].
+    K = h.size
+    M = channels.size
+    xr = np.empty((K, M), np.float32)
+    xi = np.empty((K, M), np.float32)
+    for k in numba.prange(K):
+        hk = h[k]
+        for m in range(M):
+            v = spec[channels[m], k0 + k] * hk * weights[m]
+            xr[k, m] = v.real
+            xi[k, m] = v.imag
+    return xr, xi
+
+
 class DelayAndSum:
     """Band-limited, far-field delay-and-sum beamformer for one FFT size.
 
@@ -117,6 +133,22 @@ class DelayAndSum:
             x = x * w
             scale = 1.0 / float(w.sum())
         return np.ascontiguousarray(x.real, np.float32), np.ascontiguousarray(x.imag, np.float32), scale
+
+    def prepare_filtered(self, spectra, transfer, channel_weights=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """Like :meth:`prepare` for ``spectra[:, bins] * transfer``, in one pass.
+
+        ``spectra`` is a full rfft (n_channels, n_fft // 2 + 1); ``transfer`` (n_bins,) a filter,
+        e.g. the matched filter. Saves the intermediate band array of the two-step path.
+        """
+        w = np.ones(self.channels.size, np.float32)
+        scale = 1.0 / self.channels.size
+        if channel_weights is not None:
+            w = np.asarray(channel_weights, np.float32)[self.channels]
+            if not w.any():
+                raise InputError("every enabled channel has zero weight")
+            scale = 1.0 / float(w.sum())
+        xr, xi = _filter_split(spectra, self.bins.start, np.asarray(transfer, np.complex64), self.channels, w)
+        return xr, xi, scale
 
     def beamform(self, band_spectra, channel_weights=None, *, fold: int | None = None) -> np.ndarray:
         """Steered spectra for every direction.

@@ -81,6 +81,21 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
     return ((db + floor_db) / floor_db).astype(np.float32)
 
 
+def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
+                 bank: GammatoneBank | None = None) -> np.ndarray:
+    """Cochleograms (B, n_filters, n_frames) of several windows (B, window_samples), filtered in parallel."""
+    x = np.asarray(windows, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != config.window_samples:
+        raise InputError(f"cochleogram windows must have shape (B, {config.window_samples}), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise InputError("cochleogram window contains NaN or Inf")
+    if bank is None:
+        bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
+    y = bank.filter_many(x * _taper(x.shape[1], config.taper_fraction))
+    return np.stack([compress(frame_energy(yb, config), config.floor_db) for yb in y]) if len(x) else \
+        np.zeros((0, config.n_filters, config.n_frames), np.float32)
+
+
 def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
                 bank: GammatoneBank | None = None) -> np.ndarray:
     """Cochleogram (n_filters, n_frames) float32 of a windowed echo signal.

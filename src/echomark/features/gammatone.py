@@ -100,6 +100,14 @@ def _bank_filter(x, coef):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(parallel=True, cache=True)
+def _bank_filter_many(x, coef):  # pragma: no cover - compiled
+    out = np.empty((x.shape[0], coef.shape[2], x.shape[1]))
+    for b in numba.prange(x.shape[0]):
+        out[b] = _bank_filter(x[b], coef)
+    return out
+
+
 @dataclass(frozen=True)
 class GammatoneBank:
     """A gammatone filter bank.
@@ -152,3 +160,10 @@ class GammatoneBank:
         if x.ndim != 1:
             raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
         return _bank_filter(np.ascontiguousarray(x), self._coef)
+
+    def filter_many(self, x) -> np.ndarray:
+        """Filter several signals (B, n), in parallel: (B, n_filters, n)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2:
+            raise InputError(f"filter_many takes signals of shape (B, n), got {x.shape}")
+        return _bank_filter_many(np.ascontiguousarray(x), self._coef)

@@ -62,30 +62,30 @@ class ChannelHealth:
         return ", ".join(parts) if parts else "all channels healthy"
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, fastmath=True, cache=True)
 def _channel_stats(x, rail):  # pragma: no cover - compiled
-    # One pass per channel: RMS about the mean, peak |x|, samples at or beyond the rail.
+    # One branch-free pass per channel: RMS about the mean, peak |x|, samples at or beyond the rail
+    # (rail < 0: none counted).
     C, N = x.shape
     rms = np.empty(C)
     peak = np.empty(C)
     near = np.empty(C, np.int64)
     for c in numba.prange(C):
-        s = 0.0
-        s2 = 0.0
-        p = 0.0
+        s = np.float32(0.0)
+        s2 = np.float32(0.0)
+        p = np.float32(0.0)
         k = 0
         for t in range(N):
-            v = float(x[c, t])
+            v = x[c, t]
             s += v
             s2 += v * v
             a = abs(v)
             p = max(p, a)
-            if rail >= 0 and a >= rail:
-                k += 1
+            k += a >= rail
         m = s / N
         rms[c] = np.sqrt(max(s2 / N - m * m, 0.0))
         peak[c] = p
-        near[c] = k
+        near[c] = k if rail >= 0 else 0
     return rms, peak, near
 
 
