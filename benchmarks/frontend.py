@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from echomark import FrontEnd, __version__
-from echomark.frontend import ENVELOPE_Q
 from echomark.sensor.pdm import decode_pdm, pcm_to_pdm
 from echomark.simulate import PointReflector, point_reflector_recording
 from scipy import fft as sfft
@@ -72,10 +71,10 @@ def time_frontend(fe, rec, repeats):
 
 def echomark_das_time_signals(fe, rec):
     plan = fe.plan(rec.n_samples)
-    band = plan.das.prepare(fe.band_spectra(rec.signals, plan))
+    band = plan.das.prepare(fe.band_spectra(rec.signals, plan))  # noqa: F841
 
     def run():
-        folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
+        folded = plan.das.beamform(band, fold=plan.n_fft // fe.envelope_q)
         return sfft.ifft(folded, axis=1, workers=-1, overwrite_x=True)
 
     return run, plan

@@ -63,11 +63,11 @@ def test_envelope_lowpass_is_zero_phase_and_minus_3_db_at_cutoff():
     fs, n = 90e3, 9000
     t = np.arange(n) / fs
     pulse = np.exp(-0.5 * ((t - 0.05) / 20e-6) ** 2)  # a narrow bump at 50 ms
-    y = lowpass_decimate(pulse[None], fs, cutoff_hz=1e3, decimation=2)[0]
+    y = lowpass_decimate(pulse[None], fs, cutoff_hz=1e3, out_fs_hz=fs / 2)[0]
     t2 = np.arange(y.size) * 2 / fs
     assert abs(np.sum(t2 * y) / np.sum(y) - 0.05) < 1e-7  # centroid unchanged: no delay
     tone = np.cos(2 * np.pi * 1e3 * t)
-    yt = lowpass_decimate(tone[None], fs, cutoff_hz=1e3, decimation=2)[0]
+    yt = lowpass_decimate(tone[None], fs, cutoff_hz=1e3, out_fs_hz=fs / 2)[0]
     assert 20 * np.log10(np.abs(yt[1000:-1000]).max()) == pytest.approx(-3.01, abs=0.05)
 
 
@@ -150,16 +150,16 @@ def test_recording_too_short_for_the_range_window():
         FrontEnd(range_min_m=4.0, range_max_m=5.0).process(np.zeros((32, 2000), np.float32))
 
 
-def test_fused_envelope_equals_the_fft_reference_path():
-    from echomark.dsp.envelope import envelope_at, gaussian_lowpass_taps
+@pytest.mark.parametrize("q", [5, 6, 4])
+def test_fused_envelope_equals_the_fft_reference_path(q):
+    from echomark.dsp.envelope import envelope_at
 
     rng = np.random.default_rng(4)
-    n, q, fs = 16000, 5, 450e3
+    n, fs = 15360, 450e3
     k0, k1 = int(20e3 / fs * n), int(85e3 / fs * n)
     band = (rng.standard_normal((3, k1 - k0)) + 1j * rng.standard_normal((3, k1 - k0))).astype(np.complex64)
-    ref = lowpass_decimate(analytic_envelope(fold_band(band, k0, n // q), q), fs / q, cutoff_hz=1e3, decimation=2)
-    got = envelope_at(fold_band(band, k0, n // q), q, taps=gaussian_lowpass_taps(1e3, fs / q), decimation=2,
-                      first=131, count=1180)
+    ref = lowpass_decimate(analytic_envelope(fold_band(band, k0, n // q), q), fs / q, cutoff_hz=1e3, out_fs_hz=45e3)
+    got = envelope_at(fold_band(band, k0, n // q), q, fs_hz=fs, out_fs_hz=45e3, cutoff_hz=1e3, first=131, count=1180)
     assert np.max(np.abs(got - ref[:, 131:1311])) < 1e-4 * ref.max()
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy import fft as sfft
 
 from .dsp.beamform import DelayAndSum
-from .dsp.envelope import envelope_at, fold_band, gaussian_lowpass_taps
+from .dsp.envelope import envelope_at, fold_band
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
@@ -32,8 +32,10 @@ from .sensor.call import Call
 from .sensor.geometry import ArrayGeometry, ertis_v3d1
 from .sensor.recording import ChannelHealth, Recording, check_channels
 
-#: the analytic envelope is formed at fs / ENVELOPE_Q, then low-passed and decimated by 2
-ENVELOPE_Q = 5
+#: the energyscape rate is fs / 10 (45 kHz); the analytic envelope is formed at fs / q for the
+#: largest q here whose rate holds the processed band (q = 6, 75 kHz, for the default 20-85 kHz)
+ENERGYSCAPE_DECIMATION = 10
+ENVELOPE_Q_CHOICES = (6, 5, 4, 3, 2)
 
 
 @dataclass
@@ -211,10 +213,13 @@ class FrontEnd:
         self.range_min_m, self.range_max_m = float(range_min_m), float(range_max_m)
         self.band_hz = (max(self.call.f_low_hz - band_margin_hz, 0.0), min(self.call.f_high_hz + band_margin_hz,
                                                                             self.fs_hz / 2))
-        if self.band_hz[1] - self.band_hz[0] >= 0.9 * self.fs_hz / ENVELOPE_Q:
-            raise InputError(f"band {self.band_hz} is too wide for the envelope rate fs/{ENVELOPE_Q}")
+        width = self.band_hz[1] - self.band_hz[0]
+        fitting = [q for q in ENVELOPE_Q_CHOICES if width < 0.9 * self.fs_hz / q]
+        if not fitting:
+            raise InputError(f"band {self.band_hz} Hz is too wide for this front end (at most {0.45 * self.fs_hz:.0f} Hz)")
+        self.envelope_q = fitting[0]
         self.envelope_cutoff_hz = float(envelope_cutoff_hz)
-        self.envelope_fs_hz = self.fs_hz / (2 * ENVELOPE_Q)
+        self.envelope_fs_hz = self.fs_hz / ENERGYSCAPE_DECIMATION
         self.smoothing = dict(median_bins=int(median_bins), sigma_bins=float(smooth_sigma_bins),
                               sigma_deg=float(smooth_sigma_deg))
         self.peak_params = dict(threshold_db=float(threshold_db), sidelobe_db=float(sidelobe_db),
@@ -241,10 +246,6 @@ class FrontEnd:
         return GammatoneBank(self.fs_hz, c.f_low_hz, c.f_high_hz, c.n_filters)
 
     @cached_property
-    def _lowpass_taps(self):
-        return gaussian_lowpass_taps(self.envelope_cutoff_hz, self.fs_hz / ENVELOPE_Q)
-
-    @cached_property
     def _smoothing_kernel(self):
         return self.directions.gaussian_kernel(self.smoothing["sigma_deg"])
 
@@ -261,7 +262,7 @@ class FrontEnd:
         post_s = (self.cochleogram_config.window_samples / fs - self.cochleogram_config.pre_s)
         guard_s = max(post_s, 0.6e-3) + 0.1e-3  # the cochleogram window and the low-pass past range_max
         n_used = min(n_samples, int(np.ceil((2 * self.range_max_m / c + guard_s) * fs)) + n_call)
-        step = 2 * ENVELOPE_Q
+        step = self.envelope_q
         # n_used already holds a call's length past the last lag needed: the circular correlation
         # is exact up to there for any n_fft >= n_used.
         n_fft = step * sfft.next_fast_len(-(-n_used // step), real=True)
@@ -317,10 +318,11 @@ class FrontEnd:
         spec = sfft.rfft(rec.signals[:, : plan.n_used], plan.n_fft, axis=1, workers=-1)
         band = plan.das.prepare_filtered(spec, plan.mf, weights)
         lap("matched_filter")
-        folded = plan.das.beamform(band, fold=plan.n_fft // ENVELOPE_Q)
+        folded = plan.das.beamform(band, fold=plan.n_fft // self.envelope_q)
         lap("beamform")
-        image = envelope_at(folded, ENVELOPE_Q, taps=self._lowpass_taps, decimation=2,
-                            first=int(plan.range_index[0]), count=plan.range_index.size)
+        image = envelope_at(folded, self.envelope_q, fs_hz=self.fs_hz, out_fs_hz=self.envelope_fs_hz,
+                            cutoff_hz=self.envelope_cutoff_hz, first=int(plan.range_index[0]),
+                            count=plan.range_index.size)
         lap("envelope")
         smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
         lap("smooth")
@@ -343,15 +345,15 @@ class FrontEnd:
     def _psf_plan(self):
         # The point-spread function of a compressed pulse needs only a few milliseconds of time
         # axis, so it is computed on its own short FFT (same band, same filters): ~8x cheaper.
-        step = 2 * ENVELOPE_Q
+        step = self.envelope_q
         n_fft = step * sfft.next_fast_len(-(-int(np.ceil(4e-3 * self.fs_hz + self.call.samples.size)) // step),
                                           real=True)
         das = DelayAndSum(self.geometry, self.directions[:1], fs_hz=self.fs_hz, n_fft=n_fft, band_hz=self.band_hz,
                           speed_of_sound_m_s=self.speed_of_sound_m_s)
-        index = n_fft // (4 * step)  # pulse a quarter into the record, in energyscape samples
+        index = n_fft // (4 * ENERGYSCAPE_DECIMATION)  # pulse a quarter into the record, in energyscape samples
         s = self.call.samples
         pulse = np.abs(sfft.rfft(s, n_fft)[das.bins]) ** 2 / np.dot(s, s)
-        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * index * step / self.fs_hz)
+        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * index / self.envelope_fs_hz)
         band = np.repeat(pulse[:, None], self.geometry.n_channels, axis=1).astype(np.complex64)
         return das, band, index
 
@@ -365,8 +367,9 @@ class FrontEnd:
         adv = np.vstack([adv, np.zeros((1, adv.shape[1]))])
         steered = das.steer_advances(das.prepare(band, weights), adv)
         w = int(np.ceil(self.peak_params["peak_range_m"] * 2 / self.speed_of_sound_m_s * self.envelope_fs_hz))
-        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // ENVELOPE_Q), ENVELOPE_Q,
-                          taps=self._lowpass_taps, decimation=2, first=index - w, count=2 * w + 1)
+        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // self.envelope_q), self.envelope_q, fs_hz=self.fs_hz,
+                          out_fs_hz=self.envelope_fs_hz, cutoff_hz=self.envelope_cutoff_hz, first=index - w,
+                          count=2 * w + 1)
         peak = env.max(axis=1)
         return peak[:-1] / peak[-1]
 

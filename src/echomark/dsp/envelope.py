@@ -9,6 +9,9 @@ and no delay, so echo ranges stay true) and resampled to the energyscape rate.
 
 from __future__ import annotations
 
+from fractions import Fraction
+from functools import lru_cache
+
 import numba
 import numpy as np
 from scipy import fft as sfft
@@ -42,45 +45,50 @@ def gaussian_lowpass_response(freqs_hz: np.ndarray, cutoff_hz: float) -> np.ndar
     return np.exp(-0.5 * np.log(2.0) * (np.asarray(freqs_hz) / cutoff_hz) ** 2)
 
 
-def lowpass_decimate(env: np.ndarray, fs_hz: float, *, cutoff_hz: float, decimation: int,
+def lowpass_decimate(env: np.ndarray, fs_hz: float, *, cutoff_hz: float, out_fs_hz: float,
                      workers: int = -1) -> np.ndarray:
-    """Low-pass (zero-phase Gaussian, -3 dB at ``cutoff_hz``) and decimate along the last axis.
+    """Low-pass (zero-phase Gaussian, -3 dB at ``cutoff_hz``) and resample along the last axis (FFT).
 
-    The output has ``n // decimation`` samples at ``fs_hz / decimation``; output sample j is the
-    input's time ``j * decimation / fs_hz`` (no delay). Needs ``cutoff_hz`` well below the
-    output Nyquist rate (the response at the new Nyquist frequency must be negligible).
+    The reference path. The output has ``n * out_fs_hz / fs_hz`` samples (must be whole); output
+    sample j is the input's time ``j / out_fs_hz`` (no delay). Needs ``cutoff_hz`` well below the
+    output Nyquist rate (the response there must be negligible).
     """
     n = env.shape[-1]
-    n_out = n // decimation
-    fs_out = fs_hz / decimation
+    n_out = int(round(n * out_fs_hz / fs_hz))
+    if abs(n_out - n * out_fs_hz / fs_hz) > 1e-9:
+        raise ValueError(f"{n} samples at {fs_hz} Hz is not a whole number at {out_fs_hz} Hz")
     spec = sfft.rfft(env, axis=-1, workers=workers)
-    n_keep = n_out // 2 + 1
+    n_keep = min(n_out // 2 + 1, spec.shape[-1])
     f = np.arange(n_keep) * fs_hz / n
     h = gaussian_lowpass_response(f, cutoff_hz)
     if h[-1] > 1e-4:
-        raise ValueError(f"cut-off {cutoff_hz} Hz too close to the output Nyquist {fs_out / 2} Hz")
+        raise ValueError(f"cut-off {cutoff_hz} Hz too close to the output Nyquist {out_fs_hz / 2} Hz")
     spec = spec[..., :n_keep] * h.astype(np.float32)
     return sfft.irfft(spec, n_out, axis=-1, workers=workers) * np.float32(n_out / n)
 
 
-def gaussian_lowpass_taps(cutoff_hz: float, fs_hz: float, *, truncate: float = 4.5) -> np.ndarray:
-    """Time-domain taps (odd length, unit sum) of the Gaussian low-pass -3 dB at ``cutoff_hz``.
+def gaussian_lowpass_taps(cutoff_hz: float, fs_hz: float, *, phases: int = 1, truncate: float = 4.5) -> np.ndarray:
+    """Taps (phases, odd length) of the Gaussian low-pass -3 dB at ``cutoff_hz``, each row of unit sum.
 
-    The impulse response of :func:`gaussian_lowpass_response`: a Gaussian of standard deviation
-    ``sqrt(ln 2) / (2 pi cutoff)`` seconds, cut at ``truncate`` standard deviations.
+    The impulse response of :func:`gaussian_lowpass_response`, a Gaussian of standard deviation
+    ``sqrt(ln 2) / (2 pi cutoff)`` seconds cut at ``truncate`` standard deviations, sampled at
+    ``fs_hz`` with the output instant ``p / phases`` of a sample after the centre tap (row p), for
+    resampling by a rational factor.
     """
     sigma = np.sqrt(np.log(2.0)) / (2 * np.pi * cutoff_hz) * fs_hz
-    h = int(np.ceil(truncate * sigma))
-    g = np.exp(-0.5 * (np.arange(-h, h + 1) / sigma) ** 2)
-    return (g / g.sum()).astype(np.float32)
+    h = int(np.ceil(truncate * sigma)) + 1
+    n = np.arange(-h, h + 1)[None, :] - np.arange(phases)[:, None] / phases
+    g = np.exp(-0.5 * (n / sigma) ** 2)
+    return (g / g.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _abs_lowpass_at(a, taps, decimation, first, count):  # pragma: no cover - compiled
-    # out[d, j] = sum_t taps[t] |a[d, (first + j) * decimation + t - h]|, indices modulo the
-    # (circular) record length.
+def _abs_lowpass_at(a, taps, num, den, first, count):  # pragma: no cover - compiled
+    # out[d, j] = sum_t taps[p, t] |a[d, b + t - h]|, with b + p / den = (first + j) num / den the
+    # output instant in input samples; indices modulo the (circular) record length.
     D, L = a.shape
-    h = taps.size // 2
+    T = taps.shape[1]
+    h = T // 2
     out = np.empty((D, count), np.float32)
     for d in numba.prange(D):
         mag = np.empty(L, np.float32)
@@ -88,27 +96,39 @@ def _abs_lowpass_at(a, taps, decimation, first, count):  # pragma: no cover - co
             v = a[d, t]
             mag[t] = np.sqrt(v.real * v.real + v.imag * v.imag)
         for j in range(count):
-            c = (first + j) * decimation - h
+            pos = (first + j) * num
+            b = pos // den
+            p = pos - b * den
+            c = b - h
             acc = np.float32(0.0)
-            if c >= 0 and c + taps.size <= L:
-                for t in range(taps.size):
-                    acc += taps[t] * mag[c + t]
+            if c >= 0 and c + T <= L:
+                for t in range(T):
+                    acc += taps[p, t] * mag[c + t]
             else:
-                for t in range(taps.size):
-                    acc += taps[t] * mag[(c + t) % L]
+                for t in range(T):
+                    acc += taps[p, t] * mag[(c + t) % L]
             out[d, j] = acc
     return out
 
 
-def envelope_at(folded: np.ndarray, q: int, *, taps: np.ndarray, decimation: int, first: int, count: int,
-                workers: int = -1) -> np.ndarray:
-    """Low-passed analytic envelope sampled at ``count`` output instants, the production path.
+def envelope_at(folded: np.ndarray, q: int, *, fs_hz: float, out_fs_hz: float, cutoff_hz: float, first: int,
+                count: int, workers: int = -1) -> np.ndarray:
+    """Low-passed analytic envelope at ``count`` instants ``(first + j) / out_fs_hz``: the production path.
 
-    ``folded`` (D, n_fft // q) as from ``DelayAndSum.beamform(fold=...)`` (overwritten); the
-    analytic signal is formed at fs / q, its magnitude filtered with ``taps`` (see
-    :func:`gaussian_lowpass_taps`) and evaluated at rate-fs/q indices ``(first + j) * decimation``.
-    Same result as :func:`analytic_envelope` followed by :func:`lowpass_decimate`, computed only
-    where the energyscape needs it.
+    ``folded`` (D, n_fft // q) as from ``DelayAndSum.beamform(fold=...)`` (overwritten). The
+    analytic signal is formed at ``fs_hz / q``, its magnitude filtered by the Gaussian low-pass
+    (-3 dB at ``cutoff_hz``) and evaluated only at the output instants (rational resampling,
+    ``fs_hz / q / out_fs_hz`` must be a ratio of small integers). Same result as
+    :func:`analytic_envelope` then :func:`lowpass_decimate`, at a fraction of the cost.
     """
+    ratio = Fraction(fs_hz / q / out_fs_hz).limit_denominator(64)
+    if abs(float(ratio) - fs_hz / q / out_fs_hz) > 1e-9 * float(ratio):
+        raise ValueError(f"envelope rate {fs_hz / q} Hz is not a small rational multiple of {out_fs_hz} Hz")
+    taps = _lowpass_taps(float(cutoff_hz), float(fs_hz / q), int(ratio.denominator)) * np.float32(2.0 / q)
     a = sfft.ifft(folded, axis=1, workers=workers, overwrite_x=True)
-    return _abs_lowpass_at(a, taps * np.float32(2.0 / q), decimation, first, count)
+    return _abs_lowpass_at(a, taps, int(ratio.numerator), int(ratio.denominator), int(first), int(count))
+
+
+@lru_cache(maxsize=16)
+def _lowpass_taps(cutoff_hz: float, fs_hz: float, phases: int) -> np.ndarray:
+    return gaussian_lowpass_taps(cutoff_hz, fs_hz, phases=phases)
