@@ -63,3 +63,15 @@ def test_cochleogram_of_a_tone_burst_lights_its_band_and_frame():
     with pytest.raises(InputError, match="963 samples"):
         cochleogram(np.zeros(100), fs_hz=fs)
     assert not cochleogram(np.zeros(cfg.window_samples), fs_hz=fs).any()
+
+
+def test_fused_framing_equals_filtering_then_framing():
+    from echomark.features.cochleogram import _frame_weights, frame_energy
+
+    cfg = CochleogramConfig()
+    bank = GammatoneBank(450e3)
+    x = np.random.default_rng(1).standard_normal((3, cfg.window_samples))
+    ref = frame_energy(bank.filter_many(x), cfg)
+    got = bank.half_overlap_frame_energy(x, hop=cfg.hop_samples, weights=_frame_weights(cfg.frame_samples))
+    assert got.shape[-1] >= cfg.n_frames
+    assert np.allclose(got[..., : cfg.n_frames], ref, rtol=1e-9, atol=1e-15)

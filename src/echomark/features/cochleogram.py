@@ -60,25 +60,29 @@ def _taper(n: int, fraction: float) -> np.ndarray:
 
 
 def frame_energy(y: np.ndarray, cfg: CochleogramConfig) -> np.ndarray:
-    """Hann-weighted mean square of ``y`` (F, n) in ``cfg.n_frames`` frames: (F, n_frames)."""
+    """Hann-weighted mean square of ``y`` (..., F, n) in ``cfg.n_frames`` frames: (..., F, n_frames)."""
     w = _frame_weights(cfg.frame_samples)
     p = y * y
     hop, n_frames = cfg.hop_samples, cfg.n_frames
     if cfg.frame_samples == 2 * hop:  # 50 % overlap: weight each hop block once per half-window
-        blocks = p[:, : (n_frames + 1) * hop].reshape(p.shape[0], n_frames + 1, hop)
-        return blocks[:, :-1] @ w[:hop] + blocks[:, 1:] @ w[hop:]
+        blocks = p[..., : (n_frames + 1) * hop].reshape(*p.shape[:-1], n_frames + 1, hop)
+        return blocks[..., :-1, :] @ w[:hop] + blocks[..., 1:, :] @ w[hop:]
     starts = np.arange(n_frames) * hop
     idx = starts[:, None] + np.arange(cfg.frame_samples)[None, :]
-    return p[:, idx] @ w
+    return p[..., idx] @ w
 
 
 def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
-    """dB re the maximum, floored at -floor_db and mapped to [0, 1]."""
-    peak = energy.max()
-    if not peak > 0:
-        return np.zeros(energy.shape, np.float32)
-    db = 10 * np.log10(np.maximum(energy / peak, 10 ** (-floor_db / 10)))
-    return ((db + floor_db) / floor_db).astype(np.float32)
+    """dB re each image's maximum (the last two axes), floored at -floor_db and mapped to [0, 1].
+
+    An all-zero image maps to zeros.
+    """
+    peak = energy.max(axis=(-2, -1), keepdims=True)
+    rel = np.divide(energy, peak, out=np.zeros_like(energy), where=peak > 0)
+    db = 10 * np.log10(np.maximum(rel, 10 ** (-floor_db / 10)))
+    out = ((db + floor_db) / floor_db).astype(np.float32)
+    out[np.broadcast_to(peak <= 0, out.shape)] = 0.0
+    return out
 
 
 def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
@@ -91,9 +95,15 @@ def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = Cochleogr
         raise InputError("cochleogram window contains NaN or Inf")
     if bank is None:
         bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
-    y = bank.filter_many(x * _taper(x.shape[1], config.taper_fraction))
-    return np.stack([compress(frame_energy(yb, config), config.floor_db) for yb in y]) if len(x) else \
-        np.zeros((0, config.n_filters, config.n_frames), np.float32)
+    if len(x) == 0:
+        return np.zeros((0, config.n_filters, config.n_frames), np.float32)
+    x = x * _taper(x.shape[1], config.taper_fraction)
+    if config.frame_samples == 2 * config.hop_samples:
+        energy = bank.half_overlap_frame_energy(x, hop=config.hop_samples,
+                                                weights=_frame_weights(config.frame_samples))[..., : config.n_frames]
+    else:
+        energy = frame_energy(bank.filter_many(x), config)
+    return compress(energy, config.floor_db)
 
 
 def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),

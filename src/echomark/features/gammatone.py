@@ -108,6 +108,46 @@ def _bank_filter_many(x, coef):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _bank_half_frame_energy(x, coef, hop, w):  # pragma: no cover - compiled
+    # Filter each row of x (B, n) and accumulate the squared output into frames of 2 * hop samples
+    # with 50 % overlap and weights w (2 * hop,): out (B, F, n // hop - 1). The filtered signals
+    # are never stored: at this size memory traffic, not arithmetic, is what costs.
+    B, n = x.shape
+    S, F = coef.shape[0], coef.shape[2]
+    n_blocks = n // hop
+    out = np.zeros((B, F, n_blocks - 1))
+    for b in numba.prange(B):
+        s1 = np.zeros((S, F))
+        s2 = np.zeros((S, F))
+        v = np.empty(F)
+        first = np.zeros((F, n_blocks))
+        second = np.zeros((F, n_blocks))
+        for t in range(n_blocks * hop):
+            blk = t // hop
+            o = t - blk * hop
+            xt = x[b, t]
+            for f in range(F):
+                v[f] = xt
+            for s in range(S):
+                for f in range(F):
+                    xin = v[f]
+                    y = coef[s, 0, f] * xin + s1[s, f]
+                    s1[s, f] = coef[s, 1, f] * xin - coef[s, 3, f] * y + s2[s, f]
+                    s2[s, f] = coef[s, 2, f] * xin - coef[s, 4, f] * y
+                    v[f] = y
+            wa = w[o]
+            wb = w[hop + o]
+            for f in range(F):
+                e = v[f] * v[f]
+                first[f, blk] += wa * e
+                second[f, blk] += wb * e
+        for f in range(F):
+            for i in range(n_blocks - 1):
+                out[b, f, i] = first[f, i] + second[f, i + 1]
+    return out
+
+
 @dataclass(frozen=True)
 class GammatoneBank:
     """A gammatone filter bank.
@@ -160,6 +200,19 @@ class GammatoneBank:
         if x.ndim != 1:
             raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
         return _bank_filter(np.ascontiguousarray(x), self._coef)
+
+    def half_overlap_frame_energy(self, x, *, hop: int, weights) -> np.ndarray:
+        """Filter signals (B, n) and return weighted frame energies (B, n_filters, n // hop - 1).
+
+        Frames are ``2 * hop`` samples with 50 % overlap; ``weights`` (2 * hop,) weight the squared
+        output within a frame. Equivalent to :meth:`filter_many` then framing, without storing the
+        filtered signals.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        w = np.asarray(weights, dtype=np.float64)
+        if x.ndim != 2 or w.shape != (2 * hop,):
+            raise InputError(f"need signals (B, n) and 2 * hop weights, got {x.shape} and {w.shape}")
+        return _bank_half_frame_energy(np.ascontiguousarray(x), self._coef, int(hop), w)
 
     def filter_many(self, x) -> np.ndarray:
         """Filter several signals (B, n), in parallel: (B, n_filters, n)."""
