@@ -74,6 +74,19 @@ def _slaney_sos(fc: float, fs: float) -> np.ndarray:
     return sos
 
 
+@numba.njit(fastmath=True, inline="always", cache=True)
+def _cascade_step(coef, s1, s2, v):  # pragma: no cover - compiled
+    # One sample through every filter's cascade (direct form II transposed); v: input -> output.
+    S, F = coef.shape[0], coef.shape[2]
+    for s in range(S):
+        for f in range(F):
+            xin = v[f]
+            y = coef[s, 0, f] * xin + s1[s, f]
+            s1[s, f] = coef[s, 1, f] * xin - coef[s, 3, f] * y + s2[s, f]
+            s2[s, f] = coef[s, 2, f] * xin - coef[s, 4, f] * y
+            v[f] = y
+
+
 @numba.njit(fastmath=True, cache=True)
 def _bank_filter(x, coef):  # pragma: no cover - compiled
     # x: (n,) float64; coef: (S, 5, F) = b0, b1, b2, a1, a2 of section s for every filter, laid
@@ -88,13 +101,7 @@ def _bank_filter(x, coef):  # pragma: no cover - compiled
         xt = x[t]
         for f in range(F):
             v[f] = xt
-        for s in range(S):
-            for f in range(F):
-                xin = v[f]
-                y = coef[s, 0, f] * xin + s1[s, f]
-                s1[s, f] = coef[s, 1, f] * xin - coef[s, 3, f] * y + s2[s, f]
-                s2[s, f] = coef[s, 2, f] * xin - coef[s, 4, f] * y
-                v[f] = y
+        _cascade_step(coef, s1, s2, v)
         for f in range(F):
             out[f, t] = v[f]
     return out
@@ -129,13 +136,7 @@ def _bank_half_frame_energy(x, coef, hop, w):  # pragma: no cover - compiled
             xt = x[b, t]
             for f in range(F):
                 v[f] = xt
-            for s in range(S):
-                for f in range(F):
-                    xin = v[f]
-                    y = coef[s, 0, f] * xin + s1[s, f]
-                    s1[s, f] = coef[s, 1, f] * xin - coef[s, 3, f] * y + s2[s, f]
-                    s2[s, f] = coef[s, 2, f] * xin - coef[s, 4, f] * y
-                    v[f] = y
+            _cascade_step(coef, s1, s2, v)
             wa = w[o]
             wb = w[hop + o]
             for f in range(F):
