@@ -144,6 +144,63 @@ def cmd_example(args) -> int:
     return 0
 
 
+def _parse_freq_khz(text: str) -> np.ndarray:
+    try:
+        a, b, c = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--freq-khz wants START:STOP:STEP in kHz (e.g. 20:80:1), got {text!r}") from None
+    if c <= 0 or b < a or a <= 0:
+        raise argparse.ArgumentTypeError(f"--freq-khz {text!r}: need 0 < START <= STOP and STEP > 0")
+    return np.arange(a, b + 0.5 * c, c) * 1e3
+
+
+def cmd_ts(args) -> int:
+    from .simulate.landmarks import Dish
+    from .simulate.po import Scatterer, backscatter_far_field
+    from .simulate.sphere import rigid_sphere_backscatter
+    from .simulate.surfaces import Surface, sphere
+
+    freqs = args.freq_khz
+    element = args.element_mm * 1e-3
+    extra = {}
+    if args.dish_radius_mm is not None:
+        dish = Dish(radius_m=args.dish_radius_mm * 1e-3, cut=args.cut, backplate=None if args.no_backplate else "disk")
+        scat = dish.scatterer(element_m=element)
+        orders = 3 if args.orders is None else args.orders
+        obj = {"kind": "dish", **dish.to_dict()}
+    elif args.sphere_radius_mm is not None:
+        a = args.sphere_radius_mm * 1e-3
+        if a <= 0:
+            raise InputError(f"sphere radius must be positive, got {args.sphere_radius_mm} mm")
+        lam = 343.0 / freqs.max()
+        n_theta = max(60, int(np.ceil(np.pi * a / (lam / 12))))
+        scat = Scatterer(sphere(a, n_theta=n_theta, n_phi=2 * n_theta))
+        orders = 1 if args.orders is None else args.orders
+        obj = {"kind": "sphere", "radius_m": a}
+        from .sensor.call import speed_of_sound
+
+        ka = 2 * np.pi * freqs / speed_of_sound(args.temperature_c) * a
+        extra["exact_ts_db"] = (20 * np.log10(np.abs(rigid_sphere_backscatter(ka, a)))).tolist()
+    else:
+        surf = Surface.load(args.mesh, scale=1e-3 if args.mesh_units == "mm" else 1.0)
+        orders = 1 if args.orders is None else args.orders
+        scat = Scatterer(surf, cavity_parts=(0,) if orders > 1 else (), ray_cast=surf.n_elements <= 20000)
+        obj = {"kind": "mesh", "file": str(args.mesh), "n_triangles": int(surf.n_elements)}
+    a = np.deg2rad(args.incidence_deg)
+    f = backscatter_far_field(scat, freqs, [np.cos(a), np.sin(a), 0.0], orders=orders,
+                              temperature_c=args.temperature_c)
+    ts = 20 * np.log10(np.maximum(np.abs(f), 1e-30))
+    out = {"freq_hz": freqs.tolist(), "ts_db": ts.tolist(), "incidence_deg": args.incidence_deg, "orders": orders,
+           "object": obj, **extra}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"target strength (dB re 1 m), {obj['kind']}, incidence {args.incidence_deg} deg, {orders} order(s)")
+        for fr, t in zip(freqs, ts):
+            print(f"{fr / 1e3:8.2f} kHz {t:8.2f} dB")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -166,6 +223,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--elevation-deg", type=float, default=0.0)
     c.add_argument("--out", required=True, help="output .png or .npy")
     c.set_defaults(func=cmd_cochleogram)
+
+    t = sub.add_parser("ts", help="monostatic far-field target strength spectrum of a landmark (physical optics)")
+    what = t.add_mutually_exclusive_group(required=True)
+    what.add_argument("--dish-radius-mm", type=float, help="a dish landmark of this sphere radius")
+    what.add_argument("--sphere-radius-mm", type=float, help="a rigid sphere (also prints the exact modal series)")
+    what.add_argument("--mesh", help="any mesh file trimesh reads (STL, OBJ, PLY)")
+    t.add_argument("--cut", type=float, default=0.66, help="dish cut factor (default 0.66)")
+    t.add_argument("--no-backplate", action="store_true", help="the dish alone")
+    t.add_argument("--mesh-units", choices=["mm", "m"], default="mm")
+    t.add_argument("--freq-khz", type=_parse_freq_khz, required=True, help="START:STOP:STEP in kHz")
+    t.add_argument("--incidence-deg", type=float, default=0.0, help="angle from the axis, about the vertical")
+    t.add_argument("--orders", type=int, help="reflection orders (default 3 for dishes, 1 otherwise)")
+    t.add_argument("--element-mm", type=float, default=1.5, help="mesh element size (default 1.5 mm)")
+    t.add_argument("--temperature-c", type=float, default=20.0)
+    t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
+    t.set_defaults(func=cmd_ts)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

@@ -1,0 +1,253 @@
+"""Physical optics (Kirchhoff) scattering from rigid surfaces, iterated for multiple reflections.
+
+Convention: exp(+j w t), as numpy's FFT (outgoing waves exp(-j k R)), so a transfer function
+computed here multiplies a call's spectrum directly. Green's function G = exp(-j k R) / (4 pi R).
+
+* First order: on a lit element the surface pressure is twice the incident pressure (a rigid
+  surface reflects locally like a plane): ``p1 = 2 p_inc``.
+* Radiation (Kirchhoff-Helmholtz for a rigid body): ``p(r) = sum_j p_s,j dG(r, r_j)/dn_j A_j``
+  with ``dG/dn' = (j k + 1/R) G (R_hat . n')``, R_hat = (r - r') / R, n' the outward normal.
+  With this sign an infinite plane returns exactly its image source (+1), and a disk's
+  normal-incidence backscatter amplitude is k a^2 / 2.
+* Multiple reflections (iterated PO): the field that order o-1 radiates onto another element of
+  the same cavity is reflected again, ``p_o,j = 2 sum_i p_(o-1),i dG(r_j, r_i)/dn_i A_i`` over
+  pairs that face each other; the surface pressure is the sum over orders. For a concave dish this
+  is what makes it a retro-reflector: single-order PO misses most of the echo.
+
+Visibility: an element is lit by a point (or a direction) when it faces it; surfaces may add an
+occlusion test (the dish's aperture test, or brute-force ray casting for small meshes). Pairs in
+the coupling are tested for facing only, so ``cavity`` groups must be free of internal occluders
+(true of a spherical bowl: any two points inside see each other).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+from ..sensor.call import speed_of_sound
+from .surfaces import Surface
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _radiate(c, n, area, ps, points, k, atten):  # pragma: no cover - compiled
+    # p(point) = sum_j ps_j (jk + 1/R) exp(-(jk + atten) R) / (4 pi R) (R_hat . n_j) A_j over elements
+    # facing the point; atten: amplitude absorption in nepers per metre.
+    P = points.shape[0]
+    N = c.shape[0]
+    out = np.zeros(P, np.complex128)
+    for p in numba.prange(P):
+        acc = 0j
+        for j in range(N):
+            dx = points[p, 0] - c[j, 0]
+            dy = points[p, 1] - c[j, 1]
+            dz = points[p, 2] - c[j, 2]
+            proj = dx * n[j, 0] + dy * n[j, 1] + dz * n[j, 2]
+            if proj <= 0.0 or ps[j] == 0:
+                continue
+            R = np.sqrt(dx * dx + dy * dy + dz * dz)
+            g = np.exp(-(1j * k + atten) * R) / (4 * np.pi * R)
+            acc += ps[j] * (1j * k + 1.0 / R) * g * (proj / R) * area[j]
+        out[p] = acc
+    return out
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _couple(c, n, area, p, k, min_dist):  # pragma: no cover - compiled
+    # q_j = 2 sum_i p_i dG(r_j, r_i)/dn_i A_i over i != j (one cavity), facing each other.
+    N = c.shape[0]
+    out = np.zeros(N, np.complex128)
+    for j in numba.prange(N):
+        acc = 0j
+        for i in range(N):
+            if i == j or p[i] == 0:
+                continue
+            dx = c[j, 0] - c[i, 0]
+            dy = c[j, 1] - c[i, 1]
+            dz = c[j, 2] - c[i, 2]
+            proj_i = dx * n[i, 0] + dy * n[i, 1] + dz * n[i, 2]
+            proj_j = -(dx * n[j, 0] + dy * n[j, 1] + dz * n[j, 2])
+            if proj_i <= 0.0 or proj_j <= 0.0:
+                continue
+            R = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if R < min_dist:
+                continue
+            kr = k * R
+            w = (proj_i / (4 * np.pi * R * R)) * area[i]
+            acc += p[i] * complex(np.cos(kr), -np.sin(kr)) * complex(w / R, w * k)
+        out[j] = 2.0 * acc
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _occluded(origins, targets, tri, skip):  # pragma: no cover - compiled
+    # Moller-Trumbore: is the segment origin[i] -> target (one point) blocked by any triangle
+    # other than skip[i]? targets: (3,), tri: (M, 3, 3).
+    N = origins.shape[0]
+    M = tri.shape[0]
+    out = np.zeros(N, np.bool_)
+    for i in numba.prange(N):
+        ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
+        dx, dy, dz = targets[0] - ox, targets[1] - oy, targets[2] - oz
+        for m in range(M):
+            if m == skip[i]:
+                continue
+            e1x = tri[m, 1, 0] - tri[m, 0, 0]
+            e1y = tri[m, 1, 1] - tri[m, 0, 1]
+            e1z = tri[m, 1, 2] - tri[m, 0, 2]
+            e2x = tri[m, 2, 0] - tri[m, 0, 0]
+            e2y = tri[m, 2, 1] - tri[m, 0, 1]
+            e2z = tri[m, 2, 2] - tri[m, 0, 2]
+            px = dy * e2z - dz * e2y
+            py = dz * e2x - dx * e2z
+            pz = dx * e2y - dy * e2x
+            det = e1x * px + e1y * py + e1z * pz
+            if abs(det) < 1e-18:
+                continue
+            inv = 1.0 / det
+            tx, ty, tz = ox - tri[m, 0, 0], oy - tri[m, 0, 1], oz - tri[m, 0, 2]
+            u = (tx * px + ty * py + tz * pz) * inv
+            if u < 0.0 or u > 1.0:
+                continue
+            qx = ty * e1z - tz * e1y
+            qy = tz * e1x - tx * e1z
+            qz = tx * e1y - ty * e1x
+            v = (dx * qx + dy * qy + dz * qz) * inv
+            if v < 0.0 or u + v > 1.0:
+                continue
+            t = (e2x * qx + e2y * qy + e2z * qz) * inv
+            if 1e-9 < t < 1.0 - 1e-9:
+                out[i] = True
+                break
+    return out
+
+
+@dataclass
+class Scatterer:
+    """A surface prepared for PO: elements, cavity groups for multiple reflections, visibility.
+
+    Parameters
+    ----------
+    surface : Surface
+    cavity_parts : parts of ``surface`` whose elements reflect onto each other (each part one
+        cavity); other parts scatter once.
+    visibility : callable(points (P, 3) or None, direction (3,) or None) -> bool (N,), optional
+        Extra occlusion test for the lit elements. Default: back-facing only, or brute-force
+        ray casting against the mesh when ``ray_cast=True`` (small meshes only: N x N tests).
+    """
+
+    surface: Surface
+    cavity_parts: tuple[int, ...] = ()
+    visibility: object = None
+    ray_cast: bool = False
+    centroids: np.ndarray = field(init=False, repr=False)
+    normals: np.ndarray = field(init=False, repr=False)
+    areas: np.ndarray = field(init=False, repr=False)
+    group: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        s = self.surface
+        self.centroids, self.normals, self.areas = s.centroids, s.normals, s.areas
+        keep = self.areas > 0
+        if not keep.all():
+            self.centroids, self.normals, self.areas = self.centroids[keep], self.normals[keep], self.areas[keep]
+            self._index = np.flatnonzero(keep)
+        else:
+            self._index = np.arange(s.n_elements)
+        part = s.part[self._index]
+        self.group = np.full(part.size, -1, np.int64)
+        for g, p in enumerate(self.cavity_parts):
+            self.group[part == p] = g
+        self.element_size_m = float(np.sqrt(np.median(self.areas)) * 1.5)
+
+    def lit(self, point=None, direction=None) -> np.ndarray:
+        """Elements that see ``point`` (or the far field along ``direction``)."""
+        if point is not None:
+            to = np.asarray(point, dtype=np.float64) - self.centroids
+        else:
+            to = np.broadcast_to(np.asarray(direction, dtype=np.float64), self.centroids.shape)
+        mask = np.einsum("ij,ij->i", to, self.normals) > 0
+        if self.visibility is not None:
+            mask &= self.visibility(point, direction, self.centroids)
+        elif self.ray_cast:
+            target = np.asarray(point, dtype=np.float64) if point is not None else \
+                self.centroids.mean(axis=0) + 1e3 * np.asarray(direction, dtype=np.float64)
+            idx = np.flatnonzero(mask)
+            occ = _occluded(self.centroids[idx], target, self.surface.corners[self._index], idx)
+            mask[idx[occ]] = False
+        return mask
+
+    def surface_pressure(self, p_inc: np.ndarray, k: float, orders: int) -> np.ndarray:
+        """Total surface pressure from the incident pressure on the lit elements, over ``orders``."""
+        if orders < 1:
+            raise InputError(f"orders must be at least 1, got {orders}")
+        total = 2.0 * p_inc
+        for g in range(len(self.cavity_parts)):
+            idx = np.flatnonzero(self.group == g)
+            c, n, a = self.centroids[idx], self.normals[idx], self.areas[idx]
+            p = total[idx].copy()
+            for _ in range(orders - 1):
+                p = _couple(c, n, a, p, k, 0.5 * self.element_size_m)
+                total[idx] += p
+        return total
+
+
+def backscatter_far_field(scatterer: Scatterer, freqs_hz, direction, *, orders: int = 3,
+                          temperature_c: float = 20.0) -> np.ndarray:
+    """Monostatic far-field backscatter amplitude f(freq) (m) toward the unit ``direction``.
+
+    ``p_scat = p_inc f exp(-j k r) / r`` for a unit plane wave arriving from ``direction``;
+    target strength is ``20 log10 |f|``.
+    """
+    u = np.asarray(direction, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    c = speed_of_sound(temperature_c)
+    lit = scatterer.lit(direction=u)
+    phase = scatterer.centroids @ u
+    cos = scatterer.normals @ u
+    out = np.empty(np.size(freqs_hz), np.complex128)
+    for i, f in enumerate(np.atleast_1d(freqs_hz)):
+        k = 2 * np.pi * f / c
+        p_inc = np.where(lit, np.exp(1j * k * phase), 0)
+        ps = scatterer.surface_pressure(p_inc, k, orders)
+        out[i] = (1j * k / (4 * np.pi)) * np.sum(ps * np.where(lit, cos, 0) * np.exp(1j * k * phase)
+                                                 * scatterer.areas)
+    return out
+
+
+def bistatic_near_field(scatterer: Scatterer, freqs_hz, source, receivers, *, orders: int = 3,
+                        temperature_c: float = 20.0, humidity_pct: float = 50.0, absorption: bool = True,
+                        receiver_visibility_from=None) -> np.ndarray:
+    """Scattered pressure at ``receivers`` (P, 3) for a unit point source at ``source`` (3,).
+
+    Unit source: free-field pressure exp(-j k R) / R (1 Pa at 1 m), with ISO 9613-1 absorption on
+    the paths to and from every element (unless ``absorption=False``). Exact distances from every
+    element to the source and to every receiver (spherical wavefronts: the sensor may be in the
+    near field of the object). Receiver occlusion is evaluated once, from
+    ``receiver_visibility_from`` (default the receivers' centroid): the receivers of one array
+    see the object alike. Returns (n_freqs, P) complex.
+    """
+    src = np.asarray(source, dtype=np.float64)
+    rcv = np.atleast_2d(np.asarray(receivers, dtype=np.float64))
+    c = speed_of_sound(temperature_c)
+    lit_src = scatterer.lit(point=src)
+    vis_pt = rcv.mean(axis=0) if receiver_visibility_from is None else np.asarray(receiver_visibility_from)
+    seen = scatterer.lit(point=vis_pt) if scatterer.visibility is not None or scatterer.ray_cast else None
+    from .propagation import absorption_db_per_m
+
+    d = np.linalg.norm(scatterer.centroids - src, axis=1)
+    freqs = np.atleast_1d(freqs_hz)
+    out = np.empty((freqs.size, rcv.shape[0]), np.complex128)
+    for i, f in enumerate(freqs):
+        k = 2 * np.pi * f / c
+        atten = absorption_db_per_m(f, temperature_c=temperature_c, humidity_pct=humidity_pct) / 8.686 \
+            if absorption else 0.0
+        p_inc = np.where(lit_src, np.exp(-(1j * k + atten) * d) / d, 0)
+        ps = scatterer.surface_pressure(p_inc, k, orders)
+        if seen is not None:
+            ps = np.where(seen, ps, 0)
+        out[i] = _radiate(scatterer.centroids, scatterer.normals, scatterer.areas, ps, rcv, k, float(atten))
+    return out
