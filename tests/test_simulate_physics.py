@@ -35,7 +35,7 @@ def test_modal_series_tends_to_geometric_limit():
 def test_po_sphere_within_1_db_rms_of_the_exact_series_for_ka_10_to_50():
     a = 0.05
     ka = np.linspace(10, 50, 9)
-    scat = Scatterer(sphere(a, n_theta=300, n_phi=600))
+    scat = Scatterer.from_surface(sphere(a, n_theta=300, n_phi=600))
     po = backscatter_far_field(scat, ka * C / (2 * np.pi * a), [1.0, 0, 0], orders=1)
     err = 20 * np.log10(np.abs(po)) - 20 * np.log10(np.abs(rigid_sphere_backscatter(ka, a)))
     assert np.sqrt(np.mean(err**2)) < 1.0
@@ -46,7 +46,7 @@ def test_po_sphere_within_1_db_rms_of_the_exact_series_for_ka_10_to_50():
 def test_po_disk_within_0_1_db_of_the_analytic_po_result(angle_deg):
     a, f = 0.03, 50e3
     k = 2 * np.pi * f / C
-    scat = Scatterer(disk(a, n_rings=100, n_phi=400))
+    scat = Scatterer.from_surface(disk(a, n_rings=100, n_phi=400))
     th = np.deg2rad(angle_deg)
     got = backscatter_far_field(scat, [f], [np.cos(th), np.sin(th), 0.0], orders=1)[0]
     x = 2 * k * a * np.sin(th)
@@ -60,7 +60,7 @@ def test_disk_near_field_matches_the_closed_form_image_plus_edge_term():
     # the image source of an infinite plane plus the edge's contribution
     d, b, f = 0.5, 0.4, 40e3
     k = 2 * np.pi * f / C
-    scat = Scatterer(disk(b, n_rings=800, n_phi=720))  # rings of 0.5 mm: < 0.5 rad of phase each
+    scat = Scatterer.from_surface(disk(b, n_rings=800, n_phi=720))  # rings of 0.5 mm: < 0.5 rad of phase each
     p = bistatic_near_field(scat, [f], [d, 0, 0], [[d, 0, 0]], orders=1, absorption=False)[0, 0]
     R = np.hypot(d, b)
     ref = np.exp(-2j * k * d) / (2 * d) - d * np.exp(-2j * k * R) / (2 * R**2)
@@ -68,7 +68,7 @@ def test_disk_near_field_matches_the_closed_form_image_plus_edge_term():
 
 
 def test_echo_level_follows_spreading_plus_absorption():
-    scat = Scatterer(disk(0.01, n_rings=20, n_phi=80))
+    scat = Scatterer.from_surface(disk(0.01, n_rings=20, n_phi=80))
     f = 40e3
     r = np.array([1.0, 2.0, 4.0])
     p = [abs(bistatic_near_field(scat, [f], [ri, 0, 0], [[ri, 0, 0]], orders=1)[0, 0]) for ri in r]

@@ -174,7 +174,7 @@ def cmd_ts(args) -> int:
             raise InputError(f"sphere radius must be positive, got {args.sphere_radius_mm} mm")
         lam = 343.0 / freqs.max()
         n_theta = max(60, int(np.ceil(np.pi * a / (lam / 12))))
-        scat = Scatterer(sphere(a, n_theta=n_theta, n_phi=2 * n_theta))
+        scat = Scatterer.from_surface(sphere(a, n_theta=n_theta, n_phi=2 * n_theta))
         orders = 1 if args.orders is None else args.orders
         obj = {"kind": "sphere", "radius_m": a}
         from .sensor.call import speed_of_sound
@@ -184,7 +184,7 @@ def cmd_ts(args) -> int:
     else:
         surf = Surface.load(args.mesh, scale=1e-3 if args.mesh_units == "mm" else 1.0)
         orders = 1 if args.orders is None else args.orders
-        scat = Scatterer(surf, cavity_parts=(0,) if orders > 1 else (), ray_cast=surf.n_elements <= 20000)
+        scat = Scatterer.from_surface(surf, cavity_parts=(0,) if orders > 1 else (), ray_cast=surf.n_elements <= 20000)
         obj = {"kind": "mesh", "file": str(args.mesh), "n_triangles": int(surf.n_elements)}
     a = np.deg2rad(args.incidence_deg)
     f = backscatter_far_field(scat, freqs, [np.cos(a), np.sin(a), 0.0], orders=orders,

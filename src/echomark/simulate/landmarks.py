@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
-from .po import Scatterer
+from .po import Cavity, Scatterer
 from .surfaces import Surface, revolve
 
 #: sphere radii of the paper's ten classes
@@ -146,28 +146,49 @@ class Dish:
             parts.extend(_square_plate(self, x_plate, r_out * np.sin(th_plate), element_m))
         return Surface.concatenate(parts)
 
-    def scatterer(self, *, element_m: float = 1.0e-3) -> Scatterer:
-        """The PO scatterer: multiple reflections inside the bowl, the bowl's aperture shadowing it."""
-        surf = self.surface(element_m=element_m)
-        return Scatterer(surf, cavity_parts=(INTERIOR,), visibility=_DishVisibility(self, surf))
+    def scatterer(self, *, element_m: float = 1.5e-3) -> Scatterer:
+        """The PO scatterer: multiple reflections inside the bowl, the bowl's aperture shadowing it.
+
+        The interior is a body-of-revolution grid of spherical-zone quads (exact areas, normals at
+        the sphere centre) so that its coupling runs by FFT over sectors; rim, shell and plate are
+        the mesh's triangles.
+        """
+        R, alpha = self.radius_m, self.opening_half_angle_rad
+        n_r = max(6, int(np.ceil(R * alpha / element_m)))
+        n_phi = max(24, int(np.ceil(2 * np.pi * self.opening_radius_m / element_m)))
+        th = np.linspace(0.0, alpha, n_r + 1)
+        th_c = 0.5 * (th[:-1] + th[1:])
+        phi = (np.arange(n_phi) + 0.5) * 2 * np.pi / n_phi
+        tt, pp = np.meshgrid(th_c, phi, indexing="ij")
+        xc = self.sphere_centre_x_m
+        cen = np.stack([xc - R * np.cos(tt), R * np.sin(tt) * np.cos(pp), R * np.sin(tt) * np.sin(pp)], -1).reshape(-1, 3)
+        nrm = (np.array([xc, 0, 0]) - cen) / R
+        area = np.repeat(R**2 * (np.cos(th[:-1]) - np.cos(th[1:])) * 2 * np.pi / n_phi, n_phi)
+        rest = self.surface(element_m=element_m)
+        rest = rest.select((rest.part != INTERIOR) & (rest.areas > 0))
+        centroids = np.vstack([cen, rest.centroids])
+        normals = np.vstack([nrm, rest.normals])
+        areas = np.concatenate([area, rest.areas])
+        part = np.concatenate([np.full(area.size, INTERIOR), rest.part])
+        cavity = Cavity(np.arange(area.size), n_rings=n_r, n_phi=n_phi)
+        return Scatterer(centroids, normals, areas, part, [cavity], _DishVisibility(self))
 
 
 class _DishVisibility:
     """Occlusion for a dish: interior elements see out through the opening only; the plate's front
     face is shadowed by the bowl; the rest only needs to face the point (back-face test)."""
 
-    def __init__(self, dish: Dish, surf: Surface):
+    def __init__(self, dish: Dish):
         self.dish = dish
-        self.part = surf.part[surf.areas > 0]
 
-    def __call__(self, point, direction, centroids):
+    def __call__(self, point, direction, centroids, part):
         d = self.dish
         ok = np.ones(len(centroids), bool)
         if point is not None:
             ray = np.asarray(point)[None, :] - centroids
         else:
             ray = np.broadcast_to(np.asarray(direction), centroids.shape)
-        inner = self.part == INTERIOR
+        inner = part == INTERIOR
         if inner.any():
             p, r = centroids[inner], ray[inner]
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -175,7 +196,7 @@ class _DishVisibility:
             hit = p + s[:, None] * r
             through = (r[:, 0] > 0) & (np.hypot(hit[:, 1], hit[:, 2]) <= d.opening_radius_m)
             ok[inner] = through
-        front = self.part == PLATE_FRONT
+        front = part == PLATE_FRONT
         if front.any():
             ok[front] = ~_hits_sphere(centroids[front], ray[front], np.array([d.sphere_centre_x_m, 0, 0]),
                                       d.radius_m + d.shell_thickness_m, x_max=0.0)

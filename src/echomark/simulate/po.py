@@ -125,43 +125,97 @@ def _occluded(origins, targets, tri, skip):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _bor_kernel(c, n, area, n_r, n_phi, k, min_dist):  # pragma: no cover - compiled
+    # Coupling of a body-of-revolution grid (ring-major elements, n_phi per ring, rotationally
+    # symmetric): K[j, i, d] = 2 dG(r_(j, d), r_(i, 0))/dn_i A_i, for target ring j at sector offset d.
+    K = np.zeros((n_r, n_r, n_phi), np.complex128)
+    for j in numba.prange(n_r):
+        for i in range(n_r):
+            src = i * n_phi
+            for d in range(n_phi):
+                if i == j and d == 0:
+                    continue
+                tgt = j * n_phi + d
+                dx = c[tgt, 0] - c[src, 0]
+                dy = c[tgt, 1] - c[src, 1]
+                dz = c[tgt, 2] - c[src, 2]
+                proj_i = dx * n[src, 0] + dy * n[src, 1] + dz * n[src, 2]
+                proj_j = -(dx * n[tgt, 0] + dy * n[tgt, 1] + dz * n[tgt, 2])
+                if proj_i <= 0.0 or proj_j <= 0.0:
+                    continue
+                R = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if R < min_dist:
+                    continue
+                kr = k * R
+                w = 2.0 * (proj_i / (4 * np.pi * R * R)) * area[src]
+                K[j, i, d] = complex(np.cos(kr), -np.sin(kr)) * complex(w / R, w * k)
+    return K
+
+
+@dataclass
+class Cavity:
+    """Elements that reflect onto each other: indices into the scatterer's arrays.
+
+    ``n_rings`` and ``n_phi`` set (both > 0) mark a body-of-revolution grid: the elements are
+    ring-major, ``n_phi`` equal sectors per ring, the same shape under every rotation by one
+    sector about the axis. Its coupling is then a circular convolution over sectors, applied by
+    FFT: n_rings^2 n_phi kernel values instead of (n_rings n_phi)^2.
+    """
+
+    index: np.ndarray
+    n_rings: int = 0
+    n_phi: int = 0
+
+    @property
+    def is_bor(self) -> bool:
+        return self.n_rings > 0 and self.n_phi > 0
+
+
 @dataclass
 class Scatterer:
-    """A surface prepared for PO: elements, cavity groups for multiple reflections, visibility.
+    """A surface prepared for PO: elements, cavities for multiple reflections, visibility.
+
+    Build one with :meth:`from_surface` (any triangle mesh), or from element arrays directly
+    (see ``Dish.scatterer``).
 
     Parameters
     ----------
-    surface : Surface
-    cavity_parts : parts of ``surface`` whose elements reflect onto each other (each part one
-        cavity); other parts scatter once.
-    visibility : callable(points (P, 3) or None, direction (3,) or None) -> bool (N,), optional
-        Extra occlusion test for the lit elements. Default: back-facing only, or brute-force
-        ray casting against the mesh when ``ray_cast=True`` (small meshes only: N x N tests).
+    centroids, normals, areas : (N, 3), (N, 3), (N,)
+    part : (N,) int, a label per element for the visibility test
+    cavities : list of Cavity
+    visibility : callable(point or None, direction or None, centroids) -> bool (N,), optional
+        Occlusion beyond the back-face test.
+    corners : (N, 3, 3), optional: triangles for brute-force ray casting (``ray_cast=True``).
     """
 
-    surface: Surface
-    cavity_parts: tuple[int, ...] = ()
+    centroids: np.ndarray
+    normals: np.ndarray
+    areas: np.ndarray
+    part: np.ndarray
+    cavities: list = field(default_factory=list)
     visibility: object = None
+    corners: np.ndarray | None = None
     ray_cast: bool = False
-    centroids: np.ndarray = field(init=False, repr=False)
-    normals: np.ndarray = field(init=False, repr=False)
-    areas: np.ndarray = field(init=False, repr=False)
-    group: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
-        s = self.surface
-        self.centroids, self.normals, self.areas = s.centroids, s.normals, s.areas
-        keep = self.areas > 0
-        if not keep.all():
-            self.centroids, self.normals, self.areas = self.centroids[keep], self.normals[keep], self.areas[keep]
-            self._index = np.flatnonzero(keep)
-        else:
-            self._index = np.arange(s.n_elements)
-        part = s.part[self._index]
-        self.group = np.full(part.size, -1, np.int64)
-        for g, p in enumerate(self.cavity_parts):
-            self.group[part == p] = g
+        self.centroids = np.ascontiguousarray(self.centroids, dtype=np.float64)
+        self.normals = np.ascontiguousarray(self.normals, dtype=np.float64)
+        self.areas = np.ascontiguousarray(self.areas, dtype=np.float64)
+        self.part = np.asarray(self.part, dtype=np.int64)
+        n = self.areas.size
+        if self.centroids.shape != (n, 3) or self.normals.shape != (n, 3) or self.part.shape != (n,):
+            raise InputError("scatterer arrays disagree in length")
         self.element_size_m = float(np.sqrt(np.median(self.areas)) * 1.5)
+
+    @classmethod
+    def from_surface(cls, surface: Surface, *, cavity_parts=(), visibility=None, ray_cast: bool = False) -> "Scatterer":
+        """Elements of a triangle mesh; each part in ``cavity_parts`` is one cavity (dense coupling)."""
+        keep = surface.areas > 0
+        part = surface.part[keep]
+        cavities = [Cavity(np.flatnonzero(part == p)) for p in cavity_parts]
+        return cls(surface.centroids[keep], surface.normals[keep], surface.areas[keep], part, cavities, visibility,
+                   surface.corners[keep], ray_cast)
 
     def lit(self, point=None, direction=None) -> np.ndarray:
         """Elements that see ``point`` (or the far field along ``direction``)."""
@@ -171,51 +225,71 @@ class Scatterer:
             to = np.broadcast_to(np.asarray(direction, dtype=np.float64), self.centroids.shape)
         mask = np.einsum("ij,ij->i", to, self.normals) > 0
         if self.visibility is not None:
-            mask &= self.visibility(point, direction, self.centroids)
-        elif self.ray_cast:
+            mask &= self.visibility(point, direction, self.centroids, self.part)
+        elif self.ray_cast and self.corners is not None:
             target = np.asarray(point, dtype=np.float64) if point is not None else \
                 self.centroids.mean(axis=0) + 1e3 * np.asarray(direction, dtype=np.float64)
             idx = np.flatnonzero(mask)
-            occ = _occluded(self.centroids[idx], target, self.surface.corners[self._index], idx)
+            occ = _occluded(self.centroids[idx], target, self.corners, idx)
             mask[idx[occ]] = False
         return mask
 
     def surface_pressure(self, p_inc: np.ndarray, k: float, orders: int) -> np.ndarray:
-        """Total surface pressure from the incident pressure on the lit elements, over ``orders``."""
+        """Total surface pressure (N,) or (N, B) from the incident pressure on the lit elements.
+
+        ``p_inc`` may hold B incident fields as columns (one coupling kernel serves them all).
+        """
         if orders < 1:
             raise InputError(f"orders must be at least 1, got {orders}")
-        total = 2.0 * p_inc
-        for g in range(len(self.cavity_parts)):
-            idx = np.flatnonzero(self.group == g)
-            c, n, a = self.centroids[idx], self.normals[idx], self.areas[idx]
+        total = 2.0 * np.asarray(p_inc, dtype=np.complex128)
+        for cav in self.cavities:
+            idx = cav.index
             p = total[idx].copy()
-            for _ in range(orders - 1):
-                p = _couple(c, n, a, p, k, 0.5 * self.element_size_m)
-                total[idx] += p
+            if cav.is_bor:
+                K = _bor_kernel(self.centroids[idx], self.normals[idx], self.areas[idx], cav.n_rings, cav.n_phi, k,
+                                0.5 * self.element_size_m)
+                Kf = np.fft.fft(K, axis=2)
+                shape = p.shape
+                for _ in range(orders - 1):
+                    grid = p.reshape(cav.n_rings, cav.n_phi, -1)
+                    pf = np.fft.fft(grid, axis=1)
+                    qf = np.einsum("jim,imb->jmb", Kf, pf)
+                    p = np.fft.ifft(qf, axis=1).reshape(shape)
+                    total[idx] += p
+            else:
+                c, n, a = self.centroids[idx], self.normals[idx], self.areas[idx]
+                for _ in range(orders - 1):
+                    if p.ndim == 1:
+                        p = _couple(c, n, a, p, k, 0.5 * self.element_size_m)
+                    else:
+                        p = np.stack([_couple(c, n, a, np.ascontiguousarray(col), k, 0.5 * self.element_size_m)
+                                      for col in p.T], axis=1)
+                    total[idx] += p
         return total
 
 
 def backscatter_far_field(scatterer: Scatterer, freqs_hz, direction, *, orders: int = 3,
                           temperature_c: float = 20.0) -> np.ndarray:
-    """Monostatic far-field backscatter amplitude f(freq) (m) toward the unit ``direction``.
+    """Monostatic far-field backscatter amplitude f (m) toward unit ``direction`` (3,) or directions (D, 3).
 
-    ``p_scat = p_inc f exp(-j k r) / r`` for a unit plane wave arriving from ``direction``;
-    target strength is ``20 log10 |f|``.
+    ``p_scat = p_inc f exp(-j k r) / r`` for a unit plane wave arriving from the direction; target
+    strength is ``20 log10 |f|``. Returns (n_freqs,) or (n_freqs, D). All directions of one
+    frequency share one coupling kernel.
     """
-    u = np.asarray(direction, dtype=np.float64)
-    u = u / np.linalg.norm(u)
+    u = np.atleast_2d(np.asarray(direction, dtype=np.float64))
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
     c = speed_of_sound(temperature_c)
-    lit = scatterer.lit(direction=u)
-    phase = scatterer.centroids @ u
-    cos = scatterer.normals @ u
-    out = np.empty(np.size(freqs_hz), np.complex128)
-    for i, f in enumerate(np.atleast_1d(freqs_hz)):
+    lit = np.stack([scatterer.lit(direction=ud) for ud in u], axis=1)  # (N, D)
+    phase = scatterer.centroids @ u.T
+    cos = np.where(lit, scatterer.normals @ u.T, 0.0)
+    freqs = np.atleast_1d(freqs_hz)
+    out = np.empty((freqs.size, u.shape[0]), np.complex128)
+    for i, f in enumerate(freqs):
         k = 2 * np.pi * f / c
-        p_inc = np.where(lit, np.exp(1j * k * phase), 0)
-        ps = scatterer.surface_pressure(p_inc, k, orders)
-        out[i] = (1j * k / (4 * np.pi)) * np.sum(ps * np.where(lit, cos, 0) * np.exp(1j * k * phase)
-                                                 * scatterer.areas)
-    return out
+        e = np.exp(1j * k * phase)
+        ps = scatterer.surface_pressure(np.where(lit, e, 0), k, orders)
+        out[i] = (1j * k / (4 * np.pi)) * np.sum(ps * cos * e * scatterer.areas[:, None], axis=0)
+    return out[:, 0] if np.ndim(direction) == 1 else out
 
 
 def bistatic_near_field(scatterer: Scatterer, freqs_hz, source, receivers, *, orders: int = 3,
