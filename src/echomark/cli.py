@@ -201,6 +201,16 @@ def cmd_ts(args) -> int:
     return 0
 
 
+def cmd_simulate(args) -> int:
+    from .simulate.batch import simulate_dataset
+
+    m = simulate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, workers=args.workers, fmt=args.format,
+                         empty_fraction=args.empty_fraction, progress=not args.quiet)
+    n_empty = sum(1 for s in m["scenes"] if s["truth"]["class_index"] < 0)
+    print(f"wrote {m['n_scenes']} scenes ({n_empty} empty) and manifest.json to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -239,6 +249,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--temperature-c", type=float, default=20.0)
     t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
     t.set_defaults(func=cmd_ts)
+
+    m = sub.add_parser("simulate", help="simulate scenes (landmark on a tripod in a cluttered room) to files")
+    m.add_argument("--scenes", type=int, required=True)
+    m.add_argument("--out", required=True, help="output folder (an interrupted run resumes there)")
+    m.add_argument("--seed", type=int, required=True)
+    m.add_argument("--workers", type=int, default=1)
+    m.add_argument("--format", choices=["h5", "bin"], default="h5", help="echomark HDF5 or vendor PDM .bin (+ .json)")
+    m.add_argument("--empty-fraction", type=float, default=0.3, help="share of scenes with no landmark")
+    m.add_argument("--quiet", action="store_true", help="no progress bar")
+    m.set_defaults(func=cmd_simulate)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

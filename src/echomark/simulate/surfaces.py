@@ -184,3 +184,19 @@ def _flip_to(s: Surface, direction: np.ndarray) -> Surface:
     faces = s.faces.copy()
     faces[bad] = faces[bad][:, ::-1]
     return Surface(s.vertices, faces, s.part)
+
+
+def cylinder(radius_m: float, length_m: float, *, element_m: float = 1.5e-3, caps: bool = True) -> Surface:
+    """A closed circular cylinder along the x axis, centred at the origin."""
+    if radius_m <= 0 or length_m <= 0:
+        raise InputError(f"cylinder radius and length must be positive, got {radius_m}, {length_m}")
+    n_phi = max(16, int(np.ceil(2 * np.pi * radius_m / element_m)))
+    n_len = max(2, int(np.ceil(length_m / element_m)))
+    h = length_m / 2
+    x = [-h] * 0 + list(np.linspace(-h, h, n_len + 1))
+    rho = [radius_m] * (n_len + 1)
+    if caps:
+        n_cap = max(2, int(np.ceil(radius_m / element_m)))
+        x = [-h] * n_cap + x + [h] * n_cap
+        rho = list(np.linspace(0, radius_m, n_cap + 1)[:-1]) + rho + list(np.linspace(radius_m, 0, n_cap + 1)[1:])
+    return _oriented(revolve(np.array(x), np.array(rho), n_phi), outward_from=np.zeros(3))

@@ -1,0 +1,112 @@
+"""Many scenes to disk: deterministic per seed, parallel, resumable, with a manifest.
+
+Scene ``i`` of a run with seed ``S`` draws from ``SeedSequence([S, i])``, so the files do not
+depend on the number of workers or on where an interrupted run stopped. Every file is written
+to ``NAME.partial`` and renamed when complete; a rerun skips the files that exist.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from .scene import SceneConfig, SensorModel, random_scene, render
+
+
+def scene_seed(seed: int, index: int) -> int:
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, dtype=np.uint32)[0])
+
+
+def _is_empty(seed: int, index: int, empty_fraction: float) -> bool:
+    return bool(np.random.default_rng([int(seed), int(index), 1]).random() < empty_fraction)
+
+
+def scene_path(out_dir: Path, index: int, fmt: str) -> Path:
+    return out_dir / f"scene_{index:06d}.{fmt}"
+
+
+def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: float,
+                 config: SceneConfig = SceneConfig()) -> dict:
+    """Render and write scene ``index``; returns its manifest entry."""
+    from ..sensor.pdm import pcm_to_pdm, write_pdm_file
+    from ..sensor.recording import save_recording
+
+    out = Path(out_dir)
+    path = scene_path(out, index, fmt)
+    s = scene_seed(seed, index)
+    scene = random_scene(s, empty=_is_empty(seed, index, empty_fraction), config=config)
+    entry = dict(index=index, file=path.name, seed=s, truth=scene.truth)
+    if path.exists():
+        return entry
+    rec = render(scene, SensorModel())
+    if fmt == "h5":
+        save_recording(path, rec)
+    else:
+        x = rec.signals
+        if np.abs(x).max() > 0.7:  # the 1-bit modulator's stable range
+            x = np.clip(x, -0.7, 0.7)
+            rec.provenance["pdm_clipped"] = True
+        side = path.with_suffix(".json")
+        tmp = side.with_name(side.name + ".partial")
+        tmp.write_text(json.dumps(rec.provenance))
+        os.replace(tmp, side)
+        write_pdm_file(path, pcm_to_pdm(x))
+    return entry
+
+
+def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt: str = "h5",
+                     empty_fraction: float = 0.3, config: SceneConfig = SceneConfig(), progress: bool = True) -> dict:
+    """Write ``n_scenes`` scenes to ``out_dir`` and a ``manifest.json``; resumes an interrupted run."""
+    if n_scenes < 1:
+        raise InputError(f"--scenes must be at least 1, got {n_scenes}")
+    if fmt not in ("h5", "bin"):
+        raise InputError(f"unknown format {fmt!r}", "use h5 or bin")
+    if not 0 <= empty_fraction <= 1:
+        raise InputError(f"--empty-fraction must be within [0, 1], got {empty_fraction}")
+    if workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("*.partial"):
+        stale.unlink()  # leftovers of an interrupted run are never mistaken for scenes
+    todo = [i for i in range(n_scenes) if not scene_path(out, i, fmt).exists()]
+    entries = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_scenes, initial=n_scenes - len(todo), unit="scene", desc="simulate")
+    # the existing files' entries are cheap to rebuild (scene drawing only)
+    for i in range(n_scenes):
+        if i not in set(todo):
+            s = scene_seed(seed, i)
+            entries[i] = dict(index=i, file=scene_path(out, i, fmt).name, seed=s,
+                              truth=random_scene(s, empty=_is_empty(seed, i, empty_fraction), config=config).truth)
+    if workers == 1:
+        for i in todo:
+            entries[i] = simulate_one(str(out), i, seed, fmt, empty_fraction, config)
+            if bar:
+                bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(simulate_one, str(out), i, seed, fmt, empty_fraction, config) for i in todo]
+            for fut in futures:
+                e = fut.result()
+                entries[e["index"]] = e
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    manifest = dict(echomark_version=__version__, seed=seed, n_scenes=n_scenes, format=fmt,
+                    empty_fraction=empty_fraction, config=config.__dict__ if hasattr(config, "__dict__") else {},
+                    scenes=[entries[i] for i in range(n_scenes)])
+    tmp = out / "manifest.json.partial"
+    tmp.write_text(json.dumps(manifest, indent=1, default=list))
+    os.replace(tmp, out / "manifest.json")
+    return manifest

@@ -1,0 +1,428 @@
+"""Scenes and their measurements: a landmark on a tripod in a cluttered room, seen by an eRTIS sensor.
+
+A scene is a plain description (room, sensor pose, landmark and mount, clutter, air) with its
+ground truth; :func:`render` turns it into a 32-channel recording. Everything random takes a
+seed; the same seed gives the same scene and the same recording.
+
+Echo synthesis, per microphone m and frequency f (band 15-90 kHz, where the call lives)::
+
+    X_m(f) = S(f) * sum_paths  D_e(f, departure) * F_path(f) * exp(-j 2 pi f L_m / c) * a(f, L_m) / G_m
+
+* S: the call's spectrum at 1 m on the emitter's axis (source level, Pa);
+* D_e: the emitter's directivity, a baffled piston of radius ``emitter_radius_m``;
+* F_path: the scatterer's far-field backscatter f (m) from its precomputed table at the angle
+  between its axis and the bisector of the emitter and array-centre directions (dishes, the
+  mount's cylinders), the PO facet formula for box faces, a power law for small scatterers and
+  edges, or a reflection coefficient for a wall image source;
+* exact path lengths L_m = |E - P| + |P - M_m| (image sources: |E' - M_m|), spherical spreading
+  G_m = |E - P| |P - M_m|, ISO 9613-1 absorption a over the path;
+* plus the direct emitter-to-microphone burst, per-microphone gain (+/- 1 dB) and delay mismatch,
+  and MEMS self-noise at the datasheet level (64 dB(A) SNR, -26 dBFS/Pa), optionally 1-bit PDM.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numba
+import numpy as np
+from scipy import fft as sfft
+from scipy.special import j1
+
+from ..errors import InputError
+from ..sensor.call import Call, speed_of_sound
+from ..sensor.geometry import ArrayGeometry, ertis_v3d1
+from ..sensor.recording import Recording
+from .landmarks import PAPER_RADII_MM, Dish
+from .propagation import absorption_db_per_m
+from .tables import cylinder_table, dish_table
+
+P_REF = 20e-6
+#: table and chair legs come in a few sizes (each size is one cached table)
+LEG_RADII_M = (0.01, 0.015, 0.02, 0.025)
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The eRTIS-like sensor: geometry, call, emitter and microphones.
+
+    source_level_db: peak sound pressure of the call at 1 m on axis, dB re 20 uPa.
+    sensitivity_dbfs_per_pa, snr_dba: digital MEMS datasheet figures (full scale = +/-1).
+    """
+
+    geometry: ArrayGeometry = field(default_factory=ertis_v3d1)
+    call: Call | None = None
+    fs_hz: float = 450e3
+    n_samples: int = 16384
+    emitter_radius_m: float = 0.005
+    source_level_db: float = 105.0
+    sensitivity_dbfs_per_pa: float = -26.0
+    snr_dba: float = 64.0
+    gain_mismatch_db: float = 1.0
+    delay_mismatch_s: float = 0.2e-6
+    #: the direct emitter-to-microphone burst relative to free-field radiation: the housing and
+    #: the board shield the microphones from the emitter's side (-34 dB keeps it near 0.3 FS)
+    direct_path_gain: float = 0.02
+
+    def the_call(self) -> Call:
+        return self.call or Call.default(self.fs_hz)
+
+    @property
+    def fs_per_pa(self) -> float:
+        """Digital output (full scale 1) per pascal, peak for peak."""
+        return 10 ** (self.sensitivity_dbfs_per_pa / 20)
+
+    @property
+    def noise_rms(self) -> float:
+        """Self-noise RMS in full-scale units over 0 - fs/2 (flat density, A-weighted figure over 20 kHz)."""
+        dbfs_20k = self.sensitivity_dbfs_per_pa - self.snr_dba
+        return (10 ** (dbfs_20k / 20) / np.sqrt(2)) * np.sqrt(self.fs_hz / 2 / 20e3)
+
+
+@dataclass
+class Scene:
+    """A scene and its ground truth (metres, degrees, world frame z up)."""
+
+    seed: int
+    room_m: tuple
+    wall_reflection: float
+    sensor_position_m: tuple
+    sensor_yaw_deg: float
+    sensor_pitch_deg: float
+    temperature_c: float
+    humidity_pct: float
+    source_level_db: float
+    landmark: dict | None  # class_index, radius_mm, tolerance_mm, position_m, orientation_deg, axis
+    mount: dict
+    clutter: list
+    truth: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Ranges of the randomised quantities (uniform unless said otherwise)."""
+
+    room_x_m: tuple = (4.0, 9.0)
+    room_y_m: tuple = (3.0, 7.0)
+    room_z_m: tuple = (2.5, 3.5)
+    wall_reflection: tuple = (0.8, 0.97)
+    sensor_height_m: tuple = (0.6, 1.6)
+    range_m: tuple = (0.5, 3.0)
+    orientation_deg: tuple = (-60.0, 60.0)
+    bearing_deg: tuple = (0.0, 0.0)
+    elevation_deg: tuple = (0.0, 0.0)
+    temperature_c: tuple = (15.0, 30.0)
+    humidity_pct: tuple = (25.0, 75.0)
+    source_level_db: tuple = (102.0, 108.0)
+    tolerance_mm: float = 0.2
+    n_legs: tuple = (0, 8)
+    n_boxes: tuple = (0, 4)
+    n_points: tuple = (5, 40)
+    classes_mm: tuple = PAPER_RADII_MM
+
+
+def _rot_z(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def _rot_y(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1.0, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def sensor_rotation(yaw_deg, pitch_deg) -> np.ndarray:
+    """Sensor-to-world rotation: yaw about z (toward +y), then pitch up (toward +z)."""
+    return _rot_z(yaw_deg) @ _rot_y(-pitch_deg)
+
+
+def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneConfig()) -> Scene:
+    """Draw a scene. ``empty``: no landmark (the mount still stands somewhere), the sensor at a random
+    place looking in a random direction."""
+    rng = np.random.default_rng(seed)
+    u = lambda r: float(rng.uniform(*r))  # noqa: E731
+    room = (u(config.room_x_m), u(config.room_y_m), u(config.room_z_m))
+    margin = 0.4
+    h = min(u(config.sensor_height_m), room[2] - 0.3)
+    landmark = None
+    if not empty:
+        # the sensor faces the landmark; both inside the room with a margin
+        for _ in range(100):
+            r = u(config.range_m)
+            yaw = float(rng.uniform(-180, 180))
+            bearing, elev = u(config.bearing_deg), u(config.elevation_deg)
+            s_pos = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin), h])
+            R = sensor_rotation(yaw, 0.0)
+            from ..dsp.grids import unit_vectors
+
+            lm = s_pos + R @ (r * unit_vectors(bearing, elev))
+            if margin < lm[0] < room[0] - margin and margin < lm[1] < room[1] - margin and 0.3 < lm[2] < room[2] - 0.2:
+                break
+        else:
+            raise InputError("could not place the landmark inside the room", "widen the room or shorten the range")
+        k = int(rng.integers(len(config.classes_mm)))
+        gamma = u(config.orientation_deg)
+        to_sensor = s_pos - lm
+        heading = np.rad2deg(np.arctan2(to_sensor[1], to_sensor[0]))
+        axis = _rot_z(heading + gamma) @ np.array([1.0, 0, 0])
+        landmark = dict(class_index=k, radius_mm=float(config.classes_mm[k]),
+                        tolerance_mm=float(rng.normal(0, config.tolerance_mm / 2)), position_m=lm.tolist(),
+                        orientation_deg=gamma, axis=axis.tolist())
+        mount_top = lm - axis * (Dish.paper(config.classes_mm[k]).depth_m + 0.02)
+        pitch = 0.0
+    else:
+        s_pos = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin), h])
+        yaw = float(rng.uniform(-180, 180))
+        pitch = float(rng.uniform(-10, 10))
+        mount_top = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin),
+                              u(config.sensor_height_m)])
+    mount = dict(head_m=mount_top.tolist(), head_radius_m=0.03, head_length_m=0.06)
+    clutter = []
+    for _ in range(int(rng.integers(*config.n_legs))):
+        clutter.append(dict(kind="leg", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]), 0.0],
+                            radius_m=float(rng.choice(LEG_RADII_M)), length_m=float(rng.uniform(0.4, 0.9))))
+    for _ in range(int(rng.integers(*config.n_boxes))):
+        clutter.append(dict(kind="box", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]), 0.0],
+                            size_m=[float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.2, 0.8)),
+                                    float(rng.uniform(0.2, 1.0))], yaw_deg=float(rng.uniform(0, 90))))
+    for _ in range(int(rng.integers(*config.n_points))):
+        clutter.append(dict(kind="point", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]),
+                                                      rng.uniform(0, room[2])],
+                            amplitude_m=float(rng.rayleigh(0.003)), exponent=float(rng.uniform(0.0, 2.0)),
+                            phase=float(rng.uniform(0, 2 * np.pi))))
+    scene = Scene(seed, room, u(config.wall_reflection), tuple(s_pos.tolist()), yaw, pitch, u(config.temperature_c),
+                  u(config.humidity_pct), u(config.source_level_db), landmark, mount, clutter)
+    scene.truth = scene_truth(scene)
+    return scene
+
+
+def scene_truth(scene: Scene) -> dict:
+    """The landmark's class, pose and range / azimuth / elevation from the sensor (array centre)."""
+    if scene.landmark is None:
+        return dict(class_index=-1, class_name="empty")
+    R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
+    local = R.T @ (np.asarray(scene.landmark["position_m"]) - np.asarray(scene.sensor_position_m))
+    rng = float(np.linalg.norm(local))
+    return dict(class_index=scene.landmark["class_index"], class_name=f"R{scene.landmark['radius_mm']:.0f}",
+                radius_mm=scene.landmark["radius_mm"], orientation_deg=scene.landmark["orientation_deg"],
+                range_m=rng, azimuth_deg=float(np.rad2deg(np.arctan2(local[1], local[0]))),
+                elevation_deg=float(np.rad2deg(np.arcsin(local[2] / rng))))
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _accumulate(F, A, tau, f0, df, out):  # pragma: no cover - compiled
+    # out[m, k] += sum_c F[c, k] A[c, m] exp(-2j pi (f0 + k df) tau[c, m]); phase by recurrence.
+    C, K = F.shape
+    M = A.shape[1]
+    for m in numba.prange(M):
+        for c in range(C):
+            a = A[c, m]
+            if a == 0:
+                continue
+            ph = -2 * np.pi * f0 * tau[c, m]
+            z = complex(np.cos(ph), np.sin(ph)) * a
+            st = -2 * np.pi * df * tau[c, m]
+            step = complex(np.cos(st), np.sin(st))
+            for k in range(K):
+                out[m, k] += F[c, k] * z
+                z *= step
+    return out
+
+
+class _Paths:
+    """Collects propagation paths: spectral factor (K,), amplitude and delay per microphone."""
+
+    def __init__(self, n_mics):
+        self.F, self.A, self.tau = [], [], []
+        self.n_mics = n_mics
+
+    def add(self, F, A, tau):
+        self.F.append(F)
+        self.A.append(np.broadcast_to(A, (self.n_mics,)))
+        self.tau.append(np.broadcast_to(tau, (self.n_mics,)))
+
+
+def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int | None = None,
+           band_hz=(15e3, 90e3)) -> Recording:
+    """Simulate the measurement of a scene: a :class:`Recording` with the scene in its provenance."""
+    geom = sensor.geometry
+    call = sensor.the_call()
+    fs, n = sensor.fs_hz, sensor.n_samples
+    c = speed_of_sound(scene.temperature_c)
+    R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
+    s_pos = np.asarray(scene.sensor_position_m)
+    mics = s_pos + geom.positions_m @ R.T
+    emitter = s_pos + R @ geom.emitter_m
+    forward = R @ np.array([1.0, 0, 0])
+    n_fft = sfft.next_fast_len(n + 2 * call.samples.size, real=True)
+    df = fs / n_fft
+    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
+    freqs = np.arange(k0, k1) * df
+    k = 2 * np.pi * freqs / c
+    p_src = P_REF * 10 ** (scene.source_level_db / 20)
+    S = sfft.rfft(call.samples, n_fft)[k0:k1] * p_src
+    alpha_np = absorption_db_per_m(freqs, temperature_c=scene.temperature_c, humidity_pct=scene.humidity_pct) / 8.686
+    t_max = n / fs
+    ka = k * sensor.emitter_radius_m
+
+    def piston(direction):
+        cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
+        if cos <= 0:
+            return np.zeros_like(ka)  # behind the baffle
+        x = ka * np.sqrt(1 - cos**2)
+        return np.where(x < 1e-6, 1.0, 2 * j1(x) / np.where(x < 1e-6, 1.0, x))
+
+    paths = _Paths(len(mics))
+
+    def add_point(P, F_fn):
+        """A scatterer at P whose backscatter f (K,) is F_fn(angle helper); exact per-mic paths."""
+        d_e = np.linalg.norm(P - emitter)
+        d_m = np.linalg.norm(mics - P, axis=1)
+        if (d_e + d_m.min()) / c > t_max:
+            return
+        F = F_fn(P) * piston(P - emitter) * np.exp(-alpha_np * (d_e + d_m.mean()))
+        paths.add(F, 1.0 / (d_e * d_m), (d_e + d_m) / c)
+
+    def bisector(P):
+        v = (emitter - P) / np.linalg.norm(emitter - P) + (s_pos - P) / np.linalg.norm(s_pos - P)
+        return v / np.linalg.norm(v)
+
+    def axis_angle(P, axis):
+        return float(np.rad2deg(np.arccos(np.clip(bisector(P) @ axis, -1, 1))))
+
+    # the landmark: its class table, scaled for the print tolerance (PO is similar under scaling)
+    if scene.landmark is not None:
+        lm = scene.landmark
+        table = dish_table(Dish.paper(lm["radius_mm"]))
+        scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
+        axis = np.asarray(lm["axis"])
+        add_point(np.asarray(lm["position_m"]), lambda P: scale * table(freqs * scale, axis_angle(P, axis)))
+    # the mount: pan-tilt head (vertical cylinder), column and three legs, as cylinder segments
+    head = np.asarray(scene.mount["head_m"])
+    z = np.array([0, 0, 1.0])
+    add_cylinder = _cylinder_adder(add_point, axis_angle, freqs)
+    add_cylinder(head - z * scene.mount["head_length_m"] / 2, z, scene.mount["head_radius_m"],
+                 scene.mount["head_length_m"])
+    column_top = head - z * scene.mount["head_length_m"]
+    column_len = max(column_top[2] - 0.6, 0.05)
+    add_cylinder(column_top - z * column_len / 2, z, 0.015, column_len)
+    hub = column_top - z * column_len
+    for i in range(3):
+        foot = np.array([hub[0], hub[1], 0.0]) + 0.45 * np.array([np.cos(2 * np.pi * i / 3), np.sin(2 * np.pi * i / 3), 0])
+        leg = foot - hub
+        L = np.linalg.norm(leg)
+        add_cylinder(hub + leg / 2, leg / L, 0.012, L)
+    # clutter
+    for obj in scene.clutter:
+        pos = np.asarray(obj["position_m"], dtype=np.float64)
+        if obj["kind"] == "leg":
+            add_cylinder(pos + z * obj["length_m"] / 2, z, obj["radius_m"], obj["length_m"])
+        elif obj["kind"] == "point":
+            amp, ex, ph = obj["amplitude_m"], obj["exponent"], obj["phase"]
+            add_point(pos, lambda P, amp=amp, ex=ex, ph=ph: amp * (freqs / 50e3) ** ex * np.exp(1j * ph))
+        elif obj["kind"] == "box":
+            _add_box(add_point, bisector, obj, k)
+    # walls, floor and ceiling: image sources of orders 1 and 2 (corners)
+    _add_images(paths, scene, emitter, mics, forward, piston, alpha_np, c, t_max)
+    # the direct burst from the emitter to every microphone
+    d_direct = np.linalg.norm(mics - emitter, axis=1)
+    for mi in range(len(mics)):
+        A = np.zeros(len(mics))
+        A[mi] = sensor.direct_path_gain / d_direct[mi]
+        paths.add(piston(mics[mi] - emitter) * np.exp(-alpha_np * d_direct[mi]), A, d_direct / c)
+    rng = np.random.default_rng(scene.seed if noise_seed is None else noise_seed)
+    gains = 10 ** (rng.uniform(-1, 1, len(mics)) * sensor.gain_mismatch_db / 20)
+    extra_delay = rng.normal(0, sensor.delay_mismatch_s, len(mics))
+    F = np.ascontiguousarray(np.array(paths.F) * S[None, :])
+    A = np.ascontiguousarray(np.array(paths.A) * gains[None, :])
+    tau = np.ascontiguousarray(np.array(paths.tau) + extra_delay[None, :])
+    X = _accumulate(F.astype(np.complex128), A, tau, float(freqs[0]), float(df),
+                    np.zeros((len(mics), freqs.size), np.complex128))
+    full = np.zeros((len(mics), n_fft // 2 + 1), np.complex128)
+    full[:, k0:k1] = X
+    x = sfft.irfft(full, n_fft, axis=1)[:, :n] * sensor.fs_per_pa
+    x += rng.normal(0, sensor.noise_rms, x.shape)
+    clipped = np.flatnonzero(np.abs(x).max(axis=1) >= 1.0).tolist()
+    np.clip(x, -1.0, 1.0, out=x)  # a digital microphone saturates at full scale
+    prov = dict(clipped_channels=clipped, generator="echomark.simulate.render", scene=scene.to_dict(), truth=scene.truth,
+                sensor=dict(source_level_db=scene.source_level_db, noise_rms=sensor.noise_rms,
+                            sensitivity_dbfs_per_pa=sensor.sensitivity_dbfs_per_pa, snr_dba=sensor.snr_dba,
+                            emitter_radius_m=sensor.emitter_radius_m), n_paths=len(paths.F))
+    return Recording(x.astype(np.float32), fs, geom, call, scene.temperature_c, prov)
+
+
+def _cylinder_adder(add_point, axis_angle, freqs, segment_m: float = 0.05):
+    """Cylinders as short open segments from a cached table (a long cylinder's echo is near-field)."""
+    tables = {}
+
+    def add(centre, axis, radius, length):
+        n_seg = max(1, int(round(length / segment_m)))  # whole segments: one table per radius
+        seg = segment_m
+        length = n_seg * seg
+        key = (round(radius, 4), seg)
+        if key not in tables:
+            tables[key] = cylinder_table(key[0], key[1])
+        tb = tables[key]
+        for s in range(n_seg):
+            P = centre + axis * ((s + 0.5) * seg - length / 2)
+            add_point(P, lambda P, tb=tb: tb(freqs, axis_angle(P, axis)))
+
+    return add
+
+
+def _add_box(add_point, bisector, obj, k):
+    """A box's vertical faces as flat facets (PO of a rectangle, far field) at their centres."""
+    sx, sy, sz = obj["size_m"]
+    Rz = _rot_z(obj["yaw_deg"])
+    base = np.asarray(obj["position_m"])
+    for normal, (w, h), off in (((1, 0, 0), (sy, sz), sx / 2), ((-1, 0, 0), (sy, sz), sx / 2),
+                                ((0, 1, 0), (sx, sz), sy / 2), ((0, -1, 0), (sx, sz), sy / 2),
+                                ((0, 0, 1), (sx, sy), None)):
+        n = Rz @ np.asarray(normal, dtype=np.float64)
+        P = base + np.array([0, 0, sz / 2 if off is not None else sz]) + (n * off if off is not None else 0)
+
+        def facet(P, n=n, w=w, h=h, Rz=Rz, normal=normal):
+            u = bisector(P)
+            cos = float(u @ n)
+            if cos <= 0:
+                return np.zeros_like(k)
+            # rectangle w x h: f = j k A cos / (2 pi) sinc(k w u_w) sinc(k h u_h) (two-way phase)
+            tw = Rz @ (np.array([0, 0, 1.0]) if normal[2] == 0 and False else np.cross(n, [0, 0, 1.0]) if normal[2] == 0
+                       else np.array([1.0, 0, 0]))
+            tw = tw / max(np.linalg.norm(tw), 1e-12)
+            th = np.cross(n, tw)
+            return 1j * k * w * h * cos / (2 * np.pi) * np.sinc(k * w * (u @ tw) / np.pi) * \
+                np.sinc(k * h * (u @ th) / np.pi)
+
+        add_point(P, facet)
+
+
+def _add_images(paths, scene, emitter, mics, forward, piston, alpha_np, c, t_max):
+    """Image sources of the six room planes (order 1) and of pairs of planes (order 2: corners)."""
+    Lx, Ly, Lz = scene.room_m
+    planes = [(0, 0.0), (0, Lx), (1, 0.0), (1, Ly), (2, 0.0), (2, Lz)]
+    centre = mics.mean(axis=0)
+
+    def mirror(p, plane):
+        q = p.copy()
+        q[plane[0]] = 2 * plane[1] - q[plane[0]]
+        return q
+
+    orders = [(p,) for p in range(6)] + [(a, b) for a in range(6) for b in range(6) if planes[a][0] != planes[b][0]]
+    for seq in orders:
+        img = emitter.copy()
+        for p in seq:
+            img = mirror(img, planes[p])
+        L = np.linalg.norm(mics - img, axis=1)
+        if L.min() / c > t_max:
+            continue
+        # departure direction from the emitter: unfold the path from the array centre backwards
+        d = centre - img
+        for p in reversed(seq):
+            d[planes[p][0]] *= -1
+        amp = scene.wall_reflection ** len(seq)
+        F = amp * piston(-d) * np.exp(-alpha_np * L.mean())
+        paths.add(F, 1.0 / L, L / c)

@@ -1,0 +1,126 @@
+"""Precomputed backscatter tables for axisymmetric scatterers (dishes, cylinders).
+
+Iterated PO of a large dish over the whole band is too slow at scene time, so each shape's
+far-field backscatter amplitude f(freq, angle) is computed once (angle between the shape's axis
+and the direction to the sensor; rotational symmetry makes it the only angle) and cached as a
+small NPZ. At scene time it is interpolated and combined with the exact delays and spreading of
+each emitter-landmark-microphone path. ``validation/table_accuracy.py`` measures the error of
+that far-field synthesis against the direct near-field computation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from .landmarks import Dish
+from .po import Scatterer, backscatter_far_field
+from .surfaces import cylinder
+
+TABLE_VERSION = 1
+DEFAULT_FREQS_HZ = np.arange(15e3, 90e3 + 1, 200.0)
+DEFAULT_ANGLES_DEG = np.arange(0.0, 180.0 + 0.5, 2.0)
+#: dishes are seen from the front (the sensor faces them within about +/- 60 deg plus elevation)
+DISH_ANGLES_DEG = np.arange(0.0, 100.0 + 0.5, 2.0)
+
+
+@dataclass(frozen=True)
+class BackscatterTable:
+    """Far-field backscatter f (m) of an axisymmetric scatterer over frequency and axis angle.
+
+    ``f[i, j]`` at ``freqs_hz[i]`` for the sensor ``angles_deg[j]`` off the axis (the phase is
+    referenced to the shape's local origin).
+    """
+
+    freqs_hz: np.ndarray
+    angles_deg: np.ndarray
+    f: np.ndarray
+    meta: dict
+
+    def __call__(self, freqs_hz, angle_deg) -> np.ndarray:
+        """Interpolated f at frequencies (n,) for one angle, linear in angle and frequency; 0 outside the band."""
+        a = float(np.clip(angle_deg, self.angles_deg[0], self.angles_deg[-1]))
+        j = int(np.clip(np.searchsorted(self.angles_deg, a) - 1, 0, self.angles_deg.size - 2))
+        w = (a - self.angles_deg[j]) / (self.angles_deg[j + 1] - self.angles_deg[j])
+        col = (1 - w) * self.f[:, j] + w * self.f[:, j + 1]
+        fr = np.asarray(freqs_hz, dtype=np.float64)
+        re = np.interp(fr, self.freqs_hz, col.real, left=0.0, right=0.0)
+        im = np.interp(fr, self.freqs_hz, col.imag, left=0.0, right=0.0)
+        return re + 1j * im
+
+    def save(self, path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(tmp, freqs_hz=self.freqs_hz, angles_deg=self.angles_deg, f_re=self.f.real.astype(np.float32),
+                            f_im=self.f.imag.astype(np.float32), meta=np.array(json.dumps(self.meta)))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> "BackscatterTable":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return cls(z["freqs_hz"], z["angles_deg"], z["f_re"] + 1j * z["f_im"], json.loads(str(z["meta"])))
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"not a backscatter table ({exc})", source=str(path)) from None
+
+
+def compute_table(scatterer: Scatterer, *, freqs_hz=DEFAULT_FREQS_HZ, angles_deg=DEFAULT_ANGLES_DEG, orders: int = 3,
+                  meta: dict | None = None, progress=None) -> BackscatterTable:
+    """Backscatter over frequency and angle (in the x-y plane, from the +x axis)."""
+    th = np.deg2rad(np.asarray(angles_deg, dtype=np.float64))
+    dirs = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], axis=1)
+    freqs = np.asarray(freqs_hz, dtype=np.float64)
+    f = np.empty((freqs.size, th.size), np.complex128)
+    for i0 in range(0, freqs.size, 16):
+        f[i0:i0 + 16] = backscatter_far_field(scatterer, freqs[i0:i0 + 16], dirs, orders=orders)
+        if progress is not None:
+            progress(min(i0 + 16, freqs.size), freqs.size)
+    return BackscatterTable(freqs, np.asarray(angles_deg, dtype=np.float64), f,
+                            dict(meta or {}, orders=orders, echomark_version=__version__, table_version=TABLE_VERSION))
+
+
+def cache_dir() -> Path:
+    """Where tables are cached: $ECHOMARK_CACHE, else ~/.cache/echomark."""
+    return Path(os.environ.get("ECHOMARK_CACHE", Path.home() / ".cache" / "echomark")) / "tables"
+
+
+def _key(meta: dict) -> str:
+    return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def cached_table(kind: str, params: dict, build, *, freqs_hz=DEFAULT_FREQS_HZ, angles_deg=DEFAULT_ANGLES_DEG,
+                 orders: int = 3, element_m: float = 1.5e-3) -> BackscatterTable:
+    """Load a table from the cache or compute and store it; the key covers every input and the code version."""
+    meta = dict(kind=kind, params=params, element_m=element_m, orders=orders, table_version=TABLE_VERSION,
+                freqs=[float(freqs_hz[0]), float(freqs_hz[-1]), int(len(freqs_hz))],
+                angles=[float(angles_deg[0]), float(angles_deg[-1]), int(len(angles_deg))])
+    path = cache_dir() / f"{kind}-{_key(meta)}.npz"
+    if path.exists():
+        return BackscatterTable.load(path)
+    table = compute_table(build(), freqs_hz=freqs_hz, angles_deg=angles_deg, orders=orders, meta=meta)
+    table.save(path)
+    return table
+
+
+def dish_table(dish: Dish, **kw) -> BackscatterTable:
+    """The (cached) table of a dish: angle from its axis."""
+    element_m = kw.pop("element_m", 1.5e-3)
+    kw.setdefault("angles_deg", DISH_ANGLES_DEG)
+    return cached_table("dish", dish.to_dict(), lambda: dish.scatterer(element_m=element_m), element_m=element_m, **kw)
+
+
+def cylinder_table(radius_m: float, length_m: float, **kw) -> BackscatterTable:
+    """The (cached) table of a closed cylinder: angle from its axis (90 deg = broadside)."""
+    element_m = kw.pop("element_m", 1.5e-3)
+    kw.setdefault("orders", 1)
+    return cached_table("cylinder", dict(radius_m=radius_m, length_m=length_m),
+                        lambda: Scatterer.from_surface(cylinder(radius_m, length_m, element_m=element_m)),
+                        element_m=element_m, **kw)
