@@ -8,6 +8,7 @@ to ``NAME.partial`` and renamed when complete; a rerun skips the files that exis
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -94,7 +95,8 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
             if bar:
                 bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: the parent already runs numba's OpenMP threads, which do not survive a fork
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(simulate_one, str(out), i, seed, fmt, empty_fraction, config) for i in todo]
             for fut in futures:
                 e = fut.result()

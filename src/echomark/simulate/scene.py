@@ -270,8 +270,8 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
 
     def piston(direction):
         cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
-        if cos <= 0:
-            return np.zeros_like(ka)  # behind the baffle
+        if cos < -1e-9:
+            return np.zeros_like(ka)  # behind the baffle (90 deg, in its plane, still radiates)
         x = ka * np.sqrt(1 - cos**2)
         return np.where(x < 1e-6, 1.0, 2 * j1(x) / np.where(x < 1e-6, 1.0, x))
 
@@ -424,5 +424,5 @@ def _add_images(paths, scene, emitter, mics, forward, piston, alpha_np, c, t_max
         for p in reversed(seq):
             d[planes[p][0]] *= -1
         amp = scene.wall_reflection ** len(seq)
-        F = amp * piston(-d) * np.exp(-alpha_np * L.mean())
+        F = amp * piston(d) * np.exp(-alpha_np * L.mean())
         paths.add(F, 1.0 / L, L / c)

@@ -1,0 +1,103 @@
+"""Scenes, rendering and the batch simulator, on small landmarks and sparse rooms (CI-sized)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from echomark import FrontEnd
+from echomark.errors import InputError
+from echomark.sensor import load_recording
+from echomark.simulate.batch import simulate_dataset
+from echomark.simulate.scene import Scene, SceneConfig, SensorModel, random_scene, render, scene_truth
+
+SMALL = SceneConfig(classes_mm=(10, 15), n_legs=(0, 1), n_boxes=(0, 1), n_points=(0, 3))
+
+
+def _clean_scene(radius_mm=15.0, range_m=1.5, gamma=0.0):
+    """A landmark alone in a large room, the sensor facing it."""
+    s_pos = np.array([2.0, 5.0, 1.2])
+    lm = s_pos + np.array([range_m, 0.0, 0.0])
+    axis = np.array([-np.cos(np.deg2rad(gamma)), -np.sin(np.deg2rad(gamma)), 0.0])
+    scene = Scene(seed=1, room_m=(30.0, 10.0, 8.0), wall_reflection=0.9, sensor_position_m=tuple(s_pos),
+                  sensor_yaw_deg=0.0, sensor_pitch_deg=0.0, temperature_c=20.0, humidity_pct=50.0,
+                  source_level_db=105.0,
+                  landmark=dict(class_index=1, radius_mm=radius_mm, tolerance_mm=0.0, position_m=lm.tolist(),
+                                orientation_deg=gamma, axis=axis.tolist()),
+                  mount=dict(head_m=(lm - axis * 0.03 - [0, 0, 0.05]).tolist(), head_radius_m=0.03,
+                             head_length_m=0.06),
+                  clutter=[])
+    scene.truth = scene_truth(scene)
+    return scene
+
+
+def test_scenes_and_recordings_are_deterministic_per_seed():
+    a, b = random_scene(11, config=SMALL), random_scene(11, config=SMALL)
+    assert a.to_dict() == b.to_dict()
+    assert random_scene(12, config=SMALL).to_dict() != a.to_dict()
+    ra, rb = render(a), render(b)
+    assert np.array_equal(ra.signals, rb.signals)
+    assert ra.provenance["truth"] == a.truth
+
+
+def test_truth_is_the_landmark_seen_from_the_sensor():
+    s = random_scene(5, config=SceneConfig(classes_mm=(10,), bearing_deg=(-20.0, -20.0), elevation_deg=(5.0, 5.0)))
+    t = s.truth
+    assert t["azimuth_deg"] == pytest.approx(-20.0, abs=1e-6) and t["elevation_deg"] == pytest.approx(5.0, abs=1e-6)
+    assert 0.5 <= t["range_m"] <= 3.0 and -60 <= t["orientation_deg"] <= 60
+    e = random_scene(5, empty=True, config=SMALL)
+    assert e.landmark is None and e.truth["class_index"] == -1
+
+
+def test_front_end_finds_the_simulated_landmark():
+    scene = _clean_scene()
+    rec = render(scene)
+    res = FrontEnd().process(rec)
+    t = scene.truth
+    near = [e for e in res.echoes if abs(e.range_m - t["range_m"]) < 0.05 and abs(e.azimuth_deg) < 3]
+    assert near, res.echoes[:5]
+    # the strongest echo near the landmark is the landmark (+ its mount), far above the noise
+    assert near[0].snr_db > 30
+
+
+def test_sensor_noise_matches_the_datasheet_level():
+    sensor = SensorModel()
+    # -26 dBFS/Pa and 64 dB(A) SNR: -90 dBFS over 20 kHz, flat density over 225 kHz
+    expected = 10 ** (-90 / 20) / np.sqrt(2) * np.sqrt(225e3 / 20e3)
+    assert sensor.noise_rms == pytest.approx(expected)
+    rec = render(_clean_scene(range_m=2.5))
+    # after the floor echo (7 ms + the 2.5 ms call, 1.2 m below) and before the landmark (14.6 ms)
+    quiet = rec.signals[:, int(10e-3 * 450e3):int(12.5e-3 * 450e3)]
+    assert np.median(np.std(quiet, axis=1)) == pytest.approx(sensor.noise_rms, rel=0.1)
+
+
+def test_batch_is_resumable_and_does_not_depend_on_workers(tmp_path):
+    a = simulate_dataset(tmp_path / "a", n_scenes=3, seed=4, workers=1, empty_fraction=0.5, config=SMALL,
+                         progress=False)
+    first = load_recording(tmp_path / "a" / "scene_000001.h5").signals
+    (tmp_path / "a" / "scene_000001.h5").unlink()
+    (tmp_path / "a" / "scene_000002.h5.partial").write_bytes(b"half a file")
+    b = simulate_dataset(tmp_path / "a", n_scenes=3, seed=4, workers=2, empty_fraction=0.5, config=SMALL,
+                         progress=False)
+    assert not list((tmp_path / "a").glob("*.partial"))
+    assert np.array_equal(load_recording(tmp_path / "a" / "scene_000001.h5").signals, first)
+    assert [s["truth"] for s in a["scenes"]] == [s["truth"] for s in b["scenes"]]
+    man = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert man["n_scenes"] == 3 and len(man["scenes"]) == 3
+
+
+def test_bin_output_decodes_and_carries_its_truth(tmp_path):
+    m = simulate_dataset(tmp_path, n_scenes=1, seed=2, fmt="bin", empty_fraction=0.0, config=SMALL, progress=False)
+    rec = load_recording(tmp_path / "scene_000000.bin")
+    assert rec.signals.shape == (32, 16384)
+    side = json.loads((tmp_path / "scene_000000.json").read_text())
+    assert side["truth"] == m["scenes"][0]["truth"]
+
+
+@pytest.mark.parametrize("kw, needle", [(dict(n_scenes=0), "scenes"), (dict(fmt="wav"), "format"),
+                                        (dict(empty_fraction=1.5), "empty"), (dict(workers=0), "workers")])
+def test_bad_batch_arguments(tmp_path, kw, needle):
+    args = dict(n_scenes=1, seed=0, progress=False, config=SMALL)
+    args.update(kw)
+    with pytest.raises(InputError, match=needle):
+        simulate_dataset(tmp_path, **args)
