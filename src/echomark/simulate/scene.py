@@ -213,23 +213,51 @@ def scene_truth(scene: Scene) -> dict:
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _accumulate(F, A, tau, f0, df, out):  # pragma: no cover - compiled
-    # out[m, k] += sum_c F[c, k] A[c, m] exp(-2j pi (f0 + k df) tau[c, m]); phase by recurrence.
-    C, K = F.shape
-    M = A.shape[1]
-    for m in numba.prange(M):
+def _accumulate(Fr, Fi, Ar, tau, f0, df):  # pragma: no cover - compiled
+    # X[k, m] = sum_c F[c, k] A[c, m] exp(-2j pi (f0 + k df) tau[c, m]). The phase advances by a
+    # complex recurrence per bin, vectorised over microphones (independent chains); bins are split
+    # into two halves, one per thread, each seeded with the exact phase.
+    C, K = Fr.shape
+    M = Ar.shape[1]
+    Xr = np.zeros((K, M))
+    Xi = np.zeros((K, M))
+    n_blocks = 2
+    size = (K + n_blocks - 1) // n_blocks
+    for b in numba.prange(n_blocks):
+        k_start = b * size
+        k_stop = min(K, k_start + size)
+        zr = np.empty(M)
+        zi = np.empty(M)
+        sr = np.empty(M)
+        si = np.empty(M)
         for c in range(C):
-            a = A[c, m]
-            if a == 0:
-                continue
-            ph = -2 * np.pi * f0 * tau[c, m]
-            z = complex(np.cos(ph), np.sin(ph)) * a
-            st = -2 * np.pi * df * tau[c, m]
-            step = complex(np.cos(st), np.sin(st))
-            for k in range(K):
-                out[m, k] += F[c, k] * z
-                z *= step
-    return out
+            for m in range(M):
+                ph = -2 * np.pi * (f0 + k_start * df) * tau[c, m]
+                zr[m] = Ar[c, m] * np.cos(ph)
+                zi[m] = Ar[c, m] * np.sin(ph)
+                st = -2 * np.pi * df * tau[c, m]
+                sr[m] = np.cos(st)
+                si[m] = np.sin(st)
+            for k in range(k_start, k_stop):
+                fr = Fr[c, k]
+                fi = Fi[c, k]
+                for m in range(M):
+                    a = zr[m]
+                    e = zi[m]
+                    Xr[k, m] += fr * a - fi * e
+                    Xi[k, m] += fr * e + fi * a
+                    zr[m] = a * sr[m] - e * si[m]
+                    zi[m] = a * si[m] + e * sr[m]
+    return Xr, Xi
+
+
+_PISTON_X = np.linspace(0.0, 60.0, 24001)
+_PISTON_D = np.concatenate([[1.0], 2 * j1(_PISTON_X[1:]) / _PISTON_X[1:]])
+
+
+def piston_directivity(ka: np.ndarray, sin_theta: float) -> np.ndarray:
+    """Baffled piston: 2 J1(ka sin t) / (ka sin t), tabulated finely (ka sin t <= 60)."""
+    return np.interp(ka * sin_theta, _PISTON_X, _PISTON_D)
 
 
 class _Paths:
@@ -272,8 +300,7 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
         cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
         if cos < -1e-9:
             return np.zeros_like(ka)  # behind the baffle (90 deg, in its plane, still radiates)
-        x = ka * np.sqrt(1 - cos**2)
-        return np.where(x < 1e-6, 1.0, 2 * j1(x) / np.where(x < 1e-6, 1.0, x))
+        return piston_directivity(ka, np.sqrt(max(1 - cos**2, 0.0)))
 
     paths = _Paths(len(mics))
 
@@ -336,13 +363,13 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
     rng = np.random.default_rng(scene.seed if noise_seed is None else noise_seed)
     gains = 10 ** (rng.uniform(-1, 1, len(mics)) * sensor.gain_mismatch_db / 20)
     extra_delay = rng.normal(0, sensor.delay_mismatch_s, len(mics))
-    F = np.ascontiguousarray(np.array(paths.F) * S[None, :])
-    A = np.ascontiguousarray(np.array(paths.A) * gains[None, :])
-    tau = np.ascontiguousarray(np.array(paths.tau) + extra_delay[None, :])
-    X = _accumulate(F.astype(np.complex128), A, tau, float(freqs[0]), float(df),
-                    np.zeros((len(mics), freqs.size), np.complex128))
+    F = np.array(paths.F) * S[None, :]
+    A = np.ascontiguousarray(np.array(paths.A) * gains[None, :], dtype=np.float64)
+    tau = np.ascontiguousarray(np.array(paths.tau) + extra_delay[None, :], dtype=np.float64)
+    Xr, Xi = _accumulate(np.ascontiguousarray(F.real), np.ascontiguousarray(F.imag), A, tau, float(freqs[0]),
+                         float(df))
     full = np.zeros((len(mics), n_fft // 2 + 1), np.complex128)
-    full[:, k0:k1] = X
+    full[:, k0:k1] = (Xr + 1j * Xi).T
     x = sfft.irfft(full, n_fft, axis=1)[:, :n] * sensor.fs_per_pa
     x += rng.normal(0, sensor.noise_rms, x.shape)
     clipped = np.flatnonzero(np.abs(x).max(axis=1) >= 1.0).tolist()

@@ -107,7 +107,7 @@ def cached_table(kind: str, params: dict, build, *, freqs_hz=DEFAULT_FREQS_HZ, a
         return BackscatterTable.load(path)
     table = compute_table(build(), freqs_hz=freqs_hz, angles_deg=angles_deg, orders=orders, meta=meta)
     table.save(path)
-    return table
+    return BackscatterTable.load(path)  # exactly what later runs will read (float32 storage)
 
 
 def dish_table(dish: Dish, **kw) -> BackscatterTable:
