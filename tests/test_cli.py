@@ -67,3 +67,20 @@ def test_dead_channel_is_reported(tmp_path, capsys):
     out = json.loads(cap.out)
     assert out["dead_channels"] == [3] and out["excluded_channels"] == [3]
     assert "dead channels [3]" in cap.err
+
+
+def test_ts_json_for_a_sphere_matches_the_modal_series(capsys):
+    assert main(["ts", "--sphere-radius-mm", "20", "--freq-khz", "40:80:20", "--incidence-deg", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["freq_hz"] == [40e3, 60e3, 80e3]
+    assert np.allclose(out["ts_db"], out["exact_ts_db"], atol=0.5)
+    assert np.allclose(out["ts_db"], 20 * np.log10(0.01), atol=0.5)  # geometric limit a / 2
+
+
+def test_ts_dish_alone_and_bad_arguments(capsys):
+    assert main(["ts", "--dish-radius-mm", "10", "--no-backplate", "--freq-khz", "30:40:10", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["object"]["backplate"] is None and len(out["ts_db"]) == 2 and out["orders"] == 3
+    assert main(["ts", "--dish-radius-mm", "10", "--cut", "1.5", "--freq-khz", "30:40:10"]) == 2
+    assert "cut factor" in capsys.readouterr().err
+    assert main(["ts", "--mesh", "/nonexistent.stl", "--freq-khz", "30:40:10"]) == 2
