@@ -101,3 +101,16 @@ def test_bad_batch_arguments(tmp_path, kw, needle):
     args.update(kw)
     with pytest.raises(InputError, match=needle):
         simulate_dataset(tmp_path, **args)
+
+
+def test_dask_cluster_writes_shards_and_joins_their_manifests(tmp_path):
+    local = simulate_dataset(tmp_path / "local", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False)
+    dist = simulate_dataset(tmp_path / "dask", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False,
+                            scheduler="local:2")
+    assert sorted(p.name for p in (tmp_path / "dask").iterdir()) == ["manifest.json", "shard_000", "shard_001"]
+    assert json.loads((tmp_path / "dask" / "shard_001" / "manifest.json").read_text())["shard"] == "shard_001"
+    assert [s["truth"] for s in dist["scenes"]] == [s["truth"] for s in local["scenes"]]
+    f = dist["scenes"][3]["file"]
+    assert f.startswith("shard_001/")
+    assert np.array_equal(load_recording(tmp_path / "dask" / f).signals,
+                          load_recording(tmp_path / "local" / "scene_000003.h5").signals)

@@ -205,7 +205,7 @@ def cmd_simulate(args) -> int:
     from .simulate.batch import simulate_dataset
 
     m = simulate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, workers=args.workers, fmt=args.format,
-                         empty_fraction=args.empty_fraction, progress=not args.quiet)
+                         empty_fraction=args.empty_fraction, progress=not args.quiet, scheduler=args.scheduler)
     n_empty = sum(1 for s in m["scenes"] if s["truth"]["class_index"] < 0)
     print(f"wrote {m['n_scenes']} scenes ({n_empty} empty) and manifest.json to {args.out}")
     return 0
@@ -258,6 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--format", choices=["h5", "bin"], default="h5", help="echomark HDF5 or vendor PDM .bin (+ .json)")
     m.add_argument("--empty-fraction", type=float, default=0.3, help="share of scenes with no landmark")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
+    m.add_argument("--scheduler", help="Dask scheduler address (or local:K) to simulate on a cluster, one shard per worker")
     m.set_defaults(func=cmd_simulate)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")

@@ -3,6 +3,13 @@
 Scene ``i`` of a run with seed ``S`` draws from ``SeedSequence([S, i])``, so the files do not
 depend on the number of workers or on where an interrupted run stopped. Every file is written
 to ``NAME.partial`` and renamed when complete; a rerun skips the files that exist.
+
+Two engines: a local process pool (``workers``), or a Dask cluster (``scheduler``: an address,
+or ``"local:K"`` for a local K-worker cluster). Dask rather than Ray: it is pure Python, installs
+in seconds, and reaches the batch clusters research groups have (SLURM, PBS, ... through
+dask-jobqueue) as well as cloud ones. On a cluster the scenes are cut into one shard per worker;
+each task writes its shard's files into ``shard_KKK/`` with the shard's own manifest, and the
+driver joins the shard manifests into ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -61,9 +68,57 @@ def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: 
     return entry
 
 
+def simulate_shard(out_dir: str, indices: list, seed: int, fmt: str, empty_fraction: float,
+                   config: SceneConfig = SceneConfig()) -> dict:
+    """One cluster task: the scenes ``indices`` into ``out_dir`` (a shard folder) with its manifest."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("*.partial"):
+        stale.unlink()
+    entries = [simulate_one(out_dir, i, seed, fmt, empty_fraction, config) for i in indices]
+    for e in entries:
+        e["file"] = f"{out.name}/{e['file']}"
+    shard = dict(shard=out.name, scenes=entries)
+    tmp = out / "manifest.json.partial"
+    tmp.write_text(json.dumps(shard, indent=1))
+    os.replace(tmp, out / "manifest.json")
+    return shard
+
+
+def _simulate_on_dask(out: Path, n_scenes, seed, fmt, empty_fraction, config, scheduler, progress) -> dict:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    if scheduler.startswith("local:"):
+        cluster = LocalCluster(n_workers=int(scheduler.split(":")[1]), threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        cluster, client = None, Client(scheduler)
+    try:
+        n_workers = max(1, len(client.scheduler_info()["workers"]))
+        shards = np.array_split(np.arange(n_scenes), n_workers)
+        futures = [client.submit(simulate_shard, str(out / f"shard_{k:03d}"), [int(i) for i in idx], seed, fmt,
+                                 empty_fraction, config, pure=False) for k, idx in enumerate(shards) if len(idx)]
+        entries = {}
+        for fut in as_completed(futures):
+            for e in fut.result()["scenes"]:
+                entries[e["index"]] = e
+            if progress:
+                print(f"simulate: shard done ({len(entries)}/{n_scenes} scenes)", flush=True)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return entries
+
+
 def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt: str = "h5",
-                     empty_fraction: float = 0.3, config: SceneConfig = SceneConfig(), progress: bool = True) -> dict:
-    """Write ``n_scenes`` scenes to ``out_dir`` and a ``manifest.json``; resumes an interrupted run."""
+                     empty_fraction: float = 0.3, config: SceneConfig = SceneConfig(), progress: bool = True,
+                     scheduler: str | None = None) -> dict:
+    """Write ``n_scenes`` scenes to ``out_dir`` and a ``manifest.json``; resumes an interrupted run.
+
+    ``scheduler``: a Dask scheduler address, or ``"local:K"``; None uses ``workers`` local processes.
+    """
     if n_scenes < 1:
         raise InputError(f"--scenes must be at least 1, got {n_scenes}")
     if fmt not in ("h5", "bin"):
@@ -76,6 +131,9 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.partial"):
         stale.unlink()  # leftovers of an interrupted run are never mistaken for scenes
+    if scheduler is not None:
+        entries = _simulate_on_dask(out, n_scenes, seed, fmt, empty_fraction, config, scheduler, progress)
+        return _write_manifest(out, entries, n_scenes, seed, fmt, empty_fraction, config, engine=f"dask {scheduler}")
     todo = [i for i in range(n_scenes) if not scene_path(out, i, fmt).exists()]
     entries = {}
     bar = None
@@ -105,9 +163,14 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
                     bar.update()
     if bar:
         bar.close()
-    manifest = dict(echomark_version=__version__, seed=seed, n_scenes=n_scenes, format=fmt,
-                    empty_fraction=empty_fraction, config=config.__dict__ if hasattr(config, "__dict__") else {},
-                    scenes=[entries[i] for i in range(n_scenes)])
+    return _write_manifest(out, entries, n_scenes, seed, fmt, empty_fraction, config, engine=f"local {workers}")
+
+
+def _write_manifest(out: Path, entries: dict, n_scenes, seed, fmt, empty_fraction, config, *, engine) -> dict:
+    from dataclasses import asdict
+
+    manifest = dict(echomark_version=__version__, seed=seed, n_scenes=n_scenes, format=fmt, engine=engine,
+                    empty_fraction=empty_fraction, config=asdict(config), scenes=[entries[i] for i in range(n_scenes)])
     tmp = out / "manifest.json.partial"
     tmp.write_text(json.dumps(manifest, indent=1, default=list))
     os.replace(tmp, out / "manifest.json")
