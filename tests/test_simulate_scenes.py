@@ -114,3 +114,24 @@ def test_dask_cluster_writes_shards_and_joins_their_manifests(tmp_path):
     assert f.startswith("shard_001/")
     assert np.array_equal(load_recording(tmp_path / "dask" / f).signals,
                           load_recording(tmp_path / "local" / "scene_000003.h5").signals)
+
+
+def test_impossible_poses_and_sensors_are_refused():
+    with pytest.raises(InputError, match="behind"):
+        SceneConfig(bearing_deg=(80.0, 120.0))
+    with pytest.raises(InputError, match="range"):
+        SceneConfig(range_m=(-1.0, 2.0))
+    with pytest.raises(InputError, match="radius"):
+        SensorModel(emitter_radius_m=0.0)
+
+
+def test_microphone_directivity_and_emitter_response_shape_the_echo():
+    scene = _clean_scene()
+    flat = render(scene).signals
+    tilted = render(scene, SensorModel(emitter_response_db=((15e3, 90e3), (0.0, -12.0)))).signals
+    # the emitter loses up to 12 dB toward 90 kHz: every echo is weaker, the noise is not
+    assert np.std(tilted[:, 4000:7000]) < np.std(flat[:, 4000:7000])
+    # an on-axis landmark is unchanged by the microphones' directivity (0 deg off their axis)
+    directive = render(scene, SensorModel(mic_port_radius_m=0.5e-3)).signals
+    sl = slice(int(8.5e-3 * 450e3), int(10e-3 * 450e3))
+    assert np.allclose(np.std(directive[:, sl]), np.std(flat[:, sl]), rtol=0.05)

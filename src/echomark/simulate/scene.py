@@ -63,6 +63,16 @@ class SensorModel:
     #: the direct emitter-to-microphone burst relative to free-field radiation: the housing and
     #: the board shield the microphones from the emitter's side (-34 dB keeps it near 0.3 FS)
     direct_path_gain: float = 0.02
+    #: emitter frequency response: (freqs_hz, gains_db) breakpoints, linear in dB between; None = flat
+    emitter_response_db: tuple | None = None
+    #: microphone directivity: a baffled piston of this port radius facing +x; 0 = omnidirectional
+    mic_port_radius_m: float = 0.0
+
+    def __post_init__(self):
+        if self.emitter_radius_m <= 0 or self.mic_port_radius_m < 0:
+            raise InputError("emitter radius must be positive and the microphone port radius not negative")
+        if self.n_samples < 1024:
+            raise InputError(f"n_samples must be at least 1024, got {self.n_samples}")
 
     def the_call(self) -> Call:
         return self.call or Call.default(self.fs_hz)
@@ -121,7 +131,18 @@ class SceneConfig:
     n_legs: tuple = (0, 8)
     n_boxes: tuple = (0, 4)
     n_points: tuple = (5, 40)
+    n_wall_points: tuple = (10, 60)
     classes_mm: tuple = PAPER_RADII_MM
+
+    def __post_init__(self):
+        if not 0 < self.range_m[0] <= self.range_m[1]:
+            raise InputError(f"landmark range must be positive, got {self.range_m}")
+        if max(abs(self.bearing_deg[0]), abs(self.bearing_deg[1])) >= 90 or \
+                max(abs(self.elevation_deg[0]), abs(self.elevation_deg[1])) >= 90:
+            raise InputError(f"bearing {self.bearing_deg} / elevation {self.elevation_deg} puts the landmark behind "
+                             "the sensor", "keep both within (-90, 90) degrees")
+        if not self.classes_mm or min(self.classes_mm) <= 0:
+            raise InputError(f"classes must be positive radii in mm, got {self.classes_mm}")
 
 
 def _rot_z(deg):
@@ -188,6 +209,13 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
         clutter.append(dict(kind="box", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]), 0.0],
                             size_m=[float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.2, 0.8)),
                                     float(rng.uniform(0.2, 1.0))], yaw_deg=float(rng.uniform(0, 90))))
+    for _ in range(int(rng.integers(*config.n_wall_points))):
+        # rough wall surfaces: weak scatterers on the planes, strength rising with frequency
+        axis_i = int(rng.integers(3))
+        p = [rng.uniform(0, room[0]), rng.uniform(0, room[1]), rng.uniform(0, room[2])]
+        p[axis_i] = room[axis_i] * int(rng.integers(2))
+        clutter.append(dict(kind="point", position_m=p, amplitude_m=float(rng.rayleigh(0.001)),
+                            exponent=float(rng.uniform(1.0, 2.0)), phase=float(rng.uniform(0, 2 * np.pi))))
     for _ in range(int(rng.integers(*config.n_points))):
         clutter.append(dict(kind="point", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]),
                                                       rng.uniform(0, room[2])],
@@ -292,6 +320,9 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
     k = 2 * np.pi * freqs / c
     p_src = P_REF * 10 ** (scene.source_level_db / 20)
     S = sfft.rfft(call.samples, n_fft)[k0:k1] * p_src
+    if sensor.emitter_response_db is not None:
+        fr, gdb = (np.asarray(v, dtype=np.float64) for v in sensor.emitter_response_db)
+        S = S * 10 ** (np.interp(freqs, fr, gdb) / 20)
     alpha_np = absorption_db_per_m(freqs, temperature_c=scene.temperature_c, humidity_pct=scene.humidity_pct) / 8.686
     t_max = n / fs
     ka = k * sensor.emitter_radius_m
@@ -304,13 +335,21 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
 
     paths = _Paths(len(mics))
 
+    def mic_directivity(direction):
+        if sensor.mic_port_radius_m == 0:
+            return 1.0
+        cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
+        if cos < -1e-9:
+            return np.zeros_like(ka)
+        return piston_directivity(k * sensor.mic_port_radius_m, np.sqrt(max(1 - cos**2, 0.0)))
+
     def add_point(P, F_fn):
         """A scatterer at P whose backscatter f (K,) is F_fn(angle helper); exact per-mic paths."""
         d_e = np.linalg.norm(P - emitter)
         d_m = np.linalg.norm(mics - P, axis=1)
         if (d_e + d_m.min()) / c > t_max:
             return
-        F = F_fn(P) * piston(P - emitter) * np.exp(-alpha_np * (d_e + d_m.mean()))
+        F = F_fn(P) * piston(P - emitter) * mic_directivity(P - s_pos) * np.exp(-alpha_np * (d_e + d_m.mean()))
         paths.add(F, 1.0 / (d_e * d_m), (d_e + d_m) / c)
 
     def bisector(P):
