@@ -240,8 +240,10 @@ def scene_truth(scene: Scene) -> dict:
                 elevation_deg=float(np.rad2deg(np.arcsin(local[2] / rng))))
 
 
-@numba.njit(parallel=True, fastmath=True, cache=True)
+@numba.njit(parallel=True, cache=True)
 def _accumulate(Fr, Fi, Ar, tau, f0, df):  # pragma: no cover - compiled
+    # No fastmath here: with it a freshly compiled build and numba's cached build of this kernel
+    # differ in the last bit, and recordings would not be bitwise reproducible across processes.
     # X[k, m] = sum_c F[c, k] A[c, m] exp(-2j pi (f0 + k df) tau[c, m]). The phase advances by a
     # complex recurrence per bin, vectorised over microphones (independent chains); bins are split
     # into two halves, one per thread, each seeded with the exact phase.

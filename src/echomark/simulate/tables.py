@@ -58,7 +58,7 @@ class BackscatterTable:
     def save(self, path) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".partial.npz")
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")  # concurrent builders do not collide
         np.savez_compressed(tmp, freqs_hz=self.freqs_hz, angles_deg=self.angles_deg, f_re=self.f.real.astype(np.float32),
                             f_im=self.f.imag.astype(np.float32), meta=np.array(json.dumps(self.meta)))
         os.replace(tmp, path)
