@@ -57,10 +57,13 @@ def disk_rows():
 
 
 def bem_rows():
-    path = ROOT / "validation" / "bem_reference.json"
-    if not path.exists():
-        return None
-    ref = json.loads(path.read_text())
+    rows = []
+    for path in sorted((ROOT / "validation").glob("bem_reference*.json")):
+        rows += _bem_rows(json.loads(path.read_text()), path.name)
+    return rows or None
+
+
+def _bem_rows(ref, source):
     freqs = np.array(ref["freqs_hz"])
     rows = []
     for r, cap in ref["caps"].items():
@@ -72,7 +75,8 @@ def bem_rows():
             for orders in (1, 3):
                 po = db(backscatter_far_field(scat, freqs, u, orders=orders))
                 err = po - bem
-                rows.append(dict(radius_mm=float(r), incidence_deg=ang, orders=orders,
+                rows.append(dict(radius_mm=float(r), incidence_deg=ang, orders=orders, source=source,
+                                 element_m=ref["element_m"], n_triangles=cap["n_triangles"],
                                  rms_error_db=float(np.sqrt(np.mean(err**2))), mean_error_db=float(np.mean(err)),
                                  per_freq=[dict(freq_hz=float(f), bem_db=float(b), po_db=float(p))
                                            for f, b, p in zip(freqs, bem, po)]))

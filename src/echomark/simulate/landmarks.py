@@ -238,7 +238,6 @@ def _orient_dir(s: Surface, direction) -> Surface:
 
 def _square_plate(d: Dish, x_plate, rho_in, element_m):
     """A square plate (half side S) with a round hole of radius rho_in for the bowl, as triangles."""
-    import trimesh  # noqa: F401  (only to fail early with a clear message if missing)
     from scipy.spatial import Delaunay
 
     S = d.plate_size_m or d.outer_radius_m + 10e-3

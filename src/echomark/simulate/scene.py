@@ -452,15 +452,16 @@ def _add_box(add_point, bisector, obj, k):
         n = Rz @ np.asarray(normal, dtype=np.float64)
         P = base + np.array([0, 0, sz / 2 if off is not None else sz]) + (n * off if off is not None else 0)
 
-        def facet(P, n=n, w=w, h=h, Rz=Rz, normal=normal):
+        def facet(P, n=n, w=w, h=h, normal=normal):
             u = bisector(P)
             cos = float(u @ n)
             if cos <= 0:
                 return np.zeros_like(k)
             # rectangle w x h: f = j k A cos / (2 pi) sinc(k w u_w) sinc(k h u_h) (two-way phase)
-            tw = Rz @ (np.array([0, 0, 1.0]) if normal[2] == 0 and False else np.cross(n, [0, 0, 1.0]) if normal[2] == 0
-                       else np.array([1.0, 0, 0]))
-            tw = tw / max(np.linalg.norm(tw), 1e-12)
+            # in-plane axes: for a side face the horizontal edge (width w) and the vertical (h);
+            # for the top face the box's own x (w = sx) and y (h = sy)
+            tw = np.cross(n, [0.0, 0.0, 1.0]) if normal[2] == 0 else Rz @ np.array([1.0, 0.0, 0.0])
+            tw = tw / np.linalg.norm(tw)
             th = np.cross(n, tw)
             return 1j * k * w * h * cos / (2 * np.pi) * np.sinc(k * w * (u @ tw) / np.pi) * \
                 np.sinc(k * h * (u @ th) / np.pi)
