@@ -84,3 +84,13 @@ def test_ts_dish_alone_and_bad_arguments(capsys):
     assert main(["ts", "--dish-radius-mm", "10", "--cut", "1.5", "--freq-khz", "30:40:10"]) == 2
     assert "cut factor" in capsys.readouterr().err
     assert main(["ts", "--mesh", "/nonexistent.stl", "--freq-khz", "30:40:10"]) == 2
+
+
+def test_dish_export_for_printing(tmp_path, capsys):
+    from echomark.simulate.surfaces import Surface
+
+    assert main(["dish", "--radius-mm", "10", "--element-mm", "1.0", "--out", str(tmp_path / "d.stl")]) == 0
+    s = Surface.load(tmp_path / "d.stl")
+    span = s.vertices.max(axis=0) - s.vertices.min(axis=0)
+    assert span[1] == pytest.approx(2 * 0.0194, abs=0.002)  # the round plate: opening radius + 10 mm
+    assert main(["dish", "--radius-mm", "10", "--out", str(tmp_path / "d.txt")]) == 2

@@ -57,30 +57,33 @@ def disk_rows():
 
 
 def bem_rows():
-    rows = []
+    """BEM references from every validation/bem_reference*.json, merged per radius and angle."""
+    merged = {}
     for path in sorted((ROOT / "validation").glob("bem_reference*.json")):
-        rows += _bem_rows(json.loads(path.read_text()), path.name)
-    return rows or None
-
-
-def _bem_rows(ref, source):
-    freqs = np.array(ref["freqs_hz"])
+        ref = json.loads(path.read_text())
+        for r, cap in ref["caps"].items():
+            for j, ang in enumerate(ref["incidence_deg"]):
+                m = merged.setdefault((float(r), float(ang)), dict(freqs=[], ts=[], meshes=set(), elements=set()))
+                m["freqs"] += ref["freqs_hz"]
+                m["ts"] += [row[j] for row in cap["ts_db"]]
+                m["meshes"].add(f"{cap['mesh']} ({cap['n_triangles']} triangles)")
+                m["elements"].add(round(ref["element_m"] * 1e3, 2))
     rows = []
-    for r, cap in ref["caps"].items():
-        scat = Dish.paper(float(r), backplate=None).scatterer(element_m=1.0e-3)
-        for j, ang in enumerate(ref["incidence_deg"]):
-            th = np.deg2rad(ang)
-            u = [np.cos(th), np.sin(th), 0.0]
-            bem = np.array(cap["ts_db"])[:, j]
-            for orders in (1, 3):
-                po = db(backscatter_far_field(scat, freqs, u, orders=orders))
-                err = po - bem
-                rows.append(dict(radius_mm=float(r), incidence_deg=ang, orders=orders, source=source,
-                                 element_m=ref["element_m"], n_triangles=cap["n_triangles"],
-                                 rms_error_db=float(np.sqrt(np.mean(err**2))), mean_error_db=float(np.mean(err)),
-                                 per_freq=[dict(freq_hz=float(f), bem_db=float(b), po_db=float(p))
-                                           for f, b, p in zip(freqs, bem, po)]))
-    return rows
+    for (r, ang), m in sorted(merged.items()):
+        order = np.argsort(m["freqs"])
+        freqs, bem = np.array(m["freqs"])[order], np.array(m["ts"])[order]
+        scat = Dish.paper(r, backplate=None).scatterer(element_m=1.0e-3)
+        th = np.deg2rad(ang)
+        u = [np.cos(th), np.sin(th), 0.0]
+        for orders in (1, 3):
+            po = db(backscatter_far_field(scat, freqs, u, orders=orders))
+            err = po - bem
+            rows.append(dict(radius_mm=r, incidence_deg=ang, orders=orders, bem_element_mm=sorted(m["elements"]),
+                             bem_meshes=sorted(m["meshes"]), rms_error_db=float(np.sqrt(np.mean(err**2))),
+                             mean_error_db=float(np.mean(err)),
+                             per_freq=[dict(freq_hz=float(f), bem_db=float(b), po_db=float(p))
+                                       for f, b, p in zip(freqs, bem, po)]))
+    return rows or None
 
 
 def table_rows():

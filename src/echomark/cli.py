@@ -211,6 +211,21 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_dish(args) -> int:
+    from .simulate.landmarks import Dish
+
+    backplate = None if args.no_backplate else ("square" if args.square_plate else "disk")
+    dish = Dish(radius_m=args.radius_mm * 1e-3, cut=args.cut, backplate=backplate)
+    surf = dish.surface(element_m=args.element_mm * 1e-3)
+    out = Path(args.out)
+    if out.suffix.lower() not in (".stl", ".obj", ".ply"):
+        raise InputError(f"unknown mesh type {out.suffix!r}", "use .stl, .obj or .ply", str(out))
+    surf.export(out)
+    print(f"wrote {out}: dish R = {args.radius_mm} mm, cut {args.cut}, depth {dish.depth_m * 1e3:.1f} mm, opening "
+          f"radius {dish.opening_radius_m * 1e3:.1f} mm, {surf.n_elements} triangles (millimetres)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -260,6 +275,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     m.add_argument("--scheduler", help="Dask scheduler address (or local:K) to simulate on a cluster, one shard per worker")
     m.set_defaults(func=cmd_simulate)
+
+    d = sub.add_parser("dish", help="write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing")
+    d.add_argument("--radius-mm", type=float, required=True, help="sphere radius (the paper's classes: 10..55)")
+    d.add_argument("--cut", type=float, default=0.66)
+    d.add_argument("--no-backplate", action="store_true")
+    d.add_argument("--square-plate", action="store_true", help="a square backplate instead of a round one")
+    d.add_argument("--element-mm", type=float, default=0.5, help="mesh resolution (default 0.5 mm)")
+    d.add_argument("--out", required=True)
+    d.set_defaults(func=cmd_dish)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")
