@@ -138,3 +138,17 @@ def test_multiple_reflections_make_the_dish_a_retro_reflector():
     one30 = 20 * np.log10(np.abs(backscatter_far_field(scat, f, u, orders=1)))
     three30 = 20 * np.log10(np.abs(backscatter_far_field(scat, f, u, orders=3)))
     assert np.median(three30 - one30) > 8.0
+
+
+def test_dense_and_body_of_revolution_coupling_agree():
+    # the same dish interior through the generic dense kernel and through the FFT over sectors
+    from echomark.simulate.po import Cavity
+
+    bor = Dish.paper(10, backplate=None).scatterer(element_m=1.5e-3)
+    dense = Scatterer(bor.centroids, bor.normals, bor.areas, bor.part, [Cavity(bor.cavities[0].index)],
+                      bor.visibility)
+    f = [30e3, 60e3]
+    a = backscatter_far_field(bor, f, [1.0, 0, 0], orders=3)
+    b = backscatter_far_field(dense, f, [1.0, 0, 0], orders=3)
+    assert np.allclose(a, b, rtol=1e-6)
+    assert np.all(np.abs(a) > 1.5 * np.abs(backscatter_far_field(bor, f, [1.0, 0, 0], orders=1)))

@@ -55,6 +55,24 @@ def _radiate(c, n, area, ps, points, k, atten):  # pragma: no cover - compiled
     return out
 
 
+@numba.njit(fastmath=True, inline="always", cache=True)
+def _pair(c, n, area, src, tgt, k, min_dist):  # pragma: no cover - compiled
+    # 2 dG(r_tgt, r_src)/dn_src A_src for two elements that face each other, else 0.
+    dx = c[tgt, 0] - c[src, 0]
+    dy = c[tgt, 1] - c[src, 1]
+    dz = c[tgt, 2] - c[src, 2]
+    proj_s = dx * n[src, 0] + dy * n[src, 1] + dz * n[src, 2]
+    proj_t = -(dx * n[tgt, 0] + dy * n[tgt, 1] + dz * n[tgt, 2])
+    if proj_s <= 0.0 or proj_t <= 0.0:
+        return 0j
+    R = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if R < min_dist:
+        return 0j
+    kr = k * R
+    w = 2.0 * (proj_s / (4 * np.pi * R * R)) * area[src]
+    return complex(np.cos(kr), -np.sin(kr)) * complex(w / R, w * k)
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def _couple(c, n, area, p, k, min_dist):  # pragma: no cover - compiled
     # q_j = 2 sum_i p_i dG(r_j, r_i)/dn_i A_i over i != j (one cavity), facing each other.
@@ -63,22 +81,9 @@ def _couple(c, n, area, p, k, min_dist):  # pragma: no cover - compiled
     for j in numba.prange(N):
         acc = 0j
         for i in range(N):
-            if i == j or p[i] == 0:
-                continue
-            dx = c[j, 0] - c[i, 0]
-            dy = c[j, 1] - c[i, 1]
-            dz = c[j, 2] - c[i, 2]
-            proj_i = dx * n[i, 0] + dy * n[i, 1] + dz * n[i, 2]
-            proj_j = -(dx * n[j, 0] + dy * n[j, 1] + dz * n[j, 2])
-            if proj_i <= 0.0 or proj_j <= 0.0:
-                continue
-            R = np.sqrt(dx * dx + dy * dy + dz * dz)
-            if R < min_dist:
-                continue
-            kr = k * R
-            w = (proj_i / (4 * np.pi * R * R)) * area[i]
-            acc += p[i] * complex(np.cos(kr), -np.sin(kr)) * complex(w / R, w * k)
-        out[j] = 2.0 * acc
+            if i != j and p[i] != 0:
+                acc += p[i] * _pair(c, n, area, i, j, k, min_dist)
+        out[j] = acc
     return out
 
 
@@ -132,24 +137,9 @@ def _bor_kernel(c, n, area, n_r, n_phi, k, min_dist):  # pragma: no cover - comp
     K = np.zeros((n_r, n_r, n_phi), np.complex128)
     for j in numba.prange(n_r):
         for i in range(n_r):
-            src = i * n_phi
             for d in range(n_phi):
-                if i == j and d == 0:
-                    continue
-                tgt = j * n_phi + d
-                dx = c[tgt, 0] - c[src, 0]
-                dy = c[tgt, 1] - c[src, 1]
-                dz = c[tgt, 2] - c[src, 2]
-                proj_i = dx * n[src, 0] + dy * n[src, 1] + dz * n[src, 2]
-                proj_j = -(dx * n[tgt, 0] + dy * n[tgt, 1] + dz * n[tgt, 2])
-                if proj_i <= 0.0 or proj_j <= 0.0:
-                    continue
-                R = np.sqrt(dx * dx + dy * dy + dz * dz)
-                if R < min_dist:
-                    continue
-                kr = k * R
-                w = 2.0 * (proj_i / (4 * np.pi * R * R)) * area[src]
-                K[j, i, d] = complex(np.cos(kr), -np.sin(kr)) * complex(w / R, w * k)
+                if i != j or d != 0:
+                    K[j, i, d] = _pair(c, n, area, i * n_phi, j * n_phi + d, k, min_dist)
     return K
 
 
