@@ -226,6 +226,20 @@ def cmd_dish(args) -> int:
     return 0
 
 
+def cmd_dataset_build(args) -> int:
+    from .dataset import DatasetConfig, build_dataset, load_dataset
+
+    cfg = DatasetConfig.from_file(args.config)
+    out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
+    d = load_dataset(out)
+    n_lm = int((d["label"] < 10).sum())
+    counts = " ".join(f"{n}={int((d['label'] == i).sum())}" for i, n in enumerate(d["class_names"]))
+    print(f"wrote {out}: {len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty) "
+          f"from {cfg.n_scenes} scenes; {counts}; splits train/val/test = "
+          f"{[int((d['split'] == k).sum()) for k in range(3)]}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -284,6 +298,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--element-mm", type=float, default=0.5, help="mesh resolution (default 0.5 mm)")
     d.add_argument("--out", required=True)
     d.set_defaults(func=cmd_dish)
+
+    ds = sub.add_parser("dataset", help="datasets of labelled cochleograms")
+    dsub = ds.add_subparsers(dest="dataset_command", required=True)
+    b = dsub.add_parser("build", help="simulate scenes, run the front end, label and store every echo's cochleogram")
+    b.add_argument("--config", required=True, help="paper, small, or a JSON file (see echomark/dataset/presets)")
+    b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
+    b.add_argument("--workers", type=int, default=1)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_dataset_build)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

@@ -1,0 +1,254 @@
+"""Build a dataset: simulate scenes, run the front end, label every echo candidate, store cochleograms.
+
+Labelling rule: a candidate is the landmark (its class) when it lies within ``label_range_m``
+(default 0.10 m: the echo forms inside the bowl and on the plate, up to ~4 cm behind the rim
+plane the truth refers to) and ``label_angle_deg`` (default 5 deg, the front end's accuracy plus
+the main-lobe width) of the true landmark position; only the strongest such candidate takes the
+label, any other is "empty" (a side lobe or the mount). Every other candidate is "empty".
+
+Composition: all landmark candidates are kept; "empty" candidates are subsampled per scene to
+``empty_per_scene`` (strongest first is not used: a random subset, seeded per scene) so that the
+default config gives the paper's ratio (about 10k reflector and 47k empty cochleograms).
+
+Splits: 64 / 16 / 20 % by scene (no scene in two splits), stratified by the scene's class.
+
+HDF5 layout (``format = "echomark-dataset"``): ``cochleograms`` (N, 40, 106) float32, and per row
+``label`` (int8, 0..9 = class index, 10 = empty), ``orientation_deg`` (NaN for empty),
+``range_m``, ``azimuth_deg``, ``elevation_deg``, ``snr_db``, ``scene`` (int32), ``split``
+(0 train, 1 validation, 2 test), ``temperature_c``, ``humidity_pct``; attributes ``config``
+(JSON), ``class_names`` and ``echomark_version``. Scenes are processed in chunks written to
+``OUT.parts/`` (atomic renames), so an interrupted build resumes; the final file is assembled
+when all chunks exist.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from ..simulate.batch import _is_empty, scene_seed
+from ..simulate.landmarks import PAPER_RADII_MM
+from ..simulate.scene import SceneConfig, random_scene, render
+
+EMPTY = 10
+CLASS_NAMES = tuple(f"R{r}" for r in PAPER_RADII_MM) + ("empty",)
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What to simulate and how to label it (JSON-serialisable)."""
+
+    n_scenes: int = 12000
+    seed: int = 1
+    empty_fraction: float = 0.15
+    empty_per_scene: int = 3
+    label_range_m: float = 0.10
+    label_angle_deg: float = 5.0
+    splits: tuple = (0.64, 0.16, 0.20)
+    grid: str = "2d:181"
+    scene: dict = field(default_factory=dict)  # SceneConfig overrides
+    chunk: int = 50
+
+    def __post_init__(self):
+        if self.n_scenes < 1 or self.chunk < 1 or self.empty_per_scene < 0:
+            raise InputError("n_scenes and chunk must be positive, empty_per_scene not negative")
+        if abs(sum(self.splits) - 1) > 1e-9 or len(self.splits) != 3:
+            raise InputError(f"splits must be three fractions summing to 1, got {self.splits}")
+
+    @classmethod
+    def from_file(cls, path) -> "DatasetConfig":
+        """A JSON config file, or a preset name: ``paper`` (the paper's composition) or ``small`` (CI)."""
+        if str(path) in ("paper", "small"):
+            from importlib import resources
+
+            raw = json.loads(resources.files("echomark.dataset.presets").joinpath(f"{path}.json").read_text())
+            raw["splits"] = tuple(raw.get("splits", (0.64, 0.16, 0.20)))
+            return cls(**raw)
+        path = Path(path)
+        try:
+            raw = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read dataset config ({exc})", "give a JSON file", str(path)) from None
+        unknown = set(raw) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise InputError(f"unknown config keys {sorted(unknown)}", source=str(path))
+        if "splits" in raw:
+            raw["splits"] = tuple(raw["splits"])
+        return cls(**raw)
+
+    def scene_config(self) -> SceneConfig:
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in self.scene.items()}
+        return SceneConfig(**kw)
+
+
+def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
+    """Label per echo: the class index for the one candidate that is the landmark, else EMPTY."""
+    labels = np.full(len(echoes), EMPTY, np.int8)
+    if truth.get("class_index", -1) < 0:
+        return labels
+    from ..dsp.grids import unit_vectors
+
+    u = unit_vectors(truth["azimuth_deg"], truth["elevation_deg"])
+    for i, e in enumerate(echoes):  # strongest first
+        ang = np.rad2deg(np.arccos(np.clip(u @ unit_vectors(e.azimuth_deg, e.elevation_deg), -1, 1)))
+        if abs(e.range_m - truth["range_m"]) <= range_m and ang <= angle_deg:
+            labels[i] = truth["class_index"]
+            break
+    return labels
+
+
+def scene_splits(cfg: DatasetConfig, scenes: np.ndarray, classes: np.ndarray) -> dict:
+    """Split by scene, stratified by the scene's class: per class a seeded permutation of its scenes
+    is cut at the split fractions. Returns {scene: 0 train | 1 validation | 2 test}."""
+    uniq, first = np.unique(scenes, return_index=True)
+    cls = classes[first]
+    out = {}
+    for c in np.unique(cls):
+        members = uniq[cls == c]
+        perm = np.random.default_rng([cfg.seed, int(c) + 100, 2]).permutation(members)
+        n = len(perm)
+        n_train = int(round(cfg.splits[0] * n))
+        n_val = int(round((cfg.splits[0] + cfg.splits[1]) * n)) - n_train
+        for k, s in enumerate(perm):
+            out[int(s)] = 0 if k < n_train else (1 if k < n_train + n_val else 2)
+    return out
+
+
+def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
+    from ..frontend import FrontEnd
+
+    cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
+    scfg = cfg.scene_config()
+    fe = FrontEnd(grid=cfg.grid)
+    rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
+                snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
+    for i in indices:
+        s = scene_seed(cfg.seed, i)
+        scene = random_scene(s, empty=_is_empty(cfg.seed, i, cfg.empty_fraction), config=scfg)
+        res = fe.process(render(scene))
+        echoes = res.echoes
+        labels = label_echoes(echoes, scene.truth, range_m=cfg.label_range_m, angle_deg=cfg.label_angle_deg)
+        keep = list(np.flatnonzero(labels != EMPTY))
+        empties = np.flatnonzero(labels == EMPTY)
+        rng = np.random.default_rng([cfg.seed, i, 3])
+        keep += sorted(rng.permutation(empties)[: cfg.empty_per_scene].tolist())
+        # echoes too close to the record's ends for a cochleogram window are dropped (counted)
+        ok = []
+        for j in keep:
+            try:
+                res._window_starts([echoes[j].range_m])
+                ok.append(j)
+            except InputError:
+                continue
+        if not ok:
+            continue
+        cochs = res.cochleograms([echoes[j] for j in ok])
+        for c, j in zip(cochs, ok):
+            e = echoes[j]
+            rows["cochleograms"].append(c)
+            rows["label"].append(labels[j])
+            rows["orientation_deg"].append(scene.truth.get("orientation_deg", np.nan) if labels[j] != EMPTY
+                                           else np.nan)
+            rows["range_m"].append(e.range_m)
+            rows["azimuth_deg"].append(e.azimuth_deg)
+            rows["elevation_deg"].append(e.elevation_deg)
+            rows["snr_db"].append(e.snr_db)
+            rows["scene"].append(i)
+            rows["temperature_c"].append(scene.temperature_c)
+            rows["humidity_pct"].append(scene.humidity_pct)
+            rows["class_of_scene"].append(scene.truth["class_index"])
+    out = Path(path)
+    tmp = out.with_name(out.name + ".partial.npz")
+    arrays = {k: np.asarray(v, dtype=np.float32 if k not in ("label", "scene", "class_of_scene") else np.int32)
+              for k, v in rows.items()}
+    if not rows["cochleograms"]:
+        arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, out)
+    return str(out)
+
+
+def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: bool = True) -> Path:
+    """Build (or resume building) the dataset file ``out`` (HDF5)."""
+    import h5py
+
+    out = Path(out)
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    for stale in parts.glob("*.partial.npz"):
+        stale.unlink()
+    chunks = [list(range(a, min(a + config.chunk, config.n_scenes))) for a in range(0, config.n_scenes, config.chunk)]
+    paths = [parts / f"chunk_{k:05d}.npz" for k in range(len(chunks))]
+    todo = [(c, p) for c, p in zip(chunks, paths) if not p.exists()]
+    cfg_dict = asdict(config)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", desc="dataset")
+    if workers == 1:
+        for c, p in todo:
+            _process_chunk(cfg_dict, c, str(p))
+            if bar:
+                bar.update()
+    else:
+        import multiprocessing
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for fut in [pool.submit(_process_chunk, cfg_dict, c, str(p)) for c, p in todo]:
+                fut.result()
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    data = {}
+    for p in paths:
+        with np.load(p, allow_pickle=False) as z:
+            for k in z.files:
+                data.setdefault(k, []).append(z[k])
+    data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
+    assign = scene_splits(config, data["scene"], data["class_of_scene"])
+    split = np.array([assign[int(s)] for s in data["scene"]], np.int8)
+    tmp = out.with_name(out.name + ".partial")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["format"] = "echomark-dataset"
+        f.attrs["format_version"] = 1
+        f.attrs["config"] = json.dumps(cfg_dict)
+        f.attrs["class_names"] = json.dumps(CLASS_NAMES)
+        f.attrs["echomark_version"] = __version__
+        f.create_dataset("cochleograms", data=data["cochleograms"].astype(np.float32), compression="gzip",
+                         chunks=(min(256, max(1, len(data["label"]))), 40, 106))
+        f["label"] = data["label"].astype(np.int8)
+        for k in ("orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "temperature_c",
+                  "humidity_pct"):
+            f[k] = data[k].astype(np.float32)
+        f["scene"] = data["scene"].astype(np.int32)
+        f["split"] = split
+    os.replace(tmp, out)
+    return out
+
+
+def load_dataset(path, *, split: int | None = None) -> dict:
+    """Read a dataset (all rows, or one split: 0 train, 1 validation, 2 test) as numpy arrays."""
+    import h5py
+
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"not a readable dataset ({exc})", source=str(path)) from None
+    with f:
+        if f.attrs.get("format") != "echomark-dataset":
+            raise InputError("not an echomark dataset", "build one with `echomark dataset build`", str(path))
+        sel = slice(None) if split is None else np.flatnonzero(f["split"][()] == split)
+        out = {k: f[k][()][sel] for k in f.keys()}
+        out["config"] = json.loads(f.attrs["config"])
+        out["class_names"] = json.loads(f.attrs["class_names"])
+    return out

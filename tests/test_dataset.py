@@ -1,0 +1,66 @@
+"""Dataset building on the CI preset: labels, splits by scene, resumability, provenance."""
+
+import json
+
+import numpy as np
+import pytest
+
+from echomark.dataset import DatasetConfig, build_dataset, label_echoes, load_dataset
+from echomark.dataset.build import EMPTY
+from echomark.dsp.peaks import Echo
+from echomark.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "small.h5"
+    cfg = DatasetConfig.from_file("small")
+    build_dataset(cfg, out, progress=False)
+    return cfg, out
+
+
+def test_labels_splits_and_shapes(small):
+    cfg, out = small
+    d = load_dataset(out)
+    n = len(d["label"])
+    assert d["cochleograms"].shape == (n, 40, 106) and d["cochleograms"].dtype == np.float32
+    lm = d["label"] < EMPTY
+    # most non-empty scenes yield their landmark, labelled with its class, orientation within +/-60
+    n_scenes_lm = len(np.unique(d["scene"][lm]))
+    assert n_scenes_lm >= 0.7 * cfg.n_scenes * (1 - cfg.empty_fraction)
+    assert set(np.unique(d["label"][lm])) <= {0, 1} and np.all(np.abs(d["orientation_deg"][lm]) <= 60)
+    assert np.all(np.isnan(d["orientation_deg"][~lm]))
+    # no scene in two splits, and all three splits used
+    for s in np.unique(d["scene"]):
+        assert len(np.unique(d["split"][d["scene"] == s])) == 1
+    assert set(np.unique(d["split"])) == {0, 1, 2}
+    assert json.loads(json.dumps(d["config"]))["seed"] == cfg.seed
+
+
+def test_build_resumes_and_is_deterministic(small, tmp_path):
+    cfg, out = small
+    ref = load_dataset(out)
+    again = tmp_path / "again.h5"
+    build_dataset(cfg, again, progress=False)
+    parts = sorted((tmp_path / "again.h5.parts").glob("chunk_*.npz"))
+    parts[1].unlink()
+    build_dataset(cfg, again, progress=False)
+    d = load_dataset(again)
+    assert np.array_equal(d["cochleograms"], ref["cochleograms"]) and np.array_equal(d["label"], ref["label"])
+
+
+def test_labelling_rule():
+    truth = dict(class_index=3, range_m=2.0, azimuth_deg=10.0, elevation_deg=0.0)
+    echoes = [Echo(1.0, 10.0, 0.0, 1.0, 30.0), Echo(2.05, 12.0, 0.0, 0.5, 25.0), Echo(2.02, 9.0, 0.0, 0.3, 20.0),
+              Echo(2.0, 30.0, 0.0, 0.2, 15.0)]
+    labels = label_echoes(echoes, truth, range_m=0.1, angle_deg=5.0)
+    assert labels.tolist() == [EMPTY, 3, EMPTY, EMPTY]  # only the strongest match takes the class
+    assert label_echoes(echoes, dict(class_index=-1), range_m=0.1, angle_deg=5.0).tolist() == [EMPTY] * 4
+
+
+def test_bad_configs(tmp_path):
+    with pytest.raises(InputError, match="splits"):
+        DatasetConfig(splits=(0.5, 0.5, 0.5))
+    (tmp_path / "c.json").write_text('{"n_scenes": 5, "colour": "blue"}')
+    with pytest.raises(InputError, match="unknown config keys"):
+        DatasetConfig.from_file(tmp_path / "c.json")
