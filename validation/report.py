@@ -6,8 +6,9 @@
 2. flat disk: PO vs the analytic PO result (on and off axis);
 3. concave caps R = 10, 20 mm: iterated PO (1 and 3 orders) vs the bempp-cl BEM reference in
    validation/bem_reference.json (made by validation/bem_caps.py);
-4. the precomputed tables (far field + exact per-microphone paths) vs the direct near-field
-   computation with every element-to-microphone distance, at 1 m and 2.5 m.
+4. the precomputed tables (monostatic near-field backscatter over range, interpolated, with exact
+   per-microphone paths) vs the direct computation with every element-to-microphone distance, at
+   1.2 m and 2.5 m (between the table's ranges).
 """
 
 from __future__ import annotations
@@ -90,11 +91,11 @@ def table_rows():
     g = ertis_v3d1()
     rows = []
     freqs = np.array([30e3, 45e3, 60e3, 75e3])
-    for radius in (20, 55):
+    for radius in (20, 30):
         dish = Dish.paper(radius)
         scat = dish.scatterer()
         table = dish_table(dish)
-        for rng in (1.0, 2.5):
+        for rng in (1.2, 2.5):
             for gamma in (0.0, 30.0):
                 # the array at distance rng on the x axis facing the dish; the dish turned by gamma
                 R = np.array([[np.cos(np.deg2rad(gamma)), np.sin(np.deg2rad(gamma)), 0],
@@ -109,7 +110,7 @@ def table_rows():
 
                 a = absorption_db_per_m(freqs)[:, None] / 8.686
                 k = 2 * np.pi * freqs[:, None] / C
-                f_tab = np.stack([table([f], gamma)[0] for f in freqs])[:, None]
+                f_tab = np.stack([table([f], gamma, range_m=rng)[0] for f in freqs])[:, None]
                 synth = f_tab * np.exp(-(1j * k + a) * (d_e + d_m[None, :])) / (d_e * d_m[None, :])
                 err = db(synth) - db(direct)
                 ph = np.angle(synth / direct)
@@ -143,7 +144,7 @@ def main():
             if r["orders"] == 3:
                 vals = ", ".join(f"{p['freq_hz'] / 1e3:g} kHz {p['bem_db']:.1f}/{p['po_db']:.1f}" for p in r["per_freq"])
                 lines.append(f"- R {r['radius_mm']:g} mm, {r['incidence_deg']:g} deg: {vals}")
-    lines += ["", "## Tables (far field + exact paths) vs direct near-field PO, per microphone", "",
+    lines += ["", "## Tables (near field over range + exact paths) vs direct near-field PO, per microphone", "",
               "| R (mm) | range (m) | orientation (deg) | RMS level error (dB) | RMS phase error (deg) |",
               "|---|---|---|---|---|"]
     lines += [f"| {r['radius_mm']} | {r['range_m']} | {r['orientation_deg']:g} | {r['rms_level_error_db']:.2f} | "

@@ -282,6 +282,32 @@ def backscatter_far_field(scatterer: Scatterer, freqs_hz, direction, *, orders: 
     return out[:, 0] if np.ndim(direction) == 1 else out
 
 
+def backscatter_near_field(scatterer: Scatterer, freqs_hz, positions, *, orders: int = 3,
+                           temperature_c: float = 20.0) -> np.ndarray:
+    """Monostatic near-field backscatter: source and receiver together at each of ``positions`` (P, 3).
+
+    Returns the "equivalent f" (n_freqs, P): ``p_scat = f_eq exp(-2jkr) / r^2`` for a unit point
+    source at distance r = |position| from the local origin (no absorption). It tends to the
+    far-field f as r grows; all positions of one frequency share one coupling kernel.
+    """
+    pos = np.atleast_2d(np.asarray(positions, dtype=np.float64))
+    c = speed_of_sound(temperature_c)
+    lit = np.stack([scatterer.lit(point=p) for p in pos], axis=1)  # (N, P)
+    d = np.linalg.norm(scatterer.centroids[:, None, :] - pos[None, :, :], axis=2)  # (N, P)
+    r = np.linalg.norm(pos, axis=1)
+    freqs = np.atleast_1d(freqs_hz)
+    out = np.empty((freqs.size, pos.shape[0]), np.complex128)
+    for i, f in enumerate(freqs):
+        k = 2 * np.pi * f / c
+        ps = scatterer.surface_pressure(np.where(lit, np.exp(-1j * k * d) / d, 0), k, orders)
+        ps = np.where(lit, ps, 0)  # the receiver sees what the source sees (monostatic)
+        for j in range(pos.shape[0]):
+            p = _radiate(scatterer.centroids, scatterer.normals, scatterer.areas, np.ascontiguousarray(ps[:, j]),
+                         pos[j:j + 1], k, 0.0)[0]
+            out[i, j] = p * r[j] ** 2 * np.exp(2j * k * r[j])
+    return out
+
+
 def bistatic_near_field(scatterer: Scatterer, freqs_hz, source, receivers, *, orders: int = 3,
                         temperature_c: float = 20.0, humidity_pct: float = 50.0, absorption: bool = True,
                         receiver_visibility_from=None) -> np.ndarray:

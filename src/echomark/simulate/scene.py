@@ -367,7 +367,8 @@ def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int
         table = dish_table(Dish.paper(lm["radius_mm"]))
         scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
         axis = np.asarray(lm["axis"])
-        add_point(np.asarray(lm["position_m"]), lambda P: scale * table(freqs * scale, axis_angle(P, axis)))
+        add_point(np.asarray(lm["position_m"]),
+                  lambda P: scale * table(freqs * scale, axis_angle(P, axis), range_m=float(np.linalg.norm(P - s_pos))))
     # the mount: pan-tilt head (vertical cylinder), column and three legs, as cylinder segments
     head = np.asarray(scene.mount["head_m"])
     z = np.array([0, 0, 1.0])
