@@ -362,14 +362,19 @@ class FrontEnd:
 
         Computed through the same beamformer, envelope and low-pass as the energyscape.
         """
+        das = self._psf_plan[0]
+        return self._point_spread_advances(das.advances(np.atleast_2d(target_units)) - das.advances(source_unit),
+                                           weights)
+
+    def _point_spread_advances(self, adv: np.ndarray, weights) -> np.ndarray:
+        # one batch: every (source, target) pair as its relative advances, plus the on-target row
         das, band, index = self._psf_plan
-        adv = das.advances(np.atleast_2d(target_units)) - das.advances(source_unit)
         adv = np.vstack([adv, np.zeros((1, adv.shape[1]))])
         steered = das.steer_advances(das.prepare(band, weights), adv)
         w = int(np.ceil(self.peak_params["peak_range_m"] * 2 / self.speed_of_sound_m_s * self.envelope_fs_hz))
-        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // self.envelope_q), self.envelope_q, fs_hz=self.fs_hz,
-                          out_fs_hz=self.envelope_fs_hz, cutoff_hz=self.envelope_cutoff_hz, first=index - w,
-                          count=2 * w + 1)
+        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // self.envelope_q), self.envelope_q,
+                          fs_hz=self.fs_hz, out_fs_hz=self.envelope_fs_hz, cutoff_hz=self.envelope_cutoff_hz,
+                          first=index - w, count=2 * w + 1)
         peak = env.max(axis=1)
         return peak[:-1] / peak[-1]
 
@@ -377,17 +382,28 @@ class FrontEnd:
         """Keep-mask over candidates sorted strongest first (see ``sidelobe_rule``)."""
         n = rng.size
         alive = np.ones(n, bool)
+        if n < 2:
+            return alive
+        near_pairs = np.triu(np.abs(rng[:, None] - rng[None, :]) <= self.peak_params["peak_range_m"], k=1)
+        adv = self._psf_plan[0].advances(units)
         margin = 10 ** (self.sidelobe_margin_db / 20)
         # side lobes of several echoes at one range add up (coherently at worst): the prediction at
-        # each candidate is the amplitude sum over the stronger echoes kept so far.
+        # each candidate is the amplitude sum over the stronger echoes kept before it.
         predicted = np.zeros(n)
+        batch = near_pairs.sum() <= 128  # few pairs (2D fan): all point spreads in one call
+        if batch:
+            ii, jj = np.nonzero(near_pairs)
+            psf = np.zeros((n, n))
+            if ii.size:
+                psf[ii, jj] = self._point_spread_advances(adv[jj] - adv[ii], weights)
         for i in range(n):
-            if not alive[i]:
-                continue
             if strength[i] <= predicted[i] * margin:
                 alive[i] = False
                 continue
-            near = np.flatnonzero(alive & (np.arange(n) > i) & (np.abs(rng - rng[i]) <= self.peak_params["peak_range_m"]))
-            if near.size:
-                predicted[near] += strength[i] * self.point_spread(units[i], units[near], weights)
+            if batch:
+                predicted += strength[i] * psf[i]
+            else:  # many candidates (3D grids): only for the echoes that survive, as they come
+                near = np.flatnonzero(near_pairs[i] & alive)
+                if near.size:
+                    predicted[near] += strength[i] * self._point_spread_advances(adv[near] - adv[i], weights)
         return alive
