@@ -152,3 +152,15 @@ def test_dense_and_body_of_revolution_coupling_agree():
     b = backscatter_far_field(dense, f, [1.0, 0, 0], orders=3)
     assert np.allclose(a, b, rtol=1e-6)
     assert np.all(np.abs(a) > 1.5 * np.abs(backscatter_far_field(bor, f, [1.0, 0, 0], orders=1)))
+
+
+def test_propagation_factor_is_delay_absorption_and_spreading():
+    from echomark.simulate.propagation import propagation_factor
+
+    f, d = np.array([30e3, 60e3]), 2.5
+    p = propagation_factor(f, d, temperature_c=25.0, humidity_pct=40.0)
+    alpha = absorption_db_per_m(f, temperature_c=25.0, humidity_pct=40.0)
+    assert np.allclose(np.abs(p), 10 ** (-alpha * d / 20) / d)
+    assert np.allclose(np.angle(p * np.exp(2j * np.pi * f * d / speed_of_sound(25.0))), 0, atol=1e-9)
+    with pytest.raises(InputError):
+        propagation_factor(f, 0.0)

@@ -17,7 +17,6 @@ HDF5 layout (``format = "echomark-recording"``, ``format_version = 1``)::
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -335,9 +334,3 @@ def load_recording(
         return Recording(arr, fs_hz, geometry or ertis_v3d1(), call, 20.0 if temperature_c is None else temperature_c,
                          {"source_format": ext[1:]}, src)
     raise InputError(f"unknown recording type {ext!r}", "use .bin (vendor PDM), .h5 (echomark) or .npy/.npz", src)
-
-
-def warn_bad_channels(rec: Recording, health: ChannelHealth) -> None:
-    """Issue a warning naming bad channels (they are never silently used)."""
-    if health.bad:
-        warnings.warn(f"{rec.source or 'recording'}: {health.describe()}", stacklevel=3)
