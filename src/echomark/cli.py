@@ -240,6 +240,16 @@ def cmd_dataset_build(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from .models.train import train
+
+    r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
+              batch_size=args.batch_size, seed=args.seed, progress=not args.quiet)
+    print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
+          f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -307,6 +317,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=1)
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_dataset_build)
+
+    tr = sub.add_parser("train", help="train the paper's CNN on a dataset (needs the [train] extra: torch)")
+    tr.add_argument("--data", required=True)
+    tr.add_argument("--task", choices=["classify", "orient", "multitask"], required=True)
+    tr.add_argument("--out", required=True, help="run folder (an interrupted run resumes from last.safetensors)")
+    tr.add_argument("--epochs", type=int, default=100)
+    tr.add_argument("--patience", type=int, default=20)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--batch-size", type=int, default=128)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--quiet", action="store_true")
+    tr.set_defaults(func=cmd_train)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

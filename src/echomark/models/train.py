@@ -1,0 +1,196 @@
+"""Training: Adam (lr 1e-3), at most 100 epochs, early stopping with patience 20 on validation,
+best checkpoint kept; class weights from the training frequencies; CSV log; resume; safetensors +
+JSON config; ONNX export. Nothing is ever unpickled: checkpoints are safetensors plus JSON.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+
+EMPTY = 10
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise InputError("training needs torch", 'pip install -e ".[train]" (pins torch==2.13.0, CPU)') from None
+    return torch
+
+
+def _arrays(data: dict, task: str):
+    x = data["cochleograms"].astype(np.float32)
+    y = data["label"].astype(np.int64)
+    o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / 60.0, nan=0.0)
+    if task == "orient":
+        keep = y != EMPTY
+        x, y, o = x[keep], y[keep], o[keep]
+    return x, y, o
+
+
+def _save_state(path: Path, model, optimizer, meta: dict):
+    from safetensors.torch import save_file
+
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    steps = {}
+    for i, (pid, st) in enumerate(optimizer.state_dict()["state"].items()):
+        for k, v in st.items():
+            if k == "step":
+                steps[str(pid)] = float(v)
+            else:
+                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
+    tmp = path.with_name(path.name + ".partial")
+    save_file(tensors, str(tmp), metadata={"meta": json.dumps(dict(meta, optimizer_steps=steps))})
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path, model, optimizer=None) -> dict:
+    from safetensors import safe_open
+
+    torch = _torch()
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["meta"])
+        model.load_state_dict({k[6:]: f.get_tensor(k) for k in f.keys() if k.startswith("model.")})
+        if optimizer is not None and meta.get("optimizer_steps") is not None:
+            sd = optimizer.state_dict()
+            state = {}
+            for pid, step in meta["optimizer_steps"].items():
+                state[int(pid)] = {"step": torch.tensor(step),
+                                   "exp_avg": f.get_tensor(f"optim.{pid}.exp_avg"),
+                                   "exp_avg_sq": f.get_tensor(f"optim.{pid}.exp_avg_sq")}
+            sd["state"] = state
+            optimizer.load_state_dict(sd)
+    return meta
+
+
+def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
+          batch_size: int = 128, seed: int = 0, progress: bool = True) -> dict:
+    """Train one model on the dataset's train split, early-stopped on its validation split."""
+    torch = _torch()
+    from ..dataset import load_dataset
+    from .cnn import LandmarkCNN
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
+    xt, yt, ot = _arrays(tr, task)
+    xv, yv, ov = _arrays(va, task)
+    if len(yt) == 0 or len(yv) == 0:
+        raise InputError("the dataset has an empty train or validation split for this task", source=str(data_path))
+    counts = np.bincount(yt, minlength=11).astype(np.float64)
+    weights = np.where(counts > 0, counts.sum() / (11 * np.maximum(counts, 1)), 0.0)
+    model = LandmarkCNN(task)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
+    config = dict(task=task, epochs=epochs, patience=patience, lr=lr, batch_size=batch_size, seed=seed,
+                  data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
+                  class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
+                  orientation_scale_deg=60.0)
+    start, best, best_epoch = 0, np.inf, -1
+    last = out / "last.safetensors"
+    if last.exists():  # resume
+        meta = _load_state(last, model, opt)
+        start, best, best_epoch = meta["epoch"] + 1, meta["best"], meta["best_epoch"]
+        rng = np.random.default_rng([seed, start])
+    log_path = out / "log.csv"
+    if start == 0:
+        with open(log_path, "w", newline="") as fh:
+            csv.writer(fh).writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_rmse_deg"])
+
+    def loss_of(outputs, y, o):
+        if task == "classify":
+            return ce(outputs, y)
+        lm = y != EMPTY
+        if task == "orient":
+            return torch.mean((outputs - o) ** 2)
+        logits, orient = outputs
+        reg = torch.mean((orient[lm] - o[lm]) ** 2) if lm.any() else torch.zeros(())
+        return ce(logits, y) + reg
+
+    def evaluate(x, y, o):
+        model.eval()
+        with torch.no_grad():
+            outs = model(torch.from_numpy(x))
+            yy, oo = torch.from_numpy(y), torch.from_numpy(o)
+            loss = float(loss_of(outs, yy, oo))
+            acc, rmse = float("nan"), float("nan")
+            logits = outs if task == "classify" else (outs[0] if task == "multitask" else None)
+            if logits is not None:
+                acc = float((logits.argmax(1) == yy).float().mean())
+            orient = outs if task == "orient" else (outs[1] if task == "multitask" else None)
+            if orient is not None:
+                lm = yy != EMPTY
+                if lm.any():
+                    rmse = float(torch.sqrt(torch.mean((orient[lm] - oo[lm]) ** 2)) * 60.0)
+        return loss, acc, rmse
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=epochs, initial=start, unit="epoch", desc=f"train {task}")
+    epoch = start
+    for epoch in range(start, epochs):
+        model.train()
+        order = rng.permutation(len(yt))
+        total = 0.0
+        for b in range(0, len(order), batch_size):
+            idx = order[b:b + batch_size]
+            if len(idx) < 2:
+                continue
+            opt.zero_grad()
+            loss = loss_of(model(torch.from_numpy(xt[idx])), torch.from_numpy(yt[idx]), torch.from_numpy(ot[idx]))
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        vl, vacc, vrmse = evaluate(xv, yv, ov)
+        with open(log_path, "a", newline="") as fh:
+            csv.writer(fh).writerow([epoch, total / len(yt), vl, vacc, vrmse])
+        if vl < best:
+            best, best_epoch = vl, epoch
+            _save_state(out / "model.safetensors", model, opt, dict(config, epoch=epoch, best=best, best_epoch=epoch))
+        _save_state(last, model, opt, dict(config, epoch=epoch, best=best, best_epoch=best_epoch))
+        if bar:
+            bar.update()
+            bar.set_postfix(val_loss=f"{vl:.3f}", acc=f"{vacc:.3f}")
+        if epoch - best_epoch >= patience:
+            break
+    if bar:
+        bar.close()
+    _load_state(out / "model.safetensors", model)
+    (out / "config.json").write_text(json.dumps(dict(config, best_epoch=best_epoch, best_val_loss=best,
+                                                     epochs_run=epoch + 1), indent=1))
+    export_onnx(model, out / "model.onnx")
+    return dict(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch + 1)
+
+
+def export_onnx(model, path) -> None:
+    """ONNX (opset 17) with a dynamic batch axis; outputs ``logits`` and/or ``orientation`` (x 60 deg)."""
+    torch = _torch()
+    model.eval()
+    names = {"classify": ["logits"], "orient": ["orientation"], "multitask": ["logits", "orientation"]}[model.task]
+    torch.onnx.export(model, (torch.zeros(1, 40, 106),), str(path), input_names=["cochleogram"], output_names=names,
+                      dynamic_axes={"cochleogram": {0: "batch"}, **{n: {0: "batch"} for n in names}}, opset_version=17,
+                      dynamo=False)
+
+
+def load_model(run_dir):
+    """A trained model from its safetensors and JSON config (no unpickling)."""
+    from .cnn import LandmarkCNN
+
+    run = Path(run_dir)
+    cfg = json.loads((run / "config.json").read_text())
+    model = LandmarkCNN(cfg["task"])
+    _load_state(run / "model.safetensors", model)
+    model.eval()
+    return model, cfg

@@ -1,0 +1,71 @@
+"""The paper's CNN on the CI preset: it learns, checkpoints are safetensors, ONNX agrees, runs resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+import torch  # noqa: E402  (the [test] extra installs torch==2.13.0, CPU)
+
+from echomark.cli import main  # noqa: E402
+from echomark.dataset import DatasetConfig, build_dataset, load_dataset  # noqa: E402
+from echomark.models.train import load_model  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "small.h5"
+    build_dataset(DatasetConfig.from_file("small"), out, progress=False)
+    return out
+
+
+def _balanced_accuracy(pred, y):
+    return np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)])
+
+
+def test_classifier_learns_well_above_chance(data, tmp_path):
+    run = tmp_path / "cls"
+    assert main(["train", "--data", str(data), "--task", "classify", "--out", str(run), "--epochs", "25", "--batch-size", "16",
+                 "--patience", "25", "--quiet"]) == 0
+    from echomark.models.cnn import LandmarkCNN
+    from echomark.models.train import _load_state
+
+    # the network fits its training data (the last epoch's weights; on 40 scenes the validation
+    # split is too small for the best-by-validation checkpoint to say much)
+    model = LandmarkCNN("classify")
+    _load_state(run / "last.safetensors", model)
+    model.eval()
+    tr = load_dataset(data, split=0)
+    with torch.no_grad():
+        pred = model(torch.from_numpy(tr["cochleograms"])).argmax(1).numpy()
+    n_classes = len(np.unique(tr["label"]))
+    assert _balanced_accuracy(pred, tr["label"]) > 0.8 > 1.5 / n_classes  # chance is 1 / n_classes
+    log = [r.split(",") for r in (run / "log.csv").read_text().splitlines()]
+    assert log[0][:2] == ["epoch", "train_loss"] and len(log) == 26
+    assert float(log[-1][1]) < 0.2 * float(log[1][1])  # the training loss fell five-fold
+    _, cfg = load_model(run)
+    assert cfg["task"] == "classify" and cfg["data_config"]["seed"] == 7
+
+
+def test_onnx_export_matches_torch_and_runs_without_it(data, tmp_path):
+    import onnxruntime as ort
+
+    run = tmp_path / "mt"
+    assert main(["train", "--data", str(data), "--task", "multitask", "--out", str(run), "--epochs", "2",
+                 "--quiet"]) == 0
+    model, _ = load_model(run)
+    x = load_dataset(data, split=2)["cochleograms"][:5]
+    with torch.no_grad():
+        logits, orient = model(torch.from_numpy(x))
+    sess = ort.InferenceSession(str(run / "model.onnx"), providers=["CPUExecutionProvider"])
+    o_logits, o_orient = sess.run(None, {"cochleogram": x})
+    assert np.allclose(o_logits, logits.numpy(), atol=1e-4) and np.allclose(o_orient, orient.numpy(), atol=1e-4)
+
+
+def test_training_resumes_from_the_last_checkpoint(data, tmp_path):
+    run = tmp_path / "resume"
+    main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "2", "--quiet"])
+    main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "4", "--quiet"])
+    rows = (run / "log.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2, 3]
+    assert json.loads((run / "config.json").read_text())["epochs_run"] == 4
