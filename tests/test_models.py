@@ -69,3 +69,20 @@ def test_training_resumes_from_the_last_checkpoint(data, tmp_path):
     rows = (run / "log.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2, 3]
     assert json.loads((run / "config.json").read_text())["epochs_run"] == 4
+
+
+def test_evaluate_writes_the_report(data, tmp_path, capsys):
+    run = tmp_path / "mt"
+    main(["train", "--data", str(data), "--task", "multitask", "--out", str(run), "--epochs", "3", "--batch-size",
+          "16", "--quiet"])
+    rep_dir = tmp_path / "report"
+    assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(rep_dir), "--split", "0"]) == 0
+    rep = json.loads((rep_dir / "report.json").read_text())
+    tr = load_dataset(data, split=0)
+    assert rep["n"] == len(tr["label"]) and 0 <= rep["accuracy"] <= 1
+    cm = np.array(rep["confusion"])
+    assert cm.shape == (11, 11) and cm.sum() == rep["n"]
+    assert np.array_equal(cm.sum(axis=1), np.bincount(tr["label"], minlength=11))
+    assert rep["orientation_rmse_deg"] >= 0
+    for f in ("report.md", "confusion.png", "orientation.png"):
+        assert (rep_dir / f).stat().st_size > 0

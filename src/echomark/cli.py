@@ -250,6 +250,21 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from .models.evaluate import evaluate
+
+    rep = evaluate(args.model, args.data, args.out, split=args.split)
+    parts = [f"{rep['n']} cochleograms"]
+    if "accuracy" in rep:
+        parts.append(f"accuracy {100 * rep['accuracy']:.1f} %")
+        if rep["empty_accuracy"] is not None:
+            parts.append(f"empty {100 * rep['empty_accuracy']:.1f} %")
+    if rep.get("orientation_rmse_deg") is not None:
+        parts.append(f"orientation RMSE {rep['orientation_rmse_deg']:.2f} deg")
+    print(f"wrote {args.out}/report.json and report.md: " + ", ".join(parts))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -329,6 +344,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("evaluate", help="evaluate a trained model (ONNX) on a dataset split: report.json/md, figures")
+    ev.add_argument("--data", required=True)
+    ev.add_argument("--model", required=True, help="run folder from echomark train")
+    ev.add_argument("--out", required=True)
+    ev.add_argument("--split", type=int, default=2, help="0 train, 1 validation, 2 test (default)")
+    ev.set_defaults(func=cmd_evaluate)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

@@ -1,0 +1,153 @@
+"""Evaluation of a trained model on a dataset split: accuracy, per-class precision and recall,
+confusion matrix, orientation RMSE (overall, per class, functional box plot over the true
+orientation), accuracy against range and SNR. Writes report.json, report.md and PNG figures.
+
+Inference runs through the exported ONNX model (onnxruntime), as the detector will.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+EMPTY = 10
+
+
+def predict_onnx(run_dir, cochleograms: np.ndarray, *, batch: int = 512) -> dict:
+    """Run ``run_dir/model.onnx`` on cochleograms (N, 40, 106): dict with ``logits`` and/or
+    ``orientation_deg``."""
+    import onnxruntime as ort
+
+    run = Path(run_dir)
+    path = run / "model.onnx"
+    if not path.exists():
+        raise InputError("no model.onnx in the run folder", "train with `echomark train`", str(run))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    outs = {n: [] for n in names}
+    x = np.ascontiguousarray(cochleograms, dtype=np.float32)
+    for b in range(0, len(x), batch):
+        for n, v in zip(names, sess.run(None, {"cochleogram": x[b:b + batch]})):
+            outs[n].append(v)
+    res = {n: np.concatenate(v) for n, v in outs.items()}
+    if "orientation" in res:
+        res["orientation_deg"] = res.pop("orientation") * 60.0
+    return res
+
+
+def _binned_accuracy(values, correct, edges):
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (values >= lo) & (values < hi)
+        out.append(dict(lo=float(lo), hi=float(hi), n=int(m.sum()),
+                        accuracy=float(correct[m].mean()) if m.any() else None))
+    return out
+
+
+def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
+    """Evaluate the run's model on one split of a dataset (default the test split)."""
+    from ..dataset import load_dataset
+
+    d = load_dataset(data_path, split=split)
+    if len(d["label"]) == 0:
+        raise InputError(f"split {split} of the dataset is empty", source=str(data_path))
+    names = d["class_names"]
+    pred = predict_onnx(run_dir, d["cochleograms"])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    y = d["label"].astype(int)
+    rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)))
+    if "logits" in pred:
+        p = pred["logits"].argmax(1)
+        correct = p == y
+        cm = np.zeros((len(names), len(names)), int)
+        np.add.at(cm, (y, p), 1)
+        per = {}
+        for c, n in enumerate(names):
+            tp, fp, fn = cm[c, c], cm[:, c].sum() - cm[c, c], cm[c, :].sum() - cm[c, c]
+            per[n] = dict(support=int(cm[c].sum()), precision=float(tp / (tp + fp)) if tp + fp else None,
+                          recall=float(tp / (tp + fn)) if tp + fn else None)
+        rep.update(accuracy=float(correct.mean()), empty_accuracy=float(correct[y == EMPTY].mean())
+                   if (y == EMPTY).any() else None, per_class=per, confusion=cm.tolist(),
+                   accuracy_vs_range=_binned_accuracy(d["range_m"], correct, np.arange(0.5, 5.01, 0.5)),
+                   accuracy_vs_snr=_binned_accuracy(d["snr_db"], correct, np.arange(10, 80.1, 10)))
+        _plot_confusion(cm, names, out / "confusion.png")
+    if "orientation_deg" in pred:
+        lm = y != EMPTY
+        err = pred["orientation_deg"][lm] - d["orientation_deg"][lm]
+        rep.update(orientation_rmse_deg=float(np.sqrt(np.mean(err**2))) if lm.any() else None,
+                   orientation_rmse_per_class={names[c]: float(np.sqrt(np.mean(err[y[lm] == c] ** 2)))
+                                               for c in np.unique(y[lm])})
+        if lm.any():
+            _plot_orientation(d["orientation_deg"][lm], pred["orientation_deg"][lm], out / "orientation.png")
+    (out / "report.json").write_text(json.dumps(rep, indent=1))
+    (out / "report.md").write_text(_markdown(rep))
+    return rep
+
+
+def _markdown(rep: dict) -> str:
+    lines = [f"# Evaluation: {rep['run']} on {rep['data']} (split {rep['split']}, {rep['n']} cochleograms)", ""]
+    if "accuracy" in rep:
+        lines += [f"- accuracy: {100 * rep['accuracy']:.1f} %",
+                  f"- accuracy on empty: {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None
+                  else "- no empty cochleograms", "", "| class | support | precision | recall |", "|---|---|---|---|"]
+        for n, v in rep["per_class"].items():
+            f = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
+            lines.append(f"| {n} | {v['support']} | {f(v['precision'])} | {f(v['recall'])} |")
+        lines += ["", "![confusion](confusion.png)"]
+    if rep.get("orientation_rmse_deg") is not None:
+        lines += ["", f"- orientation RMSE: {rep['orientation_rmse_deg']:.2f} deg", "", "![orientation](orientation.png)"]
+    return "\n".join(lines) + "\n"
+
+
+def _plot_confusion(cm, names, path):
+    from ..plotting import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 5.5), dpi=110)
+    norm = cm / np.maximum(cm.sum(axis=1, keepdims=True), 1)
+    ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(names)), names, rotation=60)
+    ax.set_yticks(range(len(names)), names)
+    for i in range(len(names)):
+        for j in range(len(names)):
+            if cm[i, j]:
+                ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7,
+                        color="white" if norm[i, j] > 0.5 else "black")
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0):
+    """Functional box plot over the true orientation: median, 25-75 % and 5-95 % bands of the error."""
+    from ..plotting import _plt
+
+    plt = _plt()
+    edges = np.arange(-60, 60 + bin_deg, bin_deg)
+    centres, q = [], []
+    err = pred_deg - true_deg
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (true_deg >= lo) & (true_deg < hi)
+        if m.sum() >= 3:
+            centres.append(0.5 * (lo + hi))
+            q.append(np.percentile(err[m], [5, 25, 50, 75, 95]))
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    if q:
+        q = np.array(q)
+        ax.fill_between(centres, q[:, 0], q[:, 4], alpha=0.2, label="5-95 %")
+        ax.fill_between(centres, q[:, 1], q[:, 3], alpha=0.4, label="25-75 %")
+        ax.plot(centres, q[:, 2], "k-", label="median")
+    ax.axhline(0, color="grey", lw=0.5)
+    ax.set_xlabel("true orientation (deg)")
+    ax.set_ylabel("prediction error (deg)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
