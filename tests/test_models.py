@@ -86,3 +86,14 @@ def test_evaluate_writes_the_report(data, tmp_path, capsys):
     assert rep["orientation_rmse_deg"] >= 0
     for f in ("report.md", "confusion.png", "orientation.png"):
         assert (rep_dir / f).stat().st_size > 0
+
+
+def test_svm_baseline_on_spectral_features(data, tmp_path, capsys):
+    from echomark.models.svm import spectral_features
+
+    x = load_dataset(data, split=0)["cochleograms"][:3]
+    assert spectral_features(x).shape == (3, 160)
+    assert main(["baseline", "--data", str(data), "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "baseline.json").read_text())
+    assert rep["n_test"] > 0 and 0 <= rep["accuracy"] <= 1
+    assert "SVM baseline: accuracy" in capsys.readouterr().out

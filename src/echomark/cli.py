@@ -265,6 +265,15 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_baseline(args) -> int:
+    from .models.svm import svm_baseline
+
+    rep = svm_baseline(args.data, args.out)
+    print(f"SVM baseline: accuracy {100 * rep['accuracy']:.1f} % on {rep['n_test']} test cochleograms"
+          + (f", empty {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echomark", description=__doc__)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -351,6 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True)
     ev.add_argument("--split", type=int, default=2, help="0 train, 1 validation, 2 test (default)")
     ev.set_defaults(func=cmd_evaluate)
+
+    bl = sub.add_parser("baseline", help="the prior-work SVM on spectral features, same splits (scikit-learn)")
+    bl.add_argument("--data", required=True)
+    bl.add_argument("--out", help="folder for baseline.json")
+    bl.set_defaults(func=cmd_baseline)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

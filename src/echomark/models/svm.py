@@ -1,0 +1,46 @@
+"""The prior-work baseline: an SVM on spectral features of the echo (scikit-learn), same splits.
+
+Features per cochleogram: the band spectrum (mean over frames, 40 values), the band-wise peak
+(40) and the energy-weighted time centroid and spread per band (2 x 40): what a spectral method
+sees, without the image. RBF SVM with balanced class weights, standardised features. It is trained
+and scored in one go (``echomark baseline``); nothing is saved, so nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def spectral_features(cochleograms: np.ndarray) -> np.ndarray:
+    c = np.asarray(cochleograms, dtype=np.float64)
+    t = np.arange(c.shape[2])
+    w = c / np.maximum(c.sum(axis=2, keepdims=True), 1e-12)
+    centroid = (w * t).sum(axis=2)
+    spread = np.sqrt((w * (t - centroid[..., None]) ** 2).sum(axis=2))
+    return np.concatenate([c.mean(axis=2), c.max(axis=2), centroid / c.shape[2], spread / c.shape[2]], axis=1)
+
+
+def svm_baseline(data_path, out_dir=None, *, C: float = 10.0, seed: int = 0) -> dict:
+    """Train on the train split, report accuracy on the test split (and empty accuracy)."""
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    from ..dataset import load_dataset
+
+    tr, te = load_dataset(data_path, split=0), load_dataset(data_path, split=2)
+    clf = make_pipeline(StandardScaler(), SVC(C=C, kernel="rbf", class_weight="balanced", random_state=seed))
+    clf.fit(spectral_features(tr["cochleograms"]), tr["label"])
+    p = clf.predict(spectral_features(te["cochleograms"]))
+    y = te["label"]
+    rep = dict(model="SVM (RBF, balanced) on spectral features", n_train=int(len(tr["label"])), n_test=int(len(y)),
+               accuracy=float(np.mean(p == y)), empty_accuracy=float(np.mean(p[y == 10] == 10)) if (y == 10).any()
+               else None)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "baseline.json").write_text(json.dumps(rep, indent=1))
+    return rep
