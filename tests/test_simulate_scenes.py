@@ -135,3 +135,8 @@ def test_microphone_directivity_and_emitter_response_shape_the_echo():
     directive = render(scene, SensorModel(mic_port_radius_m=0.5e-3)).signals
     sl = slice(int(8.5e-3 * 450e3), int(10e-3 * 450e3))
     assert np.allclose(np.std(directive[:, sl]), np.std(flat[:, sl]), rtol=0.05)
+
+
+def test_class_index_is_the_paper_class_for_a_subset_of_radii():
+    cfg = SceneConfig(classes_mm=(30.0,))
+    assert random_scene(3, config=cfg).truth["class_index"] == 4  # R30 is the fifth class

@@ -189,7 +189,11 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
         to_sensor = s_pos - lm
         heading = np.rad2deg(np.arctan2(to_sensor[1], to_sensor[0]))
         axis = _rot_z(heading + gamma) @ np.array([1.0, 0, 0])
-        landmark = dict(class_index=k, radius_mm=float(config.classes_mm[k]),
+        radius = float(config.classes_mm[k])
+        # the class is the paper's class index whenever the radius is one of the ten (datasets use
+        # those names), else the index within config.classes_mm
+        paper = [float(r) for r in PAPER_RADII_MM]
+        landmark = dict(class_index=paper.index(radius) if radius in paper else k, radius_mm=radius,
                         tolerance_mm=float(rng.normal(0, config.tolerance_mm / 2)), position_m=lm.tolist(),
                         orientation_deg=gamma, axis=axis.tolist())
         mount_top = lm - axis * (Dish.paper(config.classes_mm[k]).depth_m + 0.02)
