@@ -71,7 +71,7 @@ def time_frontend(fe, rec, repeats):
 
 def echomark_das_time_signals(fe, rec):
     plan = fe.plan(rec.n_samples)
-    band = plan.das.prepare(fe.band_spectra(rec.signals, plan))  # noqa: F841
+    band = fe.matched_band(rec.signals, plan)
 
     def run():
         folded = plan.das.beamform(band, fold=plan.n_fft // fe.envelope_q)

@@ -111,6 +111,14 @@ class FrontEndResult:
                              f"window ({lo:.3f}-{hi:.3f} m)")
         return starts
 
+    def can_window(self, range_m: float) -> bool:
+        """Whether an echo at ``range_m`` lies far enough inside the recording for a cochleogram window."""
+        try:
+            self._window_starts([range_m])
+        except InputError:
+            return False
+        return True
+
     def echo_windows(self, echoes=None, *, range_m=None, azimuth_deg=None, elevation_deg=0.0) -> np.ndarray:
         """Steered signals windowed around echoes (see :class:`CochleogramConfig`): (n, window_samples).
 
@@ -281,11 +289,16 @@ class FrontEnd:
         self._plans[n_samples] = plan
         return plan
 
+    def matched_band(self, signals: np.ndarray, plan: _Plan, weights=None) -> tuple:
+        """Matched-filtered channel spectra over the band bins, split for the beamformer
+        (``DelayAndSum.prepare`` layout): the front end's first stage."""
+        spec = sfft.rfft(np.asarray(signals[:, : plan.n_used], dtype=np.float32), plan.n_fft, axis=1, workers=-1)
+        return plan.das.prepare_filtered(spec, plan.mf, weights)
+
     def band_spectra(self, signals: np.ndarray, plan: _Plan) -> np.ndarray:
-        """Matched-filtered channel spectra over the band bins: (n_bins, channels) complex64."""
-        x = np.asarray(signals[:, : plan.n_used], dtype=np.float32)
-        spec = sfft.rfft(x, plan.n_fft, axis=1, workers=-1)[:, plan.das.bins]
-        return np.ascontiguousarray((spec * plan.mf).T)
+        """Matched-filtered spectra of every channel (enabled or not) over the band bins: (n_bins, channels)."""
+        spec = sfft.rfft(np.asarray(signals[:, : plan.n_used], dtype=np.float32), plan.n_fft, axis=1, workers=-1)
+        return np.ascontiguousarray((spec[:, plan.das.bins] * plan.mf).T)
 
     def process(self, recording: Recording | np.ndarray, *, timings: dict | None = None) -> FrontEndResult:
         """Run the front end on one recording (a :class:`Recording` or an array (C, N) at ``fs_hz``).
@@ -315,8 +328,7 @@ class FrontEnd:
             weights[list(excluded)] = 0.0
         plan = self.plan(rec.n_samples)
         lap("validate")
-        spec = sfft.rfft(rec.signals[:, : plan.n_used], plan.n_fft, axis=1, workers=-1)
-        band = plan.das.prepare_filtered(spec, plan.mf, weights)
+        band = self.matched_band(rec.signals, plan, weights)
         lap("matched_filter")
         folded = plan.das.beamform(band, fold=plan.n_fft // self.envelope_q)
         lap("beamform")

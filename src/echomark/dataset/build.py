@@ -140,13 +140,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
         rng = np.random.default_rng([cfg.seed, i, 3])
         keep += sorted(rng.permutation(empties)[: cfg.empty_per_scene].tolist())
         # echoes too close to the record's ends for a cochleogram window are dropped (counted)
-        ok = []
-        for j in keep:
-            try:
-                res._window_starts([echoes[j].range_m])
-                ok.append(j)
-            except InputError:
-                continue
+        ok = [j for j in keep if res.can_window(echoes[j].range_m)]
         if not ok:
             continue
         cochs = res.cochleograms([echoes[j] for j in ok])
