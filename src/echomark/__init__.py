@@ -2,8 +2,9 @@
 
 __version__ = "0.1.0"
 
+from .detect import Detector, Landmark  # noqa: E402
 from .frontend import FrontEnd, FrontEndResult  # noqa: E402
 from .sensor import ArrayGeometry, Call, Recording, ertis_v3d1, load_recording  # noqa: E402
 
-__all__ = ["ArrayGeometry", "Call", "FrontEnd", "FrontEndResult", "Recording", "__version__", "ertis_v3d1",
+__all__ = ["ArrayGeometry", "Call", "Detector", "FrontEnd", "Landmark", "FrontEndResult", "Recording", "__version__", "ertis_v3d1",
            "load_recording"]

@@ -268,9 +268,101 @@ def cmd_evaluate(args) -> int:
 def cmd_baseline(args) -> int:
     from .models.svm import svm_baseline
 
-    rep = svm_baseline(args.data, args.out)
-    print(f"SVM baseline: accuracy {100 * rep['accuracy']:.1f} % on {rep['n_test']} test cochleograms"
-          + (f", empty {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None else ""))
+    rep = svm_baseline(args.data, args.out, test_data=args.test_data or ())
+    for r in [rep] + rep["other_tests"]:
+        print(f"SVM baseline: accuracy {100 * r['accuracy']:.1f} % on {r['n_test']} test cochleograms of {r['data']}"
+              + (f", empty {100 * r['empty_accuracy']:.1f} %" if r["empty_accuracy"] is not None else ""))
+    return 0
+
+
+def _detector(args):
+    from .detect import Detector
+
+    kw = {}
+    if getattr(args, "grid", None):
+        kw["grid"] = args.grid
+    return Detector(args.model, orient_model=getattr(args, "orient_model", None),
+                    min_confidence=args.min_confidence, **kw)
+
+
+def _landmark_line(lm) -> str:
+    o = "   -" if lm.orientation_deg is None else f"{lm.orientation_deg:+5.1f}"
+    flag = "  (low confidence)" if lm.low_confidence else ""
+    return (f"{lm.class_name:>5} {lm.radius_mm:5.0f} mm  range {lm.range_m:5.2f} m  azimuth {lm.azimuth_deg:+6.1f} deg  "
+            f"elevation {lm.elevation_deg:+5.1f} deg  orientation {o} deg  confidence {100 * lm.confidence:5.1f} %  "
+            f"SNR {lm.snr_db:4.1f} dB{flag}")
+
+
+def cmd_detect(args) -> int:
+    from .sensor.recording import load_recording
+
+    det = _detector(args)
+    failed = 0
+    for k, path in enumerate(args.files):
+        try:
+            rec = load_recording(path, fs_hz=args.fs_hz, temperature_c=args.temperature_c)
+            res, found, _ = det.analyse(rec)
+        except EchomarkError as exc:
+            failed += 1
+            print(f"echomark: error: {exc}", file=sys.stderr)
+            if args.json:
+                print(json.dumps({"recording": str(path), "error": str(exc), "landmarks": []}))
+            continue
+        if not res.health.ok:
+            print(f"echomark: warning: {path}: {res.health.describe()}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"recording": str(path), "n_candidates": len(res.echoes),
+                              "landmarks": [lm.to_dict() for lm in found]}))
+        else:
+            print(f"{path}: {len(found)} landmark(s) among {len(res.echoes)} echo candidates")
+            for lm in found:
+                print("  " + _landmark_line(lm))
+        if args.plot:
+            from .plotting import plot_detections
+
+            out = Path(args.plot)
+            if len(args.files) > 1:
+                out = out.with_name(f"{out.stem}_{k:03d}{out.suffix}")
+            coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
+                                   elevation_deg=found[0].elevation_deg) if found else None
+            plot_detections(res, found, out, cochleogram=coch, title=f"{Path(path).name}: {len(found)} landmark(s)")
+            if not args.json:
+                print(f"  wrote {out}")
+    return 2 if failed else 0
+
+
+def cmd_demo(args) -> int:
+    from time import perf_counter
+
+    from .plotting import plot_detections
+    from .simulate.scene import SceneConfig, random_scene, render
+
+    seed = args.seed if args.seed is not None else int(np.random.default_rng().integers(1 << 31))
+    scene = random_scene(seed, config=SceneConfig())
+    t = scene.truth
+    print(f"echomark demo (seed {seed}; rerun with --seed {seed}): a {scene.room_m[0]:.1f} x {scene.room_m[1]:.1f} x "
+          f"{scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, {scene.temperature_c:.1f} C")
+    rec = render(scene)
+    det = _detector(args)
+    t0 = perf_counter()
+    res, found, _ = det.analyse(rec)
+    ms = 1e3 * (perf_counter() - t0)
+    print(f"truth:     {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range {t['range_m']:5.2f} m  azimuth "
+          f"{t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  orientation "
+          f"{t['orientation_deg']:+5.1f} deg")
+    if not found:
+        print("detected:  nothing")
+    for i, lm in enumerate(found):
+        print(("detected: " if i == 0 else "          ") + _landmark_line(lm))
+    hit = [lm for lm in found if abs(lm.range_m - t["range_m"]) <= 0.10 and abs(lm.azimuth_deg - t["azimuth_deg"]) <= 5]
+    verdict = ("correct" if hit and hit[0].class_name == t["class_name"] else
+               f"found at the right place but called {hit[0].class_name}" if hit else "missed")
+    print(f"verdict:   {verdict}; {len(res.echoes)} echo candidates, detector {ms:.0f} ms")
+    coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
+                           elevation_deg=found[0].elevation_deg) if found else None
+    plot_detections(res, found, args.out, truth=t, cochleogram=coch,
+                    title=f"demo seed {seed}: truth {t['class_name']} at {t['range_m']:.2f} m")
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -364,7 +456,28 @@ def build_parser() -> argparse.ArgumentParser:
     bl = sub.add_parser("baseline", help="the prior-work SVM on spectral features, same splits (scikit-learn)")
     bl.add_argument("--data", required=True)
     bl.add_argument("--out", help="folder for baseline.json")
+    bl.add_argument("--test-data", nargs="*", help="more datasets whose test split is scored (e.g. the OOD set)")
     bl.set_defaults(func=cmd_baseline)
+
+    dt = sub.add_parser("detect", help="landmarks (class, size, range, bearing, orientation, confidence) in recordings")
+    dt.add_argument("files", nargs="+", help="recordings: .bin (vendor PDM), .h5 (echomark), .npy/.npz")
+    dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (default: bundled models)")
+    dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
+    dt.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
+    dt.add_argument("--fs-hz", type=float, help="sample rate of .npy input (e.g. 450000)")
+    dt.add_argument("--temperature-c", type=float, help="air temperature (speed of sound; default 20 or the file's)")
+    dt.add_argument("--grid", default=None, help="2d:N (default 2d:181) or 3d:N")
+    dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
+    dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
+    dt.set_defaults(func=cmd_detect)
+
+    dm = sub.add_parser("demo", help="simulate a cluttered room with a random landmark, detect it, print truth "
+                        "beside detection, save a figure")
+    dm.add_argument("--seed", type=int, help="scene seed (default: a random one, printed)")
+    dm.add_argument("--out", default="echomark-demo.png", help="figure path (default echomark-demo.png)")
+    dm.add_argument("--model", help="model folder (default: bundled models)")
+    dm.add_argument("--min-confidence", type=float, default=0.5)
+    dm.set_defaults(func=cmd_demo)
 
     x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
     x.add_argument("out")

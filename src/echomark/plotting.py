@@ -63,3 +63,58 @@ def plot_cochleogram(coch, out, *, title: str = "", centre_frequencies_hz=None, 
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
+
+
+def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochleogram=None,
+                    dynamic_range_db: float = 40.0, title: str = "") -> None:
+    """Energyscape (2D grid: range vs azimuth) with the echo candidates, the detected landmarks
+    and, if given, the true landmark; beside it the cochleogram of the first detection."""
+    plt = _plt()
+    img = result.smoothed
+    db = 20 * np.log10(np.maximum(img / img.max(), 10 ** (-dynamic_range_db / 20)))
+    d = result.directions
+    fig, axes = plt.subplots(1, 2 if cochleogram is not None else 1, figsize=(12 if cochleogram is not None else 7, 5),
+                             dpi=110, squeeze=False)
+    ax = axes[0, 0]
+    if d.kind == "2d":
+        m = ax.pcolormesh(d.azimuth_deg, result.range_m, db.T, shading="nearest", cmap="magma",
+                          vmin=-dynamic_range_db, vmax=0)
+        ax.set_xlabel("azimuth (deg, + = left)")
+        ax.set_ylabel("range (m)")
+        pos = lambda o: (o["azimuth_deg"], o["range_m"])  # noqa: E731
+    else:
+        m = ax.scatter(d.azimuth_deg, d.elevation_deg, c=db.max(axis=1), cmap="magma", s=12,
+                       vmin=-dynamic_range_db, vmax=0)
+        ax.set_xlabel("azimuth (deg)")
+        ax.set_ylabel("elevation (deg)")
+        pos = lambda o: (o["azimuth_deg"], o["elevation_deg"])  # noqa: E731
+    for e in result.echoes:
+        ax.plot(*pos(e.to_dict()), "c+", ms=7, mew=1)
+    for lm in landmarks:
+        x, y = pos(lm.to_dict())
+        ax.plot(x, y, "o", mfc="none", mec="lime" if not lm.low_confidence else "yellow", ms=14, mew=2)
+        ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%"
+                    + ("" if lm.orientation_deg is None else f", {lm.orientation_deg:+.0f} deg"),
+                    (x, y), color="lime", xytext=(8, 8), textcoords="offset points", fontsize=9)
+    if truth and truth.get("class_index", -1) >= 0:
+        ax.plot(*pos(truth), "wx", ms=10, mew=2, label=f"truth {truth.get('class_name', '')}")
+        ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(m, ax=ax, label="dB re max")
+    ax.set_title(title or f"energyscape: {len(result.echoes)} candidates, {len(landmarks)} landmarks")
+    if cochleogram is not None:
+        ax2 = axes[0, 1]
+        fc = result.frontend.gammatone_bank.centre_frequencies_hz
+        n_bands, n_frames = cochleogram.shape
+        frame_s = result.frontend.cochleogram_config.hop_samples / result.frontend.fs_hz
+        im = ax2.imshow(cochleogram, origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=1,
+                        extent=[0, n_frames * frame_s * 1e3, 0, n_bands])
+        ticks = np.arange(0, n_bands, 8)
+        ax2.set_yticks(ticks + 0.5)
+        ax2.set_yticklabels([f"{fc[t] / 1e3:.0f}" for t in ticks])
+        ax2.set_ylabel("centre frequency (kHz)")
+        ax2.set_xlabel("time in window (ms)")
+        ax2.set_title("cochleogram of the first detection" if landmarks else "cochleogram of the strongest echo")
+        fig.colorbar(im, ax=ax2, label="normalised level")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)

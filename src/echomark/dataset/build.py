@@ -38,6 +38,9 @@ from ..simulate.landmarks import PAPER_RADII_MM
 from ..simulate.scene import SceneConfig, random_scene, render
 
 EMPTY = 10
+#: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
+#: (larger, deader rooms, 3.0-3.6 m, off-axis bearings, hot humid air, more clutter: all outside ``paper``)
+PRESETS = ("paper", "small", "ood")
 CLASS_NAMES = tuple(f"R{r}" for r in PAPER_RADII_MM) + ("empty",)
 
 
@@ -64,8 +67,8 @@ class DatasetConfig:
 
     @classmethod
     def from_file(cls, path) -> "DatasetConfig":
-        """A JSON config file, or a preset name: ``paper`` (the paper's composition) or ``small`` (CI)."""
-        if str(path) in ("paper", "small"):
+        """A JSON config file, or a preset name: ``paper`` (the paper's composition), ``small`` (CI) or ``ood``."""
+        if str(path) in PRESETS:
             from importlib import resources
 
             raw = json.loads(resources.files("echomark.dataset.presets").joinpath(f"{path}.json").read_text())

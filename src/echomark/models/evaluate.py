@@ -76,6 +76,14 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
                    accuracy_vs_range=_binned_accuracy(d["range_m"], correct, np.arange(0.5, 5.01, 0.5)),
                    accuracy_vs_snr=_binned_accuracy(d["snr_db"], correct, np.arange(10, 80.1, 10)))
         _plot_confusion(cm, names, out / "confusion.png")
+        from .calibrate import calibrated_probabilities, reliability
+
+        cfg_path = Path(run_dir) / "config.json"
+        temperature = float(json.loads(cfg_path.read_text()).get("temperature", 1.0)) if cfg_path.exists() else 1.0
+        raw = reliability(calibrated_probabilities(pred["logits"]), y)
+        cal = reliability(calibrated_probabilities(pred["logits"], temperature), y)
+        rep.update(temperature=temperature, ece_uncalibrated=raw["ece"], ece=cal["ece"], reliability=cal["bins"])
+        _plot_reliability(cal["bins"], raw["bins"], out / "reliability.png")
     if "orientation_deg" in pred:
         lm = y != EMPTY
         err = pred["orientation_deg"][lm] - d["orientation_deg"][lm]
@@ -98,7 +106,10 @@ def _markdown(rep: dict) -> str:
         for n, v in rep["per_class"].items():
             f = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
             lines.append(f"| {n} | {v['support']} | {f(v['precision'])} | {f(v['recall'])} |")
-        lines += ["", "![confusion](confusion.png)"]
+        lines += ["", "![confusion](confusion.png)", "",
+                  f"- confidence calibration: temperature {rep['temperature']:.3f} (fitted on validation); expected "
+                  f"calibration error {100 * rep['ece']:.2f} % (uncalibrated {100 * rep['ece_uncalibrated']:.2f} %)",
+                  "", "![reliability](reliability.png)"]
     if rep.get("orientation_rmse_deg") is not None:
         lines += ["", f"- orientation RMSE: {rep['orientation_rmse_deg']:.2f} deg", "", "![orientation](orientation.png)"]
     return "\n".join(lines) + "\n"
@@ -147,6 +158,27 @@ def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0):
     ax.axhline(0, color="grey", lw=0.5)
     ax.set_xlabel("true orientation (deg)")
     ax.set_ylabel("prediction error (deg)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_reliability(bins, raw_bins, path):
+    """Reliability diagram: accuracy against confidence per bin, calibrated and raw."""
+    from ..plotting import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5), dpi=110)
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, label="perfect")
+    for b, style, label in ((raw_bins, "o--", "uncalibrated"), (bins, "s-", "temperature-scaled")):
+        pts = [(x["confidence"], x["accuracy"]) for x in b if x["n"] > 0]
+        if pts:
+            ax.plot(*zip(*pts), style, label=label)
+    ax.set_xlabel("confidence")
+    ax.set_ylabel("accuracy")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path)

@@ -23,22 +23,38 @@ def spectral_features(cochleograms: np.ndarray) -> np.ndarray:
     return np.concatenate([c.mean(axis=2), c.max(axis=2), centroid / c.shape[2], spread / c.shape[2]], axis=1)
 
 
-def svm_baseline(data_path, out_dir=None, *, C: float = 10.0, seed: int = 0) -> dict:
-    """Train on the train split, report accuracy on the test split (and empty accuracy)."""
+def svm_baseline(data_path, out_dir=None, *, test_data=(), C: float = 10.0, max_train: int | None = 30000,
+                 seed: int = 0) -> dict:
+    """Train on the train split, report accuracy on the test split (and empty accuracy), and on the
+    test split of every dataset in ``test_data`` (e.g. the out-of-distribution set).
+
+    ``max_train``: an RBF SVM costs O(n^2) in memory and time; above this many training rows a
+    seeded, class-stratified subsample is used (recorded in the report as ``n_train``).
+    """
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
     from sklearn.svm import SVC
 
     from ..dataset import load_dataset
 
-    tr, te = load_dataset(data_path, split=0), load_dataset(data_path, split=2)
+    tr = load_dataset(data_path, split=0)
+    x, y = spectral_features(tr["cochleograms"]), tr["label"]
+    if max_train is not None and len(y) > max_train:
+        rng = np.random.default_rng(seed)
+        keep = np.concatenate([rng.permutation(np.flatnonzero(y == c))[: int(round(max_train * np.mean(y == c)))]
+                               for c in np.unique(y)])
+        x, y = x[keep], y[keep]
     clf = make_pipeline(StandardScaler(), SVC(C=C, kernel="rbf", class_weight="balanced", random_state=seed))
-    clf.fit(spectral_features(tr["cochleograms"]), tr["label"])
-    p = clf.predict(spectral_features(te["cochleograms"]))
-    y = te["label"]
-    rep = dict(model="SVM (RBF, balanced) on spectral features", n_train=int(len(tr["label"])), n_test=int(len(y)),
-               accuracy=float(np.mean(p == y)), empty_accuracy=float(np.mean(p[y == 10] == 10)) if (y == 10).any()
-               else None)
+    clf.fit(x, y)
+
+    def score(path):
+        te = load_dataset(path, split=2)
+        p, yt = clf.predict(spectral_features(te["cochleograms"])), te["label"]
+        return dict(data=str(path), n_test=int(len(yt)), accuracy=float(np.mean(p == yt)),
+                    empty_accuracy=float(np.mean(p[yt == 10] == 10)) if (yt == 10).any() else None)
+
+    rep = dict(model="SVM (RBF, balanced) on spectral features", n_train=int(len(y)), **score(data_path),
+               other_tests=[score(p) for p in test_data])
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

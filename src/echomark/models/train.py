@@ -119,8 +119,9 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
 
     def evaluate(x, y, o):
         model.eval()
-        with torch.no_grad():
-            outs = model(torch.from_numpy(x))
+        with torch.no_grad():  # in batches: one pass over 10k cochleograms would need GBs of activations
+            parts = [model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
+            outs = torch.cat(parts) if task != "multitask" else tuple(torch.cat(p) for p in zip(*parts))
             yy, oo = torch.from_numpy(y), torch.from_numpy(o)
             loss = float(loss_of(outs, yy, oo))
             acc, rmse = float("nan"), float("nan")
@@ -168,8 +169,17 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     if bar:
         bar.close()
     _load_state(out / "model.safetensors", model)
+    extra = {}
+    if task != "orient":  # confidence calibration on the validation split (temperature scaling)
+        from .calibrate import fit_temperature
+
+        model.eval()
+        with torch.no_grad():
+            logits = [model(torch.from_numpy(xv[b:b + 1024])) for b in range(0, len(xv), 1024)]
+            logits = torch.cat([z if task == "classify" else z[0] for z in logits]).numpy()
+        extra["temperature"] = fit_temperature(logits, yv)
     (out / "config.json").write_text(json.dumps(dict(config, best_epoch=best_epoch, best_val_loss=best,
-                                                     epochs_run=epoch + 1), indent=1))
+                                                     epochs_run=epoch + 1, **extra), indent=1))
     export_onnx(model, out / "model.onnx")
     return dict(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch + 1)
 

@@ -119,6 +119,21 @@ def cache_dir() -> Path:
     return Path(os.environ.get("ECHOMARK_CACHE", Path.home() / ".cache" / "echomark")) / "tables"
 
 
+def bundled_dir() -> Path:
+    """The tables shipped in the package (every shape the default scenes use), read before the cache."""
+    return Path(__file__).parent / "data" / "tables"
+
+
+#: tables already read in this process (a scene needs ~6; reading NPZ each time cost ~15 % of a scene)
+_LOADED: dict = {}
+_SOURCES: dict = {}
+
+
+def loaded_table_files() -> dict:
+    """{file name: path} of every table this process has used (``validation/bundle_tables.py``)."""
+    return dict(_SOURCES)
+
+
 def _key(meta: dict) -> str:
     return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -130,13 +145,21 @@ def cached_table(kind: str, params: dict, build, *, freqs_hz=DEFAULT_FREQS_HZ, a
                 freqs=[float(freqs_hz[0]), float(freqs_hz[-1]), int(len(freqs_hz))],
                 angles=[float(angles_deg[0]), float(angles_deg[-1]), int(len(angles_deg))],
                 ranges=None if ranges_m is None else [float(r) for r in ranges_m])
-    path = cache_dir() / f"{kind}-{_key(meta)}.npz"
-    if path.exists():
-        return BackscatterTable.load(path)
+    name = f"{kind}-{_key(meta)}.npz"
+    if name in _LOADED:
+        return _LOADED[name]
+    for path in (bundled_dir() / name, cache_dir() / name):
+        if path.exists():
+            _LOADED[name] = BackscatterTable.load(path)
+            _SOURCES[name] = path
+            return _LOADED[name]
     table = compute_table(build(), freqs_hz=freqs_hz, angles_deg=angles_deg, orders=orders, ranges_m=ranges_m,
                           meta=meta)
+    path = cache_dir() / name
     table.save(path)
-    return BackscatterTable.load(path)  # exactly what later runs will read (float32 storage)
+    _SOURCES[name] = path
+    _LOADED[name] = BackscatterTable.load(path)  # exactly what later runs will read (float32 storage)
+    return _LOADED[name]
 
 
 def dish_table(dish: Dish, **kw) -> BackscatterTable:

@@ -1,0 +1,246 @@
+"""The real-time landmark detector: a recording in, landmarks out.
+
+:class:`Detector` runs the front end (matched filter, delay-and-sum, energyscape, echo
+candidates), takes a cochleogram of every candidate, and classifies them all in one batch with
+ONNX Runtime (torch is not needed at run time). A candidate whose most probable class is a dish
+becomes a :class:`Landmark`; the orientation network then gives its orientation.
+
+Confidence is the classifier's softmax probability of the reported class after temperature
+scaling (a single temperature fitted on the validation split when the model was trained, see
+:func:`echomark.models.calibrate.fit_temperature`); its reliability on the test split is in the
+evaluation report. Detections below ``min_confidence`` are still returned, marked
+``low_confidence``; a robot that wants only confident ones filters on it.
+
+Models are folders written by ``echomark train`` (``model.onnx`` + ``config.json``). The
+detector loads either one folder (a ``classify`` or ``multitask`` run) or a bundle folder holding
+``classify/`` and ``orient/`` runs; by default the bundle shipped in the package
+(``echomark/models/bundled``), trained on the ``paper`` simulated dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from .errors import InputError
+from .frontend import FrontEnd, FrontEndResult
+from .sensor.recording import Recording, load_recording
+
+EMPTY = 10
+
+
+def bundled_model_dir() -> Path:
+    """The models shipped in the package (classify + orient, trained on the ``paper`` preset)."""
+    return Path(__file__).parent / "models" / "bundled"
+
+
+@dataclass(frozen=True)
+class Landmark:
+    """A detected landmark (sensor frame: x forward, azimuth toward +y, elevation toward +z)."""
+
+    class_name: str
+    radius_mm: float
+    range_m: float
+    azimuth_deg: float
+    elevation_deg: float
+    orientation_deg: float | None
+    confidence: float
+    snr_db: float
+    low_confidence: bool
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _OnnxRun:
+    """One exported run: its ONNX session, config and output names."""
+
+    def __init__(self, run_dir: Path):
+        import onnxruntime as ort
+
+        cfg_path, onnx_path = run_dir / "config.json", run_dir / "model.onnx"
+        if not cfg_path.exists() or not onnx_path.exists():
+            raise InputError("a model folder needs model.onnx and config.json",
+                             "give a folder written by `echomark train`, or a bundle with classify/ and orient/",
+                             str(run_dir))
+        try:
+            self.config = json.loads(cfg_path.read_text())
+        except ValueError as exc:
+            raise InputError(f"config.json is not JSON ({exc})", source=str(cfg_path)) from None
+        self.task = self.config.get("task")
+        if self.task not in ("classify", "orient", "multitask"):
+            raise InputError(f"unknown task {self.task!r} in config.json", source=str(cfg_path))
+        opts = ort.SessionOptions()
+        # two cores: one intra-op thread leaves the other to the next measurement's front end
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        self.temperature = float(self.config.get("temperature", 1.0))
+        self.path = run_dir
+
+    def __call__(self, x: np.ndarray) -> dict:
+        return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+class Detector:
+    """Find, classify and orient dish landmarks in recordings.
+
+    Parameters
+    ----------
+    model : path, optional
+        A run folder (``classify`` or ``multitask``) or a bundle folder with ``classify/`` and
+        ``orient/``; default the bundled models.
+    orient_model : path, optional
+        A separate orientation run, used with a ``classify`` model.
+    min_confidence : float, default 0.5
+        Detections below it are returned with ``low_confidence=True``.
+    front_end : FrontEnd, optional
+        Default: one built for each recording's geometry, call, rate and temperature (cached).
+    **front_end_kwargs
+        Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``).
+
+    Examples
+    --------
+    >>> from echomark import Detector
+    >>> from echomark.simulate import random_scene, render
+    >>> det = Detector()
+    >>> landmarks = det.detect(render(random_scene(3)))  # doctest: +SKIP
+    >>> [(l.class_name, round(l.range_m, 2)) for l in landmarks]  # doctest: +SKIP
+    [('R35', 1.87)]
+    """
+
+    def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,
+                 front_end: FrontEnd | None = None, **front_end_kwargs):
+        if not 0 <= min_confidence <= 1:
+            raise InputError(f"min_confidence must be within 0..1, got {min_confidence}")
+        root = Path(model) if model is not None else bundled_model_dir()
+        if not root.is_dir():
+            raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
+        if (root / "config.json").exists():
+            self.classifier = _OnnxRun(root)
+            self.orienter = _OnnxRun(Path(orient_model)) if orient_model is not None else None
+        else:
+            if not (root / "classify").is_dir():
+                raise InputError("not a model folder: no config.json and no classify/ inside",
+                                 "give a run folder from `echomark train`, or a bundle with classify/ and orient/",
+                                 str(root))
+            self.classifier = _OnnxRun(root / "classify")
+            orient = Path(orient_model) if orient_model is not None else root / "orient"
+            self.orienter = _OnnxRun(orient) if orient.is_dir() else None
+        if self.classifier.task == "orient":
+            raise InputError("the main model regresses orientation only; a classifier is needed",
+                             "give a classify or multitask run (and the orient run as orient_model)",
+                             str(self.classifier.path))
+        if self.orienter is not None and self.orienter.task == "classify":
+            raise InputError("orient_model is a classifier", source=str(self.orienter.path))
+        if self.classifier.task == "multitask" and orient_model is None:
+            self.orienter = None  # the multitask run's own head gives the orientation
+        self.class_names = list(self.classifier.config.get("class_names",
+                                                           [f"R{r}" for r in range(10, 60, 5)] + ["empty"]))
+        if len(self.class_names) != EMPTY + 1 or self.class_names[EMPTY] != "empty":
+            raise InputError(f"the model's classes {self.class_names} are not ten dishes + 'empty'",
+                             source=str(self.classifier.path))
+        self.min_confidence = float(min_confidence)
+        self._front_end = front_end
+        self._front_end_kwargs = front_end_kwargs
+        self._front_ends: dict = {}
+
+    # -- the pipeline --------------------------------------------------------------------------
+    def front_end_for(self, rec: Recording) -> FrontEnd:
+        """The front end used for this recording (built once per geometry / call / rate / temperature)."""
+        if self._front_end is not None:
+            return self._front_end
+        import hashlib
+
+        g, call = rec.geometry, rec.call
+        h = hashlib.sha1(np.ascontiguousarray(g.positions_m, np.float64).tobytes())
+        h.update(np.asarray(g.enabled if g.enabled is not None else [], bool).tobytes())
+        h.update(np.asarray(g.emitter_m, np.float64).tobytes())
+        if call is not None:
+            h.update(np.ascontiguousarray(call.samples).tobytes())
+        key = (h.hexdigest(), float(rec.fs_hz), round(float(rec.temperature_c), 1))
+        fe = self._front_ends.get(key)
+        if fe is None:
+            if len(self._front_ends) > 8:
+                self._front_ends.clear()
+            fe = self._front_ends[key] = FrontEnd.for_recording(rec, **self._front_end_kwargs)
+        return fe
+
+    def analyse(self, recording) -> tuple[FrontEndResult, list[Landmark], dict]:
+        """Like :meth:`detect`, also returning the front end's result and every candidate's
+        class probabilities (``{"echoes": [...], "probabilities": (n, 11)}``)."""
+        rec = self._as_recording(recording)
+        res = self.front_end_for(rec).process(rec)
+        echoes = [e for e in res.echoes if res.can_window(e.range_m)]
+        if not echoes:
+            return res, [], dict(echoes=[], probabilities=np.zeros((0, EMPTY + 1), np.float32))
+        x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
+        out = self.classifier(x)
+        prob = _softmax(out["logits"].astype(np.float64) / self.classifier.temperature)
+        cls = prob.argmax(axis=1)
+        hits = np.flatnonzero(cls != EMPTY)
+        orient = None
+        if hits.size:
+            if self.orienter is not None:
+                orient = self.orienter(x[hits])["orientation"] * self.orienter.config.get("orientation_scale_deg", 60)
+            elif "orientation" in out:
+                orient = out["orientation"][hits] * self.classifier.config.get("orientation_scale_deg", 60)
+        found = []
+        for k, i in enumerate(hits):
+            e, c = echoes[i], int(cls[i])
+            name = self.class_names[c]
+            conf = float(prob[i, c])
+            found.append(Landmark(class_name=name, radius_mm=float(name[1:]), range_m=float(e.range_m),
+                                  azimuth_deg=float(e.azimuth_deg), elevation_deg=float(e.elevation_deg),
+                                  orientation_deg=None if orient is None else float(orient[k]), confidence=conf,
+                                  snr_db=float(e.snr_db), low_confidence=conf < self.min_confidence))
+        found = _suppress_duplicates(found)
+        return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32))
+
+    def detect(self, recording) -> list[Landmark]:
+        """Landmarks in one recording (a :class:`Recording`, a path to ``.bin``/``.h5``/``.npy``/
+        ``.npz``, or an array (32, N) at 450 kHz), most confident first."""
+        return self.analyse(recording)[1]
+
+    def detect_stream(self, recordings: Iterable) -> Iterator[list[Landmark]]:
+        """Landmarks of each recording of a sequence, lazily, in order (one front end reused)."""
+        for rec in recordings:
+            yield self.detect(rec)
+
+    @staticmethod
+    def _as_recording(recording) -> Recording:
+        if isinstance(recording, Recording):
+            return recording
+        if isinstance(recording, (str, Path)):
+            return load_recording(recording)
+        if isinstance(recording, np.ndarray):
+            return Recording(recording, 450e3)
+        raise InputError(f"cannot detect in a {type(recording).__name__}",
+                         "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (32, N) at 450 kHz")
+
+
+def _suppress_duplicates(found: list[Landmark], *, range_m: float = 0.10, angle_deg: float = 5.0) -> list[Landmark]:
+    """One landmark per place: of detections within the dataset's labelling tolerance of each
+    other (the same dish seen as a bowl echo and a plate echo), the most confident is kept."""
+    from .dsp.grids import unit_vectors
+
+    found = sorted(found, key=lambda l: -l.confidence)
+    kept: list[Landmark] = []
+    for lm in found:
+        u = unit_vectors(lm.azimuth_deg, lm.elevation_deg)
+        if not any(abs(lm.range_m - k.range_m) <= range_m and
+                   np.rad2deg(np.arccos(np.clip(u @ unit_vectors(k.azimuth_deg, k.elevation_deg), -1, 1))) <= angle_deg
+                   for k in kept):
+            kept.append(lm)
+    return kept

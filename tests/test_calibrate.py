@@ -1,0 +1,38 @@
+"""Temperature scaling recovers a known temperature; the ECE of calibrated probabilities is small."""
+
+import numpy as np
+import pytest
+from scipy.special import softmax
+
+from echomark.models.calibrate import calibrated_probabilities, fit_temperature, reliability
+
+
+def _draw(t_true, n=20000, k=11, seed=0):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, 3, (n, k))
+    p = softmax(z / t_true, axis=1)  # the labels really are drawn from softmax(z / T)
+    y = (p.cumsum(axis=1) > rng.random((n, 1))).argmax(axis=1)
+    return z, y
+
+
+@pytest.mark.parametrize("t_true", [0.5, 1.0, 2.5])
+def test_fit_temperature_recovers_the_true_temperature(t_true):
+    z, y = _draw(t_true)
+    assert fit_temperature(z, y) == pytest.approx(t_true, rel=0.05)
+
+
+def test_calibrated_probabilities_have_small_ece_and_raw_ones_do_not():
+    z, y = _draw(2.5)
+    raw = reliability(calibrated_probabilities(z), y)
+    cal = reliability(calibrated_probabilities(z, fit_temperature(z, y)), y)
+    assert cal["ece"] < 0.02 < 0.1 < raw["ece"]  # logits 2.5x too sharp are badly over-confident
+    assert sum(b["n"] for b in cal["bins"]) == len(y)
+    # in every populated bin accuracy follows confidence
+    for b in cal["bins"]:
+        if b["n"] > 500:
+            assert abs(b["accuracy"] - b["confidence"]) < 0.05
+
+
+def test_fit_temperature_rejects_mismatched_inputs():
+    with pytest.raises(ValueError):
+        fit_temperature(np.zeros((3, 2)), np.zeros(4, int))
