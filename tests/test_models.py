@@ -84,7 +84,9 @@ def test_evaluate_writes_the_report(data, tmp_path, capsys):
     assert cm.shape == (11, 11) and cm.sum() == rep["n"]
     assert np.array_equal(cm.sum(axis=1), np.bincount(tr["label"], minlength=11))
     assert rep["orientation_rmse_deg"] >= 0
-    for f in ("report.md", "confusion.png", "orientation.png"):
+    assert 0 <= rep["ece"] <= 1 and rep["temperature"] == json.loads((run / "config.json").read_text())["temperature"]
+    assert sum(b["n"] for b in rep["reliability"]) == rep["n"]
+    for f in ("report.md", "confusion.png", "orientation.png", "reliability.png"):
         assert (rep_dir / f).stat().st_size > 0
 
 

@@ -71,10 +71,31 @@ def _load_state(path: Path, model, optimizer=None) -> dict:
     return meta
 
 
-def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
-          batch_size: int = 128, seed: int = 0, progress: bool = True) -> dict:
-    """Train one model on the dataset's train split, early-stopped on its validation split."""
+def bf16_supported() -> bool:
+    """Whether this CPU runs bfloat16 convolutions natively (AVX512-BF16 / AMX, via oneDNN)."""
     torch = _torch()
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
+          batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
+          progress: bool = True) -> dict:
+    """Train one model on the dataset's train split, early-stopped on its validation split.
+
+    ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
+    optimizer and the exported model stay float32), ``"fp32"`` does not, ``"auto"`` picks bf16 where
+    the CPU has native bfloat16 (about 1.6x faster per epoch on an AMX Xeon, with channels-last).
+    ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
+    best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
+    """
+    import time
+    torch = _torch()
+    if precision not in ("auto", "fp32", "bf16"):
+        raise InputError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
     from ..dataset import load_dataset
     from .cnn import LandmarkCNN
 
@@ -89,12 +110,17 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
         raise InputError("the dataset has an empty train or validation split for this task", source=str(data_path))
     counts = np.bincount(yt, minlength=11).astype(np.float64)
     weights = np.where(counts > 0, counts.sum() / (11 * np.maximum(counts, 1)), 0.0)
-    model = LandmarkCNN(task)
+    # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
+    model = LandmarkCNN(task).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+
+    def autocast():
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16)
     ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
     config = dict(task=task, epochs=epochs, patience=patience, lr=lr, batch_size=batch_size, seed=seed,
                   data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
                   class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
+                  precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
                   orientation_scale_deg=60.0)
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
@@ -105,7 +131,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     log_path = out / "log.csv"
     if start == 0:
         with open(log_path, "w", newline="") as fh:
-            csv.writer(fh).writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_rmse_deg"])
+            csv.writer(fh).writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_rmse_deg", "epoch_s"])
 
     def loss_of(outputs, y, o):
         if task == "classify":
@@ -120,7 +146,9 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     def evaluate(x, y, o):
         model.eval()
         with torch.no_grad():  # in batches: one pass over 10k cochleograms would need GBs of activations
-            parts = [model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
+            with autocast():
+                parts = [model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
+            parts = [p.float() if task != "multitask" else tuple(q.float() for q in p) for p in parts]
             outs = torch.cat(parts) if task != "multitask" else tuple(torch.cat(p) for p in zip(*parts))
             yy, oo = torch.from_numpy(y), torch.from_numpy(o)
             loss = float(loss_of(outs, yy, oo))
@@ -140,8 +168,9 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
         from tqdm import tqdm
 
         bar = tqdm(total=epochs, initial=start, unit="epoch", desc=f"train {task}")
-    epoch = start
+    epoch, stopped_by, t_start = start, "epochs", time.perf_counter()
     for epoch in range(start, epochs):
+        t_epoch = time.perf_counter()
         model.train()
         order = rng.permutation(len(yt))
         total = 0.0
@@ -150,13 +179,16 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
             if len(idx) < 2:
                 continue
             opt.zero_grad()
-            loss = loss_of(model(torch.from_numpy(xt[idx])), torch.from_numpy(yt[idx]), torch.from_numpy(ot[idx]))
+            with autocast():
+                outs = model(torch.from_numpy(xt[idx]))
+            outs = outs.float() if task != "multitask" else tuple(o.float() for o in outs)
+            loss = loss_of(outs, torch.from_numpy(yt[idx]), torch.from_numpy(ot[idx]))
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
         vl, vacc, vrmse = evaluate(xv, yv, ov)
         with open(log_path, "a", newline="") as fh:
-            csv.writer(fh).writerow([epoch, total / len(yt), vl, vacc, vrmse])
+            csv.writer(fh).writerow([epoch, total / len(yt), vl, vacc, vrmse, round(time.perf_counter() - t_epoch, 2)])
         if vl < best:
             best, best_epoch = vl, epoch
             _save_state(out / "model.safetensors", model, opt, dict(config, epoch=epoch, best=best, best_epoch=epoch))
@@ -165,6 +197,10 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
             bar.update()
             bar.set_postfix(val_loss=f"{vl:.3f}", acc=f"{vacc:.3f}")
         if epoch - best_epoch >= patience:
+            stopped_by = "patience"
+            break
+        if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s and epoch + 1 < epochs:
+            stopped_by = "time_limit"
             break
     if bar:
         bar.close()
@@ -179,7 +215,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
             logits = torch.cat([z if task == "classify" else z[0] for z in logits]).numpy()
         extra["temperature"] = fit_temperature(logits, yv)
     (out / "config.json").write_text(json.dumps(dict(config, best_epoch=best_epoch, best_val_loss=best,
-                                                     epochs_run=epoch + 1, **extra), indent=1))
+                                                     epochs_run=epoch + 1, stopped_by=stopped_by, **extra), indent=1))
     export_onnx(model, out / "model.onnx")
     return dict(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch + 1)
 
