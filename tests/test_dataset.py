@@ -28,6 +28,9 @@ def test_labels_splits_and_shapes(small):
     # most non-empty scenes yield their landmark, labelled with its class, orientation within +/-60
     n_scenes_lm = len(np.unique(d["scene"][lm]))
     assert n_scenes_lm >= 0.7 * cfg.n_scenes * (1 - cfg.empty_fraction)
+    # every landmark scene either gave its landmark's row or is listed as missed by the front end
+    assert n_scenes_lm + len(d["missed_landmark_scenes"]) == d["n_landmark_scenes"]
+    assert not set(d["missed_landmark_scenes"]) & set(d["scene"][lm].tolist())
     assert set(np.unique(d["label"][lm])) <= {0, 1} and np.all(np.abs(d["orientation_deg"][lm]) <= 60)
     assert np.all(np.isnan(d["orientation_deg"][~lm]))
     # no scene in two splits, and all three splits used

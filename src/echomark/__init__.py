@@ -2,9 +2,27 @@
 
 __version__ = "0.1.0"
 
+
+def code_version() -> str:
+    """The package version, plus the git commit (and ``.dirty``) when run from a checkout: what
+    datasets and models record as the code that made them."""
+    import subprocess
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__}+g{commit}" + (".dirty" if dirty else "") if commit else __version__
+
+
 from .detect import Detector, Landmark  # noqa: E402
 from .frontend import FrontEnd, FrontEndResult  # noqa: E402
 from .sensor import ArrayGeometry, Call, Recording, ertis_v3d1, load_recording  # noqa: E402
 
-__all__ = ["ArrayGeometry", "Call", "Detector", "FrontEnd", "Landmark", "FrontEndResult", "Recording", "__version__", "ertis_v3d1",
-           "load_recording"]
+__all__ = ["ArrayGeometry", "Call", "Detector", "FrontEnd", "FrontEndResult", "Landmark", "Recording", "__version__",
+           "code_version", "ertis_v3d1", "load_recording"]

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, code_version
 from ..errors import InputError
 from ..simulate.batch import _is_empty, scene_seed
 from ..simulate.landmarks import PAPER_RADII_MM
@@ -132,6 +132,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     fe = FrontEnd(grid=cfg.grid)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
+    missed = []
     for i in indices:
         s = scene_seed(cfg.seed, i)
         scene = random_scene(s, empty=_is_empty(cfg.seed, i, cfg.empty_fraction), config=scfg)
@@ -144,6 +145,8 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
         keep += sorted(rng.permutation(empties)[: cfg.empty_per_scene].tolist())
         # echoes too close to the record's ends for a cochleogram window are dropped (counted)
         ok = [j for j in keep if res.can_window(echoes[j].range_m)]
+        if scene.truth["class_index"] >= 0 and not any(labels[j] != EMPTY for j in ok):
+            missed.append(i)  # no (windowable) candidate at the landmark
         if not ok:
             continue
         cochs = res.cochleograms([echoes[j] for j in ok])
@@ -167,6 +170,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
               for k, v in rows.items()}
     if not rows["cochleograms"]:
         arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
+    arrays["missed_scenes"] = np.asarray(missed, np.int32)
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
     return str(out)
@@ -211,6 +215,7 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
             for k in z.files:
                 data.setdefault(k, []).append(z[k])
     data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
+    missed = data.pop("missed_scenes", np.zeros(0, np.int32))
     assign = scene_splits(config, data["scene"], data["class_of_scene"])
     split = np.array([assign[int(s)] for s in data["scene"]], np.int8)
     tmp = out.with_name(out.name + ".partial")
@@ -220,6 +225,11 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
         f.attrs["config"] = json.dumps(cfg_dict)
         f.attrs["class_names"] = json.dumps(CLASS_NAMES)
         f.attrs["echomark_version"] = __version__
+        f.attrs["code_version"] = code_version()
+        # scenes with a landmark for which no echo candidate lay within the labelling tolerance
+        f.attrs["missed_landmark_scenes"] = json.dumps([int(v) for v in missed])
+        f.attrs["n_landmark_scenes"] = int(sum(not _is_empty(config.seed, i, config.empty_fraction)
+                                               for i in range(config.n_scenes)))
         f.create_dataset("cochleograms", data=data["cochleograms"].astype(np.float32), compression="gzip",
                          chunks=(min(256, max(1, len(data["label"]))), 40, 106))
         f["label"] = data["label"].astype(np.int8)
@@ -248,4 +258,7 @@ def load_dataset(path, *, split: int | None = None) -> dict:
         out = {k: f[k][()][sel] for k in f.keys()}
         out["config"] = json.loads(f.attrs["config"])
         out["class_names"] = json.loads(f.attrs["class_names"])
+        out["missed_landmark_scenes"] = json.loads(f.attrs.get("missed_landmark_scenes", "[]"))
+        out["n_landmark_scenes"] = int(f.attrs.get("n_landmark_scenes", -1))
+        out["code_version"] = str(f.attrs.get("code_version", f.attrs.get("echomark_version", "")))
     return out

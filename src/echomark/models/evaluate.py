@@ -60,7 +60,8 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     y = d["label"].astype(int)
-    rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)))
+    rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)),
+               front_end_missed_scenes=len(d["missed_landmark_scenes"]), landmark_scenes=d["n_landmark_scenes"])
     if "logits" in pred:
         p = pred["logits"].argmax(1)
         correct = p == y
@@ -98,7 +99,9 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
 
 
 def _markdown(rep: dict) -> str:
-    lines = [f"# Evaluation: {rep['run']} on {rep['data']} (split {rep['split']}, {rep['n']} cochleograms)", ""]
+    lines = [f"# Evaluation: {rep['run']} on {rep['data']} (split {rep['split']}, {rep['n']} cochleograms)", "",
+             f"- scenes (all splits) where the front end gave no candidate at the landmark: "
+             f"{rep['front_end_missed_scenes']} of {rep['landmark_scenes']}", ""]
     if "accuracy" in rep:
         lines += [f"- accuracy: {100 * rep['accuracy']:.1f} %",
                   f"- accuracy on empty: {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None
