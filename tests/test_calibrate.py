@@ -33,6 +33,10 @@ def test_calibrated_probabilities_have_small_ece_and_raw_ones_do_not():
             assert abs(b["accuracy"] - b["confidence"]) < 0.05
 
 
-def test_fit_temperature_rejects_mismatched_inputs():
+def test_fit_temperature_rejects_bad_inputs_and_stays_in_bounds():
     with pytest.raises(ValueError):
         fit_temperature(np.zeros((3, 2)), np.zeros(4, int))
+    with pytest.raises(ValueError, match="NaN"):
+        fit_temperature(np.full((3, 2), np.nan), np.zeros(3, int))
+    z = np.array([[2.0, -2.0], [-2.0, 2.0]] * 10)  # perfectly separated: the NLL wants T -> 0
+    assert fit_temperature(z, np.array([0, 1] * 10)) == pytest.approx(0.5, abs=1e-3)

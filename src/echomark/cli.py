@@ -297,17 +297,21 @@ def _landmark_line(lm) -> str:
 def cmd_detect(args) -> int:
     from .sensor.recording import load_recording
 
+    from .sensor.geometry import load_layout
+
     det = _detector(args)
+    geometry = load_layout(args.layout) if args.layout else None
     failed = 0
     for k, path in enumerate(args.files):
         try:
-            rec = load_recording(path, fs_hz=args.fs_hz, temperature_c=args.temperature_c)
+            rec = load_recording(path, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
             res, found, _ = det.analyse(rec)
-        except EchomarkError as exc:
+        except Exception as exc:  # one bad file must not stop a batch; say which and why, go on
             failed += 1
-            print(f"echomark: error: {exc}", file=sys.stderr)
+            msg = str(exc) if isinstance(exc, EchomarkError) else f"{path}: {type(exc).__name__}: {exc}"
+            print(f"echomark: error: {msg}", file=sys.stderr)
             if args.json:
-                print(json.dumps({"recording": str(path), "error": str(exc), "landmarks": []}))
+                print(json.dumps({"recording": str(path), "error": msg, "landmarks": []}))
             continue
         if not res.health.ok:
             print(f"echomark: warning: {path}: {res.health.describe()}", file=sys.stderr)
@@ -345,6 +349,7 @@ def cmd_demo(args) -> int:
           f"{scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, {scene.temperature_c:.1f} C")
     rec = render(scene)
     det = _detector(args)
+    det.analyse(rec)  # the first call builds the front end's plan for this temperature
     t0 = perf_counter()
     res, found, _ = det.analyse(rec)
     ms = 1e3 * (perf_counter() - t0)
@@ -355,10 +360,20 @@ def cmd_demo(args) -> int:
         print("detected:  nothing")
     for i, lm in enumerate(found):
         print(("detected: " if i == 0 else "          ") + _landmark_line(lm))
-    hit = [lm for lm in found if abs(lm.range_m - t["range_m"]) <= 0.10 and abs(lm.azimuth_deg - t["azimuth_deg"]) <= 5]
+    from .dataset.build import DatasetConfig
+    from .dsp.grids import unit_vectors
+
+    tol = DatasetConfig()  # the dataset's labelling rule decides what is "at the landmark"
+    u = unit_vectors(t["azimuth_deg"], t["elevation_deg"])
+    hit = [lm for lm in found if abs(lm.range_m - t["range_m"]) <= tol.label_range_m and
+           np.rad2deg(np.arccos(np.clip(u @ unit_vectors(lm.azimuth_deg, lm.elevation_deg), -1, 1)))
+           <= tol.label_angle_deg]
     verdict = ("correct" if hit and hit[0].class_name == t["class_name"] else
                f"found at the right place but called {hit[0].class_name}" if hit else "missed")
-    print(f"verdict:   {verdict}; {len(res.echoes)} echo candidates, detector {ms:.0f} ms")
+    extra = len(found) - (1 if hit else 0)
+    if extra:
+        verdict += f", and {extra} other detection(s) elsewhere"
+    print(f"verdict:   {verdict}; {len(res.echoes)} echo candidates, detector {ms:.0f} ms per measurement")
     coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                            elevation_deg=found[0].elevation_deg) if found else None
     plot_detections(res, found, args.out, truth=t, cochleogram=coch,
@@ -469,6 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
     dt.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
     dt.add_argument("--fs-hz", type=float, help="sample rate of .npy input (e.g. 450000)")
+    dt.add_argument("--layout", default=None, help="ertis-v3d1 (default) or a layout CSV")
     dt.add_argument("--temperature-c", type=float, help="air temperature (speed of sound; default 20 or the file's)")
     dt.add_argument("--grid", default=None, help="2d:N (default 2d:181) or 3d:N")
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")

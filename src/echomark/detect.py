@@ -80,7 +80,13 @@ class _OnnxRun:
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
-        self.temperature = float(self.config.get("temperature", 1.0))
+        t = self.config.get("temperature", 1.0)
+        if not isinstance(t, (int, float)) or not 0 < t < np.inf:
+            raise InputError(f"temperature {t!r} in config.json is not a positive number",
+                             "retrain, or set it to 1.0 (uncalibrated confidence)", str(cfg_path))
+        self.temperature = float(t)
+        self.calibrated = "temperature" in self.config
+        self.fs_hz = float(self.config.get("fs_hz", 450e3))
         self.path = run_dir
 
     def __call__(self, x: np.ndarray) -> dict:
@@ -148,8 +154,12 @@ class Detector:
             self.orienter = None  # the multitask run's own head gives the orientation
         self.class_names = list(self.classifier.config.get("class_names",
                                                            [f"R{r}" for r in range(10, 60, 5)] + ["empty"]))
-        if len(self.class_names) != EMPTY + 1 or self.class_names[EMPTY] != "empty":
-            raise InputError(f"the model's classes {self.class_names} are not ten dishes + 'empty'",
+        try:
+            self.radii_mm = [float(n[1:]) for n in self.class_names[:EMPTY]]
+        except (TypeError, ValueError):
+            self.radii_mm = []
+        if len(self.class_names) != EMPTY + 1 or self.class_names[EMPTY] != "empty" or len(self.radii_mm) != EMPTY:
+            raise InputError(f"the model's classes {self.class_names} are not ten dishes R<mm> + 'empty'",
                              source=str(self.classifier.path))
         self.min_confidence = float(min_confidence)
         self._front_end = front_end
@@ -169,6 +179,7 @@ class Detector:
         h.update(np.asarray(g.emitter_m, np.float64).tobytes())
         if call is not None:
             h.update(np.ascontiguousarray(call.samples).tobytes())
+            h.update(np.array([call.f_low_hz, call.f_high_hz]).tobytes())
         key = (h.hexdigest(), float(rec.fs_hz), round(float(rec.temperature_c), 1))
         fe = self._front_ends.get(key)
         if fe is None:
@@ -177,10 +188,16 @@ class Detector:
             fe = self._front_ends[key] = FrontEnd.for_recording(rec, **self._front_end_kwargs)
         return fe
 
-    def analyse(self, recording) -> tuple[FrontEndResult, list[Landmark], dict]:
+    def analyse(self, recording, *, fs_hz: float | None = None, geometry=None
+                ) -> tuple[FrontEndResult, list[Landmark], dict]:
         """Like :meth:`detect`, also returning the front end's result and every candidate's
         class probabilities (``{"echoes": [...], "probabilities": (n, 11)}``)."""
-        rec = self._as_recording(recording)
+        rec = self._as_recording(recording, fs_hz=fs_hz, geometry=geometry)
+        if abs(rec.fs_hz - self.classifier.fs_hz) > 1e-6 * self.classifier.fs_hz:
+            # the cochleogram window and frames are counted in samples: another rate is another image
+            raise InputError(f"recording at {rec.fs_hz:.0f} Hz; the models take {self.classifier.fs_hz:.0f} Hz",
+                             "resample the recording (scipy.signal.resample_poly) or train models at its rate",
+                             rec.source)
         res = self.front_end_for(rec).process(rec)
         echoes = [e for e in res.echoes if res.can_window(e.range_m)]
         if not echoes:
@@ -201,33 +218,39 @@ class Detector:
             e, c = echoes[i], int(cls[i])
             name = self.class_names[c]
             conf = float(prob[i, c])
-            found.append(Landmark(class_name=name, radius_mm=float(name[1:]), range_m=float(e.range_m),
+            found.append(Landmark(class_name=name, radius_mm=self.radii_mm[c], range_m=float(e.range_m),
                                   azimuth_deg=float(e.azimuth_deg), elevation_deg=float(e.elevation_deg),
                                   orientation_deg=None if orient is None else float(orient[k]), confidence=conf,
                                   snr_db=float(e.snr_db), low_confidence=conf < self.min_confidence))
         found = _suppress_duplicates(found)
         return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32))
 
-    def detect(self, recording) -> list[Landmark]:
-        """Landmarks in one recording (a :class:`Recording`, a path to ``.bin``/``.h5``/``.npy``/
-        ``.npz``, or an array (32, N) at 450 kHz), most confident first."""
-        return self.analyse(recording)[1]
+    def detect(self, recording, *, fs_hz: float | None = None, geometry=None) -> list[Landmark]:
+        """Landmarks in one recording, most confident first.
 
-    def detect_stream(self, recordings: Iterable) -> Iterator[list[Landmark]]:
+        ``recording``: a :class:`Recording`, a path to ``.bin`` / ``.h5`` / ``.npy`` / ``.npz``, or an
+        array (channels, samples). Arrays and ``.npy`` files need ``fs_hz`` (450 kHz for the
+        bundled models); ``geometry`` (an :class:`ArrayGeometry`) for layouts other than v3D1.
+        """
+        return self.analyse(recording, fs_hz=fs_hz, geometry=geometry)[1]
+
+    def detect_stream(self, recordings: Iterable, **kw) -> Iterator[list[Landmark]]:
         """Landmarks of each recording of a sequence, lazily, in order (one front end reused)."""
         for rec in recordings:
-            yield self.detect(rec)
+            yield self.detect(rec, **kw)
 
     @staticmethod
-    def _as_recording(recording) -> Recording:
+    def _as_recording(recording, *, fs_hz=None, geometry=None) -> Recording:
         if isinstance(recording, Recording):
             return recording
         if isinstance(recording, (str, Path)):
-            return load_recording(recording)
+            return load_recording(recording, fs_hz=fs_hz, geometry=geometry)
         if isinstance(recording, np.ndarray):
-            return Recording(recording, 450e3)
+            if fs_hz is None:
+                raise InputError("an array recording needs its sample rate", "pass fs_hz=450e3 (or its rate)")
+            return Recording(recording, fs_hz, **({} if geometry is None else dict(geometry=geometry)))
         raise InputError(f"cannot detect in a {type(recording).__name__}",
-                         "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (32, N) at 450 kHz")
+                         "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (channels, samples)")
 
 
 def _suppress_duplicates(found: list[Landmark], *, range_m: float = 0.10, angle_deg: float = 5.0) -> list[Landmark]:

@@ -71,7 +71,9 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
     and, if given, the true landmark; beside it the cochleogram of the first detection."""
     plt = _plt()
     img = result.smoothed
-    db = 20 * np.log10(np.maximum(img / img.max(), 10 ** (-dynamic_range_db / 20)))
+    peak = float(img.max()) if img.size else 0.0
+    db = (20 * np.log10(np.maximum(img / peak, 10 ** (-dynamic_range_db / 20))) if peak > 0
+          else np.full(img.shape, -dynamic_range_db))  # a silent recording: a blank image, no warning
     d = result.directions
     fig, axes = plt.subplots(1, 2 if cochleogram is not None else 1, figsize=(12 if cochleogram is not None else 7, 5),
                              dpi=110, squeeze=False)

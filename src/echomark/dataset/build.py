@@ -171,6 +171,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     if not rows["cochleograms"]:
         arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
     arrays["missed_scenes"] = np.asarray(missed, np.int32)
+    arrays["code_version"] = np.array(code_version())  # per chunk: a resumed build may mix code versions
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
     return str(out)
@@ -209,11 +210,14 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
                     bar.update()
     if bar:
         bar.close()
-    data = {}
+    data, versions = {}, set()
     for p in paths:
         with np.load(p, allow_pickle=False) as z:
             for k in z.files:
-                data.setdefault(k, []).append(z[k])
+                if k == "code_version":
+                    versions.add(str(z[k]))
+                else:
+                    data.setdefault(k, []).append(z[k])
     data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
     missed = data.pop("missed_scenes", np.zeros(0, np.int32))
     assign = scene_splits(config, data["scene"], data["class_of_scene"])
@@ -225,7 +229,7 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
         f.attrs["config"] = json.dumps(cfg_dict)
         f.attrs["class_names"] = json.dumps(CLASS_NAMES)
         f.attrs["echomark_version"] = __version__
-        f.attrs["code_version"] = code_version()
+        f.attrs["code_version"] = "; ".join(sorted(versions)) or code_version()
         # scenes with a landmark for which no echo candidate lay within the labelling tolerance
         f.attrs["missed_landmark_scenes"] = json.dumps([int(v) for v in missed])
         f.attrs["n_landmark_scenes"] = int(sum(not _is_empty(config.seed, i, config.empty_fraction)

@@ -14,8 +14,14 @@ from scipy.optimize import minimize_scalar
 from scipy.special import log_softmax, softmax
 
 
+T_BOUNDS = (0.5, 20.0)
+
+
 def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
-    """The temperature in [0.05, 20] minimising the NLL of ``softmax(logits / T)``.
+    """The temperature in [0.5, 20] minimising the NLL of ``softmax(logits / T)``.
+
+    The lower bound keeps a validation split the network separates perfectly from driving T to
+    zero (every confidence would then be exactly 1 and nothing could be flagged as uncertain).
 
     >>> z = np.array([[4.0, 0.0], [4.0, 0.0], [0.0, 4.0], [4.0, 0.0]]); y = np.array([0, 1, 1, 0])
     >>> round(fit_temperature(z, y), 2) > 1  # over-confident logits are softened
@@ -25,11 +31,13 @@ def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
     y = np.asarray(labels, dtype=np.int64)
     if z.ndim != 2 or len(z) != len(y) or len(y) == 0:
         raise ValueError(f"need logits (N, K) and N labels, got {z.shape} and {y.shape}")
+    if not np.all(np.isfinite(z)):
+        raise ValueError("logits contain NaN or infinity: the network diverged; retrain (lower --lr)")
 
     def nll(log_t):
         return -np.mean(log_softmax(z / np.exp(log_t), axis=1)[np.arange(len(y)), y])
 
-    res = minimize_scalar(nll, bounds=(np.log(0.05), np.log(20.0)), method="bounded", options=dict(xatol=1e-4))
+    res = minimize_scalar(nll, bounds=(np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])), method="bounded", options=dict(xatol=1e-4))
     return float(np.exp(res.x))
 
 

@@ -35,7 +35,9 @@ def predict_onnx(run_dir, cochleograms: np.ndarray, *, batch: int = 512) -> dict
             outs[n].append(v)
     res = {n: np.concatenate(v) for n, v in outs.items()}
     if "orientation" in res:
-        res["orientation_deg"] = res.pop("orientation") * 60.0
+        cfg_path = run / "config.json"
+        scale = json.loads(cfg_path.read_text()).get("orientation_scale_deg", 60.0) if cfg_path.exists() else 60.0
+        res["orientation_deg"] = res.pop("orientation") * scale
     return res
 
 

@@ -122,7 +122,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
                   class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
                   precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
                   code_version=code_version(), data_code_version=tr.get("code_version"),
-                  orientation_scale_deg=60.0)
+                  orientation_scale_deg=60.0, fs_hz=450e3)
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
     if last.exists():  # resume
