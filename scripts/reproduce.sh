@@ -20,7 +20,5 @@ for run in classify orient multitask; do
 done
 echomark baseline --data "$DATA/paper.h5" --test-data "$DATA/ood.h5" --out "$RUNS/svm"
 # ship the two networks in the package (what echomark.Detector loads by default)
-for run in classify orient; do
-  mkdir -p "src/echomark/models/bundled/$run"
-  cp "$RUNS/$run"/{model.onnx,model.safetensors,config.json,log.csv} "src/echomark/models/bundled/$run/"
-done
+python scripts/bundle_models.py "$RUNS"
+python scripts/results_table.py "$RUNS"

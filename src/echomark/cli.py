@@ -245,7 +245,8 @@ def cmd_train(args) -> int:
 
     r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
-              time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min, progress=not args.quiet)
+              time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
+              orientation=args.orientation, progress=not args.quiet)
     print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
           f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
     return 0
@@ -462,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                     help="bf16 autocast where the CPU has native bfloat16 (auto), or force one")
     tr.add_argument("--time-limit-min", type=float, help="stop after the epoch that passes this many minutes")
+    tr.add_argument("--orientation", choices=["signed", "unsigned"], default="signed",
+                    help="regress the turn (signed, the paper's target) or its magnitude |turn|")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
 

@@ -40,7 +40,15 @@ def bundled_model_dir() -> Path:
 
 @dataclass(frozen=True)
 class Landmark:
-    """A detected landmark (sensor frame: x forward, azimuth toward +y, elevation toward +z)."""
+    """A detected landmark (sensor frame: x forward, azimuth toward +y, elevation toward +z).
+
+    ``orientation_deg``: the dish's turn about the vertical away from facing the sensor, as the
+    orientation model regresses it; the bundled model gives its magnitude |turn| in 0..60 deg
+    (``Detector.orientation_target == "unsigned"``: a mirror-symmetric dish turned +g or -g
+    echoes alike, so one echo cannot tell the sign). ``None`` without an orientation model.
+    ``confidence``: the calibrated probability of ``class_name``; ``low_confidence`` when it is
+    below the detector's ``min_confidence``.
+    """
 
     class_name: str
     radius_mm: float
@@ -162,6 +170,9 @@ class Detector:
             raise InputError(f"the model's classes {self.class_names} are not ten dishes R<mm> + 'empty'",
                              source=str(self.classifier.path))
         self.min_confidence = float(min_confidence)
+        orient_cfg = (self.orienter or self.classifier).config
+        self.orientation_target = orient_cfg.get("orientation_target", "signed") if (
+            self.orienter is not None or self.classifier.task == "multitask") else None
         self._front_end = front_end
         self._front_end_kwargs = front_end_kwargs
         self._front_ends: dict = {}

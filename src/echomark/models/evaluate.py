@@ -74,8 +74,11 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
             tp, fp, fn = cm[c, c], cm[:, c].sum() - cm[c, c], cm[c, :].sum() - cm[c, c]
             per[n] = dict(support=int(cm[c].sum()), precision=float(tp / (tp + fp)) if tp + fp else None,
                           recall=float(tp / (tp + fn)) if tp + fn else None)
+        recalls = [v["recall"] for v in per.values() if v["recall"] is not None]
         rep.update(accuracy=float(correct.mean()), empty_accuracy=float(correct[y == EMPTY].mean())
-                   if (y == EMPTY).any() else None, per_class=per, confusion=cm.tolist(),
+                   if (y == EMPTY).any() else None,
+                   dish_accuracy=float(correct[y != EMPTY].mean()) if (y != EMPTY).any() else None,
+                   balanced_accuracy=float(np.mean(recalls)) if recalls else None, per_class=per, confusion=cm.tolist(),
                    accuracy_vs_range=_binned_accuracy(d["range_m"], correct, np.arange(0.5, 5.01, 0.5)),
                    accuracy_vs_snr=_binned_accuracy(d["snr_db"], correct, np.arange(10, 80.1, 10)))
         _plot_confusion(cm, names, out / "confusion.png")
@@ -89,12 +92,19 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
         _plot_reliability(cal["bins"], raw["bins"], out / "reliability.png")
     if "orientation_deg" in pred:
         lm = y != EMPTY
-        err = pred["orientation_deg"][lm] - d["orientation_deg"][lm]
-        rep.update(orientation_rmse_deg=float(np.sqrt(np.mean(err**2))) if lm.any() else None,
+        cfg_path = Path(run_dir) / "config.json"
+        target = json.loads(cfg_path.read_text()).get("orientation_target", "signed") if cfg_path.exists() else "signed"
+        true = d["orientation_deg"][lm] if target == "signed" else np.abs(d["orientation_deg"][lm])
+        err = pred["orientation_deg"][lm] - true
+        # |gamma| is what one echo can tell (mirror symmetry); scored for every model
+        err_mag = np.abs(pred["orientation_deg"][lm]) - np.abs(d["orientation_deg"][lm])
+        rep.update(orientation_target=target, orientation_rmse_deg=float(np.sqrt(np.mean(err**2))) if lm.any() else None,
+                   orientation_magnitude_rmse_deg=float(np.sqrt(np.mean(err_mag**2))) if lm.any() else None,
                    orientation_rmse_per_class={names[c]: float(np.sqrt(np.mean(err[y[lm] == c] ** 2)))
                                                for c in np.unique(y[lm])})
         if lm.any():
-            _plot_orientation(d["orientation_deg"][lm], pred["orientation_deg"][lm], out / "orientation.png")
+            _plot_orientation(true, pred["orientation_deg"][lm], out / "orientation.png",
+                              lo_deg=-60.0 if target == "signed" else 0.0)
     (out / "report.json").write_text(json.dumps(rep, indent=1))
     (out / "report.md").write_text(_markdown(rep))
     return rep
@@ -107,7 +117,11 @@ def _markdown(rep: dict) -> str:
     if "accuracy" in rep:
         lines += [f"- accuracy: {100 * rep['accuracy']:.1f} %",
                   f"- accuracy on empty: {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None
-                  else "- no empty cochleograms", "", "| class | support | precision | recall |", "|---|---|---|---|"]
+                  else "- no empty cochleograms",
+                  f"- accuracy on the dishes alone: {100 * rep['dish_accuracy']:.1f} %" if rep["dish_accuracy"] is not None
+                  else "- no dish cochleograms",
+                  f"- balanced accuracy (mean recall over classes): {100 * rep['balanced_accuracy']:.1f} %",
+                  "", "| class | support | precision | recall |", "|---|---|---|---|"]
         for n, v in rep["per_class"].items():
             f = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
             lines.append(f"| {n} | {v['support']} | {f(v['precision'])} | {f(v['recall'])} |")
@@ -116,7 +130,9 @@ def _markdown(rep: dict) -> str:
                   f"calibration error {100 * rep['ece']:.2f} % (uncalibrated {100 * rep['ece_uncalibrated']:.2f} %)",
                   "", "![reliability](reliability.png)"]
     if rep.get("orientation_rmse_deg") is not None:
-        lines += ["", f"- orientation RMSE: {rep['orientation_rmse_deg']:.2f} deg", "", "![orientation](orientation.png)"]
+        lines += ["", f"- orientation RMSE ({rep['orientation_target']} target): {rep['orientation_rmse_deg']:.2f} deg; "
+                  f"of the magnitude |gamma|: {rep['orientation_magnitude_rmse_deg']:.2f} deg", "",
+                  "![orientation](orientation.png)"]
     return "\n".join(lines) + "\n"
 
 
@@ -141,12 +157,12 @@ def _plot_confusion(cm, names, path):
     plt.close(fig)
 
 
-def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0):
+def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg: float = -60.0):
     """Functional box plot over the true orientation: median, 25-75 % and 5-95 % bands of the error."""
     from ..plotting import _plt
 
     plt = _plt()
-    edges = np.arange(-60, 60 + bin_deg, bin_deg)
+    edges = np.arange(lo_deg, 60 + bin_deg, bin_deg)
     centres, q = [], []
     err = pred_deg - true_deg
     for lo, hi in zip(edges[:-1], edges[1:]):

@@ -26,10 +26,12 @@ def _torch():
     return torch
 
 
-def _arrays(data: dict, task: str):
+def _arrays(data: dict, task: str, orientation: str = "signed"):
     x = data["cochleograms"].astype(np.float32)
     y = data["label"].astype(np.int64)
     o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / 60.0, nan=0.0)
+    if orientation == "unsigned":
+        o = np.abs(o)
     if task == "orient":
         keep = y != EMPTY
         x, y, o = x[keep], y[keep], o[keep]
@@ -82,17 +84,23 @@ def bf16_supported() -> bool:
 
 def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
           batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
-          progress: bool = True) -> dict:
+          orientation: str = "signed", progress: bool = True) -> dict:
     """Train one model on the dataset's train split, early-stopped on its validation split.
 
     ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
     optimizer and the exported model stay float32), ``"fp32"`` does not, ``"auto"`` picks bf16 where
     the CPU has native bfloat16 (about 1.6x faster per epoch on an AMX Xeon, with channels-last).
+    ``orientation``: ``"signed"`` regresses the turn gamma in -60..60 deg (the paper's target);
+    ``"unsigned"`` regresses |gamma|. A dish is mirror-symmetric and the sensor faces it, so the
+    echoes of +gamma and -gamma are mirror images with the same spectrum: from one steered
+    cochleogram only |gamma| is observable (see the README's results).
     ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
     best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
     """
     import time
     torch = _torch()
+    if orientation not in ("signed", "unsigned"):
+        raise InputError(f"orientation must be signed or unsigned, got {orientation!r}")
     if precision not in ("auto", "fp32", "bf16"):
         raise InputError(f"precision must be auto, fp32 or bf16, got {precision!r}")
     use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
@@ -104,8 +112,8 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
-    xt, yt, ot = _arrays(tr, task)
-    xv, yv, ov = _arrays(va, task)
+    xt, yt, ot = _arrays(tr, task, orientation)
+    xv, yv, ov = _arrays(va, task, orientation)
     if len(yt) == 0 or len(yv) == 0:
         raise InputError("the dataset has an empty train or validation split for this task", source=str(data_path))
     counts = np.bincount(yt, minlength=11).astype(np.float64)
@@ -122,7 +130,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
                   class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
                   precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
                   code_version=code_version(), data_code_version=tr.get("code_version"),
-                  orientation_scale_deg=60.0, fs_hz=450e3)
+                  orientation_scale_deg=60.0, orientation_target=orientation, fs_hz=450e3)
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
     if last.exists():  # resume
@@ -241,3 +249,15 @@ def load_model(run_dir):
     _load_state(run / "model.safetensors", model)
     model.eval()
     return model, cfg
+
+
+def export_weights(run_dir, out_path) -> None:
+    """The model's weights alone (no optimizer state) as safetensors, with the run's metadata:
+    what ships in the package (a third of a training checkpoint's size)."""
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(str(Path(run_dir) / "model.safetensors"), framework="np") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys() if k.startswith("model.")}
+    save_file(tensors, str(out_path), metadata={"meta": meta["meta"]})
