@@ -287,8 +287,9 @@ def _detector(args):
                     min_confidence=args.min_confidence, **kw)
 
 
-def _landmark_line(lm) -> str:
-    o = "   -" if lm.orientation_deg is None else f"{lm.orientation_deg:+5.1f}"
+def _landmark_line(lm, unsigned: bool = False) -> str:
+    o = "   -" if lm.orientation_deg is None else (f"|{lm.orientation_deg:4.1f}|" if unsigned else
+                                                  f"{lm.orientation_deg:+5.1f}")
     flag = "  (low confidence)" if lm.low_confidence else ""
     return (f"{lm.class_name:>5} {lm.radius_mm:5.0f} mm  range {lm.range_m:5.2f} m  azimuth {lm.azimuth_deg:+6.1f} deg  "
             f"elevation {lm.elevation_deg:+5.1f} deg  orientation {o} deg  confidence {100 * lm.confidence:5.1f} %  "
@@ -322,7 +323,7 @@ def cmd_detect(args) -> int:
         else:
             print(f"{path}: {len(found)} landmark(s) among {len(res.echoes)} echo candidates")
             for lm in found:
-                print("  " + _landmark_line(lm))
+                print("  " + _landmark_line(lm, det.orientation_target == "unsigned"))
         if args.plot:
             from .plotting import plot_detections
 
@@ -360,7 +361,7 @@ def cmd_demo(args) -> int:
     if not found:
         print("detected:  nothing")
     for i, lm in enumerate(found):
-        print(("detected: " if i == 0 else "          ") + _landmark_line(lm))
+        print(("detected: " if i == 0 else "          ") + _landmark_line(lm, det.orientation_target == "unsigned"))
     from .dataset.build import DatasetConfig
     from .dsp.grids import unit_vectors
 

@@ -31,6 +31,8 @@ from .frontend import FrontEnd, FrontEndResult
 from .sensor.recording import Recording, load_recording
 
 EMPTY = 10
+#: ONNX Runtime intra-op threads per session (benchmarks/detect.py measures 1 against 2)
+ONNX_THREADS = 1
 
 
 def bundled_model_dir() -> Path:
@@ -67,7 +69,7 @@ class Landmark:
 class _OnnxRun:
     """One exported run: its ONNX session, config and output names."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, threads: int = 1):
         import onnxruntime as ort
 
         cfg_path, onnx_path = run_dir / "config.json", run_dir / "model.onnx"
@@ -83,8 +85,7 @@ class _OnnxRun:
         if self.task not in ("classify", "orient", "multitask"):
             raise InputError(f"unknown task {self.task!r} in config.json", source=str(cfg_path))
         opts = ort.SessionOptions()
-        # two cores: one intra-op thread leaves the other to the next measurement's front end
-        opts.intra_op_num_threads = 1
+        opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
@@ -119,6 +120,8 @@ class Detector:
         A separate orientation run, used with a ``classify`` model.
     min_confidence : float, default 0.5
         Detections below it are returned with ``low_confidence=True``.
+    onnx_threads : int, default 1
+        ONNX Runtime threads per network.
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached).
     **front_end_kwargs
@@ -135,23 +138,23 @@ class Detector:
     """
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,
-                 front_end: FrontEnd | None = None, **front_end_kwargs):
+                 front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, **front_end_kwargs):
         if not 0 <= min_confidence <= 1:
             raise InputError(f"min_confidence must be within 0..1, got {min_confidence}")
         root = Path(model) if model is not None else bundled_model_dir()
         if not root.is_dir():
             raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
         if (root / "config.json").exists():
-            self.classifier = _OnnxRun(root)
-            self.orienter = _OnnxRun(Path(orient_model)) if orient_model is not None else None
+            self.classifier = _OnnxRun(root, onnx_threads)
+            self.orienter = _OnnxRun(Path(orient_model), onnx_threads) if orient_model is not None else None
         else:
             if not (root / "classify").is_dir():
                 raise InputError("not a model folder: no config.json and no classify/ inside",
                                  "give a run folder from `echomark train`, or a bundle with classify/ and orient/",
                                  str(root))
-            self.classifier = _OnnxRun(root / "classify")
+            self.classifier = _OnnxRun(root / "classify", onnx_threads)
             orient = Path(orient_model) if orient_model is not None else root / "orient"
-            self.orienter = _OnnxRun(orient) if orient.is_dir() else None
+            self.orienter = _OnnxRun(orient, onnx_threads) if orient.is_dir() else None
         if self.classifier.task == "orient":
             raise InputError("the main model regresses orientation only; a classifier is needed",
                              "give a classify or multitask run (and the orient run as orient_model)",

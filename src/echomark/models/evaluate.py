@@ -177,7 +177,7 @@ def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg
         ax.fill_between(centres, q[:, 1], q[:, 3], alpha=0.4, label="25-75 %")
         ax.plot(centres, q[:, 2], "k-", label="median")
     ax.axhline(0, color="grey", lw=0.5)
-    ax.set_xlabel("true orientation (deg)")
+    ax.set_xlabel("true orientation (deg)" if lo_deg < 0 else "true |orientation| (deg)")
     ax.set_ylabel("prediction error (deg)")
     ax.legend()
     fig.tight_layout()

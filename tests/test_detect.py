@@ -1,0 +1,109 @@
+"""The detector with the bundled models: landmarks in simulated scenes, nothing in noise, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from echomark import Detector, Landmark, Recording
+from echomark.cli import main
+from echomark.detect import bundled_model_dir
+from echomark.errors import InputError
+from echomark.sensor.pdm import pcm_to_pdm, write_pdm_file
+from echomark.simulate.scene import random_scene, render
+
+SEEDS = list(range(500, 512))
+
+
+@pytest.fixture(scope="module")
+def det():
+    return Detector()
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [random_scene(s) for s in SEEDS]
+
+
+def _match(found, truth):
+    return [lm for lm in found if abs(lm.range_m - truth["range_m"]) <= 0.10
+            and abs(lm.azimuth_deg - truth["azimuth_deg"]) <= 5]
+
+
+def test_bundled_models_are_there_and_small():
+    root = bundled_model_dir()
+    for run in ("classify", "orient"):
+        for f in ("model.onnx", "model.safetensors", "config.json"):
+            assert (root / run / f).stat().st_size < 4e6
+    cfg = json.loads((root / "classify" / "config.json").read_text())
+    assert cfg["task"] == "classify" and cfg["data_config"]["n_scenes"] >= 1000 and 0.05 < cfg["temperature"] < 20
+
+
+def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
+    found_right_place, right_class, orient_err, false_alarms = 0, 0, [], 0
+    for scene in scenes:
+        t = scene.truth
+        found = det.detect(render(scene))
+        assert all(isinstance(lm, Landmark) and 0 <= lm.confidence <= 1 for lm in found)
+        hit = _match(found, t)
+        false_alarms += len(found) - (1 if hit else 0)
+        if hit:
+            found_right_place += 1
+            right_class += hit[0].class_name == t["class_name"]
+            # the bundled orientation network gives |turn| (the sign is not observable, see README)
+            orient_err.append(hit[0].orientation_deg - abs(t["orientation_deg"]))
+    n = len(scenes)
+    # on 40 such scenes: 40 found, 37 classified right, |turn| RMSE 7.4 deg, 6 false alarms
+    assert found_right_place >= n - 1
+    assert right_class >= 0.75 * n
+    assert np.sqrt(np.mean(np.square(orient_err))) < 12
+    assert false_alarms <= 0.5 * n
+
+
+def test_noise_only_and_garbage_recordings_give_no_landmarks(det, tmp_path):
+    rng = np.random.default_rng(0)
+    noise = Recording((1e-3 * rng.standard_normal((32, 16384))).astype(np.float32), 450e3)
+    assert det.detect(noise) == []
+    assert det.detect(Recording(np.zeros((32, 16384), np.float32), 450e3)) == []
+    garbage = tmp_path / "garbage.bin"
+    rng.integers(0, 2**32, 163840, dtype=np.uint32).tofile(garbage)  # random PDM bits: full-scale white noise
+    assert det.detect(garbage) == []
+
+
+def test_detect_stream_and_confidence_marking(scenes):
+    strict = Detector(min_confidence=1.0)
+    recs = [render(s) for s in scenes[:3]]
+    out = list(strict.detect_stream(iter(recs)))
+    assert len(out) == 3 and sum(len(f) for f in out) >= 1
+    assert all(lm.low_confidence == (lm.confidence < 1.0) for found in out for lm in found)
+    lenient = Detector(min_confidence=0.0)
+    assert not any(lm.low_confidence for lm in lenient.detect(recs[0]))
+    with pytest.raises(InputError):
+        Detector(min_confidence=1.5)
+    with pytest.raises(InputError, match="model folder"):
+        Detector("/nonexistent/model")
+
+
+def test_cli_detect_json_on_a_vendor_bin_and_a_bad_file(tmp_path, scenes, capsys):
+    rec = render(scenes[0])
+    write_pdm_file(tmp_path / "m.bin", pcm_to_pdm(rec.signals))
+    (tmp_path / "bad.bin").write_bytes(b"\x00" * 1000)
+    capsys.readouterr()
+    code = main(["detect", str(tmp_path / "m.bin"), str(tmp_path / "bad.bin"), "--json", "--temperature-c",
+                 f"{rec.temperature_c}", "--plot", str(tmp_path / "det.png")])
+    assert code == 2  # one file failed, the other was processed
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert len(lines) == 2 and "error" in lines[1] and lines[1]["landmarks"] == []
+    lms = lines[0]["landmarks"]
+    keys = {"class_name", "radius_mm", "range_m", "azimuth_deg", "elevation_deg", "orientation_deg", "confidence",
+            "snr_db", "low_confidence"}
+    assert all(set(lm) == keys for lm in lms)
+    assert _match([Landmark(**lm) for lm in lms], scenes[0].truth)
+    assert (tmp_path / "det_000.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_demo_prints_truth_and_detection(tmp_path, capsys):
+    assert main(["demo", "--seed", "3", "--out", str(tmp_path / "demo.png")]) == 0
+    out = capsys.readouterr().out
+    assert "truth:" in out and "detected:" in out and "verdict:" in out
+    assert (tmp_path / "demo.png").read_bytes()[:4] == b"\x89PNG"
