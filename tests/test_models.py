@@ -99,3 +99,19 @@ def test_svm_baseline_on_spectral_features(data, tmp_path, capsys):
     rep = json.loads((tmp_path / "baseline.json").read_text())
     assert rep["n_test"] > 0 and 0 <= rep["accuracy"] <= 1
     assert "SVM baseline: accuracy" in capsys.readouterr().out
+
+
+def test_unsigned_orientation_target_is_recorded_and_scored(data, tmp_path):
+    run = tmp_path / "ori"
+    assert main(["train", "--data", str(data), "--task", "orient", "--orientation", "unsigned", "--out", str(run),
+                 "--epochs", "2", "--batch-size", "16", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["orientation_target"] == "unsigned"
+    assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep"), "--split",
+                 "0"]) == 0
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    # scored against |turn|; folding the prediction too (| |p| - |t| | <= |p - |t||) can only lower it
+    assert rep["orientation_target"] == "unsigned"
+    assert 0 < rep["orientation_magnitude_rmse_deg"] <= rep["orientation_rmse_deg"] + 1e-9
+    tr = load_dataset(data, split=0)
+    lm = tr["label"] < 10
+    assert rep["orientation_rmse_deg"] < 2 * np.sqrt(np.mean(tr["orientation_deg"][lm] ** 2))
