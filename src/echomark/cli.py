@@ -332,7 +332,8 @@ def cmd_detect(args) -> int:
                 out = out.with_name(f"{out.stem}_{k:03d}{out.suffix}")
             coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                                    elevation_deg=found[0].elevation_deg) if found else None
-            plot_detections(res, found, out, cochleogram=coch, title=f"{Path(path).name}: {len(found)} landmark(s)")
+            plot_detections(res, found, out, cochleogram=coch, title=f"{Path(path).name}: {len(found)} landmark(s)",
+                            unsigned_orientation=det.orientation_target == "unsigned")
             if not args.json:
                 print(f"  wrote {out}")
     return 2 if failed else 0
@@ -379,7 +380,8 @@ def cmd_demo(args) -> int:
     coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                            elevation_deg=found[0].elevation_deg) if found else None
     plot_detections(res, found, args.out, truth=t, cochleogram=coch,
-                    title=f"demo seed {seed}: truth {t['class_name']} at {t['range_m']:.2f} m")
+                    title=f"demo seed {seed}: truth {t['class_name']} at {t['range_m']:.2f} m",
+                    unsigned_orientation=det.orientation_target == "unsigned")
     print(f"wrote {args.out}")
     return 0
 

@@ -66,7 +66,7 @@ def plot_cochleogram(coch, out, *, title: str = "", centre_frequencies_hz=None, 
 
 
 def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochleogram=None,
-                    dynamic_range_db: float = 40.0, title: str = "") -> None:
+                    dynamic_range_db: float = 40.0, title: str = "", unsigned_orientation: bool = False) -> None:
     """Energyscape (2D grid: range vs azimuth) with the echo candidates, the detected landmarks
     and, if given, the true landmark; beside it the cochleogram of the first detection."""
     plt = _plt()
@@ -92,12 +92,14 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
         pos = lambda o: (o["azimuth_deg"], o["elevation_deg"])  # noqa: E731
     for e in result.echoes:
         ax.plot(*pos(e.to_dict()), "c+", ms=7, mew=1)
-    for lm in landmarks:
+    for k, lm in enumerate(landmarks):
         x, y = pos(lm.to_dict())
-        ax.plot(x, y, "o", mfc="none", mec="lime" if not lm.low_confidence else "yellow", ms=14, mew=2)
-        ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%"
-                    + ("" if lm.orientation_deg is None else f", {lm.orientation_deg:+.0f} deg"),
-                    (x, y), color="lime", xytext=(8, 8), textcoords="offset points", fontsize=9)
+        colour = "yellow" if lm.low_confidence else "lime"
+        ax.plot(x, y, "o", mfc="none", mec=colour, ms=14, mew=2)
+        orient = "" if lm.orientation_deg is None else (f", |turn| {lm.orientation_deg:.0f} deg" if unsigned_orientation
+                                                        else f", {lm.orientation_deg:+.0f} deg")
+        ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%{orient}", (x, y), color=colour,
+                    xytext=(10, 10 + 14 * k), textcoords="offset points", fontsize=9)
     if truth and truth.get("class_index", -1) >= 0:
         ax.plot(*pos(truth), "wx", ms=10, mew=2, label=f"truth {truth.get('class_name', '')}")
         ax.legend(loc="upper right", fontsize=8)
