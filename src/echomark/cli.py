@@ -364,13 +364,10 @@ def cmd_demo(args) -> int:
     for i, lm in enumerate(found):
         print(("detected: " if i == 0 else "          ") + _landmark_line(lm, det.orientation_target == "unsigned"))
     from .dataset.build import DatasetConfig
-    from .dsp.grids import unit_vectors
+    from .dsp.grids import same_place
 
     tol = DatasetConfig()  # the dataset's labelling rule decides what is "at the landmark"
-    u = unit_vectors(t["azimuth_deg"], t["elevation_deg"])
-    hit = [lm for lm in found if abs(lm.range_m - t["range_m"]) <= tol.label_range_m and
-           np.rad2deg(np.arccos(np.clip(u @ unit_vectors(lm.azimuth_deg, lm.elevation_deg), -1, 1)))
-           <= tol.label_angle_deg]
+    hit = [lm for lm in found if same_place(lm, t, range_m=tol.label_range_m, angle_deg=tol.label_angle_deg)]
     verdict = ("correct" if hit and hit[0].class_name == t["class_name"] else
                f"found at the right place but called {hit[0].class_name}" if hit else "missed")
     extra = len(found) - (1 if hit else 0)

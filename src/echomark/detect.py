@@ -270,14 +270,10 @@ class Detector:
 def _suppress_duplicates(found: list[Landmark], *, range_m: float = 0.10, angle_deg: float = 5.0) -> list[Landmark]:
     """One landmark per place: of detections within the dataset's labelling tolerance of each
     other (the same dish seen as a bowl echo and a plate echo), the most confident is kept."""
-    from .dsp.grids import unit_vectors
+    from .dsp.grids import same_place
 
-    found = sorted(found, key=lambda l: -l.confidence)
     kept: list[Landmark] = []
-    for lm in found:
-        u = unit_vectors(lm.azimuth_deg, lm.elevation_deg)
-        if not any(abs(lm.range_m - k.range_m) <= range_m and
-                   np.rad2deg(np.arccos(np.clip(u @ unit_vectors(k.azimuth_deg, k.elevation_deg), -1, 1))) <= angle_deg
-                   for k in kept):
+    for lm in sorted(found, key=lambda l: -l.confidence):
+        if not any(same_place(lm, k, range_m=range_m, angle_deg=angle_deg) for k in kept):
             kept.append(lm)
     return kept

@@ -96,12 +96,10 @@ def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np
     labels = np.full(len(echoes), EMPTY, np.int8)
     if truth.get("class_index", -1) < 0:
         return labels
-    from ..dsp.grids import unit_vectors
+    from ..dsp.grids import same_place
 
-    u = unit_vectors(truth["azimuth_deg"], truth["elevation_deg"])
     for i, e in enumerate(echoes):  # strongest first
-        ang = np.rad2deg(np.arccos(np.clip(u @ unit_vectors(e.azimuth_deg, e.elevation_deg), -1, 1)))
-        if abs(e.range_m - truth["range_m"]) <= range_m and ang <= angle_deg:
+        if same_place(e, truth, range_m=range_m, angle_deg=angle_deg):
             labels[i] = truth["class_index"]
             break
     return labels

@@ -19,6 +19,22 @@ def unit_vectors(azimuth_deg, elevation_deg) -> np.ndarray:
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
+def separation_deg(azimuth_a_deg, elevation_a_deg, azimuth_b_deg, elevation_b_deg) -> float:
+    """The angle (deg) between two directions."""
+    c = unit_vectors(azimuth_a_deg, elevation_a_deg) @ unit_vectors(azimuth_b_deg, elevation_b_deg)
+    return float(np.rad2deg(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def same_place(a, b, *, range_m: float = 0.10, angle_deg: float = 5.0) -> bool:
+    """Whether two positions (anything with ``range_m``, ``azimuth_deg``, ``elevation_deg``, as
+    attributes or keys) lie within ``range_m`` and ``angle_deg`` of each other: the dataset's
+    labelling rule, also used to match detections to the truth and to merge duplicates."""
+    get = lambda o, k: o[k] if isinstance(o, dict) else getattr(o, k)  # noqa: E731
+    return (abs(get(a, "range_m") - get(b, "range_m")) <= range_m and
+            separation_deg(get(a, "azimuth_deg"), get(a, "elevation_deg"), get(b, "azimuth_deg"),
+                           get(b, "elevation_deg")) <= angle_deg)
+
+
 def angles_of(u) -> tuple[np.ndarray, np.ndarray]:
     """(azimuth_deg, elevation_deg) of vectors (..., 3)."""
     u = np.asarray(u, dtype=np.float64)
