@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from echomark import Detector, __version__
-from echomark.detect import _softmax
 from echomark.sensor.pdm import decode_pdm, pcm_to_pdm, read_pdm_file, write_pdm_file
 from echomark.sensor.recording import Recording
 from echomark.simulate.scene import random_scene, render
@@ -51,23 +50,11 @@ def time_once(det: Detector, path: Path, temperature_c: float, method: str) -> d
     t1 = time.perf_counter()
     pcm = decode_pdm(words, method=method)
     t2 = time.perf_counter()
-    rec = Recording(pcm, 450e3, temperature_c=temperature_c, source=str(path))
-    fe = det.front_end_for(rec)
-    res = fe.process(rec)
-    t3 = time.perf_counter()
-    echoes = [e for e in res.echoes if res.can_window(e.range_m)]
-    x = np.ascontiguousarray(res.cochleograms(echoes), np.float32)
-    t4 = time.perf_counter()
-    n_hits = 0
-    if len(echoes):
-        prob = _softmax(det.classifier(x)["logits"].astype(np.float64) / det.classifier.temperature)
-        hits = np.flatnonzero(prob.argmax(1) != 10)
-        n_hits = hits.size
-        if hits.size and det.orienter is not None:
-            det.orienter(x[hits])
-    t5 = time.perf_counter()
-    t.update(read=t1 - t0, decode=t2 - t1, front_end=t3 - t2, cochleograms=t4 - t3, cnn=t5 - t4, total=t5 - t0)
-    t["n_candidates"], t["n_landmarks"] = len(echoes), n_hits
+    res, found, extra = det.analyse(Recording(pcm, 450e3, temperature_c=temperature_c, source=str(path)), timings=t)
+    t.setdefault("cochleograms", 0.0)
+    t.setdefault("cnn", 0.0)
+    t.update(read=t1 - t0, decode=t2 - t1, total=time.perf_counter() - t0)
+    t["n_candidates"], t["n_landmarks"] = len(extra["echoes"]), len(found)
     return t
 
 

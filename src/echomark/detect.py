@@ -202,10 +202,24 @@ class Detector:
             fe = self._front_ends[key] = FrontEnd.for_recording(rec, **self._front_end_kwargs)
         return fe
 
-    def analyse(self, recording, *, fs_hz: float | None = None, geometry=None
+    def analyse(self, recording, *, fs_hz: float | None = None, geometry=None, timings: dict | None = None
                 ) -> tuple[FrontEndResult, list[Landmark], dict]:
         """Like :meth:`detect`, also returning the front end's result and every candidate's
-        class probabilities (``{"echoes": [...], "probabilities": (n, 11)}``)."""
+        class probabilities (``{"echoes": [...], "probabilities": (n, 11)}``).
+
+        ``timings``, if given, receives the seconds spent in ``front_end``, ``cochleograms`` and
+        ``cnn`` (for ``benchmarks/detect.py``).
+        """
+        from time import perf_counter
+
+        clock = [perf_counter()]
+
+        def lap(name):
+            if timings is not None:
+                now = perf_counter()
+                timings[name] = timings.get(name, 0.0) + now - clock[0]
+                clock[0] = now
+
         rec = self._as_recording(recording, fs_hz=fs_hz, geometry=geometry)
         if abs(rec.fs_hz - self.classifier.fs_hz) > 1e-6 * self.classifier.fs_hz:
             # the cochleogram window and frames are counted in samples: another rate is another image
@@ -213,10 +227,12 @@ class Detector:
                              "resample the recording (scipy.signal.resample_poly) or train models at its rate",
                              rec.source)
         res = self.front_end_for(rec).process(rec)
+        lap("front_end")
         echoes = [e for e in res.echoes if res.can_window(e.range_m)]
         if not echoes:
             return res, [], dict(echoes=[], probabilities=np.zeros((0, EMPTY + 1), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
+        lap("cochleograms")
         out = self.classifier(x)
         prob = _softmax(out["logits"].astype(np.float64) / self.classifier.temperature)
         cls = prob.argmax(axis=1)
@@ -227,6 +243,7 @@ class Detector:
                 orient = self.orienter(x[hits])["orientation"] * self.orienter.config.get("orientation_scale_deg", 60)
             elif "orientation" in out:
                 orient = out["orientation"][hits] * self.classifier.config.get("orientation_scale_deg", 60)
+        lap("cnn")
         found = []
         for k, i in enumerate(hits):
             e, c = echoes[i], int(cls[i])
