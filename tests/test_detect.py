@@ -84,6 +84,17 @@ def test_detect_stream_and_confidence_marking(scenes):
         Detector("/nonexistent/model")
 
 
+def test_candidates_split_across_cores_give_the_same_answer(det, scenes):
+    serial = Detector(cnn_parallel=1)
+    rec = render(scenes[1])
+    _, found_a, a = det.analyse(rec)
+    _, found_b, b = serial.analyse(rec)
+    assert len(a["echoes"]) >= 8  # enough candidates for the split to happen
+    assert np.array_equal(a["probabilities"], b["probabilities"]) and found_a == found_b
+    with pytest.raises(InputError, match="cnn_parallel"):
+        Detector(cnn_parallel=0)
+
+
 def test_cli_detect_json_on_a_vendor_bin_and_a_bad_file(tmp_path, scenes, capsys):
     rec = render(scenes[0])
     write_pdm_file(tmp_path / "m.bin", pcm_to_pdm(rec.signals))

@@ -178,3 +178,43 @@ def test_one_reflector_gives_one_echo_in_3d(fe3d, az, el):
     res = fe3d.process(point_reflector_recording([PointReflector(2.0, az, el, 0.2)], noise_rms=0.01, seed=9))
     assert len(res.echoes) == 1
     _match(res.echoes, [PointReflector(2.0, az, el)], tol_r=0.01, tol_deg=2.0)
+
+
+def test_tabulated_point_spread_matches_the_direct_computation():
+    fe = FrontEnd()
+    s, level = fe._psf_by_sine
+    assert s[0] == -2 and s[-1] == 2 and level.max() == pytest.approx(1.0, abs=1e-6)
+    u = fe.directions.unit
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, len(u), 300), rng.integers(0, len(u), 300)
+    direct = np.array([fe.point_spread(u[a], u[b : b + 1])[0] for a, b in zip(i, j)])
+    table = np.interp(u[j, 1] - u[i, 1], s, level)
+    assert np.max(np.abs(table - direct) / direct) < 1e-3
+    # the table exists only where the point spread depends on the sine difference alone
+    assert FrontEnd(grid="3d:200")._psf_by_sine is None
+
+
+def test_side_lobe_test_gives_the_same_echoes_with_the_table_and_without(fe2d):
+    from echomark.simulate.scene import random_scene, render
+
+    direct = FrontEnd()
+    direct.__dict__["_psf_by_sine"] = None  # force the direct computation for every pair
+    for seed in (500, 503):
+        rec = render(random_scene(seed))
+        a, b = fe2d.process(rec).echoes, direct.process(rec).echoes
+        assert len(a) > 5 and a == b
+
+
+def test_envelope_instants_outside_the_record_wrap_around_it():
+    from echomark.dsp.envelope import envelope_at
+
+    rng = np.random.default_rng(5)
+    n, fs, q = 3000, 450e3, 6
+    k0, k1 = int(20e3 / fs * n), int(85e3 / fs * n)
+    band = (rng.standard_normal((2, k1 - k0)) + 1j * rng.standard_normal((2, k1 - k0))).astype(np.complex64)
+    ref = lowpass_decimate(analytic_envelope(fold_band(band, k0, n // q), q), fs / q, cutoff_hz=1e3, out_fs_hz=45e3)
+    for first, count in ((0, 300), (250, 50), (600, 300), (-300, 300)):  # the last two: past either end
+        got = envelope_at(fold_band(band, k0, n // q), q, fs_hz=fs, out_fs_hz=45e3, cutoff_hz=1e3, first=first,
+                          count=count)
+        want = ref[:, (first + np.arange(count)) % ref.shape[1]]
+        assert np.max(np.abs(got - want)) < 1e-4 * ref.max(), (first, count)

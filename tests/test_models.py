@@ -52,8 +52,10 @@ def test_onnx_export_matches_torch_and_runs_without_it(data, tmp_path):
 
     run = tmp_path / "mt"
     assert main(["train", "--data", str(data), "--task", "multitask", "--out", str(run), "--epochs", "2",
-                 "--quiet"]) == 0
-    model, _ = load_model(run)
+                 "--channels", "4,8,12", "--hidden", "24", "--quiet"]) == 0
+    model, cfg = load_model(run)
+    assert cfg["channels"] == [4, 8, 12] and cfg["hidden"] == 24
+    assert model.trunk[0].out_channels == 4 and model.fc[0].out_features == 24
     x = load_dataset(data, split=2)["cochleograms"][:5]
     with torch.no_grad():
         logits, orient = model(torch.from_numpy(x))

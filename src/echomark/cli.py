@@ -240,13 +240,23 @@ def cmd_dataset_build(args) -> int:
     return 0
 
 
+def _int_triple(text: str) -> tuple:
+    try:
+        vals = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"expected three positive integers like 8,16,32, got {text!r}")
+    return vals
+
+
 def cmd_train(args) -> int:
     from .models.train import train
 
     r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
-              orientation=args.orientation, progress=not args.quiet)
+              orientation=args.orientation, channels=args.channels, hidden=args.hidden, progress=not args.quiet)
     print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
           f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
     return 0
@@ -465,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--time-limit-min", type=float, help="stop after the epoch that passes this many minutes")
     tr.add_argument("--orientation", choices=["signed", "unsigned"], default="signed",
                     help="regress the turn (signed, the paper's target) or its magnitude |turn|")
+    tr.add_argument("--channels", type=_int_triple, default=(16, 32, 64),
+                    help="widths of the three convolutional layers, e.g. 8,16,32 (default 16,32,64)")
+    tr.add_argument("--hidden", type=int, default=128, help="width of the hidden fully connected layer")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
 

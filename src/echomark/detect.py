@@ -31,8 +31,25 @@ from .frontend import FrontEnd, FrontEndResult
 from .sensor.recording import Recording, load_recording
 
 EMPTY = 10
-#: ONNX Runtime intra-op threads per session (benchmarks/detect.py measures 1 against 2)
+#: ONNX Runtime intra-op threads per session
 ONNX_THREADS = 1
+#: a measurement's candidates are split into this many batches that run at once, one per core
+#: (ONNX Runtime releases the GIL); on two cores this beat two intra-op threads, whose pool either
+#: spins between runs (stealing the cores from the next front end) or wakes slowly (see
+#: benchmarks/detect.py)
+CNN_PARALLEL = 2
+#: below this many cochleograms per part, splitting costs more than it saves
+MIN_SPLIT = 4
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=max(1, CNN_PARALLEL - 1), thread_name_prefix="echomark-cnn")
+    return _POOL
 
 
 def bundled_model_dir() -> Path:
@@ -69,7 +86,7 @@ class Landmark:
 class _OnnxRun:
     """One exported run: its ONNX session, config and output names."""
 
-    def __init__(self, run_dir: Path, threads: int = 1):
+    def __init__(self, run_dir: Path, threads: int = 1, parallel: int = 1):
         import onnxruntime as ort
 
         cfg_path, onnx_path = run_dir / "config.json", run_dir / "model.onnx"
@@ -87,6 +104,8 @@ class _OnnxRun:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
+        # no busy-waiting between runs: the numba stages of the next measurement need the cores
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
         t = self.config.get("temperature", 1.0)
@@ -97,9 +116,16 @@ class _OnnxRun:
         self.calibrated = "temperature" in self.config
         self.fs_hz = float(self.config.get("fs_hz", 450e3))
         self.path = run_dir
+        self.parallel = max(1, min(int(parallel), CNN_PARALLEL))
 
     def __call__(self, x: np.ndarray) -> dict:
-        return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
+        parts = min(self.parallel, len(x) // MIN_SPLIT)
+        if parts < 2:
+            return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
+        chunks = np.array_split(x, parts)
+        futures = [_pool().submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
+        results = [self.session.run(None, {"cochleogram": chunks[0]})] + [f.result() for f in futures]
+        return {name: np.concatenate([r[k] for r in results]) for k, name in enumerate(self.outputs)}
 
 
 def _softmax(z: np.ndarray) -> np.ndarray:
@@ -121,7 +147,10 @@ class Detector:
     min_confidence : float, default 0.5
         Detections below it are returned with ``low_confidence=True``.
     onnx_threads : int, default 1
-        ONNX Runtime threads per network.
+        ONNX Runtime intra-op threads per network.
+    cnn_parallel : int, default 2
+        Split a measurement's candidates into up to this many batches that run at the same time
+        (at least 4 cochleograms each); 1 runs them as one batch on the calling thread.
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached).
     **front_end_kwargs
@@ -138,23 +167,27 @@ class Detector:
     """
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,
-                 front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, **front_end_kwargs):
+                 front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
+                 **front_end_kwargs):
         if not 0 <= min_confidence <= 1:
             raise InputError(f"min_confidence must be within 0..1, got {min_confidence}")
+        if int(onnx_threads) < 1 or int(cnn_parallel) < 1:
+            raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}")
+        run = lambda path: _OnnxRun(path, onnx_threads, cnn_parallel)  # noqa: E731
         root = Path(model) if model is not None else bundled_model_dir()
         if not root.is_dir():
             raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
         if (root / "config.json").exists():
-            self.classifier = _OnnxRun(root, onnx_threads)
-            self.orienter = _OnnxRun(Path(orient_model), onnx_threads) if orient_model is not None else None
+            self.classifier = run(root)
+            self.orienter = run(Path(orient_model)) if orient_model is not None else None
         else:
             if not (root / "classify").is_dir():
                 raise InputError("not a model folder: no config.json and no classify/ inside",
                                  "give a run folder from `echomark train`, or a bundle with classify/ and orient/",
                                  str(root))
-            self.classifier = _OnnxRun(root / "classify", onnx_threads)
+            self.classifier = run(root / "classify")
             orient = Path(orient_model) if orient_model is not None else root / "orient"
-            self.orienter = _OnnxRun(orient, onnx_threads) if orient.is_dir() else None
+            self.orienter = run(orient) if orient.is_dir() else None
         if self.classifier.task == "orient":
             raise InputError("the main model regresses orientation only; a classifier is needed",
                              "give a classify or multitask run (and the orient run as orient_model)",

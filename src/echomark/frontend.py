@@ -95,7 +95,8 @@ class FrontEndResult:
         b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
         full = np.zeros(b.shape[:-1] + (plan.n_fft // 2 + 1,), np.complex64)
         full[..., plan.das.bins] = b
-        return sfft.irfft(full, plan.n_fft, axis=-1)[..., : plan.n_used].astype(np.float32)
+        # irfft of complex64 is float32 already: a view, no copy of the whole record
+        return np.asarray(sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[..., : plan.n_used], dtype=np.float32)
 
     def _window_starts(self, ranges_m) -> np.ndarray:
         fe = self.frontend
@@ -390,6 +391,25 @@ class FrontEnd:
         peak = env.max(axis=1)
         return peak[:-1] / peak[-1]
 
+    @cached_property
+    def _psf_by_sine(self):
+        """The point spread as a function of one number, where the layout allows: ``(s, level)`` or None.
+
+        For a planar array in the y-z plane (every microphone at x = 0) and directions at zero
+        elevation (the 2D fan), the relative advances of a pair of directions are
+        ``y_m (sin az_target - sin az_source) / c``: the point spread depends on the difference of
+        the sines alone. It is tabulated once over -2..2 (steps of 1e-3, some 40 samples across the
+        main lobe: linear interpolation is within 0.1 % of the direct computation, see the tests),
+        which turns the side-lobe test of a cluttered scene from ~3 ms into a lookup.
+        """
+        pos = self.geometry.positions_m[self.geometry.enabled_channels]
+        if np.max(np.abs(pos[:, 0])) > 1e-9 or np.max(np.abs(self.directions.unit[:, 2])) > 1e-12:
+            return None
+        s = np.linspace(-2.0, 2.0, 4001)
+        adv = np.outer(s, pos[:, 1]) / self.speed_of_sound_m_s
+        level = np.concatenate([self._point_spread_advances(a, None) for a in np.array_split(adv, 4)])
+        return s, level
+
     def _reject_sidelobes(self, rng: np.ndarray, strength: np.ndarray, units: np.ndarray, weights) -> np.ndarray:
         """Keep-mask over candidates sorted strongest first (see ``sidelobe_rule``)."""
         n = rng.size
@@ -402,11 +422,14 @@ class FrontEnd:
         # side lobes of several echoes at one range add up (coherently at worst): the prediction at
         # each candidate is the amplitude sum over the stronger echoes kept before it.
         predicted = np.zeros(n)
-        batch = near_pairs.sum() <= 128  # few pairs (2D fan): all point spreads in one call
+        table = self._psf_by_sine if weights is None else None
+        batch = table is not None or near_pairs.sum() <= 128  # all point spreads at once
         if batch:
             ii, jj = np.nonzero(near_pairs)
             psf = np.zeros((n, n))
-            if ii.size:
+            if ii.size and table is not None:
+                psf[ii, jj] = np.interp(units[jj, 1] - units[ii, 1], *table)
+            elif ii.size:
                 psf[ii, jj] = self._point_spread_advances(adv[jj] - adv[ii], weights)
         for i in range(n):
             if strength[i] <= predicted[i] * margin:

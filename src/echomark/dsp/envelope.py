@@ -111,6 +111,53 @@ def _abs_lowpass_at(a, taps, num, den, first, count):  # pragma: no cover - comp
     return out
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _abs_lowpass_polyphase(a, taps, num, den, first, count):  # pragma: no cover - compiled
+    # Same result as _abs_lowpass_at, arranged for SIMD. Output j = p + den m (phase p) sits at
+    # input sample base_p + num m with the fractional offset of tap row fp, the same for every m,
+    # so for each tap t the sum over m is a contiguous multiply-add, once the (circularly
+    # extended) magnitude is stored as num interleaved columns: mt[r, s] = |a|[lo + num s + r].
+    D, L = a.shape
+    T = taps.shape[1]
+    h = T // 2
+    lo = (first * num) // den - h
+    hi = ((first + count - 1) * num) // den - h + T
+    n_ext = hi - lo
+    n_cols = n_ext // num + 2
+    out = np.empty((D, count), np.float32)
+    for d in numba.prange(D):
+        mt = np.zeros((num, n_cols), np.float32)
+        for s in range(n_cols):
+            for r in range(num):
+                i = lo + num * s + r
+                if i - lo >= n_ext:
+                    break
+                if i < 0:  # the record is circular
+                    i += L
+                elif i >= L:
+                    i -= L
+                v = a[d, i]
+                mt[r, s] = np.sqrt(v.real * v.real + v.imag * v.imag)
+        for p in range(min(den, count)):
+            pos = (first + p) * num
+            base = pos // den
+            fp = pos - base * den
+            c0 = base - h - lo
+            n_m = (count - p + den - 1) // den
+            acc = np.zeros(n_m, np.float32)
+            for t in range(T):
+                c = c0 + t
+                r = c % num
+                s = c // num
+                w = taps[fp, t]
+                src = mt[r, s:s + n_m]  # a view: the loop below then indexes from 0 and vectorises
+                for m in range(n_m):
+                    acc[m] += w * src[m]
+            for m in range(n_m):
+                out[d, p + den * m] = acc[m]
+    return out
+
+
 def envelope_at(folded: np.ndarray, q: int, *, fs_hz: float, out_fs_hz: float, cutoff_hz: float, first: int,
                 count: int, workers: int = -1) -> np.ndarray:
     """Low-passed analytic envelope at ``count`` instants ``(first + j) / out_fs_hz``: the production path.
@@ -126,7 +173,11 @@ def envelope_at(folded: np.ndarray, q: int, *, fs_hz: float, out_fs_hz: float, c
         raise ValueError(f"envelope rate {fs_hz / q} Hz is not a small rational multiple of {out_fs_hz} Hz")
     taps = _lowpass_taps(float(cutoff_hz), float(fs_hz / q), int(ratio.denominator)) * np.float32(2.0 / q)
     a = sfft.ifft(folded, axis=1, workers=workers, overwrite_x=True)
-    return _abs_lowpass_at(a, taps, int(ratio.numerator), int(ratio.denominator), int(first), int(count))
+    num, den, first, count = int(ratio.numerator), int(ratio.denominator), int(first), int(count)
+    h, n = taps.shape[1] // 2, a.shape[1]
+    if count > 0 and (first * num) // den - h > -n and ((first + count - 1) * num) // den + h < 2 * n:
+        return _abs_lowpass_polyphase(a, taps, num, den, first, count)
+    return _abs_lowpass_at(a, taps, num, den, first, count)  # instants far outside the record
 
 
 @lru_cache(maxsize=16)

@@ -206,21 +206,60 @@ def _range_halfwidth(range_m, peak_range_m) -> int:
     return max(1, int(round(peak_range_m / dr)))
 
 
+@numba.njit(cache=True)
+def _centroids(image, range_m, unit, cand_d, cand_r, vals, neighbours, w):  # pragma: no cover - compiled
+    # For each peak: weights max(value - peak / 2, 0) over its angular neighbours (each counted
+    # once) and +/- w range bins; their range centroid and weighted sum of unit vectors.
+    n = cand_d.size
+    n_rng = image.shape[1]
+    rng = np.empty(n)
+    vec = np.zeros((n, 3))
+    K = neighbours.shape[1]
+    for i in range(n):
+        d, r, half = cand_d[i], cand_r[i], 0.5 * vals[i]
+        lo, hi = max(0, r - w), min(n_rng, r + w + 1)
+        col = np.zeros(hi - lo)
+        for q in range(K):
+            row = neighbours[d, q]
+            dup = False
+            for p in range(q):
+                if neighbours[d, p] == row:
+                    dup = True
+                    break
+            if dup:
+                continue
+            tot = 0.0
+            for j in range(lo, hi):
+                v = np.float64(image[row, j]) - half
+                if v > 0:
+                    col[j - lo] += v
+                    tot += v
+            for c in range(3):
+                vec[i, c] += tot * unit[row, c]
+        num = 0.0
+        den = 0.0
+        for j in range(lo, hi):
+            num += col[j - lo] * range_m[j]
+            den += col[j - lo]
+        rng[i] = num / den
+    return rng, vec
+
+
 def centroid_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, cand_d, cand_r, vals, *,
                     neighbours: np.ndarray, peak_range_m: float, noise_floor: float) -> list[Echo]:
     """Weighted-centroid positions (weights: value minus half the peak) of peaks from :func:`peak_candidates`."""
     w = _range_halfwidth(range_m, peak_range_m)
     floor = max(noise_floor, float(np.finfo(np.float32).tiny))
-    n_rng = image.shape[1]
-    echoes = []
-    for d, r, v in zip(cand_d.tolist(), cand_r.tolist(), vals.tolist()):
-        nb = np.unique(neighbours[d])
-        lo, hi = max(0, r - w), min(n_rng, r + w + 1)
-        wts = np.clip(image[nb, lo:hi].astype(np.float64) - 0.5 * v, 0.0, None)
-        rng = float((wts.sum(axis=0) @ range_m[lo:hi]) / wts.sum())
-        az, el = angles_of(wts.sum(axis=1) @ directions.unit[nb])
-        echoes.append(Echo(rng, float(az), float(el), float(v), float(20 * np.log10(v / floor))))
-    return echoes
+    vals = np.asarray(vals, np.float64)
+    if vals.size == 0:
+        return []
+    rng, vec = _centroids(np.ascontiguousarray(image, np.float32), np.asarray(range_m, np.float64),
+                          np.ascontiguousarray(directions.unit, np.float64), np.asarray(cand_d, np.int64),
+                          np.asarray(cand_r, np.int64), vals, np.asarray(neighbours, np.int64), w)
+    az, el = angles_of(vec)
+    snr = 20 * np.log10(vals / floor)
+    return [Echo(float(r), float(a), float(e), float(v), float(q))
+            for r, a, e, v, q in zip(rng.tolist(), az.tolist(), el.tolist(), vals.tolist(), snr.tolist())]
 
 
 def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,

@@ -78,9 +78,13 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
     An all-zero image maps to zeros.
     """
     peak = energy.max(axis=(-2, -1), keepdims=True)
-    rel = np.divide(energy, peak, out=np.zeros_like(energy), where=peak > 0)
-    db = 10 * np.log10(np.maximum(rel, 10 ** (-floor_db / 10)))
-    out = ((db + floor_db) / floor_db).astype(np.float32)
+    rel = np.asarray(energy, np.float64) / np.where(peak > 0, peak, 1.0)
+    # in place, one array: this runs on every candidate of every measurement
+    np.maximum(rel, 10 ** (-floor_db / 10), out=rel)
+    np.log10(rel, out=rel)
+    rel *= 10 / floor_db
+    rel += 1.0
+    out = rel.astype(np.float32)
     out[np.broadcast_to(peak <= 0, out.shape)] = 0.0
     return out
 

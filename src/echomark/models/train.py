@@ -84,7 +84,7 @@ def bf16_supported() -> bool:
 
 def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
           batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
-          orientation: str = "signed", progress: bool = True) -> dict:
+          orientation: str = "signed", channels=(16, 32, 64), hidden: int = 128, progress: bool = True) -> dict:
     """Train one model on the dataset's train split, early-stopped on its validation split.
 
     ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
@@ -94,6 +94,9 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     ``"unsigned"`` regresses |gamma|. A dish is mirror-symmetric and the sensor faces it, so the
     echoes of +gamma and -gamma are mirror images with the same spectrum: from one steered
     cochleogram only |gamma| is observable (see the README's results).
+    ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
+    connected layer (the paper gives the layer structure, not the widths; inference cost grows
+    with the square of the widths).
     ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
     best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
     """
@@ -119,7 +122,10 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     counts = np.bincount(yt, minlength=11).astype(np.float64)
     weights = np.where(counts > 0, counts.sum() / (11 * np.maximum(counts, 1)), 0.0)
     # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
-    model = LandmarkCNN(task).to(memory_format=torch.channels_last)
+    channels = tuple(int(c) for c in channels)
+    if len(channels) != 3 or min(channels) < 1 or hidden < 1:
+        raise InputError(f"need three positive convolution widths and a positive hidden width, got {channels}, {hidden}")
+    model = LandmarkCNN(task, channels=channels, hidden=int(hidden)).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
 
     def autocast():
@@ -130,7 +136,8 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
                   class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
                   precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
                   code_version=code_version(), data_code_version=tr.get("code_version"),
-                  orientation_scale_deg=60.0, orientation_target=orientation, fs_hz=450e3)
+                  orientation_scale_deg=60.0, orientation_target=orientation, fs_hz=450e3,
+                  channels=list(channels), hidden=int(hidden))
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
     if last.exists():  # resume
@@ -245,7 +252,7 @@ def load_model(run_dir):
 
     run = Path(run_dir)
     cfg = json.loads((run / "config.json").read_text())
-    model = LandmarkCNN(cfg["task"])
+    model = LandmarkCNN(cfg["task"], channels=tuple(cfg.get("channels", (16, 32, 64))), hidden=int(cfg.get("hidden", 128)))
     _load_state(run / "model.safetensors", model)
     model.eval()
     return model, cfg
