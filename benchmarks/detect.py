@@ -6,10 +6,18 @@ Scenes: simulated cluttered rooms with a landmark (``random_scene``), rendered, 
 words and written as bare ``.bin`` files, as the sensor delivers them. Per measurement it times
 reading the file, the PDM decode, the front end (matched filter -> delay-and-sum -> energyscape
 -> echo candidates), the cochleograms of every candidate and the ONNX inference (classifier +
-orientation), and the total from file to landmarks. Baseline in the same run: the same pipeline
-with the reference single-stage 511-tap PDM decoder. The goal is a median total <= 15 ms for
-the 2D grid on two cores, i.e. at least twice the rate at which the sensor can deliver default
-36.4 ms measurements. The machine is noisy: every figure is a median over repeats and scenes.
+orientation), and the total from file to landmarks. Baselines in the same run, interleaved with
+the default so that the machine's noise hits them alike:
+
+* ``fir511``: the reference single-stage 511-tap PDM decoder;
+* ``serial CNN``: the candidates classified in one batch on one core (``cnn_parallel=1``);
+* ``direct PSF``: the side-lobe test computing every pair's point spread instead of looking it
+  up in the 2D fan's table;
+* ``--compare-model DIR``: another classifier (e.g. the wider network), same everything else.
+
+The goal is a median total <= 15 ms for the 2D grid on two cores, i.e. at least twice the rate
+at which the sensor can deliver default 36.4 ms measurements. The machine is noisy: every figure
+is a median over repeats and scenes.
 """
 
 from __future__ import annotations
@@ -58,58 +66,74 @@ def time_once(det: Detector, path: Path, temperature_c: float, method: str) -> d
     return t
 
 
+def _variants(args) -> dict:
+    """name -> (detector, PDM decode method)."""
+    default = Detector(args.model)
+    direct = Detector(args.model)
+    v = {"default": (default, "multistage"), "fir511": (default, "fir511"),
+         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage"), "direct PSF": (direct, "multistage")}
+    direct._direct_psf = True
+    if args.compare_model:
+        v["compare model"] = (Detector(args.compare_model), "multistage")
+    return v
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=40, help="runs per variant (spread over the scenes)")
     ap.add_argument("--scenes", type=int, default=5)
     ap.add_argument("--model", default=None)
+    ap.add_argument("--compare-model", default=None, help="a second model folder, timed as a variant")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "detect.json"))
     args = ap.parse_args(argv)
-    det = Detector(args.model)
+    variants = _variants(args)
     with tempfile.TemporaryDirectory() as tmp:
         bins = make_bins(Path(tmp), args.scenes)
-        # the full API call, file to landmarks, checked against the staged timing below
-        api = []
-        for p, tc in bins:
-            det.detect(Recording(decode_pdm(read_pdm_file(p)[0]), 450e3, temperature_c=tc))  # warm-up
+        for det, method in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels
+            for p, tc in bins:
+                _front_end(det, p, tc)
+                time_once(det, p, tc, method)
+        api, per, cand = [], {name: {k: [] for k in STAGES} for name in variants}, []
+        det = variants["default"][0]
         for _ in range(max(1, args.repeats // len(bins))):
             for p, tc in bins:
+                # the full API call, file to landmarks, checked against the staged timing
                 t0 = time.perf_counter()
                 det.detect(p)
                 api.append(time.perf_counter() - t0)
-        rows = {}
-        for method in ("multistage", "fir511"):
-            per = {k: [] for k in STAGES}
-            cand = []
-            for p, tc in bins:
-                time_once(det, p, tc, method)  # warm-up (front-end plan for this temperature)
-            for _ in range(max(1, args.repeats // len(bins))):
-                for p, tc in bins:
-                    t = time_once(det, p, tc, method)
+                for name, (d, method) in variants.items():
+                    t = time_once(d, p, tc, method)
                     for k in STAGES:
-                        per[k].append(t[k])
-                    cand.append(t["n_candidates"])
-            rows[method] = {k: 1e3 * float(np.median(v)) for k, v in per.items()}
-            rows[method]["candidates"] = float(np.median(cand))
-    base, fast = rows["fir511"], rows["multistage"]
-    print(f"echomark {__version__} detector, 2D grid (181 directions), {args.scenes} simulated scenes, "
-          f"median of {len(api)} runs, {os.cpu_count()} cores")
-    print(f"{'stage (ms)':<16}{'multistage decode':>20}{'511-tap decode':>18}")
-    for k in STAGES:
-        print(f"{k:<16}{fast[k]:>20.2f}{base[k]:>18.2f}")
-    print(f"{'candidates':<16}{fast['candidates']:>20.0f}{base['candidates']:>18.0f}")
+                        per[name][k].append(t[k])
+                    if name == "default":
+                        cand.append(t["n_candidates"])
+    rows = {name: {k: 1e3 * float(np.median(v)) for k, v in stages.items()} for name, stages in per.items()}
     api_ms = 1e3 * float(np.median(api))
-    print(f"Detector.detect(path) total: {api_ms:.2f} ms; speed-up of the multistage decode path "
-          f"{base['total'] / fast['total']:.2f}x; a 36.4 ms measurement is processed {36.4 / api_ms:.1f}x faster "
-          "than real time")
+    print(f"echomark {__version__} detector, 2D grid (181 directions), {args.scenes} simulated scenes, "
+          f"median of {len(api)} runs per variant, {os.cpu_count()} cores, {np.median(cand):.0f} candidates")
+    print(f"{'stage (ms)':<14}" + "".join(f"{name:>15}" for name in rows))
+    for k in STAGES:
+        print(f"{k:<14}" + "".join(f"{rows[name][k]:>15.2f}" for name in rows))
+    base = rows["default"]["total"]
+    print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>15.2f}" for name in rows))
+    print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
+          f"{36.4 / api_ms:.1f}x faster than real time")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
-                                   runs=len(api), detect_api_ms=api_ms, multistage=fast, fir511=base,
-                                   speedup=base["total"] / fast["total"]), indent=1))
+                                   runs=len(api), candidates=float(np.median(cand)), detect_api_ms=api_ms,
+                                   stages_ms=rows, ratio_to_default={n: r["total"] / base for n, r in rows.items()}),
+                              indent=1))
     print(f"wrote {out}")
     return 0
+
+
+def _front_end(det, path, temperature_c):
+    fe = det.front_end_for(Recording(np.zeros((32, 4096)), 450e3, temperature_c=temperature_c))
+    if getattr(det, "_direct_psf", False):
+        fe.__dict__["_psf_by_sine"] = None  # every pair's point spread computed directly
+    return fe
 
 
 if __name__ == "__main__":

@@ -75,3 +75,23 @@ def test_fused_framing_equals_filtering_then_framing():
     got = bank.half_overlap_frame_energy(x, hop=cfg.hop_samples, weights=_frame_weights(cfg.frame_samples))
     assert got.shape[-1] >= cfg.n_frames
     assert np.allclose(got[..., : cfg.n_frames], ref, rtol=1e-9, atol=1e-15)
+
+
+def test_float32_filtering_gives_the_float64_cochleogram_to_1e_4():
+    from echomark.features.cochleogram import _frame_weights, _taper, cochleograms, compress, frame_energy
+
+    cfg = CochleogramConfig()
+    bank = GammatoneBank(450e3)
+    rng = np.random.default_rng(2)
+    # an echo-like burst in noise, 40 dB down, and pure noise
+    t = np.arange(cfg.window_samples) / 450e3
+    burst = np.sin(2 * np.pi * 45e3 * t) * np.exp(-0.5 * ((t - 0.6e-3) / 0.1e-3) ** 2)
+    x = np.stack([burst + 0.01 * rng.standard_normal(t.size), rng.standard_normal(t.size)])
+    ref = compress(frame_energy(bank.filter_many(x * _taper(t.size, cfg.taper_fraction)), cfg), cfg.floor_db)
+    got = cochleograms(x, fs_hz=450e3, config=cfg, bank=bank)
+    assert got.dtype == np.float32 and np.max(np.abs(got - ref)) < 1e-4
+    e32 = bank.half_overlap_frame_energy(x, hop=9, weights=_frame_weights(18), dtype=np.float32)
+    e64 = bank.half_overlap_frame_energy(x, hop=9, weights=_frame_weights(18))
+    assert np.allclose(e32, e64, rtol=1e-3, atol=1e-6 * e64.max())
+    with pytest.raises(InputError, match="dtype"):
+        bank.half_overlap_frame_energy(x, hop=9, weights=_frame_weights(18), dtype=np.int16)

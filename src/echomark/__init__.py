@@ -1,6 +1,16 @@
 """echomark: find and recognise acoustic landmarks with an in-air 3D sonar, on the CPU."""
 
+import os as _os
+
 __version__ = "0.1.0"
+
+# numba's parallel stages run on GNU OpenMP, whose idle threads spin for 300,000 iterations
+# after each parallel region by default. Between the front end's stages that is useful; during
+# the CNN step it takes a core away from ONNX Runtime. 20,000 spins bridges the gaps inside a
+# measurement and no more: 2-3 ms (12-15 %) off the detector's latency on two cores (see
+# benchmarks/detect.py; 2,000 and 100,000 were both slower). It must be set before libgomp loads,
+# so here; a value the user has set wins.
+_os.environ.setdefault("GOMP_SPINCOUNT", "20000")
 
 
 def code_version() -> str:

@@ -261,7 +261,8 @@ class Detector:
                              rec.source)
         res = self.front_end_for(rec).process(rec)
         lap("front_end")
-        echoes = [e for e in res.echoes if res.can_window(e.range_m)]
+        ok = res.can_window(np.array([e.range_m for e in res.echoes]))
+        echoes = [e for e, keep in zip(res.echoes, ok) if keep]
         if not echoes:
             return res, [], dict(echoes=[], probabilities=np.zeros((0, EMPTY + 1), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)

@@ -98,12 +98,16 @@ class FrontEndResult:
         # irfft of complex64 is float32 already: a view, no copy of the whole record
         return np.asarray(sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[..., : plan.n_used], dtype=np.float32)
 
-    def _window_starts(self, ranges_m) -> np.ndarray:
+    def _window_starts(self, ranges_m, *, check: bool = True):
         fe = self.frontend
         cfg = fe.cochleogram_config
-        starts = np.array([cfg.window_start(2 * r / fe.speed_of_sound_m_s, fe.fs_hz) for r in ranges_m], int)
+        # CochleogramConfig.window_start, for many ranges at once (np.rint rounds like round())
+        t = 2 * np.asarray(ranges_m, np.float64) / fe.speed_of_sound_m_s
+        starts = np.rint((t - cfg.pre_s) * fe.fs_hz).astype(int)
         n_valid = self._plan.n_used - fe.call.samples.size + 1  # lags with a whole call of signal after them
         bad = (starts < 0) | (starts + cfg.window_samples > n_valid)
+        if not check:
+            return starts, ~bad
         if bad.any():
             to_m = fe.speed_of_sound_m_s / (2 * fe.fs_hz)
             lo = cfg.pre_s * fe.fs_hz * to_m
@@ -112,13 +116,11 @@ class FrontEndResult:
                              f"window ({lo:.3f}-{hi:.3f} m)")
         return starts
 
-    def can_window(self, range_m: float) -> bool:
-        """Whether an echo at ``range_m`` lies far enough inside the recording for a cochleogram window."""
-        try:
-            self._window_starts([range_m])
-        except InputError:
-            return False
-        return True
+    def can_window(self, range_m):
+        """Whether echoes at ``range_m`` (a number or an array) lie far enough inside the recording
+        for a cochleogram window: a bool, or a bool array."""
+        ok = self._window_starts(np.atleast_1d(range_m), check=False)[1]
+        return bool(ok[0]) if np.ndim(range_m) == 0 else ok
 
     def echo_windows(self, echoes=None, *, range_m=None, azimuth_deg=None, elevation_deg=0.0) -> np.ndarray:
         """Steered signals windowed around echoes (see :class:`CochleogramConfig`): (n, window_samples).

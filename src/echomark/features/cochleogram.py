@@ -92,7 +92,7 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
 def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
                  bank: GammatoneBank | None = None) -> np.ndarray:
     """Cochleograms (B, n_filters, n_frames) of several windows (B, window_samples), filtered in parallel."""
-    x = np.asarray(windows, dtype=np.float64)
+    x = np.asarray(windows, dtype=np.float32)
     if x.ndim != 2 or x.shape[1] != config.window_samples:
         raise InputError(f"cochleogram windows must have shape (B, {config.window_samples}), got {x.shape}")
     if not np.all(np.isfinite(x)):
@@ -101,10 +101,11 @@ def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = Cochleogr
         bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
     if len(x) == 0:
         return np.zeros((0, config.n_filters, config.n_frames), np.float32)
-    x = x * _taper(x.shape[1], config.taper_fraction)
+    x = x * _taper(x.shape[1], config.taper_fraction).astype(np.float32)
     if config.frame_samples == 2 * config.hop_samples:
-        energy = bank.half_overlap_frame_energy(x, hop=config.hop_samples,
-                                                weights=_frame_weights(config.frame_samples))[..., : config.n_frames]
+        # float32 filtering: on every candidate of every measurement, and indistinguishable here
+        energy = bank.half_overlap_frame_energy(x, hop=config.hop_samples, weights=_frame_weights(config.frame_samples),
+                                                dtype=np.float32)[..., : config.n_frames]
     else:
         energy = frame_energy(bank.filter_many(x), config)
     return compress(energy, config.floor_db)
@@ -130,12 +131,7 @@ def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = Cochleogram
     >>> cochleogram(x, fs_hz=450e3).shape
     (40, 106)
     """
-    x = np.asarray(window, dtype=np.float64)
+    x = np.asarray(window)
     if x.shape != (config.window_samples,):
         raise InputError(f"cochleogram window must have {config.window_samples} samples, got shape {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise InputError("cochleogram window contains NaN or Inf")
-    if bank is None:
-        bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
-    x = x * _taper(x.size, config.taper_fraction)
-    return compress(frame_energy(bank.filter(x), config), config.floor_db)
+    return cochleograms(x[None], fs_hz=fs_hz, config=config, bank=bank)[0]

@@ -120,16 +120,17 @@ def _bank_half_frame_energy(x, coef, hop, w):  # pragma: no cover - compiled
     # Filter each row of x (B, n) and accumulate the squared output into frames of 2 * hop samples
     # with 50 % overlap and weights w (2 * hop,): out (B, F, n // hop - 1). The filtered signals
     # are never stored: at this size memory traffic, not arithmetic, is what costs.
+    # Runs in the precision of x and coef (float32 twice as wide in SIMD as float64).
     B, n = x.shape
     S, F = coef.shape[0], coef.shape[2]
     n_blocks = n // hop
     out = np.zeros((B, F, n_blocks - 1))
     for b in numba.prange(B):
-        s1 = np.zeros((S, F))
-        s2 = np.zeros((S, F))
-        v = np.empty(F)
-        first = np.zeros((F, n_blocks))
-        second = np.zeros((F, n_blocks))
+        s1 = np.zeros((S, F), x.dtype)
+        s2 = np.zeros((S, F), x.dtype)
+        v = np.empty(F, x.dtype)
+        first = np.zeros((n_blocks, F), x.dtype)  # filters innermost: the accumulation below is SIMD too
+        second = np.zeros((n_blocks, F), x.dtype)
         for t in range(n_blocks * hop):
             blk = t // hop
             o = t - blk * hop
@@ -141,11 +142,11 @@ def _bank_half_frame_energy(x, coef, hop, w):  # pragma: no cover - compiled
             wb = w[hop + o]
             for f in range(F):
                 e = v[f] * v[f]
-                first[f, blk] += wa * e
-                second[f, blk] += wb * e
+                first[blk, f] += wa * e
+                second[blk, f] += wb * e
         for f in range(F):
             for i in range(n_blocks - 1):
-                out[b, f, i] = first[f, i] + second[f, i + 1]
+                out[b, f, i] = first[i, f] + second[i + 1, f]
     return out
 
 
@@ -202,18 +203,22 @@ class GammatoneBank:
             raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
         return _bank_filter(np.ascontiguousarray(x), self._coef)
 
-    def half_overlap_frame_energy(self, x, *, hop: int, weights) -> np.ndarray:
+    def half_overlap_frame_energy(self, x, *, hop: int, weights, dtype=np.float64) -> np.ndarray:
         """Filter signals (B, n) and return weighted frame energies (B, n_filters, n // hop - 1).
 
         Frames are ``2 * hop`` samples with 50 % overlap; ``weights`` (2 * hop,) weight the squared
         output within a frame. Equivalent to :meth:`filter_many` then framing, without storing the
-        filtered signals.
+        filtered signals. ``dtype``: the filters' arithmetic, float64 or float32 (1.5x faster; the
+        cochleograms it gives differ by < 1e-4 of their 0..1 scale, see tests/test_gammatone.py).
         """
-        x = np.asarray(x, dtype=np.float64)
-        w = np.asarray(weights, dtype=np.float64)
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float32, np.float64):
+            raise InputError(f"dtype must be float32 or float64, got {dtype}")
+        x = np.ascontiguousarray(x, dtype=dtype)
+        w = np.asarray(weights, dtype=dtype)
         if x.ndim != 2 or w.shape != (2 * hop,):
             raise InputError(f"need signals (B, n) and 2 * hop weights, got {x.shape} and {w.shape}")
-        return _bank_half_frame_energy(np.ascontiguousarray(x), self._coef, int(hop), w)
+        return _bank_half_frame_energy(x, self._coef.astype(dtype, copy=False), int(hop), w)
 
     def filter_many(self, x) -> np.ndarray:
         """Filter several signals (B, n), in parallel: (B, n_filters, n)."""
