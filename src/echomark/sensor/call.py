@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -139,7 +140,8 @@ class Call:
     @classmethod
     def default(cls, fs_hz: float = 450e3) -> "Call":
         """The eRTIS default call (2.5 ms, 80 -> 25 kHz hyperbolic, 10 % Hann taper)."""
-        return cls.sweep(fs_hz=fs_hz, **DEFAULT_CALL)
+        c = _default_call(float(fs_hz))  # every recording without a call of its own asks for it
+        return cls(c.samples, c.fs_hz, c.f_low_hz, c.f_high_hz, dict(c.description))
 
     @classmethod
     def from_description(cls, desc: dict, fs_hz: float, samples=None) -> "Call":
@@ -149,6 +151,11 @@ class Call:
         if samples is None:
             raise InputError("a measured call needs its samples")
         return cls(np.asarray(samples), fs_hz, float(desc["f_low_hz"]), float(desc["f_high_hz"]), dict(desc))
+
+
+@lru_cache(maxsize=8)
+def _default_call(fs_hz: float) -> Call:
+    return Call.sweep(fs_hz=fs_hz, **DEFAULT_CALL)  # samples are read-only: safe to share
 
 
 def _estimate_band(samples: np.ndarray, fs_hz: float, level_db: float = -20.0) -> tuple[float, float]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 from dataclasses import dataclass, field
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -172,6 +173,13 @@ def ertis_v3d1() -> ArrayGeometry:
     >>> g.n_channels
     32
     """
+    return _ertis_v3d1()
+
+
+@lru_cache(maxsize=1)
+def _ertis_v3d1() -> ArrayGeometry:
+    # parsed once: every recording without a layout of its own asks for it, and an ArrayGeometry
+    # is frozen with read-only arrays, so one instance can be shared
     text = resources.files("echomark.sensor.data").joinpath(_V3D1_RESOURCE).read_text()
     return ArrayGeometry._parse_csv(text, source=_V3D1_RESOURCE, name="ertis-v3d1")
 
