@@ -45,6 +45,15 @@ def test_das_kernel_matches_the_exact_steered_sum():
     got = das.beamform(x)
     assert np.max(np.abs(got - ref)) / np.max(np.abs(ref)) < 1e-4
     assert np.allclose(das.steer(x, d.azimuth_deg[2]), got[2], rtol=0, atol=1e-4 * np.abs(ref).max())
+    # the fan is symmetric: +/-az share one pass (three pairs and broadside alone); an asymmetric
+    # fan goes direction by direction, and both agree with the exact sum
+    assert sorted(zip(das._pos.tolist(), das._neg.tolist())) == [(0, 6), (1, 5), (2, 4), (3, -1)]
+    lop = fan_2d(5, azimuth_min_deg=-90, azimuth_max_deg=30)
+    das2 = DelayAndSum(g, lop, fs_hz=450e3, n_fft=4000, band_hz=(20e3, 85e3), speed_of_sound_m_s=343.0)
+    assert (das2._neg >= 0).sum() == 1  # only -30 and +30 mirror each other
+    ref2 = np.einsum("km,dkm->dk", x.astype(np.complex128),
+                     np.exp(-2j * np.pi * das2.freqs_hz[None, :, None] * das2.advance_s[:, None, :])) / 32
+    assert np.max(np.abs(das2.beamform(x) - ref2)) / np.max(np.abs(ref2)) < 1e-4
 
 
 def test_analytic_envelope_at_reduced_rate_equals_hilbert_magnitude():

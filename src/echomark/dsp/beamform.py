@@ -52,6 +52,72 @@ def _das_band(xr, xi, z0r, z0i, sr, si, scale, out, first):  # pragma: no cover 
             out[d, (first + k) % L] = complex(accr * scale, acci * scale)
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _das_band_pairs(xr, xi, z0r, z0i, sr, si, scale, out, first, pos, neg):  # pragma: no cover - compiled
+    # Like _das_band over pairs of directions whose advances are opposite (az and -az of a fan
+    # in front of a planar array): the phases of one are the conjugates of the other's, so one
+    # pass over the bins, with the same four products, gives both. z0, s are the pos direction's.
+    # neg[p] < 0: pos[p] has no partner (only its own sum is written).
+    K, M = xr.shape
+    L = out.shape[1]
+    for p in numba.prange(pos.size):
+        d, e = pos[p], neg[p]
+        for j in range(L):
+            out[d, j] = 0
+            if e >= 0:
+                out[e, j] = 0
+        zr = z0r[d].copy()
+        zi = z0i[d].copy()
+        stepr = sr[d]
+        stepi = si[d]
+        j = first
+        for k in range(K):
+            a1 = np.float32(0.0)
+            a2 = np.float32(0.0)
+            a3 = np.float32(0.0)
+            a4 = np.float32(0.0)
+            for m in range(M):
+                a = xr[k, m]
+                b = xi[k, m]
+                c = zr[m]
+                f = zi[m]
+                a1 += a * c
+                a2 += b * f
+                a3 += a * f
+                a4 += b * c
+                zr[m] = c * stepr[m] - f * stepi[m]
+                zi[m] = c * stepi[m] + f * stepr[m]
+            out[d, j] = complex((a1 - a2) * scale, (a3 + a4) * scale)
+            if e >= 0:
+                out[e, j] = complex((a1 + a2) * scale, (a4 - a3) * scale)
+            j += 1
+            if j == L:
+                j = 0
+
+
+def opposite_pairs(advance_s: np.ndarray, tol_s: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Directions whose advances are opposite, ``advance_s[neg] == -advance_s[pos]`` (to ``tol_s``):
+    ``(pos, neg)`` index arrays covering every direction once, ``neg = -1`` where a direction has
+    no partner (a direction with zero advances is its own partner and is listed alone)."""
+    from scipy.spatial import cKDTree
+
+    adv = np.asarray(advance_s, np.float64)
+    dist, partner = cKDTree(adv).query(-adv, distance_upper_bound=tol_s)
+    pos, neg, done = [], [], np.zeros(len(adv), bool)
+    for d in range(len(adv)):
+        if done[d]:
+            continue
+        e = int(partner[d]) if np.isfinite(dist[d]) else -1
+        if e == d or e < 0 or done[e]:
+            e = -1
+        pos.append(d)
+        neg.append(e)
+        done[d] = True
+        if e >= 0:
+            done[e] = True
+    return np.array(pos, np.int64), np.array(neg, np.int64)
+
+
 @numba.njit(parallel=True, cache=True)
 def _filter_split(spec, k0, h, channels, weights):  # pragma: no cover - compiled
     # (C, bins) rfft -> real and imaginary (K, M) of spec[channels, k0 + k] * h[k] * weights[m].
@@ -108,6 +174,8 @@ class DelayAndSum:
         step = np.exp(-2j * np.pi * df * self.advance_s)
         self._z0r, self._z0i = z0.real.astype(np.float32), z0.imag.astype(np.float32)
         self._sr, self._si = step.real.astype(np.float32), step.imag.astype(np.float32)
+        # a symmetric fan (or hemisphere) in front of a planar array: half the work, see _das_band_pairs
+        self._pos, self._neg = opposite_pairs(self.advance_s)
 
     @property
     def n_bins(self) -> int:
@@ -176,7 +244,11 @@ class DelayAndSum:
                 raise InputError(f"cannot fold {self.n_bins} bins into {fold}")
             out = np.empty((len(self.directions), fold), np.complex64)
             first = self.bins.start % fold
-        _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first)
+        if (self._neg >= 0).any():
+            _das_band_pairs(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first,
+                            self._pos, self._neg)
+        else:
+            _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first)
         return out
 
     def steer(self, band_spectra, azimuth_deg, elevation_deg=0.0, channel_weights=None) -> np.ndarray:

@@ -80,11 +80,27 @@ def _median_gauss_rows(x, k, taps):  # pragma: no cover - compiled
         for j in range(g):
             med[j] = med[g]
             med[n + g + j] = med[n + g - 1]
-        for j in range(n):
-            acc = np.float32(0.0)
-            for t in range(taps.size):
-                acc += taps[t] * med[j + t]
-            out[i, j] = acc
+        acc = np.zeros(n, x.dtype)  # tap by tap over the row: contiguous multiply-adds (SIMD)
+        for t in range(taps.size):
+            w = taps[t]
+            src = med[t:t + n]
+            for j in range(n):
+                acc[j] += w * src[j]
+        out[i] = acc
+    return out
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _sparse_rows(indptr, indices, data, x):  # pragma: no cover - compiled
+    # (CSR matrix) @ x for a dense (D, R) x, rows in parallel; scipy's product is single-threaded.
+    out = np.zeros((indptr.size - 1, x.shape[1]), x.dtype)
+    for i in numba.prange(indptr.size - 1):
+        row = out[i]
+        for q in range(indptr[i], indptr[i + 1]):
+            w = data[q]
+            src = x[indices[q]]
+            for j in range(x.shape[1]):
+                row[j] += w * src[j]
     return out
 
 
@@ -108,18 +124,17 @@ def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins
     out = _median_gauss_rows(np.ascontiguousarray(image, dtype=np.float32), int(median_bins), taps)
     if sigma_deg > 0:
         k = kernel if kernel is not None else directions.gaussian_kernel(sigma_deg)
-        out = np.asarray(k @ out, dtype=np.float32)
+        out = _sparse_rows(k.indptr, k.indices, np.asarray(k.data, np.float32), out)
     return out
 
 
-@numba.njit(cache=True)
-def _candidates(img, thr, neighbours, w):  # pragma: no cover - compiled
+@numba.njit(parallel=True, cache=True)
+def _candidate_mask(img, thr, neighbours, w):  # pragma: no cover - compiled
     # Local maxima along range above thr that nothing within +/- w range bins in the angular
-    # neighbourhood exceeds.
+    # neighbourhood exceeds; directions in parallel.
     n_dir, n = img.shape
-    cd = []
-    cr = []
-    for d in range(n_dir):
+    mask = np.zeros((n_dir, n), np.bool_)
+    for d in numba.prange(n_dir):
         for j in range(1, n - 1):
             v = img[d, j]
             if v <= thr or v < img[d, j - 1] or v < img[d, j + 1]:
@@ -135,10 +150,14 @@ def _candidates(img, thr, neighbours, w):  # pragma: no cover - compiled
                         break
                 if not ok:
                     break
-            if ok:
-                cd.append(d)
-                cr.append(j)
-    return np.array(cd, np.int64), np.array(cr, np.int64)
+            mask[d, j] = ok
+    return mask
+
+
+def _candidates(img, thr, neighbours, w):
+    """(direction, range) indices of the candidate maxima, in row-major order."""
+    d, r = np.nonzero(_candidate_mask(img, thr, neighbours, w))
+    return d.astype(np.int64), r.astype(np.int64)
 
 
 def noise_floor_of(image: np.ndarray) -> float:
