@@ -145,14 +145,24 @@ def _abs_lowpass_polyphase(a, taps, num, den, first, count):  # pragma: no cover
             c0 = base - h - lo
             n_m = (count - p + den - 1) // den
             acc = np.zeros(n_m, np.float32)
-            for t in range(T):
+            t = 0
+            while t + 4 <= T:  # four taps per pass over acc: a quarter of the loads and stores
                 c = c0 + t
-                r = c % num
-                s = c // num
+                s0 = mt[c % num, c // num: c // num + n_m]  # views: the loop indexes from 0 and vectorises
+                s1 = mt[(c + 1) % num, (c + 1) // num: (c + 1) // num + n_m]
+                s2 = mt[(c + 2) % num, (c + 2) // num: (c + 2) // num + n_m]
+                s3 = mt[(c + 3) % num, (c + 3) // num: (c + 3) // num + n_m]
+                w0, w1, w2, w3 = taps[fp, t], taps[fp, t + 1], taps[fp, t + 2], taps[fp, t + 3]
+                for m in range(n_m):
+                    acc[m] += w0 * s0[m] + w1 * s1[m] + w2 * s2[m] + w3 * s3[m]
+                t += 4
+            while t < T:
+                c = c0 + t
+                src = mt[c % num, c // num: c // num + n_m]
                 w = taps[fp, t]
-                src = mt[r, s:s + n_m]  # a view: the loop below then indexes from 0 and vectorises
                 for m in range(n_m):
                     acc[m] += w * src[m]
+                t += 1
             for m in range(n_m):
                 out[d, p + den * m] = acc[m]
     return out

@@ -78,13 +78,14 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
     An all-zero image maps to zeros.
     """
     peak = energy.max(axis=(-2, -1), keepdims=True)
-    rel = np.asarray(energy, np.float64) / np.where(peak > 0, peak, 1.0)
-    # in place, one array: this runs on every candidate of every measurement
-    np.maximum(rel, 10 ** (-floor_db / 10), out=rel)
+    # float32 and in place, one array: this runs on every candidate of every measurement (the
+    # ratio is within 1e-6 of 1 or above 10 ** (-floor_db / 10): float32 holds it to 1e-7)
+    rel = (np.asarray(energy, np.float64) / np.where(peak > 0, peak, 1.0)).astype(np.float32)
+    np.maximum(rel, np.float32(10 ** (-floor_db / 10)), out=rel)
     np.log10(rel, out=rel)
-    rel *= 10 / floor_db
-    rel += 1.0
-    out = rel.astype(np.float32)
+    rel *= np.float32(10 / floor_db)
+    rel += np.float32(1.0)
+    out = np.maximum(rel, np.float32(0.0), out=rel)  # the floor is exactly 0 (float32 log10 misses by 1e-7)
     out[np.broadcast_to(peak <= 0, out.shape)] = 0.0
     return out
 
