@@ -91,6 +91,8 @@ def test_candidates_split_across_cores_give_the_same_answer(det, scenes):
     _, found_b, b = serial.analyse(rec)
     assert len(a["echoes"]) >= 8  # enough candidates for the split to happen
     assert np.array_equal(a["probabilities"], b["probabilities"]) and found_a == found_b
+    _, found_c, c = Detector(cnn_parallel=4).analyse(rec)  # more batches than the default pool has threads
+    assert np.array_equal(a["probabilities"], c["probabilities"]) and found_a == found_c
     with pytest.raises(InputError, match="cnn_parallel"):
         Detector(cnn_parallel=0)
 

@@ -20,6 +20,7 @@ detector loads either one folder (a ``classify`` or ``multitask`` run) or a bund
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -40,16 +41,23 @@ ONNX_THREADS = 1
 CNN_PARALLEL = 2
 #: below this many cochleograms per part, splitting costs more than it saves
 MIN_SPLIT = 4
-_POOL = None
+_POOL = (None, 0)  # (executor, its number of threads)
+_POOL_LOCK = threading.Lock()
 
 
-def _pool():
+def _pool(workers: int):
+    """The threads that run the extra CNN batches (shared by every detector, grown on demand)."""
     global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+    with _POOL_LOCK:
+        pool, size = _POOL
+        if pool is None or size < workers:
+            from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=max(1, CNN_PARALLEL - 1), thread_name_prefix="echomark-cnn")
-    return _POOL
+            if pool is not None:
+                pool.shutdown(wait=False)  # running batches finish; new ones go to the larger pool
+            pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="echomark-cnn")
+            _POOL = (pool, workers)
+        return pool
 
 
 def bundled_model_dir() -> Path:
@@ -116,14 +124,15 @@ class _OnnxRun:
         self.calibrated = "temperature" in self.config
         self.fs_hz = float(self.config.get("fs_hz", 450e3))
         self.path = run_dir
-        self.parallel = max(1, min(int(parallel), CNN_PARALLEL))
+        self.parallel = max(1, int(parallel))
 
     def __call__(self, x: np.ndarray) -> dict:
         parts = min(self.parallel, len(x) // MIN_SPLIT)
         if parts < 2:
             return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
         chunks = np.array_split(x, parts)
-        futures = [_pool().submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
+        pool = _pool(parts - 1)
+        futures = [pool.submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
         results = [self.session.run(None, {"cochleogram": chunks[0]})] + [f.result() for f in futures]
         return {name: np.concatenate([r[k] for r in results]) for k, name in enumerate(self.outputs)}
 
