@@ -8,8 +8,9 @@ __version__ = "0.1.0"
 # after each parallel region by default. Between the front end's stages that is useful; during
 # the CNN step it takes a core away from ONNX Runtime. 20,000 spins bridges the gaps inside a
 # measurement and no more: 2-3 ms (12-15 %) off the detector's latency on two cores (see
-# benchmarks/detect.py; 2,000 and 100,000 were both slower). It must be set before libgomp loads,
-# so here; a value the user has set wins.
+# benchmarks/detect.py; 2,000 and 100,000 were both slower). Training epochs take the same time
+# either way (torch's own libgomp reads it too). It must be set before libgomp loads, so here; a
+# value the user has set wins.
 _os.environ.setdefault("GOMP_SPINCOUNT", "20000")
 
 
