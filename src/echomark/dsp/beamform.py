@@ -10,6 +10,8 @@ spectra ``B[d, k] = (1/M) sum_m X[m, k] exp(-2j pi f_k a_dm)`` are computed by a
 walks the frequency bins with a complex phase recurrence (one multiply per bin instead of a
 sine and a cosine) and vectorises over microphones; this is the stage no library provides at
 this speed (acoular's time-domain beamformer is the peer; see ``benchmarks/frontend.py``).
+Directions whose delays are opposite (the azimuths +a and -a of the 2D fan in front of the
+planar eRTIS array) share one pass: their phases are complex conjugates.
 """
 
 from __future__ import annotations
@@ -23,41 +25,13 @@ from .grids import Directions
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _das_band(xr, xi, z0r, z0i, sr, si, scale, out, first):  # pragma: no cover - compiled
+def _das_band(xr, xi, z0r, z0i, sr, si, scale, out, first, pos, neg):  # pragma: no cover - compiled
     # xr, xi: (K, M) float32 band spectra; z0, s: (D, M) phase at the first bin and per-bin step.
     # Bin k goes to out[d, (first + k) % L]; the rest of out is zeroed (see dsp.envelope).
-    K, M = xr.shape
-    D = z0r.shape[0]
-    L = out.shape[1]
-    for d in numba.prange(D):
-        for j in range(L):
-            out[d, j] = 0
-
-        zr = z0r[d].copy()
-        zi = z0i[d].copy()
-        stepr = sr[d]
-        stepi = si[d]
-        for k in range(K):
-            accr = np.float32(0.0)
-            acci = np.float32(0.0)
-            for m in range(M):
-                a = xr[k, m]
-                b = xi[k, m]
-                c = zr[m]
-                e = zi[m]
-                accr += a * c - b * e
-                acci += a * e + b * c
-                zr[m] = c * stepr[m] - e * stepi[m]
-                zi[m] = c * stepi[m] + e * stepr[m]
-            out[d, (first + k) % L] = complex(accr * scale, acci * scale)
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True)
-def _das_band_pairs(xr, xi, z0r, z0i, sr, si, scale, out, first, pos, neg):  # pragma: no cover - compiled
-    # Like _das_band over pairs of directions whose advances are opposite (az and -az of a fan
-    # in front of a planar array): the phases of one are the conjugates of the other's, so one
-    # pass over the bins, with the same four products, gives both. z0, s are the pos direction's.
-    # neg[p] < 0: pos[p] has no partner (only its own sum is written).
+    # Directions go in pairs whose advances are opposite (az and -az of a fan in front of a planar
+    # array): the phases of one are the conjugates of the other's, so one pass over the bins, with
+    # the same four products per microphone, gives both. z0, s are the pos direction's; neg[p] < 0:
+    # pos[p] has no partner and only its own sum is written.
     K, M = xr.shape
     L = out.shape[1]
     for p in numba.prange(pos.size):
@@ -174,7 +148,7 @@ class DelayAndSum:
         step = np.exp(-2j * np.pi * df * self.advance_s)
         self._z0r, self._z0i = z0.real.astype(np.float32), z0.imag.astype(np.float32)
         self._sr, self._si = step.real.astype(np.float32), step.imag.astype(np.float32)
-        # a symmetric fan (or hemisphere) in front of a planar array: half the work, see _das_band_pairs
+        # a symmetric fan (or hemisphere) in front of a planar array: half the work, see _das_band
         self._pos, self._neg = opposite_pairs(self.advance_s)
 
     @property
@@ -244,11 +218,8 @@ class DelayAndSum:
                 raise InputError(f"cannot fold {self.n_bins} bins into {fold}")
             out = np.empty((len(self.directions), fold), np.complex64)
             first = self.bins.start % fold
-        if (self._neg >= 0).any():
-            _das_band_pairs(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first,
-                            self._pos, self._neg)
-        else:
-            _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first)
+        _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first,
+                        self._pos, self._neg)
         return out
 
     def steer(self, band_spectra, azimuth_deg, elevation_deg=0.0, channel_weights=None) -> np.ndarray:
@@ -275,6 +246,7 @@ class DelayAndSum:
         z0 = np.exp(-2j * np.pi * self.freqs_hz[0] * adv)
         step = np.exp(-2j * np.pi * (self.fs_hz / self.n_fft) * adv)
         out = np.empty((adv.shape[0], self.n_bins), np.complex64)
-        _das_band(xr, xi, z0.real.astype(np.float32), z0.imag.astype(np.float32),
-                  step.real.astype(np.float32), step.imag.astype(np.float32), np.float32(scale), out, 0)
+        alone = np.full(adv.shape[0], -1, np.int64)
+        _das_band(xr, xi, z0.real.astype(np.float32), z0.imag.astype(np.float32), step.real.astype(np.float32),
+                        step.imag.astype(np.float32), np.float32(scale), out, 0, np.arange(adv.shape[0]), alone)
         return out
