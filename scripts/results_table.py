@@ -37,6 +37,12 @@ if cls_t:
     rows.append(("echomark, two networks (classify + orient)", pct(g(cls_t, "accuracy")), pct(g(cls_t, "empty_accuracy")),
                  pct(g(cls_t, "dish_accuracy")), deg(g(ori_t, "orientation_rmse_deg")), pct(g(cls_o, "accuracy")),
                  pct(g(cls_o, "empty_accuracy")), pct(g(cls_o, "dish_accuracy")), deg(g(ori_o, "orientation_rmse_deg"))))
+if cls_t and cls_t.get("prior_correction"):
+    pt, po = cls_t["plain_argmax"], (cls_o or {}).get("plain_argmax", {})
+    rows.append(("echomark, two networks, plain argmax (the paper's rule)", pct(pt["accuracy"]),
+                 pct(pt["empty_accuracy"]), pct(pt["dish_accuracy"]), deg(g(ori_t, "orientation_rmse_deg")),
+                 pct(po.get("accuracy")), pct(po.get("empty_accuracy")), pct(po.get("dish_accuracy")),
+                 deg(g(ori_o, "orientation_rmse_deg"))))
 if mt_t:
     rows.append(("echomark, multitask (one trunk, two heads)", pct(g(mt_t, "accuracy")), pct(g(mt_t, "empty_accuracy")),
                  pct(g(mt_t, "dish_accuracy")), deg(g(mt_t, "orientation_rmse_deg")), pct(g(mt_o, "accuracy")),

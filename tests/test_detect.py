@@ -53,11 +53,13 @@ def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
             # the bundled orientation network gives |turn| (the sign is not observable, see README)
             orient_err.append(hit[0].orientation_deg - abs(t["orientation_deg"]))
     n = len(scenes)
-    # on 40 such scenes: 40 found, 37 classified right, |turn| RMSE 7.4 deg, 6 false alarms
+    # on 40 such scenes (seeds 500-539), with the prior-corrected decision the bundled classifier
+    # uses: 36 found, 36 classified right, |turn| RMSE 6.9 deg, 2 false alarms (the paper's plain
+    # argmax: 40 found, 37 right, 7.4 deg, 6 false alarms); on these 12: 12, 12, 5.9 deg, 0
     assert found_right_place >= n - 1
     assert right_class >= 0.75 * n
     assert np.sqrt(np.mean(np.square(orient_err))) < 12
-    assert false_alarms <= 0.5 * n
+    assert false_alarms <= 0.25 * n
 
 
 def test_noise_only_and_garbage_recordings_give_no_landmarks(det, tmp_path):
@@ -120,3 +122,22 @@ def test_demo_prints_truth_and_detection(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "truth:" in out and "detected:" in out and "verdict:" in out
     assert (tmp_path / "demo.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_models_decision_offsets_are_applied_and_validated(tmp_path, scenes):
+    import shutil
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(bundled_model_dir(), bundle)
+    cfg_path = bundle / "classify" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    assert cfg["decision"]["applied"] and len(cfg["logit_offsets"]) == 11  # the bundled rule: prior-corrected
+    rec = render(scenes[0])
+    assert Detector(bundle).detect(rec)  # the dish is found as shipped
+    cfg["logit_offsets"] = [-50.0] * 10 + [0.0]  # everything is empty
+    cfg_path.write_text(json.dumps(cfg))
+    assert Detector(bundle).detect(rec) == []
+    cfg["logit_offsets"] = [0.0] * 3
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(InputError, match="logit_offsets"):
+        Detector(bundle)

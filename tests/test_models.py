@@ -117,3 +117,20 @@ def test_unsigned_orientation_target_is_recorded_and_scored(data, tmp_path):
     tr = load_dataset(data, split=0)
     lm = tr["label"] < 10
     assert rep["orientation_rmse_deg"] < 2 * np.sqrt(np.mean(tr["orientation_deg"][lm] ** 2))
+
+
+def test_calibrate_refits_the_decision_rule_with_onnx_only(data, tmp_path, capsys):
+    run = tmp_path / "cal"
+    assert main(["train", "--data", str(data), "--task", "classify", "--out", str(run), "--epochs", "2",
+                 "--prior-correction", "off", "--quiet"]) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["decision"]["prior_correction"] == "off" and not any(cfg["logit_offsets"])
+    assert main(["calibrate", "--data", str(data), "--model", str(run), "--prior-correction", "on"]) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    w, off = np.array(cfg["class_weights"]), np.array(cfg["logit_offsets"])
+    assert cfg["decision"]["applied"] and np.allclose(off[w > 0], -np.log(w[w > 0])) and not off[w == 0].any()
+    assert 0.5 <= cfg["temperature"] <= 20 and cfg["calibrated_on"]["split"] == 1
+    assert "prior correction applied" in capsys.readouterr().out
+    assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep")]) == 0
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert rep["prior_correction"] and 0 <= rep["plain_argmax"]["accuracy"] <= 1

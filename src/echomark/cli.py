@@ -256,9 +256,22 @@ def cmd_train(args) -> int:
     r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
-              orientation=args.orientation, channels=args.channels, hidden=args.hidden, progress=not args.quiet)
+              orientation=args.orientation, channels=args.channels, hidden=args.hidden,
+              prior_correction=args.prior_correction, progress=not args.quiet)
     print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
           f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .models.calibrate import recalibrate
+
+    r = recalibrate(args.model, args.data, prior_correction=args.prior_correction, split=args.split)
+    dec = r["decision"]
+    print(f"{args.model}/config.json: prior correction {'applied' if dec['applied'] else 'not applied'} "
+          f"({args.prior_correction}; accuracy on split {args.split}: {100 * dec['validation_accuracy_plain']:.2f} % "
+          f"plain argmax, {100 * dec['validation_accuracy_corrected']:.2f} % corrected), temperature "
+          f"{r['temperature']:.3f} ({r['calibrated_on']['n']} cochleograms)")
     return 0
 
 
@@ -478,9 +491,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--channels", type=_int_triple, default=(16, 32, 64),
                     help="widths of the three convolutional layers, e.g. 8,16,32 (default 16,32,64)")
     tr.add_argument("--hidden", type=int, default=128, help="width of the hidden fully connected layer")
+    tr.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
+                    help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
+                         "(if it raises the validation accuracy; default)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
 
+    cb = sub.add_parser("calibrate", help="refit a classifier's decision rule (prior correction) and temperature "
+                                          "on a dataset's validation split, into its config.json (ONNX only)")
+    cb.add_argument("--data", required=True)
+    cb.add_argument("--model", required=True, help="a classify or multitask run folder")
+    cb.add_argument("--split", type=int, default=1, help="the split to fit on (default 1, validation)")
+    cb.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
+                    help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
+                         "(if it raises the accuracy on the split; default)")
+    cb.set_defaults(func=cmd_calibrate)
     ev = sub.add_parser("evaluate", help="evaluate a trained model (ONNX) on a dataset split: report.json/md, figures")
     ev.add_argument("--data", required=True)
     ev.add_argument("--model", required=True, help="run folder from echomark train")

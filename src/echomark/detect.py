@@ -1,14 +1,15 @@
 """The real-time landmark detector: a recording in, landmarks out.
 
 :class:`Detector` runs the front end (matched filter, delay-and-sum, energyscape, echo
-candidates), takes a cochleogram of every candidate, and classifies them all in one batch with
-ONNX Runtime (torch is not needed at run time). A candidate whose most probable class is a dish
-becomes a :class:`Landmark`; the orientation network then gives its orientation.
+candidates), takes a cochleogram of every candidate, and classifies them with ONNX Runtime
+(torch is not needed at run time). A candidate whose most probable class is a dish becomes a
+:class:`Landmark`; the orientation network then gives its orientation.
 
-Confidence is the classifier's softmax probability of the reported class after temperature
-scaling (a single temperature fitted on the validation split when the model was trained, see
-:func:`echomark.models.calibrate.fit_temperature`); its reliability on the test split is in the
-evaluation report. Detections below ``min_confidence`` are still returned, marked
+The class probabilities are softmax((logits + logit_offsets) / temperature), both from the run's
+``config.json`` and fitted on the validation split (see :mod:`echomark.models.calibrate`): the
+offsets undo the class weights of training (the Bayes decision under the training data's class
+frequencies), the temperature calibrates the confidence. Their reliability on the test split
+is in the evaluation report. Detections below ``min_confidence`` are still returned, marked
 ``low_confidence``; a robot that wants only confident ones filters on it.
 
 Models are folders written by ``echomark train`` (``model.onnx`` + ``config.json``). The
@@ -122,6 +123,14 @@ class _OnnxRun:
                              "retrain, or set it to 1.0 (uncalibrated confidence)", str(cfg_path))
         self.temperature = float(t)
         self.calibrated = "temperature" in self.config
+        self.offsets = None
+        if self.task != "orient":
+            from .models.calibrate import logit_offsets
+
+            try:
+                self.offsets = logit_offsets(self.config, len(self.config.get("class_names", [0] * 11)))
+            except ValueError as exc:
+                raise InputError(str(exc), "retrain, or rerun `echomark calibrate`", str(cfg_path)) from None
         self.fs_hz = float(self.config.get("fs_hz", 450e3))
         self.path = run_dir
         self.parallel = max(1, int(parallel))
@@ -277,7 +286,7 @@ class Detector:
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
         out = self.classifier(x)
-        prob = _softmax(out["logits"].astype(np.float64) / self.classifier.temperature)
+        prob = _softmax((out["logits"].astype(np.float64) + self.classifier.offsets) / self.classifier.temperature)
         cls = prob.argmax(axis=1)
         hits = np.flatnonzero(cls != EMPTY)
         orient = None

@@ -1,10 +1,19 @@
-"""Confidence calibration: temperature scaling (Guo et al. 2017) and reliability figures.
+"""Decisions and confidences from the classifier's logits: prior correction, temperature
+scaling (Guo et al. 2017) and reliability figures.
 
-A network trained with cross-entropy (and here class weights) is not calibrated: its top
-probability is not the frequency with which it is right. One scalar temperature T, fitted on the
-validation split by minimising the negative log-likelihood of softmax(logits / T), fixes most of
-that without changing any prediction. The expected calibration error (ECE) is the bin-weighted
-mean |accuracy - confidence| over equal-width confidence bins.
+Prior correction. The classifier is trained, as in the paper, with class weights w_y (inverse
+class frequencies), so the cross-entropy's minimiser is softmax(z)_y proportional to
+w_y p(y | x): it over-weights the rare dish classes by up to 50x against "empty". Adding
+``-log w_y`` to logit y (logit adjustment, Menon et al. 2021) recovers p(y | x) under the
+training data's class frequencies; taking the argmax of that is the Bayes decision there. The
+offsets are stored in the run's ``config.json`` (``logit_offsets``); without them the decision
+is the paper's plain argmax.
+
+Temperature. Even then the network is not calibrated: its top probability is not the frequency
+with which it is right. One scalar temperature T, fitted on the validation split by minimising
+the negative log-likelihood of softmax((logits + offsets) / T), fixes most of that without
+changing any prediction. The expected calibration error (ECE) is the bin-weighted mean
+|accuracy - confidence| over equal-width confidence bins.
 """
 
 from __future__ import annotations
@@ -15,6 +24,46 @@ from scipy.special import log_softmax, softmax
 
 
 T_BOUNDS = (0.5, 20.0)
+
+
+def prior_offsets(class_weights) -> np.ndarray:
+    """Logit offsets ``-log w_y`` that undo class-weighted training (0 for a class of weight 0,
+    which never appeared in training)."""
+    w = np.asarray(class_weights, dtype=np.float64)
+    if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"class weights must be a 1-D array of non-negative numbers, got {w!r}")
+    return np.where(w > 0, -np.log(np.where(w > 0, w, 1.0)), 0.0)
+
+
+PRIOR_CORRECTION = ("auto", "on", "off")
+
+
+def choose_offsets(logits: np.ndarray, labels: np.ndarray, class_weights, mode: str = "auto") -> tuple:
+    """The decision rule for a classifier, from its validation logits: ``(offsets, summary)``.
+
+    ``mode``: ``"on"`` applies the prior correction, ``"off"`` keeps the plain argmax, ``"auto"``
+    applies it only if it raises the validation accuracy (it helps a network whose logits
+    estimate the weighted posterior well; a weak one loses more dishes than it gains empties).
+    """
+    if mode not in PRIOR_CORRECTION:
+        raise ValueError(f"prior correction must be one of {PRIOR_CORRECTION}, got {mode!r}")
+    z = np.asarray(logits, dtype=np.float64)
+    y = np.asarray(labels)
+    corrected = prior_offsets(class_weights)
+    acc_plain = float(np.mean(z.argmax(1) == y))
+    acc_corr = float(np.mean((z + corrected).argmax(1) == y))
+    use = mode == "on" or (mode == "auto" and acc_corr > acc_plain)
+    offsets = corrected if use else np.zeros(z.shape[1])
+    return offsets, dict(prior_correction=mode, applied=bool(use), validation_accuracy_plain=acc_plain,
+                         validation_accuracy_corrected=acc_corr)
+
+
+def logit_offsets(config: dict, n_classes: int) -> np.ndarray:
+    """The offsets a run's config asks for (zeros when it has none), validated."""
+    off = np.asarray(config.get("logit_offsets", np.zeros(n_classes)), dtype=np.float64)
+    if off.shape != (n_classes,) or not np.all(np.isfinite(off)):
+        raise ValueError(f"logit_offsets in config.json must be {n_classes} finite numbers, got {off.tolist()}")
+    return off
 
 
 def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
@@ -62,3 +111,44 @@ def reliability(probabilities: np.ndarray, labels: np.ndarray, *, n_bins: int = 
 
 def calibrated_probabilities(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     return softmax(np.asarray(logits, dtype=np.float64) / temperature, axis=1)
+
+
+def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: int = 1) -> dict:
+    """Refit a run's decision rule and temperature on a dataset split (default validation), with
+    ONNX Runtime only, and write them into its ``config.json``: ``logit_offsets`` (the prior
+    correction, or zeros; see :func:`choose_offsets`), ``decision`` and ``temperature``. For runs
+    trained before the prior correction existed, or to switch it on or off. Returns what was
+    written."""
+    import json
+    from pathlib import Path
+
+    from ..dataset import load_dataset
+    from ..errors import InputError
+    from .evaluate import predict_onnx
+
+    run = Path(run_dir)
+    cfg_path = run / "config.json"
+    if not cfg_path.exists():
+        raise InputError("no config.json in the run folder", "give a folder written by `echomark train`", str(run))
+    cfg = json.loads(cfg_path.read_text())
+    if cfg.get("task") not in ("classify", "multitask"):
+        raise InputError(f"a {cfg.get('task')!r} run has no classifier to calibrate", source=str(run))
+    d = load_dataset(data_path, split=split)
+    if len(d["label"]) == 0:
+        raise InputError(f"split {split} of the dataset is empty", source=str(data_path))
+    z = predict_onnx(run, d["cochleograms"])["logits"].astype(np.float64)
+    weights = cfg.get("class_weights")
+    if weights is None:
+        if prior_correction == "on":
+            raise InputError("config.json has no class_weights to correct for", "use --prior-correction off",
+                             str(cfg_path))
+        weights = np.ones(z.shape[1])  # nothing to undo: the correction is zero
+    try:
+        offsets, decision = choose_offsets(z, d["label"], weights, prior_correction)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    new = dict(logit_offsets=offsets.tolist(), decision=decision,
+               temperature=fit_temperature(z + offsets, d["label"]),
+               calibrated_on=dict(data=str(data_path), split=int(split), n=int(len(d["label"]))))
+    cfg_path.write_text(json.dumps(dict(cfg, **new), indent=1))
+    return new

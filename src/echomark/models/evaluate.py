@@ -65,7 +65,17 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
     rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)),
                front_end_missed_scenes=len(d["missed_landmark_scenes"]), landmark_scenes=d["n_landmark_scenes"])
     if "logits" in pred:
-        p = pred["logits"].argmax(1)
+        from .calibrate import calibrated_probabilities, logit_offsets, reliability
+
+        cfg_path = Path(run_dir) / "config.json"
+        cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
+        offsets = logit_offsets(cfg, pred["logits"].shape[1])
+        z = pred["logits"].astype(np.float64) + offsets  # the decision rule the detector uses
+        plain = pred["logits"].argmax(1) == y  # the paper's rule: argmax of the class-weighted network
+        rep.update(prior_correction=bool(np.any(offsets != 0)), plain_argmax=dict(
+            accuracy=float(plain.mean()), empty_accuracy=float(plain[y == EMPTY].mean()) if (y == EMPTY).any() else None,
+            dish_accuracy=float(plain[y != EMPTY].mean()) if (y != EMPTY).any() else None))
+        p = z.argmax(1)
         correct = p == y
         cm = np.zeros((len(names), len(names)), int)
         np.add.at(cm, (y, p), 1)
@@ -82,12 +92,9 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
                    accuracy_vs_range=_binned_accuracy(d["range_m"], correct, np.arange(0.5, 5.01, 0.5)),
                    accuracy_vs_snr=_binned_accuracy(d["snr_db"], correct, np.arange(10, 80.1, 10)))
         _plot_confusion(cm, names, out / "confusion.png")
-        from .calibrate import calibrated_probabilities, reliability
-
-        cfg_path = Path(run_dir) / "config.json"
-        temperature = float(json.loads(cfg_path.read_text()).get("temperature", 1.0)) if cfg_path.exists() else 1.0
-        raw = reliability(calibrated_probabilities(pred["logits"]), y)
-        cal = reliability(calibrated_probabilities(pred["logits"], temperature), y)
+        temperature = float(cfg.get("temperature", 1.0))
+        raw = reliability(calibrated_probabilities(z), y)
+        cal = reliability(calibrated_probabilities(z, temperature), y)
         rep.update(temperature=temperature, ece_uncalibrated=raw["ece"], ece=cal["ece"], reliability=cal["bins"])
         _plot_reliability(cal["bins"], raw["bins"], out / "reliability.png")
     if "orientation_deg" in pred:
@@ -121,6 +128,13 @@ def _markdown(rep: dict) -> str:
                   f"- accuracy on the dishes alone: {100 * rep['dish_accuracy']:.1f} %" if rep["dish_accuracy"] is not None
                   else "- no dish cochleograms",
                   f"- balanced accuracy (mean recall over classes): {100 * rep['balanced_accuracy']:.1f} %",
+                  "- decision: " + ("argmax after the prior correction (logit_offsets)" if rep["prior_correction"]
+                                    else "plain argmax") + "; the paper's plain argmax gives accuracy "
+                  f"{100 * rep['plain_argmax']['accuracy']:.1f} %, empty "
+                  + ("-" if rep["plain_argmax"]["empty_accuracy"] is None
+                     else f"{100 * rep['plain_argmax']['empty_accuracy']:.1f} %") + ", dishes "
+                  + ("-" if rep["plain_argmax"]["dish_accuracy"] is None
+                     else f"{100 * rep['plain_argmax']['dish_accuracy']:.1f} %"),
                   "", "| class | support | precision | recall |", "|---|---|---|---|"]
         for n, v in rep["per_class"].items():
             f = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731

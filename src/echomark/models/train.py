@@ -84,7 +84,8 @@ def bf16_supported() -> bool:
 
 def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
           batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
-          orientation: str = "signed", channels=(16, 32, 64), hidden: int = 128, progress: bool = True) -> dict:
+          orientation: str = "signed", channels=(16, 32, 64), hidden: int = 128, prior_correction: str = "auto",
+          progress: bool = True) -> dict:
     """Train one model on the dataset's train split, early-stopped on its validation split.
 
     ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
@@ -94,6 +95,9 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     ``"unsigned"`` regresses |gamma|. A dish is mirror-symmetric and the sensor faces it, so the
     echoes of +gamma and -gamma are mirror images with the same spectrum: from one steered
     cochleogram only |gamma| is observable (see the README's results).
+    ``prior_correction``: ``"auto"`` (default), ``"on"`` or ``"off"``: whether the decision undoes the
+    class weights (``logit_offsets`` in ``config.json``; see :mod:`echomark.models.calibrate`);
+    ``"auto"`` keeps it if it raises the validation accuracy, ``"off"`` is the paper's plain argmax.
     ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
     connected layer (the paper gives the layer structure, not the widths; inference cost grows
     with the square of the widths).
@@ -104,6 +108,8 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     torch = _torch()
     if orientation not in ("signed", "unsigned"):
         raise InputError(f"orientation must be signed or unsigned, got {orientation!r}")
+    if prior_correction not in ("auto", "on", "off"):
+        raise InputError(f"prior_correction must be auto, on or off, got {prior_correction!r}")
     if precision not in ("auto", "fp32", "bf16"):
         raise InputError(f"precision must be auto, fp32 or bf16, got {precision!r}")
     use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
@@ -222,14 +228,16 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
         bar.close()
     _load_state(out / "model.safetensors", model)
     extra = {}
-    if task != "orient":  # confidence calibration on the validation split (temperature scaling)
-        from .calibrate import fit_temperature
+    if task != "orient":  # decisions and confidence on the validation split (see models.calibrate)
+        from .calibrate import choose_offsets, fit_temperature
 
         model.eval()
         with torch.no_grad():
             logits = [model(torch.from_numpy(xv[b:b + 1024])) for b in range(0, len(xv), 1024)]
             logits = torch.cat([z if task == "classify" else z[0] for z in logits]).numpy()
-        extra["temperature"] = fit_temperature(logits, yv)
+        offsets, extra["decision"] = choose_offsets(logits, yv, weights, prior_correction)
+        extra["logit_offsets"] = offsets.tolist()
+        extra["temperature"] = fit_temperature(logits + offsets, yv)
     (out / "config.json").write_text(json.dumps(dict(config, best_epoch=best_epoch, best_val_loss=best,
                                                      epochs_run=epoch + 1, stopped_by=stopped_by, **extra), indent=1))
     export_onnx(model, out / "model.onnx")
