@@ -376,9 +376,12 @@ def cmd_demo(args) -> int:
     rec = render(scene)
     det = _detector(args)
     det.analyse(rec)  # the first call builds the front end's plan for this temperature
-    t0 = perf_counter()
-    res, found, _ = det.analyse(rec)
-    ms = 1e3 * (perf_counter() - t0)
+    times = []
+    for _ in range(5):  # the median of a few: one call on a busy machine says little
+        t0 = perf_counter()
+        res, found, _ = det.analyse(rec)
+        times.append(perf_counter() - t0)
+    ms = 1e3 * float(np.median(times))
     print(f"truth:     {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range {t['range_m']:5.2f} m  azimuth "
           f"{t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  orientation "
           f"{t['orientation_deg']:+5.1f} deg")
