@@ -69,10 +69,9 @@ def time_once(det: Detector, path: Path, temperature_c: float, method: str) -> d
 def _variants(args) -> dict:
     """name -> (detector, PDM decode method)."""
     default = Detector(args.model)
-    direct = Detector(args.model)
     v = {"default": (default, "multistage"), "fir511": (default, "fir511"),
-         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage"), "direct PSF": (direct, "multistage")}
-    direct._direct_psf = True
+         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage"),
+         "direct PSF": (Detector(args.model, psf_table=False), "multistage")}
     if args.compare_model:
         v["compare model"] = (Detector(args.compare_model), "multistage")
     return v
@@ -91,7 +90,6 @@ def main(argv=None) -> int:
         bins = make_bins(Path(tmp), args.scenes)
         for det, method in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels
             for p, tc in bins:
-                _front_end(det, p, tc)
                 time_once(det, p, tc, method)
         api, per, cand = [], {name: {k: [] for k in STAGES} for name in variants}, []
         det = variants["default"][0]
@@ -127,13 +125,6 @@ def main(argv=None) -> int:
                               indent=1))
     print(f"wrote {out}")
     return 0
-
-
-def _front_end(det, path, temperature_c):
-    fe = det.front_end_for(Recording(np.zeros((32, 4096)), 450e3, temperature_c=temperature_c))
-    if getattr(det, "_direct_psf", False):
-        fe.__dict__["_psf_by_sine"] = None  # every pair's point spread computed directly
-    return fe
 
 
 if __name__ == "__main__":

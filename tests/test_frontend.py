@@ -206,8 +206,8 @@ def test_tabulated_point_spread_matches_the_direct_computation():
 def test_side_lobe_test_gives_the_same_echoes_with_the_table_and_without(fe2d):
     from echomark.simulate.scene import random_scene, render
 
-    direct = FrontEnd()
-    direct.__dict__["_psf_by_sine"] = None  # force the direct computation for every pair
+    direct = FrontEnd(psf_table=False)  # every pair's point spread computed directly
+    assert direct._psf_by_sine is None
     for seed in (500, 503):
         rec = render(random_scene(seed))
         a, b = fe2d.process(rec).echoes, direct.process(rec).echoes

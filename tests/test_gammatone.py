@@ -4,6 +4,7 @@ from scipy import signal
 
 from echomark.errors import InputError
 from echomark.features import CochleogramConfig, GammatoneBank, cochleogram
+from echomark.features.cochleogram import cochleograms
 
 
 def _glasberg_moore(f_lo, f_hi, n):
@@ -95,3 +96,12 @@ def test_float32_filtering_gives_the_float64_cochleogram_to_1e_4():
     assert np.allclose(e32, e64, rtol=1e-3, atol=1e-6 * e64.max())
     with pytest.raises(InputError, match="dtype"):
         bank.half_overlap_frame_energy(x, hop=9, weights=_frame_weights(18), dtype=np.int16)
+
+
+def test_cochleograms_do_not_depend_on_the_input_level():
+    cfg = CochleogramConfig()
+    x = np.random.default_rng(4).standard_normal((2, cfg.window_samples))
+    ref = cochleograms(x, fs_hz=450e3, config=cfg)
+    for scale in (1e-20, 1e-6, 1e20):  # float32 filtering would under- or overflow without the rescaling
+        got = cochleograms(x * scale, fs_hz=450e3, config=cfg)
+        assert np.all(np.isfinite(got)) and np.max(np.abs(got - ref)) < 1e-5, scale

@@ -266,6 +266,8 @@ def cmd_train(args) -> int:
 def cmd_calibrate(args) -> int:
     from .models.calibrate import recalibrate
 
+    if args.split == 2:
+        warnings.warn("fitting on the test split (2): reports on that split will be optimistic", stacklevel=1)
     r = recalibrate(args.model, args.data, prior_correction=args.prior_correction, split=args.split)
     dec = r["decision"]
     print(f"{args.model}/config.json: prior correction {'applied' if dec['applied'] else 'not applied'} "

@@ -54,8 +54,8 @@ def _pool(workers: int):
         if pool is None or size < workers:
             from concurrent.futures import ThreadPoolExecutor
 
-            if pool is not None:
-                pool.shutdown(wait=False)  # running batches finish; new ones go to the larger pool
+            # the old pool is dropped, not shut down: a thread may still be about to submit to it
+            # (its idle threads exit once it is garbage-collected)
             pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="echomark-cnn")
             _POOL = (pool, workers)
         return pool

@@ -195,6 +195,9 @@ class FrontEnd:
         what the stronger echoes at a similar range put there through their point-spread functions
         (the array's response to each, computed through the same beamformer and envelope, summed).
         ``"level"``: the cruder rule of :func:`find_echoes` (``sidelobe_db`` below a stronger one).
+    psf_table : bool, default True
+        For the 2D fan in front of a planar array, look the side-lobe test's point spreads up in a
+        table (see ``_psf_by_sine``); False computes each pair directly (the same result, slower).
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
@@ -208,7 +211,7 @@ class FrontEnd:
                  threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
                  peak_radius_deg: float = 6.0,
                  peak_range_m: float = 0.05, max_echoes: int = 64, sidelobe_rule: str = "psf",
-                 sidelobe_margin_db: float = 3.0, exclude_bad_channels: bool = False,
+                 sidelobe_margin_db: float = 3.0, psf_table: bool = True, exclude_bad_channels: bool = False,
                  cochleogram_config: CochleogramConfig = CochleogramConfig()):
         from .sensor.call import speed_of_sound
 
@@ -241,6 +244,7 @@ class FrontEnd:
             raise InputError(f"sidelobe_rule must be 'psf' or 'level', got {sidelobe_rule!r}")
         self.sidelobe_rule = sidelobe_rule
         self.sidelobe_margin_db = float(sidelobe_margin_db)
+        self.psf_table = bool(psf_table)
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
         self._plans: dict[int, _Plan] = {}
@@ -400,12 +404,13 @@ class FrontEnd:
         For a planar array in the y-z plane (every microphone at x = 0) and directions at zero
         elevation (the 2D fan), the relative advances of a pair of directions are
         ``y_m (sin az_target - sin az_source) / c``: the point spread depends on the difference of
-        the sines alone. It is tabulated once over -2..2 (steps of 1e-3, some 40 samples across the
-        main lobe: linear interpolation is within 0.1 % of the direct computation, see the tests),
-        which turns the side-lobe test of a cluttered scene from ~3 ms into a lookup.
+        the sines alone. It is tabulated once over -2..2 (steps of 1e-3, some 200 samples across the
+        main lobe's half-power width: linear interpolation is within 0.1 % of the direct
+        computation, see the tests), which turns the side-lobe test of a cluttered scene from ~3 ms
+        into a lookup. ``FrontEnd(psf_table=False)`` computes every pair directly instead.
         """
         pos = self.geometry.positions_m[self.geometry.enabled_channels]
-        if np.max(np.abs(pos[:, 0])) > 1e-9 or np.max(np.abs(self.directions.unit[:, 2])) > 1e-12:
+        if not self.psf_table or np.max(np.abs(pos[:, 0])) > 1e-9 or np.max(np.abs(self.directions.unit[:, 2])) > 1e-12:
             return None
         s = np.linspace(-2.0, 2.0, 4001)
         adv = np.outer(s, pos[:, 1]) / self.speed_of_sound_m_s

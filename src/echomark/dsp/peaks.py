@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 
 import numba
 import numpy as np
+from scipy import sparse
 
 from .grids import Directions, angles_of
 
@@ -124,6 +125,7 @@ def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins
     out = _median_gauss_rows(np.ascontiguousarray(image, dtype=np.float32), int(median_bins), taps)
     if sigma_deg > 0:
         k = kernel if kernel is not None else directions.gaussian_kernel(sigma_deg)
+        k = sparse.csr_matrix(k)  # a no-op for the grids' own kernels (CSR already)
         out = _sparse_rows(k.indptr, k.indices, np.asarray(k.data, np.float32), out)
     return out
 
@@ -264,7 +266,7 @@ def _centroids(image, range_m, unit, cand_d, cand_r, vals, neighbours, w):  # pr
         for j in range(lo, hi):
             num += col[j - lo] * range_m[j]
             den += col[j - lo]
-        rng[i] = num / den
+        rng[i] = num / den if den > 0 else np.nan  # only if vals were not taken from the image
     return rng, vec
 
 

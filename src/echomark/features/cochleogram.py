@@ -78,8 +78,8 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
     An all-zero image maps to zeros.
     """
     peak = energy.max(axis=(-2, -1), keepdims=True)
-    # float32 and in place, one array: this runs on every candidate of every measurement (the
-    # ratio is within 1e-6 of 1 or above 10 ** (-floor_db / 10): float32 holds it to 1e-7)
+    # float32 and in place, one array: this runs on every candidate of every measurement. The
+    # ratios are floored at 10 ** (-floor_db / 10) = 1e-6 and float32 holds them to 1e-7 relative.
     rel = (np.asarray(energy, np.float64) / np.where(peak > 0, peak, 1.0)).astype(np.float32)
     np.maximum(rel, np.float32(10 ** (-floor_db / 10)), out=rel)
     np.log10(rel, out=rel)
@@ -93,11 +93,15 @@ def compress(energy: np.ndarray, floor_db: float) -> np.ndarray:
 def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = CochleogramConfig(),
                  bank: GammatoneBank | None = None) -> np.ndarray:
     """Cochleograms (B, n_filters, n_frames) of several windows (B, window_samples), filtered in parallel."""
-    x = np.asarray(windows, dtype=np.float32)
+    x = np.asarray(windows)
     if x.ndim != 2 or x.shape[1] != config.window_samples:
         raise InputError(f"cochleogram windows must have shape (B, {config.window_samples}), got {x.shape}")
     if not np.all(np.isfinite(x)):
         raise InputError("cochleogram window contains NaN or Inf")
+    # each window scaled to a peak of 1 before float32 filtering: the image is relative to its own
+    # maximum anyway, and this keeps squared filter outputs far from float32's under- and overflow
+    peak = np.abs(x).max(axis=1, keepdims=True) if len(x) else np.ones((0, 1))
+    x = (x / np.where(peak > 0, peak, 1.0)).astype(np.float32)
     if bank is None:
         bank = GammatoneBank(fs_hz, config.f_low_hz, config.f_high_hz, config.n_filters)
     if len(x) == 0:

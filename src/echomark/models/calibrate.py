@@ -50,6 +50,8 @@ def choose_offsets(logits: np.ndarray, labels: np.ndarray, class_weights, mode: 
     z = np.asarray(logits, dtype=np.float64)
     y = np.asarray(labels)
     corrected = prior_offsets(class_weights)
+    if z.ndim != 2 or corrected.shape != (z.shape[1],):
+        raise ValueError(f"{corrected.size} class weights for logits of shape {z.shape}")
     acc_plain = float(np.mean(z.argmax(1) == y))
     acc_corr = float(np.mean((z + corrected).argmax(1) == y))
     use = mode == "on" or (mode == "auto" and acc_corr > acc_plain)

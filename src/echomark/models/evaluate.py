@@ -69,7 +69,10 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
 
         cfg_path = Path(run_dir) / "config.json"
         cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
-        offsets = logit_offsets(cfg, pred["logits"].shape[1])
+        try:
+            offsets = logit_offsets(cfg, pred["logits"].shape[1])
+        except ValueError as exc:
+            raise InputError(str(exc), "rerun `echomark calibrate`", str(cfg_path)) from None
         z = pred["logits"].astype(np.float64) + offsets  # the decision rule the detector uses
         plain = pred["logits"].argmax(1) == y  # the paper's rule: argmax of the class-weighted network
         rep.update(prior_correction=bool(np.any(offsets != 0)), plain_argmax=dict(
@@ -141,7 +144,7 @@ def _markdown(rep: dict) -> str:
             lines.append(f"| {n} | {v['support']} | {f(v['precision'])} | {f(v['recall'])} |")
         lines += ["", "![confusion](confusion.png)", "",
                   f"- confidence calibration: temperature {rep['temperature']:.3f} (fitted on validation); expected "
-                  f"calibration error {100 * rep['ece']:.2f} % (uncalibrated {100 * rep['ece_uncalibrated']:.2f} %)",
+                  f"calibration error {100 * rep['ece']:.2f} % (at T = 1: {100 * rep['ece_uncalibrated']:.2f} %)",
                   "", "![reliability](reliability.png)"]
     if rep.get("orientation_rmse_deg") is not None:
         lines += ["", f"- orientation RMSE ({rep['orientation_target']} target): {rep['orientation_rmse_deg']:.2f} deg; "
