@@ -92,9 +92,12 @@ def test_candidates_split_across_cores_give_the_same_answer(det, scenes):
     _, found_a, a = det.analyse(rec)
     _, found_b, b = serial.analyse(rec)
     assert len(a["echoes"]) >= 8  # enough candidates for the split to happen
-    assert np.array_equal(a["probabilities"], b["probabilities"]) and found_a == found_b
     _, found_c, c = Detector(cnn_parallel=4).analyse(rec)  # more batches than the default pool has threads
-    assert np.array_equal(a["probabilities"], c["probabilities"]) and found_a == found_c
+    # the same numbers up to the batch size's effect on ONNX Runtime's kernels
+    for other, found in ((b, found_b), (c, found_c)):
+        assert np.allclose(a["probabilities"], other["probabilities"], rtol=0, atol=1e-5)
+        assert [(lm.class_name, lm.range_m, lm.azimuth_deg) for lm in found_a] == \
+            [(lm.class_name, lm.range_m, lm.azimuth_deg) for lm in found]
     with pytest.raises(InputError, match="cnn_parallel"):
         Detector(cnn_parallel=0)
 
