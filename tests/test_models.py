@@ -64,13 +64,17 @@ def test_onnx_export_matches_torch_and_runs_without_it(data, tmp_path):
     assert np.allclose(o_logits, logits.numpy(), atol=1e-4) and np.allclose(o_orient, orient.numpy(), atol=1e-4)
 
 
-def test_training_resumes_from_the_last_checkpoint(data, tmp_path):
+def test_training_resumes_from_the_last_checkpoint(data, tmp_path, capsys):
     run = tmp_path / "resume"
     main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "2", "--quiet"])
     main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "4", "--quiet"])
     rows = (run / "log.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2, 3]
     assert json.loads((run / "config.json").read_text())["epochs_run"] == 4
+    capsys.readouterr()
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5",
+                 "--channels", "4,8,8", "--quiet"]) != 0  # another network cannot resume this one
+    assert "channels = [16, 32, 64], not [4, 8, 8]" in capsys.readouterr().err
 
 
 def test_evaluate_writes_the_report(data, tmp_path, capsys):

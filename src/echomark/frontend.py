@@ -101,9 +101,8 @@ class FrontEndResult:
     def _window_starts(self, ranges_m, *, check: bool = True):
         fe = self.frontend
         cfg = fe.cochleogram_config
-        # CochleogramConfig.window_start, for many ranges at once (np.rint rounds like round())
-        t = 2 * np.asarray(ranges_m, np.float64) / fe.speed_of_sound_m_s
-        starts = np.rint((t - cfg.pre_s) * fe.fs_hz).astype(int)
+        starts = cfg.window_start(2 * np.atleast_1d(np.asarray(ranges_m, np.float64)) / fe.speed_of_sound_m_s,
+                                  fe.fs_hz)
         n_valid = self._plan.n_used - fe.call.samples.size + 1  # lags with a whole call of signal after them
         bad = (starts < 0) | (starts + cfg.window_samples > n_valid)
         if not check:

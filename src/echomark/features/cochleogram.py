@@ -43,9 +43,11 @@ class CochleogramConfig:
     def window_samples(self) -> int:
         return (self.n_frames - 1) * self.hop_samples + self.frame_samples
 
-    def window_start(self, echo_time_s: float, fs_hz: float) -> int:
-        """Index of the window's first sample for an echo arriving at ``echo_time_s``."""
-        return int(round((echo_time_s - self.pre_s) * fs_hz))
+    def window_start(self, echo_time_s, fs_hz: float):
+        """Index of the window's first sample for an echo arriving at ``echo_time_s`` (a number, or
+        an array for many echoes); halves round to even, as ``round`` does."""
+        s = np.rint((np.asarray(echo_time_s, dtype=np.float64) - self.pre_s) * fs_hz).astype(int)
+        return int(s) if s.ndim == 0 else s
 
 
 @lru_cache(maxsize=8)

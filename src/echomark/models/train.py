@@ -147,6 +147,14 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
     if last.exists():  # resume
+        from safetensors import safe_open
+
+        with safe_open(str(last), framework="pt") as f:  # the checkpoint carries the run's config
+            prev = json.loads(f.metadata()["meta"])
+        for key in ("task", "channels", "hidden", "orientation_target"):
+            if key in prev and prev[key] != config[key]:
+                raise InputError(f"{out} holds a run with {key} = {prev[key]}, not {config[key]}",
+                                 "use another --out folder, or the same options to resume", str(out))
         meta = _load_state(last, model, opt)
         start, best, best_epoch = meta["epoch"] + 1, meta["best"], meta["best_epoch"]
         rng = np.random.default_rng([seed, start])
