@@ -12,9 +12,14 @@ mkdir -p "$DATA" "$RUNS"
 echomark dataset build --config paper --out "$DATA/paper.h5" --workers 2
 echomark dataset build --config ood --out "$DATA/ood.h5" --workers 2
 echomark train --data "$DATA/paper.h5" --task classify --out "$RUNS/classify" --time-limit-min "$LIMIT_CLS"
-echomark train --data "$DATA/paper.h5" --task orient --out "$RUNS/orient" --time-limit-min "$LIMIT_ORI"
-echomark train --data "$DATA/paper.h5" --task multitask --out "$RUNS/multitask" --time-limit-min "$LIMIT_MT"
-for run in classify orient multitask; do
+# the orientation targets are |turn| (the sign is not observable in one echo, see the README)
+echomark train --data "$DATA/paper.h5" --task orient --orientation unsigned --out "$RUNS/orient" \
+  --time-limit-min "$LIMIT_ORI"
+echomark train --data "$DATA/paper.h5" --task multitask --orientation unsigned --out "$RUNS/multitask" \
+  --time-limit-min "$LIMIT_MT"
+echomark train --data "$DATA/paper.h5" --task multitask --orientation unsigned --orientation-weight 10 \
+  --out "$RUNS/multitask-w10" --time-limit-min "$LIMIT_MT"
+for run in classify orient multitask multitask-w10; do
   echomark evaluate --data "$DATA/paper.h5" --model "$RUNS/$run" --out "$RUNS/$run/report-test"
   echomark evaluate --data "$DATA/ood.h5" --model "$RUNS/$run" --out "$RUNS/$run/report-ood"
 done

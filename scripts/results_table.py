@@ -47,6 +47,11 @@ if mt_t:
     rows.append(("echomark, multitask (one trunk, two heads)", pct(g(mt_t, "accuracy")), pct(g(mt_t, "empty_accuracy")),
                  pct(g(mt_t, "dish_accuracy")), deg(g(mt_t, "orientation_rmse_deg")), pct(g(mt_o, "accuracy")),
                  pct(g(mt_o, "empty_accuracy")), pct(g(mt_o, "dish_accuracy")), deg(g(mt_o, "orientation_rmse_deg"))))
+mw_t, mw_o = load(runs / "multitask-w10/report-test/report.json"), load(runs / "multitask-w10/report-ood/report.json")
+if mw_t:
+    rows.append(("echomark, multitask, orientation weight 10", pct(g(mw_t, "accuracy")), pct(g(mw_t, "empty_accuracy")),
+                 pct(g(mw_t, "dish_accuracy")), deg(g(mw_t, "orientation_rmse_deg")), pct(g(mw_o, "accuracy")),
+                 pct(g(mw_o, "empty_accuracy")), pct(g(mw_o, "dish_accuracy")), deg(g(mw_o, "orientation_rmse_deg"))))
 if svm:
     o = svm["other_tests"][0] if svm.get("other_tests") else {}
     rows.append(("SVM on spectral features (the prior work's method)", pct(svm["accuracy"]), pct(svm["empty_accuracy"]),

@@ -80,7 +80,8 @@ def test_training_resumes_from_the_last_checkpoint(data, tmp_path, capsys):
 def test_evaluate_writes_the_report(data, tmp_path, capsys):
     run = tmp_path / "mt"
     main(["train", "--data", str(data), "--task", "multitask", "--out", str(run), "--epochs", "3", "--batch-size",
-          "16", "--quiet"])
+          "16", "--orientation-weight", "5", "--quiet"])
+    assert json.loads((run / "config.json").read_text())["orientation_weight"] == 5.0
     rep_dir = tmp_path / "report"
     assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(rep_dir), "--split", "0"]) == 0
     rep = json.loads((rep_dir / "report.json").read_text())

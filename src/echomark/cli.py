@@ -257,7 +257,8 @@ def cmd_train(args) -> int:
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
               orientation=args.orientation, channels=args.channels, hidden=args.hidden,
-              prior_correction=args.prior_correction, progress=not args.quiet)
+              prior_correction=args.prior_correction, orientation_weight=args.orientation_weight,
+              progress=not args.quiet)
     print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
           f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
     return 0
@@ -496,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--channels", type=_int_triple, default=(16, 32, 64),
                     help="widths of the three convolutional layers, e.g. 8,16,32 (default 16,32,64)")
     tr.add_argument("--hidden", type=int, default=128, help="width of the hidden fully connected layer")
+    tr.add_argument("--orientation-weight", type=float, default=1.0,
+                    help="multitask: weight of the orientation loss against the cross-entropy (default 1)")
     tr.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
                          "(if it raises the validation accuracy; default)")

@@ -85,7 +85,7 @@ def bf16_supported() -> bool:
 def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
           batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
           orientation: str = "signed", channels=(16, 32, 64), hidden: int = 128, prior_correction: str = "auto",
-          progress: bool = True) -> dict:
+          orientation_weight: float = 1.0, progress: bool = True) -> dict:
     """Train one model on the dataset's train split, early-stopped on its validation split.
 
     ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
@@ -98,6 +98,8 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     ``prior_correction``: ``"auto"`` (default), ``"on"`` or ``"off"``: whether the decision undoes the
     class weights (``logit_offsets`` in ``config.json``; see :mod:`echomark.models.calibrate`);
     ``"auto"`` keeps it if it raises the validation accuracy, ``"off"`` is the paper's plain argmax.
+    ``orientation_weight``: multitask only, the weight of the orientation MSE (of turn / 60 deg)
+    against the cross-entropy; at 1 it is about a tenth of the loss.
     ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
     connected layer (the paper gives the layer structure, not the widths; inference cost grows
     with the square of the widths).
@@ -108,6 +110,8 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
     torch = _torch()
     if orientation not in ("signed", "unsigned"):
         raise InputError(f"orientation must be signed or unsigned, got {orientation!r}")
+    if not (np.isfinite(orientation_weight) and orientation_weight >= 0):
+        raise InputError(f"orientation_weight must be a non-negative number, got {orientation_weight}")
     if prior_correction not in ("auto", "on", "off"):
         raise InputError(f"prior_correction must be auto, on or off, got {prior_correction!r}")
     if precision not in ("auto", "fp32", "bf16"):
@@ -143,7 +147,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
                   precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
                   code_version=code_version(), data_code_version=tr.get("code_version"),
                   orientation_scale_deg=60.0, orientation_target=orientation, fs_hz=450e3,
-                  channels=list(channels), hidden=int(hidden))
+                  channels=list(channels), hidden=int(hidden), orientation_weight=float(orientation_weight))
     start, best, best_epoch = 0, np.inf, -1
     last = out / "last.safetensors"
     if last.exists():  # resume
@@ -171,7 +175,7 @@ def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 2
             return torch.mean((outputs - o) ** 2)
         logits, orient = outputs
         reg = torch.mean((orient[lm] - o[lm]) ** 2) if lm.any() else torch.zeros(())
-        return ce(logits, y) + reg
+        return ce(logits, y) + orientation_weight * reg
 
     def evaluate(x, y, o):
         model.eval()
