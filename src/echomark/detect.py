@@ -261,16 +261,9 @@ class Detector:
         ``timings``, if given, receives the seconds spent in ``front_end``, ``cochleograms`` and
         ``cnn`` (for ``benchmarks/detect.py``).
         """
-        from time import perf_counter
+        from ._timing import stage_timer
 
-        clock = [perf_counter()]
-
-        def lap(name):
-            if timings is not None:
-                now = perf_counter()
-                timings[name] = timings.get(name, 0.0) + now - clock[0]
-                clock[0] = now
-
+        lap = stage_timer(timings)
         rec = self._as_recording(recording, fs_hz=fs_hz, geometry=geometry)
         if abs(rec.fs_hz - self.classifier.fs_hz) > 1e-6 * self.classifier.fs_hz:
             # the cochleogram window and frames are counted in samples: another rate is another image

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from time import perf_counter
 
 import numpy as np
 from scipy import fft as sfft
 
+from ._timing import stage_timer
 from .dsp.beamform import DelayAndSum
 from .dsp.envelope import envelope_at, fold_band
 from .dsp.grids import Directions, parse_grid
@@ -311,14 +311,7 @@ class FrontEnd:
 
         ``timings``, if given, receives the seconds spent in each stage (for ``benchmarks/``).
         """
-        clock = [perf_counter()]
-
-        def lap(name):
-            if timings is not None:
-                now = perf_counter()
-                timings[name] = timings.get(name, 0.0) + now - clock[0]
-                clock[0] = now
-
+        lap = stage_timer(timings)
         rec = recording if isinstance(recording, Recording) else Recording(recording, self.fs_hz, self.geometry,
                                                                           self.call)
         if rec.n_channels != self.geometry.n_channels:
