@@ -23,7 +23,6 @@ is a median over repeats and scenes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -32,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _results import write_results
 
 from echomark import Detector, __version__
 from echomark.sensor.pdm import decode_pdm, pcm_to_pdm, read_pdm_file, write_pdm_file
@@ -116,14 +116,10 @@ def main(argv=None) -> int:
     print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>15.2f}" for name in rows))
     print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(echomark_version=__version__, python=sys.version.split()[0],
+    write_results(args.out, dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
                                    runs=len(api), candidates=float(np.median(cand)), detect_api_ms=api_ms,
-                                   stages_ms=rows, ratio_to_default={n: r["total"] / base for n, r in rows.items()}),
-                              indent=1))
-    print(f"wrote {out}")
+                                   stages_ms=rows, ratio_to_default={n: r["total"] / base for n, r in rows.items()}))
     return 0
 
 

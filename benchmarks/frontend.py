@@ -14,7 +14,6 @@ analytic signals). The machine is noisy: every figure is a median over repeats.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 # acoular's numba kernels run serially when OpenBLAS threads are live; give it its best case.
@@ -22,9 +21,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from _results import write_results
 
 from echomark import FrontEnd, __version__
 from echomark.sensor.pdm import decode_pdm, pcm_to_pdm
@@ -154,10 +153,7 @@ def main(argv=None):
             f"{(results['grids'][c].get('acoular_beamformer_time_ms') or float('nan')):12.1f}" for c in cols))
         print(f"{'speed-up vs acoular':<28}" + "".join(
             f"{(results['grids'][c].get('speedup_vs_acoular') or float('nan')):11.1f}x" for c in cols))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
-    print(f"wrote {out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":

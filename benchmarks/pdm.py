@@ -14,15 +14,14 @@ ratio within a row, and prefer the one-thread row for the per-core cost.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numba
 import numpy as np
+from _results import write_results
 
 from echomark import __version__
 from echomark.sensor.pdm import DECODE_METHODS, DEFAULT_WORDS, decode_pdm
@@ -82,10 +81,7 @@ def main(argv=None):
     for run in results["runs"]:
         ms, ref = run["methods"]["multistage"]["median_ms"], run["methods"]["fir511"]["median_ms"]
         print(f"{run['threads']:>8d}{ms:16.2f}{ref:12.2f}{run['speedup']:9.1f}x")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
-    print(f"wrote {out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,12 @@ on disk, is timed separately; PDM encoding for the vendor format too. Medians.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
-from pathlib import Path
 
 import numba
 import numpy as np
+from _results import write_results
 
 from echomark import __version__
 from echomark.sensor.pdm import pcm_to_pdm
@@ -61,10 +60,7 @@ def main(argv=None):
     print(f"{'PDM encode (1-bit, 4.5 MHz)':<32}{pdm_ms:10.1f} ms")
     for k, v in t_tables.items():
         print(f"{'table R=%g mm (cached after)' % k:<32}{v:10.1f} s")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    print(f"wrote {out}")
+    write_results(args.out, res)
 
 
 if __name__ == "__main__":
