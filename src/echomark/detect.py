@@ -122,7 +122,6 @@ class _OnnxRun:
             raise InputError(f"temperature {t!r} in config.json is not a positive number",
                              "retrain, or set it to 1.0 (uncalibrated confidence)", str(cfg_path))
         self.temperature = float(t)
-        self.calibrated = "temperature" in self.config
         self.offsets = None
         if self.task != "orient":
             from .models.calibrate import logit_offsets
