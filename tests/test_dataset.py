@@ -67,3 +67,23 @@ def test_bad_configs(tmp_path):
     (tmp_path / "c.json").write_text('{"n_scenes": 5, "colour": "blue"}')
     with pytest.raises(InputError, match="unknown config keys"):
         DatasetConfig.from_file(tmp_path / "c.json")
+
+
+def test_ranges_are_measured_in_each_scene_s_own_air(small):
+    """Training and inference agree on the speed of sound: a landmark's range residual does not
+    follow the error a fixed 20 degC would make (r (c_20 / c_T - 1), up to 5 cm here)."""
+    from echomark.sensor.call import speed_of_sound
+    from echomark.simulate.batch import scene_seed
+    from echomark.simulate.scene import random_scene
+
+    cfg, out = small
+    d = load_dataset(out)
+    rows = np.flatnonzero(d["label"] < EMPTY)
+    truth = np.array([random_scene(scene_seed(cfg.seed, int(d["scene"][i])), config=cfg.scene_config()).truth["range_m"]
+                      for i in rows])
+    c_t = np.array([speed_of_sound(t) for t in d["temperature_c"][rows]])
+    fixed_air_error = truth * (speed_of_sound(20.0) / c_t - 1)
+    residual = d["range_m"][rows] - truth
+    assert np.ptp(fixed_air_error) > 0.02  # the scenes' air differs enough to tell
+    slope = np.polyfit(fixed_air_error, residual, 1)[0]
+    assert abs(slope) < 0.3, slope  # 1.0 when every scene is processed at 20 degC

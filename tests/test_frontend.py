@@ -125,7 +125,7 @@ def test_steered_signal_is_the_aligned_matched_filter_output(fe2d, call):
     res = fe2d.process(rec)
     y = res.steer(20.0)
     k = int(np.argmax(np.abs(hilbert(y))))
-    assert abs(k / 450e3 * fe2d.speed_of_sound_m_s / 2 - 1.5) < 0.001
+    assert abs(k / 450e3 * res.speed_of_sound_m_s / 2 - 1.5) < 0.001
     assert np.abs(hilbert(y)).max() == pytest.approx(1.0, rel=0.05)  # unit echo -> unit peak
     w = res.echo_window(res.echoes[0])
     assert w.shape == (fe2d.cochleogram_config.window_samples,)
@@ -189,29 +189,59 @@ def test_one_reflector_gives_one_echo_in_3d(fe3d, az, el):
     _match(res.echoes, [PointReflector(2.0, az, el)], tol_r=0.01, tol_deg=2.0)
 
 
-def test_tabulated_point_spread_matches_the_direct_computation():
+@pytest.mark.parametrize("temperature_c", [20.0, -10.0, 40.0])
+def test_tabulated_point_spread_matches_the_direct_computation(temperature_c):
+    from echomark.dsp.sidelobes import REFERENCE_SPEED_M_S
+    from echomark.sensor.call import speed_of_sound
+
     fe = FrontEnd()
-    s, level = fe._psf_by_sine
-    assert s[0] == -2 and s[-1] == 2 and level.max() == pytest.approx(1.0, abs=1e-6)
+    s, level = fe.point_spread_model.sine_table
+    assert s[0] == pytest.approx(-2.4) and s[-1] == pytest.approx(2.4) and level.max() == pytest.approx(1.0, abs=1e-6)
+    c = speed_of_sound(temperature_c)
     u = fe.directions.unit
     rng = np.random.default_rng(0)
     i, j = rng.integers(0, len(u), 300), rng.integers(0, len(u), 300)
-    direct = np.array([fe.point_spread(u[a], u[b : b + 1])[0] for a, b in zip(i, j)])
-    table = np.interp(u[j, 1] - u[i, 1], s, level)
+    direct = np.array([fe.point_spread(u[a], u[b : b + 1], speed_of_sound_m_s=c)[0] for a, b in zip(i, j)])
+    # one table for every air: the abscissa is the sine difference scaled by c_ref / c
+    table = np.interp((u[j, 1] - u[i, 1]) * REFERENCE_SPEED_M_S / c, s, level)
     assert np.max(np.abs(table - direct) / direct) < 1e-3
-    # the table exists only where the point spread depends on the sine difference alone
-    assert FrontEnd(grid="3d:200")._psf_by_sine is None
+    # the table applies only where the point spread depends on the sine difference alone
+    tilted = FrontEnd(geometry=_tilted_layout())
+    assert not tilted.point_spread_model.planar
+
+
+def _tilted_layout():
+    from echomark.sensor import ArrayGeometry, ertis_v3d1
+
+    g = ertis_v3d1()
+    pos = g.positions_m.copy()
+    pos[:, 0] = 0.01 * pos[:, 1]  # a board tilted about z: microphones off the y-z plane
+    return ArrayGeometry(pos, g.enabled, g.emitter_m)
 
 
 def test_side_lobe_test_gives_the_same_echoes_with_the_table_and_without(fe2d):
     from echomark.simulate.scene import random_scene, render
 
     direct = FrontEnd(psf_table=False)  # every pair's point spread computed directly
-    assert direct._psf_by_sine is None
     for seed in (500, 503):
         rec = render(random_scene(seed))
         a, b = fe2d.process(rec).echoes, direct.process(rec).echoes
         assert len(a) > 5 and a == b
+
+
+def test_a_new_air_temperature_needs_no_new_front_end_and_moves_every_range():
+    fe = FrontEnd()
+    cold, hot = (point_reflector_recording([PointReflector(2.0, 10.0, 0.0, 1.0)], temperature_c=t, seed=3)
+                 for t in (0.0, 35.0))
+    a, b = fe.process(cold), fe.process(hot)
+    assert a.speed_of_sound_m_s == pytest.approx(331.3, abs=0.01)
+    assert b.speed_of_sound_m_s == pytest.approx(351.89, abs=0.01)  # 331.3 sqrt(1 + 35 / 273.15)
+    for res in (a, b):  # each recording's ranges in its own air
+        assert abs(res.echoes[0].range_m - 2.0) < 0.005 and abs(res.echoes[0].azimuth_deg - 10.0) < 0.5
+    # a fixed temperature overrides the recording's: the hot air's echo read at 0 degC is 6 % short
+    wrong = FrontEnd(temperature_c=0.0).process(hot)
+    assert wrong.echoes[0].range_m == pytest.approx(2.0 * 331.3 / b.speed_of_sound_m_s, abs=0.005)
+    assert fe.point_spread_model is fe.point_spread_model  # one table for both
 
 
 def test_envelope_instants_outside_the_record_wrap_around_it():

@@ -140,3 +140,31 @@ def test_microphone_directivity_and_emitter_response_shape_the_echo():
 def test_class_index_is_the_paper_class_for_a_subset_of_radii():
     cfg = SceneConfig(classes_mm=(30.0,))
     assert random_scene(3, config=cfg).truth["class_index"] == 4  # R30 is the fifth class
+
+
+def test_each_room_image_source_is_rendered_once_with_the_image_method_amplitude():
+    from echomark.simulate.scene import SceneRenderer
+
+    scene = _clean_scene()
+    scene.landmark = None
+    scene.room_m = (3.0, 2.5, 2.4)  # small enough for every corner to arrive inside the record
+    scene.sensor_position_m = (1.1, 1.3, 1.0)
+    scene.mount = dict(head_m=[2.9, 2.4, 2.3], head_radius_m=0.01, head_length_m=0.02)
+    r = SceneRenderer(scene)
+    images = r.room_images()
+    orders = [len(seq) for seq, _ in images]
+    assert orders.count(1) == 6 and orders.count(2) == 12  # 3 x 4 corners: x-y, x-z, y-z edges
+    positions = np.array([img for _, img in images])
+    assert len(np.unique(positions.round(9), axis=0)) == 18
+    # the corner x=0, y=0: the emitter mirrored in both planes, one path of amplitude R^2 / L
+    E = r.emitter
+    corner = np.array([-E[0], -E[1], E[2]])
+    L = np.linalg.norm(r.mics - corner, axis=1)
+    at_corner = [k for k, tau in enumerate(r.paths.tau) if np.allclose(tau, L / r.c, rtol=0, atol=1e-12)]
+    assert len(at_corner) == 1
+    k = at_corner[0]
+    np.testing.assert_allclose(r.paths.A[k], 1 / L, rtol=1e-12)
+    d = r.mics.mean(axis=0) - corner
+    d[:2] *= -1
+    expected_F = 0.9**2 * r.emitter_directivity(d) * np.exp(-r.alpha_np * L.mean())
+    np.testing.assert_allclose(r.paths.F[k], expected_F, rtol=1e-12)

@@ -232,7 +232,7 @@ class Detector:
 
     # -- the pipeline --------------------------------------------------------------------------
     def front_end_for(self, rec: Recording) -> FrontEnd:
-        """The front end used for this recording (built once per geometry / call / rate / temperature)."""
+        """The front end used for this recording (built once per geometry / call / rate)."""
         if self._front_end is not None:
             return self._front_end
         import hashlib
@@ -244,7 +244,9 @@ class Detector:
         if call is not None:
             h.update(np.ascontiguousarray(call.samples).tobytes())
             h.update(np.array([call.f_low_hz, call.f_high_hz]).tobytes())
-        key = (h.hexdigest(), float(rec.fs_hz), round(float(rec.temperature_c), 1))
+        # not the temperature: one front end follows every recording's air (a new speed of sound
+        # costs a beamformer plan, not a new front end)
+        key = (h.hexdigest(), float(rec.fs_hz))
         fe = self._front_ends.get(key)
         if fe is None:
             if len(self._front_ends) > 8:

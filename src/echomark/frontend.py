@@ -8,7 +8,7 @@ and, for any echo, the steered signal and its cochleogram.
 >>> rec = Recording(np.random.default_rng(0).standard_normal((32, 16384)) * 1e-3, 450e3)
 >>> res = fe.process(rec)
 >>> res.energyscape.shape
-(181, 1181)
+(181, 1180)
 """
 
 from __future__ import annotations
@@ -21,14 +21,15 @@ from scipy import fft as sfft
 
 from ._timing import stage_timer
 from .dsp.beamform import DelayAndSum
-from .dsp.envelope import envelope_at, fold_band
+from .dsp.envelope import envelope_at
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
+from .dsp.sidelobes import PointSpread, reject_sidelobes
 from .errors import InputError
 from .features.cochleogram import CochleogramConfig, cochleograms
 from .features.gammatone import GammatoneBank
-from .sensor.call import Call
+from .sensor.call import Call, speed_of_sound
 from .sensor.geometry import ArrayGeometry, ertis_v3d1
 from .sensor.recording import ChannelHealth, Recording, check_channels
 
@@ -40,9 +41,11 @@ ENVELOPE_Q_CHOICES = (6, 5, 4, 3, 2)
 
 @dataclass
 class _Plan:
-    """Everything that depends only on the recording length: FFT size, beamformer, range axis."""
+    """Everything that depends only on the recording length and the speed of sound: FFT size,
+    beamformer, range axis."""
 
     n_samples: int
+    speed_of_sound_m_s: float
     n_used: int
     n_fft: int
     das: DelayAndSum
@@ -98,17 +101,22 @@ class FrontEndResult:
         # irfft of complex64 is float32 already: a view, no copy of the whole record
         return np.asarray(sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[..., : plan.n_used], dtype=np.float32)
 
+    @property
+    def speed_of_sound_m_s(self) -> float:
+        """The speed of sound this recording was processed with (ranges and windows depend on it)."""
+        return self._plan.speed_of_sound_m_s
+
     def _window_starts(self, ranges_m, *, check: bool = True):
         fe = self.frontend
         cfg = fe.cochleogram_config
-        starts = cfg.window_start(2 * np.atleast_1d(np.asarray(ranges_m, np.float64)) / fe.speed_of_sound_m_s,
+        starts = cfg.window_start(2 * np.atleast_1d(np.asarray(ranges_m, np.float64)) / self.speed_of_sound_m_s,
                                   fe.fs_hz)
         n_valid = self._plan.n_used - fe.call.samples.size + 1  # lags with a whole call of signal after them
         bad = (starts < 0) | (starts + cfg.window_samples > n_valid)
         if not check:
             return starts, ~bad
         if bad.any():
-            to_m = fe.speed_of_sound_m_s / (2 * fe.fs_hz)
+            to_m = self.speed_of_sound_m_s / (2 * fe.fs_hz)
             lo = cfg.pre_s * fe.fs_hz * to_m
             hi = (n_valid - cfg.window_samples + cfg.pre_s * fe.fs_hz) * to_m
             raise InputError(f"range {np.asarray(ranges_m)[bad][0]:.3f} m is outside what this recording can "
@@ -181,7 +189,12 @@ class FrontEnd:
     geometry : ArrayGeometry, default eRTIS v3D1
     call : Call, default the eRTIS call (2.5 ms, 80 -> 25 kHz hyperbolic)
     fs_hz : float, default 450 kHz
-    temperature_c : float, default 20 (speed of sound 343.2 m/s); or give ``speed_of_sound_m_s``
+    temperature_c : float, optional
+        Air temperature for the speed of sound. Default: each recording's own
+        (``Recording.temperature_c``; 20 degC for a bare array). A new temperature costs a new
+        beamformer plan (about a millisecond), not a new front end.
+    speed_of_sound_m_s : float, optional
+        Overrides ``temperature_c``.
     grid : str or Directions, default ``"2d:181"`` (azimuth -90..90 deg); ``"3d:N"`` for the hemisphere
     range_min_m, range_max_m : float, default 0.5 and 5.0
     band_margin_hz : float, default 5 kHz beyond the call band on each side
@@ -196,14 +209,15 @@ class FrontEnd:
         ``"level"``: the cruder rule of :func:`find_echoes` (``sidelobe_db`` below a stronger one).
     psf_table : bool, default True
         For the 2D fan in front of a planar array, look the side-lobe test's point spreads up in a
-        table (see ``_psf_by_sine``); False computes each pair directly (the same result, slower).
+        table (:attr:`echomark.dsp.sidelobes.PointSpread.sine_table`); False computes each pair
+        directly (the same result, slower).
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
     """
 
     def __init__(self, *, geometry: ArrayGeometry | None = None, call: Call | None = None, fs_hz: float = 450e3,
-                 temperature_c: float = 20.0, speed_of_sound_m_s: float | None = None,
+                 temperature_c: float | None = None, speed_of_sound_m_s: float | None = None,
                  grid: str | Directions = "2d:181", range_min_m: float = 0.5, range_max_m: float = 5.0,
                  band_margin_hz: float = 5e3, envelope_cutoff_hz: float = 1e3,
                  median_bins: int = 5, smooth_sigma_bins: float = 2.0, smooth_sigma_deg: float = 1.0,
@@ -212,14 +226,21 @@ class FrontEnd:
                  peak_range_m: float = 0.05, max_echoes: int = 64, sidelobe_rule: str = "psf",
                  sidelobe_margin_db: float = 3.0, psf_table: bool = True, exclude_bad_channels: bool = False,
                  cochleogram_config: CochleogramConfig = CochleogramConfig()):
-        from .sensor.call import speed_of_sound
-
         self.geometry = geometry or ertis_v3d1()
         self.fs_hz = float(fs_hz)
         self.call = call or Call.default(self.fs_hz)
         if abs(self.call.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
             raise InputError(f"call sampled at {self.call.fs_hz} Hz but the front end runs at {self.fs_hz} Hz")
-        self.speed_of_sound_m_s = float(speed_of_sound_m_s or speed_of_sound(temperature_c))
+        if speed_of_sound_m_s is not None:
+            if not 200.0 <= float(speed_of_sound_m_s) <= 500.0:
+                raise InputError(f"speed of sound {speed_of_sound_m_s} m/s is not that of air",
+                                 "give 300-400 m/s, or temperature_c instead")
+            self.speed_of_sound_m_s: float | None = float(speed_of_sound_m_s)
+        elif temperature_c is not None:
+            self.speed_of_sound_m_s = speed_of_sound(temperature_c)
+        else:
+            self.speed_of_sound_m_s = None  # each recording's own
+        self.temperature_c = None if temperature_c is None else float(temperature_c)
         self.directions = parse_grid(grid) if isinstance(grid, str) else grid
         if not 0 <= range_min_m < range_max_m:
             raise InputError(f"need 0 <= range_min_m < range_max_m, got {range_min_m}, {range_max_m}")
@@ -246,13 +267,19 @@ class FrontEnd:
         self.psf_table = bool(psf_table)
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
-        self._plans: dict[int, _Plan] = {}
+        self._plans: dict[tuple[int, float], _Plan] = {}
 
     @classmethod
     def for_recording(cls, rec: Recording, **kwargs) -> "FrontEnd":
-        """A front end matching a recording's geometry, call, rate and temperature."""
-        kwargs.setdefault("temperature_c", rec.temperature_c)
+        """A front end matching a recording's geometry, call and rate (and, unless ``temperature_c``
+        or ``speed_of_sound_m_s`` is given, following each recording's temperature)."""
         return cls(geometry=rec.geometry, call=rec.call, fs_hz=rec.fs_hz, **kwargs)
+
+    def speed_of_sound_for(self, rec: Recording) -> float:
+        """The speed of sound used for ``rec``: the front end's own, else the recording's air."""
+        if self.speed_of_sound_m_s is not None:
+            return self.speed_of_sound_m_s
+        return speed_of_sound(rec.temperature_c)
 
     @cached_property
     def gammatone_bank(self) -> GammatoneBank:
@@ -267,11 +294,16 @@ class FrontEnd:
     def _neighbours(self):
         return padded_neighbours(self.directions.neighbours(self.peak_params["peak_radius_deg"]))
 
-    def plan(self, n_samples: int) -> _Plan:
-        """The FFT size, beamformer and range axis for recordings of ``n_samples``."""
-        if n_samples in self._plans:
-            return self._plans[n_samples]
-        c, fs = self.speed_of_sound_m_s, self.fs_hz
+    def plan(self, n_samples: int, speed_of_sound_m_s: float | None = None) -> _Plan:
+        """The FFT size, beamformer and range axis for recordings of ``n_samples`` in air of
+        ``speed_of_sound_m_s`` (default the front end's own, or 20 degC air). Plans are cached
+        for the last few speeds (to 0.01 m/s, 0.15 mm of range at 5 m)."""
+        c = speed_of_sound_m_s or self.speed_of_sound_m_s or speed_of_sound(20.0)
+        c = round(float(c), 2)
+        key = (int(n_samples), c)
+        if key in self._plans:
+            return self._plans[key]
+        fs = self.fs_hz
         n_call = self.call.samples.size
         post_s = (self.cochleogram_config.window_samples / fs - self.cochleogram_config.pre_s)
         guard_s = max(post_s, 0.6e-3) + 0.1e-3  # the cochleogram window and the low-pass past range_max
@@ -291,8 +323,10 @@ class FrontEnd:
             raise InputError(f"a recording of {n_samples} samples ({n_samples / fs * 1e3:.1f} ms) does not reach "
                              f"range_min_m = {self.range_min_m} m", "record longer or lower range_min_m")
         idx = np.arange(first, last + 1)
-        plan = _Plan(n_samples, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
-        self._plans[n_samples] = plan
+        plan = _Plan(n_samples, c, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
+        if len(self._plans) >= 16:  # a live thermometer: keep the latest few speeds, not all
+            self._plans.pop(next(iter(self._plans)))
+        self._plans[key] = plan
         return plan
 
     def matched_band(self, signals: np.ndarray, plan: _Plan, weights=None) -> tuple:
@@ -325,7 +359,7 @@ class FrontEnd:
             excluded = tuple(k for k in health.bad if self.geometry.enabled[k])
             weights = np.ones(rec.n_channels, np.float32)
             weights[list(excluded)] = 0.0
-        plan = self.plan(rec.n_samples)
+        plan = self.plan(rec.n_samples, self.speed_of_sound_for(rec))
         lap("validate")
         band = self.matched_band(rec.signals, plan, weights)
         lap("matched_filter")
@@ -344,7 +378,10 @@ class FrontEnd:
         cand = peak_candidates(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
                                noise_floor=noise, **params)
         if self.sidelobe_rule == "psf":
-            keep = self._reject_sidelobes(plan.range_m[cand[1]], cand[2], self.directions.unit[cand[0]], weights)
+            keep = reject_sidelobes(plan.range_m[cand[1]], cand[2], self.directions.unit[cand[0]], self.point_spread_model,
+                                    speed_of_sound_m_s=plan.speed_of_sound_m_s,
+                                    peak_range_m=self.peak_params["peak_range_m"], margin_db=self.sidelobe_margin_db,
+                                    weights=weights, use_table=self.psf_table)
             cand = tuple(a[keep][: self.peak_params["max_echoes"]] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
                                  peak_range_m=self.peak_params["peak_range_m"], noise_floor=noise)
@@ -353,91 +390,17 @@ class FrontEnd:
                               self, band, plan, weights)
 
     @cached_property
-    def _psf_plan(self):
-        # The point-spread function of a compressed pulse needs only a few milliseconds of time
-        # axis, so it is computed on its own short FFT (same band, same filters): ~8x cheaper.
-        step = self.envelope_q
-        n_fft = step * sfft.next_fast_len(-(-int(np.ceil(4e-3 * self.fs_hz + self.call.samples.size)) // step),
-                                          real=True)
-        das = DelayAndSum(self.geometry, self.directions[:1], fs_hz=self.fs_hz, n_fft=n_fft, band_hz=self.band_hz,
-                          speed_of_sound_m_s=self.speed_of_sound_m_s)
-        index = n_fft // (4 * ENERGYSCAPE_DECIMATION)  # pulse a quarter into the record, in energyscape samples
-        s = self.call.samples
-        pulse = np.abs(sfft.rfft(s, n_fft)[das.bins]) ** 2 / np.dot(s, s)
-        pulse = pulse * np.exp(-2j * np.pi * das.freqs_hz * index / self.envelope_fs_hz)
-        band = np.repeat(pulse[:, None], self.geometry.n_channels, axis=1).astype(np.complex64)
-        return das, band, index
+    def point_spread_model(self) -> PointSpread:
+        """The side-lobe test's point-spread model (same band, envelope and low-pass as the energyscape)."""
+        return PointSpread(self.geometry, self.call, fs_hz=self.fs_hz, band_hz=self.band_hz,
+                           envelope_q=self.envelope_q, envelope_fs_hz=self.envelope_fs_hz,
+                           envelope_cutoff_hz=self.envelope_cutoff_hz, peak_range_m=self.peak_params["peak_range_m"])
 
-    def point_spread(self, source_unit, target_units, weights=None) -> np.ndarray:
+    def point_spread(self, source_unit, target_units, *, speed_of_sound_m_s: float | None = None,
+                     weights=None) -> np.ndarray:
         """Energyscape level at target directions for a lone echo from ``source_unit``, re its own peak.
 
         Computed through the same beamformer, envelope and low-pass as the energyscape.
         """
-        das = self._psf_plan[0]
-        return self._point_spread_advances(das.advances(np.atleast_2d(target_units)) - das.advances(source_unit),
-                                           weights)
-
-    def _point_spread_advances(self, adv: np.ndarray, weights) -> np.ndarray:
-        # one batch: every (source, target) pair as its relative advances, plus the on-target row
-        das, band, index = self._psf_plan
-        adv = np.vstack([adv, np.zeros((1, adv.shape[1]))])
-        steered = das.steer_advances(das.prepare(band, weights), adv)
-        w = int(np.ceil(self.peak_params["peak_range_m"] * 2 / self.speed_of_sound_m_s * self.envelope_fs_hz))
-        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // self.envelope_q), self.envelope_q,
-                          fs_hz=self.fs_hz, out_fs_hz=self.envelope_fs_hz, cutoff_hz=self.envelope_cutoff_hz,
-                          first=index - w, count=2 * w + 1)
-        peak = env.max(axis=1)
-        return peak[:-1] / peak[-1]
-
-    @cached_property
-    def _psf_by_sine(self):
-        """The point spread as a function of one number, where the layout allows: ``(s, level)`` or None.
-
-        For a planar array in the y-z plane (every microphone at x = 0) and directions at zero
-        elevation (the 2D fan), the relative advances of a pair of directions are
-        ``y_m (sin az_target - sin az_source) / c``: the point spread depends on the difference of
-        the sines alone. It is tabulated once over -2..2 (steps of 1e-3, some 200 samples across the
-        main lobe's half-power width: linear interpolation is within 0.1 % of the direct
-        computation, see the tests), which turns the side-lobe test of a cluttered scene from ~3 ms
-        into a lookup. ``FrontEnd(psf_table=False)`` computes every pair directly instead.
-        """
-        pos = self.geometry.positions_m[self.geometry.enabled_channels]
-        if not self.psf_table or np.max(np.abs(pos[:, 0])) > 1e-9 or np.max(np.abs(self.directions.unit[:, 2])) > 1e-12:
-            return None
-        s = np.linspace(-2.0, 2.0, 4001)
-        adv = np.outer(s, pos[:, 1]) / self.speed_of_sound_m_s
-        level = np.concatenate([self._point_spread_advances(a, None) for a in np.array_split(adv, 4)])
-        return s, level
-
-    def _reject_sidelobes(self, rng: np.ndarray, strength: np.ndarray, units: np.ndarray, weights) -> np.ndarray:
-        """Keep-mask over candidates sorted strongest first (see ``sidelobe_rule``)."""
-        n = rng.size
-        alive = np.ones(n, bool)
-        if n < 2:
-            return alive
-        near_pairs = np.triu(np.abs(rng[:, None] - rng[None, :]) <= self.peak_params["peak_range_m"], k=1)
-        adv = self._psf_plan[0].advances(units)
-        margin = 10 ** (self.sidelobe_margin_db / 20)
-        # side lobes of several echoes at one range add up (coherently at worst): the prediction at
-        # each candidate is the amplitude sum over the stronger echoes kept before it.
-        predicted = np.zeros(n)
-        table = self._psf_by_sine if weights is None else None
-        batch = table is not None or near_pairs.sum() <= 128  # all point spreads at once
-        if batch:
-            ii, jj = np.nonzero(near_pairs)
-            psf = np.zeros((n, n))
-            if ii.size and table is not None:
-                psf[ii, jj] = np.interp(units[jj, 1] - units[ii, 1], *table)
-            elif ii.size:
-                psf[ii, jj] = self._point_spread_advances(adv[jj] - adv[ii], weights)
-        for i in range(n):
-            if strength[i] <= predicted[i] * margin:
-                alive[i] = False
-                continue
-            if batch:
-                predicted += strength[i] * psf[i]
-            else:  # many candidates (3D grids): only for the echoes that survive, as they come
-                near = np.flatnonzero(near_pairs[i] & alive)
-                if near.size:
-                    predicted[near] += strength[i] * self._point_spread_advances(adv[near] - adv[i], weights)
-        return alive
+        c = speed_of_sound_m_s or self.speed_of_sound_m_s or speed_of_sound(20.0)
+        return self.point_spread_model.between(source_unit, target_units, speed_of_sound_m_s=c, weights=weights)

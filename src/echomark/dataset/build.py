@@ -127,7 +127,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
 
     cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
     scfg = cfg.scene_config()
-    fe = FrontEnd(grid=cfg.grid)
+    fe = FrontEnd(grid=cfg.grid)  # each scene in its own air, as the detector processes it
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
     missed = []

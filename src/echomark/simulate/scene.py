@@ -294,6 +294,14 @@ def piston_directivity(ka: np.ndarray, sin_theta: float) -> np.ndarray:
     return np.interp(ka * sin_theta, _PISTON_X, _PISTON_D)
 
 
+#: image sources of the room's planes: every plane once (order 1) and every pair of perpendicular
+#: planes once (order 2: the corner reflections). Mirrors in perpendicular planes commute, so the
+#: pair (a, b) and the pair (b, a) are the same image; listing both would double every corner echo.
+ROOM_PLANES = ((0, "x0"), (0, "x1"), (1, "y0"), (1, "y1"), (2, "z0"), (2, "z1"))
+IMAGE_ORDERS = tuple((p,) for p in range(6)) + tuple(
+    (a, b) for a in range(6) for b in range(a + 1, 6) if ROOM_PLANES[a][0] != ROOM_PLANES[b][0])
+
+
 class _Paths:
     """Collects propagation paths: spectral factor (K,), amplitude and delay per microphone."""
 
@@ -309,194 +317,238 @@ class _Paths:
 
 def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int | None = None,
            band_hz=(15e3, 90e3)) -> Recording:
-    """Simulate the measurement of a scene: a :class:`Recording` with the scene in its provenance."""
-    geom = sensor.geometry
-    call = sensor.the_call()
-    fs, n = sensor.fs_hz, sensor.n_samples
-    c = speed_of_sound(scene.temperature_c)
-    R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
-    s_pos = np.asarray(scene.sensor_position_m)
-    mics = s_pos + geom.positions_m @ R.T
-    emitter = s_pos + R @ geom.emitter_m
-    forward = R @ np.array([1.0, 0, 0])
-    n_fft = sfft.next_fast_len(n + 2 * call.samples.size, real=True)
-    df = fs / n_fft
-    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
-    freqs = np.arange(k0, k1) * df
-    k = 2 * np.pi * freqs / c
-    p_src = P_REF * 10 ** (scene.source_level_db / 20)
-    S = sfft.rfft(call.samples, n_fft)[k0:k1] * p_src
-    if sensor.emitter_response_db is not None:
-        fr, gdb = (np.asarray(v, dtype=np.float64) for v in sensor.emitter_response_db)
-        S = S * 10 ** (np.interp(freqs, fr, gdb) / 20)
-    alpha_np = absorption_db_per_m(freqs, temperature_c=scene.temperature_c, humidity_pct=scene.humidity_pct) / 8.686
-    t_max = n / fs
-    ka = k * sensor.emitter_radius_m
+    """Simulate the measurement of a scene: a :class:`Recording` with the scene in its provenance.
 
-    def piston(direction):
-        cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
+    ``noise_seed`` (default the scene's seed) draws the microphones' noise and mismatch.
+    """
+    return SceneRenderer(scene, sensor, band_hz=band_hz).recording(noise_seed=noise_seed)
+
+
+class SceneRenderer:
+    """The propagation paths of one scene seen by one sensor, and the recording they make.
+
+    Every scatterer becomes one or more paths (a spectral factor and per-microphone amplitudes
+    and delays, see the module docstring); :meth:`recording` sums them on the band's bins and
+    adds the sensor's noise.
+    """
+
+    def __init__(self, scene: Scene, sensor: SensorModel = SensorModel(), *, band_hz=(15e3, 90e3)):
+        self.scene, self.sensor = scene, sensor
+        self.call = sensor.the_call()
+        fs, n = sensor.fs_hz, sensor.n_samples
+        self.c = speed_of_sound(scene.temperature_c)
+        R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
+        self.sensor_m = np.asarray(scene.sensor_position_m, dtype=np.float64)
+        self.mics = self.sensor_m + sensor.geometry.positions_m @ R.T
+        self.emitter = self.sensor_m + R @ sensor.geometry.emitter_m
+        self.forward = R @ np.array([1.0, 0, 0])
+        self.n_fft = sfft.next_fast_len(n + 2 * self.call.samples.size, real=True)
+        self.df = fs / self.n_fft
+        self.k0, self.k1 = int(np.ceil(band_hz[0] / self.df)), int(np.floor(band_hz[1] / self.df)) + 1
+        self.freqs = np.arange(self.k0, self.k1) * self.df
+        self.k = 2 * np.pi * self.freqs / self.c
+        self.alpha_np = absorption_db_per_m(self.freqs, temperature_c=scene.temperature_c,
+                                            humidity_pct=scene.humidity_pct) / 8.686
+        self.t_max = n / fs
+        self._ka = self.k * sensor.emitter_radius_m
+        self._cylinder_tables: dict = {}
+        self.paths = _Paths(len(self.mics))
+        if scene.landmark is not None:
+            self.add_landmark(scene.landmark)
+        self.add_mount(scene.mount)
+        for obj in scene.clutter:
+            self.add_clutter(obj)
+        self.add_room_images()
+        self.add_direct_burst()
+
+    # -- directivity and geometry ---------------------------------------------------------------
+    def _sin_off_axis(self, direction) -> float | None:
+        """sin of the angle between ``direction`` and the sensor's axis; None behind the baffle."""
+        cos = float(np.clip(direction @ self.forward / np.linalg.norm(direction), -1, 1))
         if cos < -1e-9:
-            return np.zeros_like(ka)  # behind the baffle (90 deg, in its plane, still radiates)
-        return piston_directivity(ka, np.sqrt(max(1 - cos**2, 0.0)))
+            return None  # behind the baffle (90 deg, in its plane, still radiates)
+        return float(np.sqrt(max(1 - cos**2, 0.0)))
 
-    paths = _Paths(len(mics))
+    def emitter_directivity(self, direction) -> np.ndarray:
+        """The emitter's far-field factor (K,) toward ``direction`` (a baffled piston)."""
+        s = self._sin_off_axis(direction)
+        return np.zeros_like(self._ka) if s is None else piston_directivity(self._ka, s)
 
-    def mic_directivity(direction):
-        if sensor.mic_port_radius_m == 0:
+    def mic_directivity(self, direction):
+        """The microphones' factor for sound arriving from ``direction`` (1 when omnidirectional)."""
+        if self.sensor.mic_port_radius_m == 0:
             return 1.0
-        cos = float(np.clip(direction @ forward / np.linalg.norm(direction), -1, 1))
-        if cos < -1e-9:
-            return np.zeros_like(ka)
-        return piston_directivity(k * sensor.mic_port_radius_m, np.sqrt(max(1 - cos**2, 0.0)))
+        s = self._sin_off_axis(direction)
+        return np.zeros_like(self._ka) if s is None else piston_directivity(self.k * self.sensor.mic_port_radius_m, s)
 
-    def add_point(P, F_fn):
-        """A scatterer at P whose backscatter f (K,) is F_fn(angle helper); exact per-mic paths."""
-        d_e = np.linalg.norm(P - emitter)
-        d_m = np.linalg.norm(mics - P, axis=1)
-        if (d_e + d_m.min()) / c > t_max:
-            return
-        F = F_fn(P) * piston(P - emitter) * mic_directivity(P - s_pos) * np.exp(-alpha_np * (d_e + d_m.mean()))
-        paths.add(F, 1.0 / (d_e * d_m), (d_e + d_m) / c)
-
-    def bisector(P):
-        v = (emitter - P) / np.linalg.norm(emitter - P) + (s_pos - P) / np.linalg.norm(s_pos - P)
+    def bisector(self, P) -> np.ndarray:
+        """Unit bisector at P of the directions to the emitter and to the array centre."""
+        v = (self.emitter - P) / np.linalg.norm(self.emitter - P) + (self.sensor_m - P) / np.linalg.norm(self.sensor_m - P)
         return v / np.linalg.norm(v)
 
-    def axis_angle(P, axis):
-        return float(np.rad2deg(np.arccos(np.clip(bisector(P) @ axis, -1, 1))))
+    def axis_angle(self, P, axis) -> float:
+        """Degrees between a scatterer's axis at P and the bisector (its tables' aspect angle)."""
+        return float(np.rad2deg(np.arccos(np.clip(self.bisector(P) @ axis, -1, 1))))
 
-    # the landmark: its class table, scaled for the print tolerance (PO is similar under scaling)
-    if scene.landmark is not None:
-        lm = scene.landmark
+    # -- scatterers -----------------------------------------------------------------------------
+    def add_point(self, P, backscatter) -> None:
+        """A scatterer at P whose backscatter f (K,) is ``backscatter(P)``; exact per-mic paths."""
+        d_e = np.linalg.norm(P - self.emitter)
+        d_m = np.linalg.norm(self.mics - P, axis=1)
+        if (d_e + d_m.min()) / self.c > self.t_max:
+            return
+        F = (backscatter(P) * self.emitter_directivity(P - self.emitter) * self.mic_directivity(P - self.sensor_m)
+             * np.exp(-self.alpha_np * (d_e + d_m.mean())))
+        self.paths.add(F, 1.0 / (d_e * d_m), (d_e + d_m) / self.c)
+
+    def add_landmark(self, lm: dict) -> None:
+        """The dish: its class table, scaled for the print tolerance (PO is similar under scaling)."""
         table = dish_table(Dish.paper(lm["radius_mm"]))
         scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
         axis = np.asarray(lm["axis"])
-        add_point(np.asarray(lm["position_m"]),
-                  lambda P: scale * table(freqs * scale, axis_angle(P, axis), range_m=float(np.linalg.norm(P - s_pos))))
-    # the mount: pan-tilt head (vertical cylinder), column and three legs, as cylinder segments
-    head = np.asarray(scene.mount["head_m"])
-    z = np.array([0, 0, 1.0])
-    add_cylinder = _cylinder_adder(add_point, axis_angle, freqs)
-    add_cylinder(head - z * scene.mount["head_length_m"] / 2, z, scene.mount["head_radius_m"],
-                 scene.mount["head_length_m"])
-    column_top = head - z * scene.mount["head_length_m"]
-    column_len = max(column_top[2] - 0.6, 0.05)
-    add_cylinder(column_top - z * column_len / 2, z, 0.015, column_len)
-    hub = column_top - z * column_len
-    for i in range(3):
-        foot = np.array([hub[0], hub[1], 0.0]) + 0.45 * np.array([np.cos(2 * np.pi * i / 3), np.sin(2 * np.pi * i / 3), 0])
-        leg = foot - hub
-        L = np.linalg.norm(leg)
-        add_cylinder(hub + leg / 2, leg / L, 0.012, L)
-    # clutter
-    for obj in scene.clutter:
+        freqs = self.freqs
+        self.add_point(np.asarray(lm["position_m"]),
+                       lambda P: scale * table(freqs * scale, self.axis_angle(P, axis),
+                                               range_m=float(np.linalg.norm(P - self.sensor_m))))
+
+    def add_cylinder(self, centre, axis, radius, length, segment_m: float = 0.05) -> None:
+        """A cylinder as short open segments from a cached table (a long cylinder's echo is near-field)."""
+        n_seg = max(1, int(round(length / segment_m)))  # whole segments: one table per radius
+        length = n_seg * segment_m
+        key = (round(radius, 4), segment_m)
+        if key not in self._cylinder_tables:
+            self._cylinder_tables[key] = cylinder_table(key[0], key[1])
+        table = self._cylinder_tables[key]
+        for s in range(n_seg):
+            P = centre + axis * ((s + 0.5) * segment_m - length / 2)
+            self.add_point(P, lambda P: table(self.freqs, self.axis_angle(P, axis)))
+
+    def add_mount(self, mount: dict) -> None:
+        """The pan-tilt head (vertical cylinder), column and three legs, as cylinder segments."""
+        head = np.asarray(mount["head_m"])
+        z = np.array([0, 0, 1.0])
+        self.add_cylinder(head - z * mount["head_length_m"] / 2, z, mount["head_radius_m"], mount["head_length_m"])
+        column_top = head - z * mount["head_length_m"]
+        column_len = max(column_top[2] - 0.6, 0.05)
+        self.add_cylinder(column_top - z * column_len / 2, z, 0.015, column_len)
+        hub = column_top - z * column_len
+        for i in range(3):
+            foot = np.array([hub[0], hub[1], 0.0]) + 0.45 * np.array([np.cos(2 * np.pi * i / 3),
+                                                                       np.sin(2 * np.pi * i / 3), 0])
+            leg = foot - hub
+            L = np.linalg.norm(leg)
+            self.add_cylinder(hub + leg / 2, leg / L, 0.012, L)
+
+    def add_clutter(self, obj: dict) -> None:
+        """A furniture leg (cylinder), a small scatterer (power law in frequency) or a box."""
         pos = np.asarray(obj["position_m"], dtype=np.float64)
         if obj["kind"] == "leg":
-            add_cylinder(pos + z * obj["length_m"] / 2, z, obj["radius_m"], obj["length_m"])
+            self.add_cylinder(pos + np.array([0, 0, 1.0]) * obj["length_m"] / 2, np.array([0, 0, 1.0]),
+                              obj["radius_m"], obj["length_m"])
         elif obj["kind"] == "point":
-            amp, ex, ph = obj["amplitude_m"], obj["exponent"], obj["phase"]
-            add_point(pos, lambda P, amp=amp, ex=ex, ph=ph: amp * (freqs / 50e3) ** ex * np.exp(1j * ph))
+            amp, ex, ph, freqs = obj["amplitude_m"], obj["exponent"], obj["phase"], self.freqs
+            self.add_point(pos, lambda P: amp * (freqs / 50e3) ** ex * np.exp(1j * ph))
         elif obj["kind"] == "box":
-            _add_box(add_point, bisector, obj, k)
-    # walls, floor and ceiling: image sources of orders 1 and 2 (corners)
-    _add_images(paths, scene, emitter, mics, forward, piston, alpha_np, c, t_max)
-    # the direct burst from the emitter to every microphone
-    d_direct = np.linalg.norm(mics - emitter, axis=1)
-    for mi in range(len(mics)):
-        A = np.zeros(len(mics))
-        A[mi] = sensor.direct_path_gain / d_direct[mi]
-        paths.add(piston(mics[mi] - emitter) * np.exp(-alpha_np * d_direct[mi]), A, d_direct / c)
-    rng = np.random.default_rng(scene.seed if noise_seed is None else noise_seed)
-    gains = 10 ** (rng.uniform(-1, 1, len(mics)) * sensor.gain_mismatch_db / 20)
-    extra_delay = rng.normal(0, sensor.delay_mismatch_s, len(mics))
-    F = np.array(paths.F) * S[None, :]
-    A = np.ascontiguousarray(np.array(paths.A) * gains[None, :], dtype=np.float64)
-    tau = np.ascontiguousarray(np.array(paths.tau) + extra_delay[None, :], dtype=np.float64)
-    Xr, Xi = _accumulate(np.ascontiguousarray(F.real), np.ascontiguousarray(F.imag), A, tau, float(freqs[0]),
-                         float(df))
-    full = np.zeros((len(mics), n_fft // 2 + 1), np.complex128)
-    full[:, k0:k1] = (Xr + 1j * Xi).T
-    x = sfft.irfft(full, n_fft, axis=1)[:, :n] * sensor.fs_per_pa
-    x += rng.normal(0, sensor.noise_rms, x.shape)
-    clipped = np.flatnonzero(np.abs(x).max(axis=1) >= 1.0).tolist()
-    np.clip(x, -1.0, 1.0, out=x)  # a digital microphone saturates at full scale
-    prov = dict(clipped_channels=clipped, generator="echomark.simulate.render", scene=scene.to_dict(), truth=scene.truth,
-                sensor=dict(source_level_db=scene.source_level_db, noise_rms=sensor.noise_rms,
-                            sensitivity_dbfs_per_pa=sensor.sensitivity_dbfs_per_pa, snr_dba=sensor.snr_dba,
-                            emitter_radius_m=sensor.emitter_radius_m), n_paths=len(paths.F))
-    return Recording(x.astype(np.float32), fs, geom, call, scene.temperature_c, prov)
+            self.add_box(obj)
+        else:
+            raise InputError(f"unknown clutter kind {obj['kind']!r}", "use 'leg', 'point' or 'box'")
 
-
-def _cylinder_adder(add_point, axis_angle, freqs, segment_m: float = 0.05):
-    """Cylinders as short open segments from a cached table (a long cylinder's echo is near-field)."""
-    tables = {}
-
-    def add(centre, axis, radius, length):
-        n_seg = max(1, int(round(length / segment_m)))  # whole segments: one table per radius
-        seg = segment_m
-        length = n_seg * seg
-        key = (round(radius, 4), seg)
-        if key not in tables:
-            tables[key] = cylinder_table(key[0], key[1])
-        tb = tables[key]
-        for s in range(n_seg):
-            P = centre + axis * ((s + 0.5) * seg - length / 2)
-            add_point(P, lambda P, tb=tb: tb(freqs, axis_angle(P, axis)))
-
-    return add
-
-
-def _add_box(add_point, bisector, obj, k):
-    """A box's vertical faces as flat facets (PO of a rectangle, far field) at their centres."""
-    sx, sy, sz = obj["size_m"]
-    Rz = _rot_z(obj["yaw_deg"])
-    base = np.asarray(obj["position_m"])
-    for normal, (w, h), off in (((1, 0, 0), (sy, sz), sx / 2), ((-1, 0, 0), (sy, sz), sx / 2),
-                                ((0, 1, 0), (sx, sz), sy / 2), ((0, -1, 0), (sx, sz), sy / 2),
-                                ((0, 0, 1), (sx, sy), None)):
-        n = Rz @ np.asarray(normal, dtype=np.float64)
-        P = base + np.array([0, 0, sz / 2 if off is not None else sz]) + (n * off if off is not None else 0)
-
-        def facet(P, n=n, w=w, h=h, normal=normal):
-            u = bisector(P)
-            cos = float(u @ n)
-            if cos <= 0:
-                return np.zeros_like(k)
-            # rectangle w x h: f = j k A cos / (2 pi) sinc(k w u_w) sinc(k h u_h) (two-way phase)
+    def add_box(self, obj: dict) -> None:
+        """A box's vertical faces and top as flat facets (PO of a rectangle, far field) at their centres."""
+        sx, sy, sz = obj["size_m"]
+        Rz = _rot_z(obj["yaw_deg"])
+        base = np.asarray(obj["position_m"])
+        k = self.k
+        for normal, (w, h), off in (((1, 0, 0), (sy, sz), sx / 2), ((-1, 0, 0), (sy, sz), sx / 2),
+                                    ((0, 1, 0), (sx, sz), sy / 2), ((0, -1, 0), (sx, sz), sy / 2),
+                                    ((0, 0, 1), (sx, sy), None)):
+            n = Rz @ np.asarray(normal, dtype=np.float64)
+            P = base + np.array([0, 0, sz / 2 if off is not None else sz]) + (n * off if off is not None else 0)
             # in-plane axes: for a side face the horizontal edge (width w) and the vertical (h);
             # for the top face the box's own x (w = sx) and y (h = sy)
             tw = np.cross(n, [0.0, 0.0, 1.0]) if normal[2] == 0 else Rz @ np.array([1.0, 0.0, 0.0])
             tw = tw / np.linalg.norm(tw)
             th = np.cross(n, tw)
-            return 1j * k * w * h * cos / (2 * np.pi) * np.sinc(k * w * (u @ tw) / np.pi) * \
-                np.sinc(k * h * (u @ th) / np.pi)
 
-        add_point(P, facet)
+            def facet(P, n=n, w=w, h=h, tw=tw, th=th):
+                u = self.bisector(P)
+                cos = float(u @ n)
+                if cos <= 0:
+                    return np.zeros_like(k)
+                # rectangle w x h: f = j k A cos / (2 pi) sinc(k w u_w) sinc(k h u_h) (two-way phase)
+                return 1j * k * w * h * cos / (2 * np.pi) * np.sinc(k * w * (u @ tw) / np.pi) * \
+                    np.sinc(k * h * (u @ th) / np.pi)
 
+            self.add_point(P, facet)
 
-def _add_images(paths, scene, emitter, mics, forward, piston, alpha_np, c, t_max):
-    """Image sources of the six room planes (order 1) and of pairs of planes (order 2: corners)."""
-    Lx, Ly, Lz = scene.room_m
-    planes = [(0, 0.0), (0, Lx), (1, 0.0), (1, Ly), (2, 0.0), (2, Lz)]
-    centre = mics.mean(axis=0)
+    def room_images(self) -> list[tuple[tuple[int, ...], np.ndarray]]:
+        """The emitter's image sources in the room's planes: ``[(planes, position), ...]`` for
+        :data:`IMAGE_ORDERS` (6 of order 1, 12 distinct corners of order 2)."""
+        Lx, Ly, Lz = self.scene.room_m
+        at = (0.0, Lx, 0.0, Ly, 0.0, Lz)
+        out = []
+        for seq in IMAGE_ORDERS:
+            img = self.emitter.copy()
+            for p in seq:
+                ax = ROOM_PLANES[p][0]
+                img[ax] = 2 * at[p] - img[ax]
+            out.append((seq, img))
+        return out
 
-    def mirror(p, plane):
-        q = p.copy()
-        q[plane[0]] = 2 * plane[1] - q[plane[0]]
-        return q
+    def add_room_images(self) -> None:
+        """Walls, floor and ceiling: the paths of :meth:`room_images`, each reflection scaled by
+        the scene's wall reflection coefficient."""
+        centre = self.mics.mean(axis=0)
+        for seq, img in self.room_images():
+            L = np.linalg.norm(self.mics - img, axis=1)
+            if L.min() / self.c > self.t_max:
+                continue
+            # departure direction from the emitter: unfold the path from the array centre backwards
+            d = centre - img
+            for p in reversed(seq):
+                d[ROOM_PLANES[p][0]] *= -1
+            F = self.scene.wall_reflection ** len(seq) * self.emitter_directivity(d) * np.exp(-self.alpha_np * L.mean())
+            self.paths.add(F, 1.0 / L, L / self.c)
 
-    orders = [(p,) for p in range(6)] + [(a, b) for a in range(6) for b in range(6) if planes[a][0] != planes[b][0]]
-    for seq in orders:
-        img = emitter.copy()
-        for p in seq:
-            img = mirror(img, planes[p])
-        L = np.linalg.norm(mics - img, axis=1)
-        if L.min() / c > t_max:
-            continue
-        # departure direction from the emitter: unfold the path from the array centre backwards
-        d = centre - img
-        for p in reversed(seq):
-            d[planes[p][0]] *= -1
-        amp = scene.wall_reflection ** len(seq)
-        F = amp * piston(d) * np.exp(-alpha_np * L.mean())
-        paths.add(F, 1.0 / L, L / c)
+    def add_direct_burst(self) -> None:
+        """The call leaking straight from the emitter into every microphone."""
+        d_direct = np.linalg.norm(self.mics - self.emitter, axis=1)
+        for mi in range(len(self.mics)):
+            A = np.zeros(len(self.mics))
+            A[mi] = self.sensor.direct_path_gain / d_direct[mi]
+            self.paths.add(self.emitter_directivity(self.mics[mi] - self.emitter) * np.exp(-self.alpha_np * d_direct[mi]),
+                           A, d_direct / self.c)
+
+    # -- the measurement ------------------------------------------------------------------------
+    def call_spectrum(self) -> np.ndarray:
+        """The call's spectrum at 1 m on the emitter's axis (Pa) over the band's bins."""
+        S = sfft.rfft(self.call.samples, self.n_fft)[self.k0:self.k1] * (P_REF * 10 ** (self.scene.source_level_db / 20))
+        if self.sensor.emitter_response_db is not None:
+            fr, gdb = (np.asarray(v, dtype=np.float64) for v in self.sensor.emitter_response_db)
+            S = S * 10 ** (np.interp(self.freqs, fr, gdb) / 20)
+        return S
+
+    def recording(self, *, noise_seed: int | None = None) -> Recording:
+        """Sum the paths, add mismatch and microphone noise, clip at full scale."""
+        sensor, scene, paths = self.sensor, self.scene, self.paths
+        n_mics = len(self.mics)
+        rng = np.random.default_rng(scene.seed if noise_seed is None else noise_seed)
+        gains = 10 ** (rng.uniform(-1, 1, n_mics) * sensor.gain_mismatch_db / 20)
+        extra_delay = rng.normal(0, sensor.delay_mismatch_s, n_mics)
+        F = np.array(paths.F) * self.call_spectrum()[None, :]
+        A = np.ascontiguousarray(np.array(paths.A) * gains[None, :], dtype=np.float64)
+        tau = np.ascontiguousarray(np.array(paths.tau) + extra_delay[None, :], dtype=np.float64)
+        Xr, Xi = _accumulate(np.ascontiguousarray(F.real), np.ascontiguousarray(F.imag), A, tau, float(self.freqs[0]),
+                             float(self.df))
+        full = np.zeros((n_mics, self.n_fft // 2 + 1), np.complex128)
+        full[:, self.k0:self.k1] = (Xr + 1j * Xi).T
+        x = sfft.irfft(full, self.n_fft, axis=1)[:, :sensor.n_samples] * sensor.fs_per_pa
+        x += rng.normal(0, sensor.noise_rms, x.shape)
+        clipped = np.flatnonzero(np.abs(x).max(axis=1) >= 1.0).tolist()
+        np.clip(x, -1.0, 1.0, out=x)  # a digital microphone saturates at full scale
+        prov = dict(clipped_channels=clipped, generator="echomark.simulate.render", scene=scene.to_dict(),
+                    truth=scene.truth,
+                    sensor=dict(source_level_db=scene.source_level_db, noise_rms=sensor.noise_rms,
+                                sensitivity_dbfs_per_pa=sensor.sensitivity_dbfs_per_pa, snr_dba=sensor.snr_dba,
+                                emitter_radius_m=sensor.emitter_radius_m), n_paths=len(paths.F))
+        return Recording(x.astype(np.float32), sensor.fs_hz, sensor.geometry, self.call, scene.temperature_c, prov)

@@ -1,0 +1,166 @@
+"""The side-lobe test: is an energyscape peak an echo of its own, or a side lobe of a stronger one?
+
+Delay-and-sum with a sparse 32-element array, followed by the 1 kHz envelope, leaves side lobes
+only 6-12 dB below the main lobe, so a level rule alone either drops real weak echoes or keeps
+side lobes. :class:`PointSpread` predicts the energyscape a lone echo from one direction puts at
+other directions (computed through the same beamformer, envelope and low-pass as the
+energyscape); :func:`reject_sidelobes` keeps a candidate only if it exceeds what the stronger,
+already kept echoes at a similar range predict there.
+
+The point spread of a plane wave depends on the pair of directions only through the microphones'
+relative advances ``p_m . (u_target - u_source) / c``. For a planar array in the y-z plane and
+directions at zero elevation (the 2D fan) that is ``y_m (sin az_t - sin az_s) / c``: one number.
+:class:`PointSpread` tabulates it once as a function of ``(sin az_t - sin az_s) * c_ref / c`` so
+that the same table serves every speed of sound (every air temperature).
+
+>>> import numpy as np
+>>> from echomark.dsp.sidelobes import PointSpread
+>>> from echomark.sensor import Call, ertis_v3d1
+>>> psf = PointSpread(ertis_v3d1(), Call.default(450e3), fs_hz=450e3, band_hz=(20e3, 85e3), envelope_q=6,
+...                   envelope_fs_hz=45e3, envelope_cutoff_hz=1e3)
+>>> level = psf.between(np.array([1.0, 0, 0]), np.array([[1.0, 0, 0]]), speed_of_sound_m_s=343.2)
+>>> round(float(level[0]), 6)  # an echo's point spread at its own direction is its peak
+1.0
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import numpy as np
+from scipy import fft as sfft
+
+from ..sensor.call import Call
+from ..sensor.geometry import ArrayGeometry
+from .beamform import DelayAndSum
+from .grids import Directions
+from .envelope import envelope_at, fold_band
+
+#: the speed of sound the table's abscissa refers to (20 degC); any other speed is a rescaling
+REFERENCE_SPEED_M_S = 343.2
+#: the table spans |sin difference| * c_ref / c <= this: every pair of directions (<= 2) down to
+#: c = 2 / 2.4 * 343 = 286 m/s (-70 degC)
+TABLE_SPAN = 2.4
+#: table step, in the same units: some 200 points across the main lobe's half-power width, so
+#: linear interpolation stays within 0.1 % of the direct computation (tested)
+TABLE_STEP = 1e-3
+
+
+class PointSpread:
+    """The energyscape level a lone echo puts at other directions, relative to its own peak.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+    call : Call
+    fs_hz : float
+    band_hz : (float, float)
+        The band the front end beamforms.
+    envelope_q, envelope_fs_hz, envelope_cutoff_hz
+        The front end's envelope decimation, energyscape rate and low-pass (see
+        :func:`echomark.dsp.envelope.envelope_at`).
+    peak_range_m : float, default 0.05
+        The peak of the point spread is searched within this range of the echo's own.
+    """
+
+    def __init__(self, geometry: ArrayGeometry, call: Call, *, fs_hz: float, band_hz: tuple[float, float],
+                 envelope_q: int, envelope_fs_hz: float, envelope_cutoff_hz: float, peak_range_m: float = 0.05):
+        self.geometry = geometry
+        self.envelope_q = int(envelope_q)
+        self.envelope_fs_hz = float(envelope_fs_hz)
+        self.envelope_cutoff_hz = float(envelope_cutoff_hz)
+        self.fs_hz = float(fs_hz)
+        # A compressed pulse needs only a few milliseconds of time axis: its own short FFT (same
+        # band, same filters) is ~8x cheaper than the recording's.
+        q = self.envelope_q
+        n_fft = q * sfft.next_fast_len(-(-int(np.ceil(4e-3 * fs_hz + call.samples.size)) // q), real=True)
+        # the beamformer is only used with explicit advances: its own speed of sound is unused
+        self._das = DelayAndSum(geometry, Directions(np.zeros(1), np.zeros(1), "2d", 1.0), fs_hz=fs_hz, n_fft=n_fft,
+                                band_hz=band_hz, speed_of_sound_m_s=REFERENCE_SPEED_M_S)
+        self._index = n_fft // (4 * round(fs_hz / envelope_fs_hz))  # the pulse a quarter into the record
+        s = call.samples
+        pulse = np.abs(sfft.rfft(s, n_fft)[self._das.bins]) ** 2 / np.dot(s, s)
+        pulse = pulse * np.exp(-2j * np.pi * self._das.freqs_hz * self._index / self.envelope_fs_hz)
+        self._band = np.repeat(pulse[:, None], geometry.n_channels, axis=1).astype(np.complex64)
+        # the peak is searched within +/- peak_range_m (at the reference speed: the peak sits at
+        # the centre, the window's exact width does not matter)
+        self._half_window = int(np.ceil(peak_range_m * 2 / REFERENCE_SPEED_M_S * self.envelope_fs_hz))
+        self._positions = geometry.positions_m[geometry.enabled_channels]
+
+    def advances(self, units: np.ndarray, speed_of_sound_m_s: float) -> np.ndarray:
+        """Per-microphone advances (n, M) of plane waves from unit vectors (n, 3)."""
+        return np.atleast_2d(units) @ self._positions.T / float(speed_of_sound_m_s)
+
+    def of_advances(self, relative_advance_s: np.ndarray, weights=None) -> np.ndarray:
+        """Point-spread levels (n,) for relative advances (n, M) of target minus source."""
+        das = self._das
+        adv = np.vstack([np.atleast_2d(relative_advance_s), np.zeros((1, self._positions.shape[0]))])
+        steered = das.steer_advances(das.prepare(self._band, weights), adv)
+        w = self._half_window
+        env = envelope_at(fold_band(steered, das.bins.start, das.n_fft // self.envelope_q), self.envelope_q,
+                          fs_hz=self.fs_hz, out_fs_hz=self.envelope_fs_hz, cutoff_hz=self.envelope_cutoff_hz,
+                          first=self._index - w, count=2 * w + 1)
+        peak = env.max(axis=1)
+        return peak[:-1] / peak[-1]
+
+    def between(self, source_unit, target_units, *, speed_of_sound_m_s: float, weights=None) -> np.ndarray:
+        """Levels at ``target_units`` (n, 3) of a lone echo from ``source_unit`` (3,), re its own peak."""
+        c = speed_of_sound_m_s
+        return self.of_advances(self.advances(target_units, c) - self.advances(source_unit, c), weights)
+
+    @property
+    def planar(self) -> bool:
+        """Whether every enabled microphone lies in the y-z plane (x = 0): the 2D fan's table applies."""
+        return bool(np.max(np.abs(self._positions[:, 0])) <= 1e-9)
+
+    @cached_property
+    def sine_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, level)``: the point spread against ``s = (sin az_t - sin az_s) * c_ref / c`` for
+        directions at zero elevation in front of a planar array (see the module docstring)."""
+        s = np.arange(-TABLE_SPAN, TABLE_SPAN + TABLE_STEP / 2, TABLE_STEP)
+        adv = np.outer(s, self._positions[:, 1]) / REFERENCE_SPEED_M_S
+        level = np.concatenate([self.of_advances(a) for a in np.array_split(adv, 4)])
+        return s, level
+
+
+def reject_sidelobes(range_m: np.ndarray, strength: np.ndarray, units: np.ndarray, psf: PointSpread, *,
+                     speed_of_sound_m_s: float, peak_range_m: float, margin_db: float, weights=None,
+                     use_table: bool = True) -> np.ndarray:
+    """Keep-mask over echo candidates sorted strongest first.
+
+    A candidate is a side lobe when it is no more than ``margin_db`` above the sum of the point
+    spreads of the stronger candidates kept before it within ``peak_range_m`` of its range (side
+    lobes of several echoes at one range add up, coherently at worst).
+
+    ``use_table``: look the point spreads up in :attr:`PointSpread.sine_table` where the layout
+    and directions allow (planar array, zero elevation, no channel weights); else compute them.
+    """
+    n = range_m.size
+    alive = np.ones(n, bool)
+    if n < 2:
+        return alive
+    c = float(speed_of_sound_m_s)
+    near_pairs = np.triu(np.abs(range_m[:, None] - range_m[None, :]) <= peak_range_m, k=1)
+    adv = psf.advances(units, c)
+    margin = 10 ** (margin_db / 20)
+    predicted = np.zeros(n)
+    tabulated = use_table and weights is None and psf.planar and np.max(np.abs(units[:, 2])) <= 1e-12
+    batch = tabulated or near_pairs.sum() <= 128  # all point spreads at once
+    if batch:
+        ii, jj = np.nonzero(near_pairs)
+        spread = np.zeros((n, n))
+        if ii.size and tabulated:
+            spread[ii, jj] = np.interp((units[jj, 1] - units[ii, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
+        elif ii.size:
+            spread[ii, jj] = psf.of_advances(adv[jj] - adv[ii], weights)
+    for i in range(n):
+        if strength[i] <= predicted[i] * margin:
+            alive[i] = False
+            continue
+        if batch:
+            predicted += strength[i] * spread[i]
+        else:  # many candidates (3D grids): only for the echoes that survive, as they come
+            near = np.flatnonzero(near_pairs[i] & alive)
+            if near.size:
+                predicted[near] += strength[i] * psf.of_advances(adv[near] - adv[i], weights)
+    return alive
