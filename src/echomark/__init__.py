@@ -1,39 +1,43 @@
-"""echomark: find and recognise acoustic landmarks with an in-air 3D sonar, on the CPU."""
+"""echomark: find and recognise acoustic landmarks with an in-air 3D sonar, on the CPU.
 
-import os as _os
+The package face. Its names load on first use (PEP 562), so that ``import echomark.sensor``
+does not pull in the detector, ONNX Runtime or the simulator.
 
-__version__ = "0.1.0"
+Layers, each importing only from those before it (``tests/test_structure.py`` checks it):
 
-# numba's parallel stages run on GNU OpenMP, whose idle threads spin for 300,000 iterations
-# after each parallel region by default. Between the front end's stages that is useful; during
-# the CNN step it takes a core away from ONNX Runtime. 20,000 spins bridges the gaps inside a
-# measurement and no more: 2-3 ms (12-15 %) off the detector's latency on two cores (see
-# benchmarks/detect.py; 2,000 and 100,000 were both slower). Training epochs take the same time
-# either way (torch's own libgomp reads it too). It must be set before libgomp loads, so here; a
-# value the user has set wins.
-_os.environ.setdefault("GOMP_SPINCOUNT", "20000")
+1. base: ``errors``, ``schema`` (classes, tolerances), ``_version``, ``_timing``, ``_threads``
+2. ``sensor`` (geometry, call, PDM decoding, recordings)
+3. ``dsp`` and ``features`` (beamforming, envelope, peaks, side lobes; gammatone cochleograms)
+4. ``frontend`` (recording -> echo candidates -> cochleograms) and ``simulate`` (scenes, physics)
+5. ``inference`` (one ONNX model run)
+6. ``detect`` (the detector), ``dataset`` (labelled cochleograms), ``plotting``
+7. ``models`` (training, evaluation, calibration; needs torch for training)
+8. ``cli`` and this package face
+"""
 
+from __future__ import annotations
 
-def code_version() -> str:
-    """The package version, plus the git commit (and ``.dirty``) when run from a checkout: what
-    datasets and models record as the code that made them."""
-    import subprocess
-    from pathlib import Path
+from ._version import __version__, code_version
 
-    here = Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                                text=True, timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return __version__
-    return f"{__version__}+g{commit}" + (".dirty" if dirty else "") if commit else __version__
+_LAZY = {
+    "Detector": "detect", "Landmark": "detect",
+    "FrontEnd": "frontend", "FrontEndResult": "frontend",
+    "ArrayGeometry": "sensor", "Call": "sensor", "Recording": "sensor", "ertis_v3d1": "sensor",
+    "load_recording": "sensor", "save_recording": "sensor",
+}
+
+__all__ = sorted([*_LAZY, "__version__", "code_version"])
 
 
-from .detect import Detector, Landmark  # noqa: E402
-from .frontend import FrontEnd, FrontEndResult  # noqa: E402
-from .sensor import ArrayGeometry, Call, Recording, ertis_v3d1, load_recording  # noqa: E402
+def __getattr__(name: str):
+    if name in _LAZY:
+        from importlib import import_module
 
-__all__ = ["ArrayGeometry", "Call", "Detector", "FrontEnd", "FrontEndResult", "Landmark", "Recording", "__version__",
-           "code_version", "ertis_v3d1", "load_recording"]
+        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'echomark' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

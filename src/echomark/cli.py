@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .errors import EchomarkError, InputError
 
 
@@ -259,8 +259,11 @@ def cmd_train(args) -> int:
               orientation=args.orientation, channels=args.channels, hidden=args.hidden,
               prior_correction=args.prior_correction, orientation_weight=args.orientation_weight,
               progress=not args.quiet)
-    print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']}, "
-          f"validation loss {r['best_val_loss']:.4f}; model.safetensors, config.json, model.onnx, log.csv")
+    ran = (f"{r['epochs_this_call']} epoch(s) this call" if r["epochs_this_call"]
+           else "no epoch left to run (raise --epochs to train on)")
+    print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']} "
+          f"(stopped by {r['stopped_by']}; {ran}), validation loss {r['best_val_loss']:.4f}; "
+          f"model.safetensors, config.json, model.onnx, log.csv")
     return 0
 
 

@@ -20,50 +20,26 @@ detector loads either one folder (a ``classify`` or ``multitask`` run) or a bund
 
 from __future__ import annotations
 
-import json
-import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
+from ._threads import tune_openmp_spin
 from .errors import InputError
 from .frontend import FrontEnd, FrontEndResult
+from .inference import ONNX_THREADS, OnnxModel, bundled_model_dir
+from .schema import EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M, N_CLASSES, radius_mm, same_rate
 from .sensor.recording import Recording, load_recording
 
-EMPTY = 10
-#: ONNX Runtime intra-op threads per session
-ONNX_THREADS = 1
 #: a measurement's candidates are split into this many batches that run at once, one per core
 #: (ONNX Runtime releases the GIL); on two cores this beat two intra-op threads, whose pool either
 #: spins between runs (stealing the cores from the next front end) or wakes slowly (see
 #: benchmarks/detect.py)
 CNN_PARALLEL = 2
-#: below this many cochleograms per part, splitting costs more than it saves
-MIN_SPLIT = 4
-_POOL = (None, 0)  # (executor, its number of threads)
-_POOL_LOCK = threading.Lock()
 
-
-def _pool(workers: int):
-    """The threads that run the extra CNN batches (shared by every detector, grown on demand)."""
-    global _POOL
-    with _POOL_LOCK:
-        pool, size = _POOL
-        if pool is None or size < workers:
-            from concurrent.futures import ThreadPoolExecutor
-
-            # the old pool is dropped, not shut down: a thread may still be about to submit to it
-            # (its idle threads exit once it is garbage-collected)
-            pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="echomark-cnn")
-            _POOL = (pool, workers)
-        return pool
-
-
-def bundled_model_dir() -> Path:
-    """The models shipped in the package (classify + orient, trained on the ``paper`` preset)."""
-    return Path(__file__).parent / "models" / "bundled"
+__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir"]
 
 
 @dataclass(frozen=True)
@@ -90,65 +66,6 @@ class Landmark:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-class _OnnxRun:
-    """One exported run: its ONNX session, config and output names."""
-
-    def __init__(self, run_dir: Path, threads: int = 1, parallel: int = 1):
-        import onnxruntime as ort
-
-        cfg_path, onnx_path = run_dir / "config.json", run_dir / "model.onnx"
-        if not cfg_path.exists() or not onnx_path.exists():
-            raise InputError("a model folder needs model.onnx and config.json",
-                             "give a folder written by `echomark train`, or a bundle with classify/ and orient/",
-                             str(run_dir))
-        try:
-            self.config = json.loads(cfg_path.read_text())
-        except ValueError as exc:
-            raise InputError(f"config.json is not JSON ({exc})", source=str(cfg_path)) from None
-        self.task = self.config.get("task")
-        if self.task not in ("classify", "orient", "multitask"):
-            raise InputError(f"unknown task {self.task!r} in config.json", source=str(cfg_path))
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        # no busy-waiting between runs: the numba stages of the next measurement need the cores
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
-        self.outputs = [o.name for o in self.session.get_outputs()]
-        t = self.config.get("temperature", 1.0)
-        if not isinstance(t, (int, float)) or not 0 < t < np.inf:
-            raise InputError(f"temperature {t!r} in config.json is not a positive number",
-                             "retrain, or set it to 1.0 (uncalibrated confidence)", str(cfg_path))
-        self.temperature = float(t)
-        self.offsets = None
-        if self.task != "orient":
-            from .models.calibrate import logit_offsets
-
-            try:
-                self.offsets = logit_offsets(self.config, len(self.config.get("class_names", [0] * 11)))
-            except ValueError as exc:
-                raise InputError(str(exc), "retrain, or rerun `echomark calibrate`", str(cfg_path)) from None
-        self.fs_hz = float(self.config.get("fs_hz", 450e3))
-        self.path = run_dir
-        self.parallel = max(1, int(parallel))
-
-    def __call__(self, x: np.ndarray) -> dict:
-        parts = min(self.parallel, len(x) // MIN_SPLIT)
-        if parts < 2:
-            return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
-        chunks = np.array_split(x, parts)
-        pool = _pool(parts - 1)
-        futures = [pool.submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
-        results = [self.session.run(None, {"cochleogram": chunks[0]})] + [f.result() for f in futures]
-        return {name: np.concatenate([r[k] for r in results]) for k, name in enumerate(self.outputs)}
-
-
-def _softmax(z: np.ndarray) -> np.ndarray:
-    z = z - z.max(axis=1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=1, keepdims=True)
 
 
 class Detector:
@@ -178,56 +95,36 @@ class Detector:
     >>> from echomark import Detector
     >>> from echomark.simulate import random_scene, render
     >>> det = Detector()
-    >>> landmarks = det.detect(render(random_scene(3)))  # doctest: +SKIP
-    >>> [(l.class_name, round(l.range_m, 2)) for l in landmarks]  # doctest: +SKIP
-    [('R35', 1.87)]
+    >>> scene = random_scene(3)
+    >>> scene.truth["class_name"], round(scene.truth["range_m"], 2)
+    ('R50', 1.97)
+    >>> [(l.class_name, round(l.range_m, 1)) for l in det.detect(render(scene)) if not l.low_confidence]
+    [('R50', 2.0)]
     """
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,
                  front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
-        if not 0 <= min_confidence <= 1:
+        tune_openmp_spin()
+        if not isinstance(min_confidence, (int, float)) or not 0 <= min_confidence <= 1:
             raise InputError(f"min_confidence must be within 0..1, got {min_confidence}")
         if int(onnx_threads) < 1 or int(cnn_parallel) < 1:
             raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}")
-        run = lambda path: _OnnxRun(path, onnx_threads, cnn_parallel)  # noqa: E731
-        root = Path(model) if model is not None else bundled_model_dir()
-        if not root.is_dir():
-            raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
-        if (root / "config.json").exists():
-            self.classifier = run(root)
-            self.orienter = run(Path(orient_model)) if orient_model is not None else None
-        else:
-            if not (root / "classify").is_dir():
-                raise InputError("not a model folder: no config.json and no classify/ inside",
-                                 "give a run folder from `echomark train`, or a bundle with classify/ and orient/",
-                                 str(root))
-            self.classifier = run(root / "classify")
-            orient = Path(orient_model) if orient_model is not None else root / "orient"
-            self.orienter = run(orient) if orient.is_dir() else None
-        if self.classifier.task == "orient":
-            raise InputError("the main model regresses orientation only; a classifier is needed",
-                             "give a classify or multitask run (and the orient run as orient_model)",
-                             str(self.classifier.path))
-        if self.orienter is not None and self.orienter.task == "classify":
-            raise InputError("orient_model is a classifier", source=str(self.orienter.path))
-        if self.classifier.task == "multitask" and orient_model is None:
-            self.orienter = None  # the multitask run's own head gives the orientation
-        self.class_names = list(self.classifier.config.get("class_names",
-                                                           [f"R{r}" for r in range(10, 60, 5)] + ["empty"]))
-        try:
-            self.radii_mm = [float(n[1:]) for n in self.class_names[:EMPTY]]
-        except (TypeError, ValueError):
-            self.radii_mm = []
-        if len(self.class_names) != EMPTY + 1 or self.class_names[EMPTY] != "empty" or len(self.radii_mm) != EMPTY:
+        self.classifier, self.orienter = load_models(model, orient_model, threads=int(onnx_threads),
+                                                     parallel=int(cnn_parallel))
+        self.class_names = list(self.classifier.class_names)
+        if len(self.class_names) != N_CLASSES:
             raise InputError(f"the model's classes {self.class_names} are not ten dishes R<mm> + 'empty'",
-                             source=str(self.classifier.path))
+                             "the detector reports the paper's ten classes; retrain on a dataset with them",
+                             str(self.classifier.path))
+        self.radii_mm = [radius_mm(n) for n in self.class_names[:EMPTY]]
         self.min_confidence = float(min_confidence)
-        orient_cfg = (self.orienter or self.classifier).config
-        self.orientation_target = orient_cfg.get("orientation_target", "signed") if (
-            self.orienter is not None or self.classifier.task == "multitask") else None
+        orienting = self.orienter or (self.classifier if self.classifier.task == "multitask" else None)
+        self.orientation_target = orienting.orientation_target if orienting is not None else None
         self._front_end = front_end
         self._front_end_kwargs = front_end_kwargs
+        if front_end_kwargs:
+            FrontEnd(**front_end_kwargs)  # bad front-end options fail here, not at the first recording
         self._front_ends: dict = {}
 
     # -- the pipeline --------------------------------------------------------------------------
@@ -266,7 +163,7 @@ class Detector:
 
         lap = stage_timer(timings)
         rec = self._as_recording(recording, fs_hz=fs_hz, geometry=geometry)
-        if abs(rec.fs_hz - self.classifier.fs_hz) > 1e-6 * self.classifier.fs_hz:
+        if not same_rate(rec.fs_hz, self.classifier.fs_hz):
             # the cochleogram window and frames are counted in samples: another rate is another image
             raise InputError(f"recording at {rec.fs_hz:.0f} Hz; the models take {self.classifier.fs_hz:.0f} Hz",
                              "resample the recording (scipy.signal.resample_poly) or train models at its rate",
@@ -276,19 +173,19 @@ class Detector:
         ok = res.can_window(np.array([e.range_m for e in res.echoes]))
         echoes = [e for e, keep in zip(res.echoes, ok) if keep]
         if not echoes:
-            return res, [], dict(echoes=[], probabilities=np.zeros((0, EMPTY + 1), np.float32))
+            return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
-        out = self.classifier(x)
-        prob = _softmax((out["logits"].astype(np.float64) + self.classifier.offsets) / self.classifier.temperature)
+        out = self.classifier.run(x)
+        prob = self.classifier.probabilities(out["logits"])
         cls = prob.argmax(axis=1)
         hits = np.flatnonzero(cls != EMPTY)
         orient = None
         if hits.size:
             if self.orienter is not None:
-                orient = self.orienter(x[hits])["orientation"] * self.orienter.config.get("orientation_scale_deg", 60)
+                orient = self.orienter.run(x[hits])["orientation"] * self.orienter.orientation_scale_deg
             elif "orientation" in out:
-                orient = out["orientation"][hits] * self.classifier.config.get("orientation_scale_deg", 60)
+                orient = out["orientation"][hits] * self.classifier.orientation_scale_deg
         lap("cnn")
         found = []
         for k, i in enumerate(hits):
@@ -330,7 +227,8 @@ class Detector:
                          "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (channels, samples)")
 
 
-def _suppress_duplicates(found: list[Landmark], *, range_m: float = 0.10, angle_deg: float = 5.0) -> list[Landmark]:
+def _suppress_duplicates(found: list[Landmark], *, range_m: float = LABEL_RANGE_M,
+                         angle_deg: float = LABEL_ANGLE_DEG) -> list[Landmark]:
     """One landmark per place: of detections within the dataset's labelling tolerance of each
     other (the same dish seen as a bowl echo and a plate echo), the most confident is kept."""
     from .dsp.grids import same_place
@@ -340,3 +238,38 @@ def _suppress_duplicates(found: list[Landmark], *, range_m: float = 0.10, angle_
         if not any(same_place(lm, k, range_m=range_m, angle_deg=angle_deg) for k in kept):
             kept.append(lm)
     return kept
+
+
+def load_models(model=None, orient_model=None, *, threads: int = ONNX_THREADS, parallel: int = 1
+                ) -> tuple[OnnxModel, OnnxModel | None]:
+    """The classifier and orientation models a detector runs: ``(classifier, orienter or None)``.
+
+    ``model`` is a run folder (``classify`` or ``multitask``) or a bundle folder holding
+    ``classify/`` (and ``orient/``); default the bundled models. ``orient_model`` is a separate
+    orientation run. A multitask run orients with its own head unless ``orient_model`` is given.
+    """
+    root = Path(model) if model is not None else bundled_model_dir()
+    if not root.is_dir():
+        raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
+    load = lambda path: OnnxModel(path, threads=threads, parallel=parallel)  # noqa: E731
+    if (root / "config.json").exists():
+        classifier = load(root)
+        orienter = load(Path(orient_model)) if orient_model is not None else None
+    else:
+        if not (root / "classify").is_dir():
+            raise InputError("not a model folder: no config.json and no classify/ inside",
+                             "give a run folder from `echomark train`, or a bundle with classify/ and orient/",
+                             str(root))
+        classifier = load(root / "classify")
+        orient = Path(orient_model) if orient_model is not None else root / "orient"
+        # a multitask classifier orients with its own head unless told otherwise
+        use_bundled = orient_model is None and classifier.task != "multitask"
+        orienter = load(orient) if orient_model is not None or (use_bundled and orient.is_dir()) else None
+    if classifier.task == "orient":
+        raise InputError("the main model regresses orientation only; a classifier is needed",
+                         "give a classify or multitask run as the model (and the orient run as orient_model)",
+                         str(classifier.path))
+    if orienter is not None and orienter.task == "classify":
+        raise InputError("the orientation model is a classifier",
+                         "give an orient or multitask run as orient_model", str(orienter.path))
+    return classifier, orienter

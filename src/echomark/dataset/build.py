@@ -31,17 +31,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, code_version
+from .._version import __version__, code_version
+from ..dsp.grids import same_place
 from ..errors import InputError
+from ..frontend import FrontEnd
+from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
 from ..simulate.batch import _is_empty, scene_seed
-from ..simulate.landmarks import PAPER_RADII_MM
 from ..simulate.scene import SceneConfig, random_scene, render
-
-EMPTY = 10
 #: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
 #: (larger, deader rooms, 3.0-3.6 m, off-axis bearings, hot humid air, more clutter: all outside ``paper``)
 PRESETS = ("paper", "small", "ood")
-CLASS_NAMES = tuple(f"R{r}" for r in PAPER_RADII_MM) + ("empty",)
 
 
 @dataclass(frozen=True)
@@ -52,8 +51,8 @@ class DatasetConfig:
     seed: int = 1
     empty_fraction: float = 0.15
     empty_per_scene: int = 3
-    label_range_m: float = 0.10
-    label_angle_deg: float = 5.0
+    label_range_m: float = LABEL_RANGE_M
+    label_angle_deg: float = LABEL_ANGLE_DEG
     splits: tuple = (0.64, 0.16, 0.20)
     grid: str = "2d:181"
     scene: dict = field(default_factory=dict)  # SceneConfig overrides
@@ -96,8 +95,6 @@ def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np
     labels = np.full(len(echoes), EMPTY, np.int8)
     if truth.get("class_index", -1) < 0:
         return labels
-    from ..dsp.grids import same_place
-
     for i, e in enumerate(echoes):  # strongest first
         if same_place(e, truth, range_m=range_m, angle_deg=angle_deg):
             labels[i] = truth["class_index"]
@@ -123,8 +120,6 @@ def scene_splits(cfg: DatasetConfig, scenes: np.ndarray, classes: np.ndarray) ->
 
 
 def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
-    from ..frontend import FrontEnd
-
     cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
     scfg = cfg.scene_config()
     fe = FrontEnd(grid=cfg.grid)  # each scene in its own air, as the detector processes it

@@ -10,6 +10,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..schema import LABEL_ANGLE_DEG, LABEL_RANGE_M
 
 
 def unit_vectors(azimuth_deg, elevation_deg) -> np.ndarray:
@@ -25,7 +26,7 @@ def separation_deg(azimuth_a_deg, elevation_a_deg, azimuth_b_deg, elevation_b_de
     return float(np.rad2deg(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def same_place(a, b, *, range_m: float = 0.10, angle_deg: float = 5.0) -> bool:
+def same_place(a, b, *, range_m: float = LABEL_RANGE_M, angle_deg: float = LABEL_ANGLE_DEG) -> bool:
     """Whether two positions (anything with ``range_m``, ``azimuth_deg``, ``elevation_deg``, as
     attributes or keys) lie within ``range_m`` and ``angle_deg`` of each other: the dataset's
     labelling rule, also used to match detections to the truth and to merge duplicates."""

@@ -18,9 +18,19 @@ changing any prediction. The expected calibration error (ECE) is the bin-weighte
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 from scipy.optimize import minimize_scalar
-from scipy.special import log_softmax, softmax
+from scipy.special import log_softmax
+
+from ..dataset import load_dataset
+from ..errors import InputError
+from ..inference import OnnxModel, logit_offsets, softmax
+
+__all__ = ["PRIOR_CORRECTION", "T_BOUNDS", "calibrated_probabilities", "choose_offsets", "fit_temperature",
+           "logit_offsets", "prior_offsets", "recalibrate", "reliability"]
 
 
 T_BOUNDS = (0.5, 20.0)
@@ -58,14 +68,6 @@ def choose_offsets(logits: np.ndarray, labels: np.ndarray, class_weights, mode: 
     offsets = corrected if use else np.zeros(z.shape[1])
     return offsets, dict(prior_correction=mode, applied=bool(use), validation_accuracy_plain=acc_plain,
                          validation_accuracy_corrected=acc_corr)
-
-
-def logit_offsets(config: dict, n_classes: int) -> np.ndarray:
-    """The offsets a run's config asks for (zeros when it has none), validated."""
-    off = np.asarray(config.get("logit_offsets", np.zeros(n_classes)), dtype=np.float64)
-    if off.shape != (n_classes,) or not np.all(np.isfinite(off)):
-        raise ValueError(f"logit_offsets in config.json must be {n_classes} finite numbers, got {off.tolist()}")
-    return off
 
 
 def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
@@ -112,7 +114,8 @@ def reliability(probabilities: np.ndarray, labels: np.ndarray, *, n_bins: int = 
 
 
 def calibrated_probabilities(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
-    return softmax(np.asarray(logits, dtype=np.float64) / temperature, axis=1)
+    """softmax(logits / temperature), row-wise."""
+    return softmax(np.asarray(logits, dtype=np.float64) / temperature)
 
 
 def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: int = 1) -> dict:
@@ -121,24 +124,21 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
     correction, or zeros; see :func:`choose_offsets`), ``decision`` and ``temperature``. For runs
     trained before the prior correction existed, or to switch it on or off. Returns what was
     written."""
-    import json
-    from pathlib import Path
-
-    from ..dataset import load_dataset
-    from ..errors import InputError
-    from .evaluate import predict_onnx
-
     run = Path(run_dir)
-    cfg_path = run / "config.json"
-    if not cfg_path.exists():
-        raise InputError("no config.json in the run folder", "give a folder written by `echomark train`", str(run))
-    cfg = json.loads(cfg_path.read_text())
-    if cfg.get("task") not in ("classify", "multitask"):
-        raise InputError(f"a {cfg.get('task')!r} run has no classifier to calibrate", source=str(run))
+    model = OnnxModel(run)
+    cfg_path, cfg = run / "config.json", model.config
+    if model.task not in ("classify", "multitask"):
+        raise InputError(f"a {model.task!r} run has no classifier to calibrate", "give a classify or multitask run",
+                         str(run))
+    if prior_correction not in PRIOR_CORRECTION:
+        raise InputError(f"prior correction must be one of {PRIOR_CORRECTION}, got {prior_correction!r}")
     d = load_dataset(data_path, split=split)
     if len(d["label"]) == 0:
-        raise InputError(f"split {split} of the dataset is empty", source=str(data_path))
-    z = predict_onnx(run, d["cochleograms"])["logits"].astype(np.float64)
+        raise InputError(f"split {split} of the dataset is empty", "build a larger dataset", str(data_path))
+    if list(d["class_names"]) != list(model.class_names):
+        raise InputError(f"the dataset's classes {d['class_names']} are not the model's {list(model.class_names)}",
+                         "calibrate on a dataset built with the model's classes", str(data_path))
+    z = model.predict(d["cochleograms"])["logits"].astype(np.float64)
     weights = cfg.get("class_weights")
     if weights is None:
         if prior_correction == "on":

@@ -12,33 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import load_dataset
 from ..errors import InputError
-
-EMPTY = 10
+from ..inference import OnnxModel
+from ..schema import EMPTY, ORIENTATION_SCALE_DEG
+from .calibrate import calibrated_probabilities, reliability
 
 
 def predict_onnx(run_dir, cochleograms: np.ndarray, *, batch: int = 512) -> dict:
     """Run ``run_dir/model.onnx`` on cochleograms (N, 40, 106): dict with ``logits`` and/or
-    ``orientation_deg``."""
-    import onnxruntime as ort
-
-    run = Path(run_dir)
-    path = run / "model.onnx"
-    if not path.exists():
-        raise InputError("no model.onnx in the run folder", "train with `echomark train`", str(run))
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    names = [o.name for o in sess.get_outputs()]
-    outs = {n: [] for n in names}
-    x = np.ascontiguousarray(cochleograms, dtype=np.float32)
-    for b in range(0, len(x), batch):
-        for n, v in zip(names, sess.run(None, {"cochleogram": x[b:b + batch]})):
-            outs[n].append(v)
-    res = {n: np.concatenate(v) for n, v in outs.items()}
-    if "orientation" in res:
-        cfg_path = run / "config.json"
-        scale = json.loads(cfg_path.read_text()).get("orientation_scale_deg", 60.0) if cfg_path.exists() else 60.0
-        res["orientation_deg"] = res.pop("orientation") * scale
-    return res
+    ``orientation_deg`` (see :meth:`echomark.inference.OnnxModel.predict`)."""
+    return OnnxModel(run_dir).predict(cochleograms, batch=batch)
 
 
 def _binned_accuracy(values, correct, edges):
@@ -52,27 +36,22 @@ def _binned_accuracy(values, correct, edges):
 
 def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
     """Evaluate the run's model on one split of a dataset (default the test split)."""
-    from ..dataset import load_dataset
-
+    model = OnnxModel(run_dir)
     d = load_dataset(data_path, split=split)
     if len(d["label"]) == 0:
-        raise InputError(f"split {split} of the dataset is empty", source=str(data_path))
+        raise InputError(f"split {split} of the dataset is empty", "build a larger dataset", str(data_path))
     names = d["class_names"]
-    pred = predict_onnx(run_dir, d["cochleograms"])
+    if model.class_names is not None and list(names) != list(model.class_names):
+        raise InputError(f"the dataset's classes {names} are not the model's {list(model.class_names)}",
+                         "evaluate on a dataset built with the model's classes", str(data_path))
+    pred = model.predict(d["cochleograms"])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     y = d["label"].astype(int)
     rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)),
                front_end_missed_scenes=len(d["missed_landmark_scenes"]), landmark_scenes=d["n_landmark_scenes"])
     if "logits" in pred:
-        from .calibrate import calibrated_probabilities, logit_offsets, reliability
-
-        cfg_path = Path(run_dir) / "config.json"
-        cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
-        try:
-            offsets = logit_offsets(cfg, pred["logits"].shape[1])
-        except ValueError as exc:
-            raise InputError(str(exc), "rerun `echomark calibrate`", str(cfg_path)) from None
+        offsets = model.offsets
         z = pred["logits"].astype(np.float64) + offsets  # the decision rule the detector uses
         plain = pred["logits"].argmax(1) == y  # the paper's rule: argmax of the class-weighted network
         rep.update(prior_correction=bool(np.any(offsets != 0)), plain_argmax=dict(
@@ -95,15 +74,14 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
                    accuracy_vs_range=_binned_accuracy(d["range_m"], correct, np.arange(0.5, 5.01, 0.5)),
                    accuracy_vs_snr=_binned_accuracy(d["snr_db"], correct, np.arange(10, 80.1, 10)))
         _plot_confusion(cm, names, out / "confusion.png")
-        temperature = float(cfg.get("temperature", 1.0))
+        temperature = model.temperature
         raw = reliability(calibrated_probabilities(z), y)
         cal = reliability(calibrated_probabilities(z, temperature), y)
         rep.update(temperature=temperature, ece_uncalibrated=raw["ece"], ece=cal["ece"], reliability=cal["bins"])
         _plot_reliability(cal["bins"], raw["bins"], out / "reliability.png")
     if "orientation_deg" in pred:
         lm = y != EMPTY
-        cfg_path = Path(run_dir) / "config.json"
-        target = json.loads(cfg_path.read_text()).get("orientation_target", "signed") if cfg_path.exists() else "signed"
+        target = model.orientation_target
         true = d["orientation_deg"][lm] if target == "signed" else np.abs(d["orientation_deg"][lm])
         err = pred["orientation_deg"][lm] - true
         # |gamma| is what one echo can tell (mirror symmetry); scored for every model
@@ -114,7 +92,7 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
                                                for c in np.unique(y[lm])})
         if lm.any():
             _plot_orientation(true, pred["orientation_deg"][lm], out / "orientation.png",
-                              lo_deg=-60.0 if target == "signed" else 0.0)
+                              lo_deg=-ORIENTATION_SCALE_DEG if target == "signed" else 0.0)
     (out / "report.json").write_text(json.dumps(rep, indent=1))
     (out / "report.md").write_text(_markdown(rep))
     return rep
@@ -149,7 +127,9 @@ def _markdown(rep: dict) -> str:
     if rep.get("orientation_rmse_deg") is not None:
         lines += ["", f"- orientation RMSE ({rep['orientation_target']} target): {rep['orientation_rmse_deg']:.2f} deg; "
                   f"of the magnitude |gamma|: {rep['orientation_magnitude_rmse_deg']:.2f} deg", "",
-                  "![orientation](orientation.png)"]
+                  "| class | orientation RMSE (deg) |", "|---|---|"]
+        lines += [f"| {n} | {v:.2f} |" for n, v in rep["orientation_rmse_per_class"].items()]
+        lines += ["", "![orientation](orientation.png)"]
     return "\n".join(lines) + "\n"
 
 
@@ -174,12 +154,13 @@ def _plot_confusion(cm, names, path):
     plt.close(fig)
 
 
-def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg: float = -60.0):
-    """Functional box plot over the true orientation: median, 25-75 % and 5-95 % bands of the error."""
+def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg: float = -ORIENTATION_SCALE_DEG):
+    """Functional box plot over the true orientation: median, 25-75 % and 5-95 % bands of the error
+    (bins of at least 3 samples), over the errors themselves as points."""
     from ..plotting import _plt
 
     plt = _plt()
-    edges = np.arange(lo_deg, 60 + bin_deg, bin_deg)
+    edges = np.arange(lo_deg, ORIENTATION_SCALE_DEG + bin_deg, bin_deg)
     centres, q = [], []
     err = pred_deg - true_deg
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -188,6 +169,7 @@ def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg
             centres.append(0.5 * (lo + hi))
             q.append(np.percentile(err[m], [5, 25, 50, 75, 95]))
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    ax.plot(true_deg, err, ".", color="grey", ms=2, alpha=0.5, label=f"each dish ({len(err)})")
     if q:
         q = np.array(q)
         ax.fill_between(centres, q[:, 0], q[:, 4], alpha=0.2, label="5-95 %")

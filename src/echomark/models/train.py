@@ -1,21 +1,33 @@
 """Training: Adam (lr 1e-3), at most 100 epochs, early stopping with patience 20 on validation,
 best checkpoint kept; class weights from the training frequencies; CSV log; resume; safetensors +
 JSON config; ONNX export. Nothing is ever unpickled: checkpoints are safetensors plus JSON.
+
+>>> TrainConfig(task="orient", orientation="unsigned").orientation_target
+'unsigned'
+>>> TrainConfig(task="classify", epochs=0)
+Traceback (most recent call last):
+...
+echomark.errors.InputError: epochs must be a whole number >= 1, got 0
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
+import time
+import warnings
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, code_version
+from .._version import __version__, code_version
+from ..dataset import load_dataset
 from ..errors import InputError
-
-EMPTY = 10
+from ..schema import EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
+from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
 
 def _torch():
@@ -26,16 +38,105 @@ def _torch():
     return torch
 
 
+def _whole(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise InputError(f"{name} must be a whole number >= {lo}, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What to train and how (validated once; stored in the run's ``config.json``).
+
+    ``task``: ``classify``, ``orient`` or ``multitask``.
+    ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
+    optimizer and the exported model stay float32), ``"fp32"`` does not, ``"auto"`` picks bf16 where
+    the CPU has native bfloat16 (about 1.6x faster per epoch on an AMX Xeon, with channels-last).
+    ``orientation``: ``"signed"`` regresses the turn gamma in -60..60 deg (the paper's target);
+    ``"unsigned"`` regresses |gamma|. A dish is mirror-symmetric and the sensor faces it, so the
+    echoes of +gamma and -gamma are mirror images with the same spectrum: from one steered
+    cochleogram only |gamma| is observable (see the README's results).
+    ``prior_correction``: ``"auto"`` (default), ``"on"`` or ``"off"``: whether the decision undoes the
+    class weights (``logit_offsets`` in ``config.json``; see :mod:`echomark.models.calibrate`);
+    ``"auto"`` keeps it if it raises the validation accuracy, ``"off"`` is the paper's plain argmax.
+    ``orientation_weight``: multitask only, the weight of the orientation MSE (of turn / 60 deg)
+    against the cross-entropy; at 1 it is about a tenth of the loss.
+    ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
+    connected layer (the paper gives the layer structure, not the widths; inference cost grows
+    with the square of the widths).
+    ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
+    best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
+    """
+
+    task: str
+    epochs: int = 100
+    patience: int = 20
+    lr: float = 1e-3
+    batch_size: int = 128
+    seed: int = 0
+    precision: str = "auto"
+    time_limit_s: float | None = None
+    orientation: str = "signed"
+    channels: tuple = (16, 32, 64)
+    hidden: int = 128
+    prior_correction: str = "auto"
+    orientation_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise InputError(f"task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        _whole("epochs", self.epochs, 1)
+        _whole("patience", self.patience, 1)
+        _whole("batch_size", self.batch_size, 2)
+        _whole("seed", self.seed, 0)
+        _whole("hidden", self.hidden, 1)
+        if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not (0 < self.lr < 1):
+            raise InputError(f"lr must be a learning rate within (0, 1), got {self.lr!r}", "the paper uses 1e-3")
+        if self.orientation not in ("signed", "unsigned"):
+            raise InputError(f"orientation must be signed or unsigned, got {self.orientation!r}")
+        w = self.orientation_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0):
+            raise InputError(f"orientation_weight must be a non-negative number, got {w!r}")
+        if self.prior_correction not in PRIOR_CORRECTION:
+            raise InputError(f"prior_correction must be one of {', '.join(PRIOR_CORRECTION)}, got {self.prior_correction!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        t = self.time_limit_s
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0 or not math.isfinite(t)):
+            raise InputError(f"the time limit must be a positive number of seconds, got {t!r}")
+        try:
+            channels = tuple(int(c) for c in self.channels)
+        except (TypeError, ValueError):
+            channels = ()
+        if len(channels) != 3 or min(channels) < 1:
+            raise InputError(f"need three positive convolution widths, got {self.channels!r}")
+        object.__setattr__(self, "channels", channels)
+
+    @property
+    def orientation_target(self) -> str:
+        return self.orientation
+
+
 def _arrays(data: dict, task: str, orientation: str = "signed"):
     x = data["cochleograms"].astype(np.float32)
     y = data["label"].astype(np.int64)
-    o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / 60.0, nan=0.0)
+    o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / ORIENTATION_SCALE_DEG, nan=0.0)
     if orientation == "unsigned":
         o = np.abs(o)
     if task == "orient":
         keep = y != EMPTY
         x, y, o = x[keep], y[keep], o[keep]
     return x, y, o
+
+
+def class_weights(labels: np.ndarray) -> np.ndarray:
+    """Inverse class frequencies, normalised so that a balanced set has weight 1 (0 for an absent class).
+
+    >>> class_weights(np.array([0, 0, 0, 10])).round(2)[[0, 1, 10]].tolist()
+    [0.12, 0.0, 0.36]
+    """
+    counts = np.bincount(labels, minlength=N_CLASSES).astype(np.float64)
+    return np.where(counts > 0, counts.sum() / (N_CLASSES * np.maximum(counts, 1)), 0.0)
 
 
 def _save_state(path: Path, model, optimizer, meta: dict):
@@ -82,178 +183,203 @@ def bf16_supported() -> bool:
         return False
 
 
-def train(data_path, task: str, out_dir, *, epochs: int = 100, patience: int = 20, lr: float = 1e-3,
-          batch_size: int = 128, seed: int = 0, precision: str = "auto", time_limit_s: float | None = None,
-          orientation: str = "signed", channels=(16, 32, 64), hidden: int = 128, prior_correction: str = "auto",
-          orientation_weight: float = 1.0, progress: bool = True) -> dict:
+def train(data_path, task: str, out_dir, *, progress: bool = True, **options) -> dict:
     """Train one model on the dataset's train split, early-stopped on its validation split.
 
-    ``precision``: ``"bf16"`` runs forward and backward passes under bfloat16 autocast (weights,
-    optimizer and the exported model stay float32), ``"fp32"`` does not, ``"auto"`` picks bf16 where
-    the CPU has native bfloat16 (about 1.6x faster per epoch on an AMX Xeon, with channels-last).
-    ``orientation``: ``"signed"`` regresses the turn gamma in -60..60 deg (the paper's target);
-    ``"unsigned"`` regresses |gamma|. A dish is mirror-symmetric and the sensor faces it, so the
-    echoes of +gamma and -gamma are mirror images with the same spectrum: from one steered
-    cochleogram only |gamma| is observable (see the README's results).
-    ``prior_correction``: ``"auto"`` (default), ``"on"`` or ``"off"``: whether the decision undoes the
-    class weights (``logit_offsets`` in ``config.json``; see :mod:`echomark.models.calibrate`);
-    ``"auto"`` keeps it if it raises the validation accuracy, ``"off"`` is the paper's plain argmax.
-    ``orientation_weight``: multitask only, the weight of the orientation MSE (of turn / 60 deg)
-    against the cross-entropy; at 1 it is about a tenth of the loss.
-    ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
-    connected layer (the paper gives the layer structure, not the widths; inference cost grows
-    with the square of the widths).
-    ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
-    best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
+    ``options`` are the fields of :class:`TrainConfig` (``epochs``, ``patience``, ``lr``,
+    ``batch_size``, ``seed``, ``precision``, ``time_limit_s``, ``orientation``, ``channels``,
+    ``hidden``, ``prior_correction``, ``orientation_weight``). Writes ``model.safetensors``,
+    ``last.safetensors`` (to resume), ``config.json``, ``log.csv`` and ``model.onnx`` into
+    ``out_dir``. Returns ``best_epoch``, ``best_val_loss``, ``epochs_run`` (in all, over
+    resumes) and ``epochs_this_call``.
     """
-    import time
-    torch = _torch()
-    if orientation not in ("signed", "unsigned"):
-        raise InputError(f"orientation must be signed or unsigned, got {orientation!r}")
-    if not (np.isfinite(orientation_weight) and orientation_weight >= 0):
-        raise InputError(f"orientation_weight must be a non-negative number, got {orientation_weight}")
-    if prior_correction not in ("auto", "on", "off"):
-        raise InputError(f"prior_correction must be auto, on or off, got {prior_correction!r}")
-    if precision not in ("auto", "fp32", "bf16"):
-        raise InputError(f"precision must be auto, fp32 or bf16, got {precision!r}")
-    use_bf16 = precision == "bf16" or (precision == "auto" and bf16_supported())
-    from ..dataset import load_dataset
-    from .cnn import LandmarkCNN
+    unknown = set(options) - set(TrainConfig.__dataclass_fields__)
+    if unknown:
+        raise InputError(f"unknown training options {sorted(unknown)}",
+                         f"use {', '.join(sorted(set(TrainConfig.__dataclass_fields__) - {'task'}))}")
+    return _Training(TrainConfig(task=task, **options), data_path, out_dir, progress=progress).run()
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
-    xt, yt, ot = _arrays(tr, task, orientation)
-    xv, yv, ov = _arrays(va, task, orientation)
-    if len(yt) == 0 or len(yv) == 0:
-        raise InputError("the dataset has an empty train or validation split for this task", source=str(data_path))
-    counts = np.bincount(yt, minlength=11).astype(np.float64)
-    weights = np.where(counts > 0, counts.sum() / (11 * np.maximum(counts, 1)), 0.0)
-    # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
-    channels = tuple(int(c) for c in channels)
-    if len(channels) != 3 or min(channels) < 1 or hidden < 1:
-        raise InputError(f"need three positive convolution widths and a positive hidden width, got {channels}, {hidden}")
-    model = LandmarkCNN(task, channels=channels, hidden=int(hidden)).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
 
-    def autocast():
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16)
-    ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
-    config = dict(task=task, epochs=epochs, patience=patience, lr=lr, batch_size=batch_size, seed=seed,
-                  data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
-                  class_weights=weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
-                  precision="bf16" if use_bf16 else "fp32", torch_version=torch.__version__,
-                  code_version=code_version(), data_code_version=tr.get("code_version"),
-                  orientation_scale_deg=60.0, orientation_target=orientation, fs_hz=450e3,
-                  channels=list(channels), hidden=int(hidden), orientation_weight=float(orientation_weight))
-    start, best, best_epoch = 0, np.inf, -1
-    last = out / "last.safetensors"
-    if last.exists():  # resume
-        from safetensors import safe_open
+class _Training:
+    """One training run: data, model, optimizer, resume state, the epoch loop and the export."""
 
-        with safe_open(str(last), framework="pt") as f:  # the checkpoint carries the run's config
-            prev = json.loads(f.metadata()["meta"])
-        for key in ("task", "channels", "hidden", "orientation_target"):
-            if key in prev and prev[key] != config[key]:
-                raise InputError(f"{out} holds a run with {key} = {prev[key]}, not {config[key]}",
-                                 "use another --out folder, or the same options to resume", str(out))
-        meta = _load_state(last, model, opt)
-        start, best, best_epoch = meta["epoch"] + 1, meta["best"], meta["best_epoch"]
-        rng = np.random.default_rng([seed, start])
-    log_path = out / "log.csv"
-    if start == 0:
-        with open(log_path, "w", newline="") as fh:
-            csv.writer(fh).writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_rmse_deg", "epoch_s"])
+    def __init__(self, cfg: TrainConfig, data_path, out_dir, *, progress: bool):
+        torch = self.torch = _torch()
+        from .cnn import LandmarkCNN
 
-    def loss_of(outputs, y, o):
+        self.cfg, self.data_path, self.progress = cfg, data_path, progress
+        self.use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported())
+        tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
+        self.xt, self.yt, self.ot = _arrays(tr, cfg.task, cfg.orientation)
+        self.xv, self.yv, self.ov = _arrays(va, cfg.task, cfg.orientation)
+        if len(self.yt) == 0 or len(self.yv) == 0:
+            raise InputError("the dataset has an empty train or validation split for this task",
+                             "build a larger dataset (more scenes)", str(data_path))
+        self.out = Path(out_dir)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create the run folder ({exc.strerror})", "give a writable --out",
+                             str(self.out)) from None
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.weights = class_weights(self.yt)
+        # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
+        self.model = LandmarkCNN(cfg.task, channels=cfg.channels, hidden=cfg.hidden).to(memory_format=torch.channels_last)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(self.weights, dtype=torch.float32))
+        self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
+                           class_weights=self.weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
+                           precision="bf16" if self.use_bf16 else "fp32", torch_version=torch.__version__,
+                           code_version=code_version(), data_code_version=tr.get("code_version"),
+                           orientation_scale_deg=ORIENTATION_SCALE_DEG, orientation_target=cfg.orientation,
+                           fs_hz=450e3, channels=list(cfg.channels))
+        self.config.pop("orientation")
+        self.start, self.best, self.best_epoch = 0, np.inf, -1
+        self.last = self.out / "last.safetensors"
+        if self.last.exists():
+            self._resume()
+
+    def _resume(self):
+        from safetensors import SafetensorError, safe_open
+
+        try:
+            with safe_open(str(self.last), framework="pt") as f:  # the checkpoint carries the run's config
+                prev = json.loads(f.metadata()["meta"])
+            for key in ("task", "channels", "hidden", "orientation_target"):
+                if key in prev and prev[key] != self.config[key]:
+                    raise InputError(f"the folder holds a run with {key} = {prev[key]}, not {self.config[key]}",
+                                     "use another --out folder, or the same options to resume", str(self.out))
+            meta = _load_state(self.last, self.model, self.opt)
+        except (SafetensorError, OSError, KeyError, ValueError, RuntimeError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"last.safetensors is not a checkpoint of this run ({type(exc).__name__})",
+                             "delete it to start afresh, or use another --out folder", str(self.last)) from None
+        self.start, self.best, self.best_epoch = meta["epoch"] + 1, meta["best"], meta["best_epoch"]
+        self.rng = np.random.default_rng([self.cfg.seed, self.start])
+
+    def _autocast(self):
+        return self.torch.autocast("cpu", dtype=self.torch.bfloat16, enabled=self.use_bf16)
+
+    def _loss(self, outputs, y, o):
+        task, torch = self.cfg.task, self.torch
         if task == "classify":
-            return ce(outputs, y)
+            return self.ce(outputs, y)
         lm = y != EMPTY
         if task == "orient":
             return torch.mean((outputs - o) ** 2)
         logits, orient = outputs
         reg = torch.mean((orient[lm] - o[lm]) ** 2) if lm.any() else torch.zeros(())
-        return ce(logits, y) + orientation_weight * reg
+        return self.ce(logits, y) + self.cfg.orientation_weight * reg
 
-    def evaluate(x, y, o):
-        model.eval()
-        with torch.no_grad():  # in batches: one pass over 10k cochleograms would need GBs of activations
-            with autocast():
-                parts = [model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
+    def _outputs(self, x: np.ndarray):
+        """The model's outputs over x in batches (one pass over 10k cochleograms would need GBs)."""
+        torch, task = self.torch, self.cfg.task
+        self.model.eval()
+        with torch.no_grad():
+            with self._autocast():
+                parts = [self.model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
             parts = [p.float() if task != "multitask" else tuple(q.float() for q in p) for p in parts]
-            outs = torch.cat(parts) if task != "multitask" else tuple(torch.cat(p) for p in zip(*parts))
-            yy, oo = torch.from_numpy(y), torch.from_numpy(o)
-            loss = float(loss_of(outs, yy, oo))
-            acc, rmse = float("nan"), float("nan")
-            logits = outs if task == "classify" else (outs[0] if task == "multitask" else None)
-            if logits is not None:
-                acc = float((logits.argmax(1) == yy).float().mean())
-            orient = outs if task == "orient" else (outs[1] if task == "multitask" else None)
-            if orient is not None:
-                lm = yy != EMPTY
-                if lm.any():
-                    rmse = float(torch.sqrt(torch.mean((orient[lm] - oo[lm]) ** 2)) * 60.0)
+            return torch.cat(parts) if task != "multitask" else tuple(torch.cat(p) for p in zip(*parts))
+
+    def _validate(self):
+        torch, task = self.torch, self.cfg.task
+        outs = self._outputs(self.xv)
+        yy, oo = torch.from_numpy(self.yv), torch.from_numpy(self.ov)
+        with torch.no_grad():
+            loss = float(self._loss(outs, yy, oo))
+        acc, rmse = float("nan"), float("nan")
+        logits = outs if task == "classify" else (outs[0] if task == "multitask" else None)
+        if logits is not None:
+            acc = float((logits.argmax(1) == yy).float().mean())
+        orient = outs if task == "orient" else (outs[1] if task == "multitask" else None)
+        lm = yy != EMPTY
+        if orient is not None and lm.any():
+            rmse = float(torch.sqrt(torch.mean((orient[lm] - oo[lm]) ** 2)) * ORIENTATION_SCALE_DEG)
         return loss, acc, rmse
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=epochs, initial=start, unit="epoch", desc=f"train {task}")
-    epoch, stopped_by, t_start = start, "epochs", time.perf_counter()
-    for epoch in range(start, epochs):
-        t_epoch = time.perf_counter()
-        model.train()
-        order = rng.permutation(len(yt))
+    def _epoch(self) -> float:
+        torch, cfg = self.torch, self.cfg
+        self.model.train()
+        order = self.rng.permutation(len(self.yt))
         total = 0.0
-        for b in range(0, len(order), batch_size):
-            idx = order[b:b + batch_size]
+        for b in range(0, len(order), cfg.batch_size):
+            idx = order[b:b + cfg.batch_size]
             if len(idx) < 2:
                 continue
-            opt.zero_grad()
-            with autocast():
-                outs = model(torch.from_numpy(xt[idx]))
-            outs = outs.float() if task != "multitask" else tuple(o.float() for o in outs)
-            loss = loss_of(outs, torch.from_numpy(yt[idx]), torch.from_numpy(ot[idx]))
+            self.opt.zero_grad()
+            with self._autocast():
+                outs = self.model(torch.from_numpy(self.xt[idx]))
+            outs = outs.float() if cfg.task != "multitask" else tuple(o.float() for o in outs)
+            loss = self._loss(outs, torch.from_numpy(self.yt[idx]), torch.from_numpy(self.ot[idx]))
+            if not torch.isfinite(loss):
+                raise InputError(f"the training loss became {float(loss)}: the network diverged",
+                                 "lower --lr (the paper uses 1e-3)")
             loss.backward()
-            opt.step()
+            self.opt.step()
             total += float(loss.detach()) * len(idx)
-        vl, vacc, vrmse = evaluate(xv, yv, ov)
-        with open(log_path, "a", newline="") as fh:
-            csv.writer(fh).writerow([epoch, total / len(yt), vl, vacc, vrmse, round(time.perf_counter() - t_epoch, 2)])
-        if vl < best:
-            best, best_epoch = vl, epoch
-            _save_state(out / "model.safetensors", model, opt, dict(config, epoch=epoch, best=best, best_epoch=epoch))
-        _save_state(last, model, opt, dict(config, epoch=epoch, best=best, best_epoch=best_epoch))
-        if bar:
-            bar.update()
-            bar.set_postfix(val_loss=f"{vl:.3f}", acc=f"{vacc:.3f}")
-        if epoch - best_epoch >= patience:
-            stopped_by = "patience"
-            break
-        if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s and epoch + 1 < epochs:
-            stopped_by = "time_limit"
-            break
-    if bar:
-        bar.close()
-    _load_state(out / "model.safetensors", model)
-    extra = {}
-    if task != "orient":  # decisions and confidence on the validation split (see models.calibrate)
-        from .calibrate import choose_offsets, fit_temperature
+        return total / len(self.yt)
 
-        model.eval()
-        with torch.no_grad():
-            logits = [model(torch.from_numpy(xv[b:b + 1024])) for b in range(0, len(xv), 1024)]
-            logits = torch.cat([z if task == "classify" else z[0] for z in logits]).numpy()
-        offsets, extra["decision"] = choose_offsets(logits, yv, weights, prior_correction)
-        extra["logit_offsets"] = offsets.tolist()
-        extra["temperature"] = fit_temperature(logits + offsets, yv)
-    (out / "config.json").write_text(json.dumps(dict(config, best_epoch=best_epoch, best_val_loss=best,
-                                                     epochs_run=epoch + 1, stopped_by=stopped_by, **extra), indent=1))
-    export_onnx(model, out / "model.onnx")
-    return dict(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch + 1)
+    def run(self) -> dict:
+        cfg, out = self.cfg, self.out
+        log_path = out / "log.csv"
+        if self.start == 0:
+            with open(log_path, "w", newline="") as fh:
+                csv.writer(fh).writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_rmse_deg", "epoch_s"])
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.epochs, initial=min(self.start, cfg.epochs), unit="epoch", desc=f"train {cfg.task}")
+        stopped_by, t_start, ran = "epochs", time.perf_counter(), 0
+        for epoch in range(self.start, cfg.epochs):
+            t_epoch = time.perf_counter()
+            train_loss = self._epoch()
+            vl, vacc, vrmse = self._validate()
+            ran += 1
+            with open(log_path, "a", newline="") as fh:
+                csv.writer(fh).writerow([epoch, train_loss, vl, vacc, vrmse, round(time.perf_counter() - t_epoch, 2)])
+            if vl < self.best:
+                self.best, self.best_epoch = vl, epoch
+                _save_state(out / "model.safetensors", self.model, self.opt,
+                            dict(self.config, epoch=epoch, best=vl, best_epoch=epoch))
+            _save_state(self.last, self.model, self.opt,
+                        dict(self.config, epoch=epoch, best=self.best, best_epoch=self.best_epoch))
+            if bar:
+                bar.update()
+                bar.set_postfix(val_loss=f"{vl:.3f}", acc=f"{vacc:.3f}")
+            if epoch - self.best_epoch >= cfg.patience:
+                stopped_by = "patience"
+                break
+            if cfg.time_limit_s is not None and time.perf_counter() - t_start > cfg.time_limit_s and epoch + 1 < cfg.epochs:
+                stopped_by = "time_limit"
+                break
+        if bar:
+            bar.close()
+        epochs_run = self.start + ran
+        if ran == 0:  # a finished run asked again: keep what it said about how it stopped
+            prev = out / "config.json"
+            try:
+                stopped_by = json.loads(prev.read_text()).get("stopped_by", "epochs")
+            except (OSError, ValueError, AttributeError):
+                stopped_by = "epochs"
+        _load_state(out / "model.safetensors", self.model)
+        extra = self._decision_rule() if cfg.task != "orient" else {}
+        (out / "config.json").write_text(json.dumps(dict(self.config, best_epoch=self.best_epoch,
+                                                         best_val_loss=self.best, epochs_run=epochs_run,
+                                                         stopped_by=stopped_by, **extra), indent=1))
+        export_onnx(self.model, out / "model.onnx")
+        return dict(best_epoch=self.best_epoch, best_val_loss=self.best, epochs_run=epochs_run, epochs_this_call=ran,
+                    stopped_by=stopped_by)
+
+    def _decision_rule(self) -> dict:
+        """Decision offsets and temperature on the validation split (see :mod:`echomark.models.calibrate`)."""
+        outs = self._outputs(self.xv)
+        logits = (outs if self.cfg.task == "classify" else outs[0]).numpy().astype(np.float64)
+        offsets, decision = choose_offsets(logits, self.yv, self.weights, self.cfg.prior_correction)
+        return dict(decision=decision, logit_offsets=offsets.tolist(),
+                    temperature=fit_temperature(logits + offsets, self.yv))
 
 
 def export_onnx(model, path) -> None:
@@ -261,9 +387,14 @@ def export_onnx(model, path) -> None:
     torch = _torch()
     model.eval()
     names = {"classify": ["logits"], "orient": ["orientation"], "multitask": ["logits", "orientation"]}[model.task]
-    torch.onnx.export(model, (torch.zeros(1, 40, 106),), str(path), input_names=["cochleogram"], output_names=names,
-                      dynamic_axes={"cochleogram": {0: "batch"}, **{n: {0: "batch"} for n in names}}, opset_version=17,
-                      dynamo=False)
+    # The TorchScript exporter (dynamo=False) gives this small static graph exactly and needs
+    # nothing more; the torch.export-based one needs onnxscript. Its deprecation notice says
+    # nothing the user can act on, so it is silenced here.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model, (torch.zeros(1, 40, 106),), str(path), input_names=["cochleogram"],
+                          output_names=names, dynamic_axes={"cochleogram": {0: "batch"}, **{n: {0: "batch"} for n in names}},
+                          opset_version=17, dynamo=False)
 
 
 def load_model(run_dir):

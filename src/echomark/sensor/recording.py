@@ -219,7 +219,7 @@ def save_recording(path, rec: Recording, *, compression: str | None = "gzip") ->
     """Write a recording in echomark's HDF5 format (atomically: a ``.partial`` file renamed when complete)."""
     import h5py
 
-    from .. import __version__
+    from .._version import __version__
 
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")

@@ -16,11 +16,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..schema import DISH_RADII_MM
 from .po import Cavity, Scatterer
 from .surfaces import Surface, revolve
 
 #: sphere radii of the paper's ten classes
-PAPER_RADII_MM = (10, 15, 20, 25, 30, 35, 40, 45, 50, 55)
+PAPER_RADII_MM = DISH_RADII_MM  # the classes' radii (echomark.schema)
 PAPER_CUT = 0.66
 
 INTERIOR, RIM, SHELL, PLATE_FRONT, PLATE_EDGE, PLATE_BACK = range(6)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..errors import InputError
 from .landmarks import Dish
 from .po import Scatterer, backscatter_far_field, backscatter_near_field

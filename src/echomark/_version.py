@@ -1,0 +1,27 @@
+"""The package version and the code version that datasets and models record (a leaf module:
+every layer may import it, it imports nothing of echomark)."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+
+def code_version() -> str:
+    """The package version, plus the git commit (and ``.dirty``) when run from a checkout: what
+    datasets and models record as the code that made them.
+
+    >>> code_version().startswith(__version__)
+    True
+    """
+    import subprocess
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__}+g{commit}" + (".dirty" if dirty else "") if commit else __version__

@@ -1,0 +1,220 @@
+"""Running a trained model: one exported run folder (``model.onnx`` + ``config.json``) on
+cochleograms, with ONNX Runtime only (torch is for training).
+
+:class:`OnnxModel` is what the detector, ``echomark evaluate`` and ``echomark calibrate`` all use:
+it loads and validates the run's config (task, class names, sample rate, decision rule,
+temperature, orientation scale), runs the network in batches, and turns logits into the
+detector's class probabilities::
+
+    p = softmax((logits + logit_offsets) / temperature)
+
+``logit_offsets`` is the prior correction that undoes class-weighted training and
+``temperature`` calibrates the confidence; both are fitted on the validation split
+(:mod:`echomark.models.calibrate`). A run without them gets zeros and 1.
+
+>>> from echomark.inference import OnnxModel, bundled_model_dir
+>>> clf = OnnxModel(bundled_model_dir() / "classify")
+>>> clf.task, clf.class_names[-1], clf.fs_hz
+('classify', 'empty', 450000.0)
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .schema import CLASS_NAMES, ORIENTATION_SCALE_DEG, TASKS, check_class_names
+
+#: ONNX Runtime intra-op threads per session
+ONNX_THREADS = 1
+#: below this many cochleograms per part, splitting a batch across threads costs more than it saves
+MIN_SPLIT = 4
+_POOL = (None, 0)  # (executor, its number of threads)
+_POOL_LOCK = threading.Lock()
+
+
+def bundled_model_dir() -> Path:
+    """The models shipped in the package (``classify/`` + ``orient/``)."""
+    return Path(__file__).parent / "models" / "bundled"
+
+
+def _pool(workers: int):
+    """The threads that run the extra batches (shared by every model, grown on demand)."""
+    global _POOL
+    with _POOL_LOCK:
+        pool, size = _POOL
+        if pool is None or size < workers:
+            from concurrent.futures import ThreadPoolExecutor
+
+            # the old pool is dropped, not shut down: a thread may still be about to submit to it
+            # (its idle threads exit once it is garbage-collected)
+            pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="echomark-cnn")
+            _POOL = (pool, workers)
+        return pool
+
+
+def softmax(z: np.ndarray) -> np.ndarray:
+    """Row-wise softmax of (N, K) logits, in float64."""
+    z = np.asarray(z, dtype=np.float64)
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def logit_offsets(config: dict, n_classes: int) -> np.ndarray:
+    """The offsets a run's config asks for (zeros when it has none), validated (ValueError)."""
+    raw = config.get("logit_offsets")
+    try:
+        off = np.zeros(n_classes) if raw is None else np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        off = np.array([np.nan])
+    if off.shape != (n_classes,) or not np.all(np.isfinite(off)):
+        raise ValueError(f"logit_offsets in config.json must be {n_classes} finite numbers, got {raw!r}")
+    return off
+
+
+def _read_config(run: Path) -> dict:
+    cfg_path = run / "config.json"
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except OSError as exc:
+        raise InputError(f"cannot read config.json ({exc.strerror or exc})",
+                         "give a folder written by `echomark train`", str(cfg_path)) from None
+    except ValueError as exc:
+        raise InputError(f"config.json is not JSON ({exc})", "restore the file written by `echomark train`",
+                         str(cfg_path)) from None
+    if not isinstance(cfg, dict):
+        raise InputError(f"config.json holds a {type(cfg).__name__}, not an object",
+                         "restore the file written by `echomark train`", str(cfg_path))
+    return cfg
+
+
+class OnnxModel:
+    """One exported run: its ONNX Runtime session and validated config.
+
+    Parameters
+    ----------
+    run_dir : path
+        A folder written by ``echomark train`` (``model.onnx`` and ``config.json``).
+    threads : int, default 1
+        ONNX Runtime intra-op threads.
+    parallel : int, default 1
+        Split a batch into up to this many parts run at once on a shared thread pool (ONNX
+        Runtime releases the GIL); at least :data:`MIN_SPLIT` cochleograms per part.
+
+    Attributes
+    ----------
+    task : "classify", "orient" or "multitask"
+    config : dict
+    class_names : tuple of str (classifiers)
+    offsets : (n_classes,) float64 logit offsets (classifiers), else None
+    temperature : float
+    orientation_scale_deg : float
+    orientation_target : "signed" or "unsigned" (models with an orientation output), else None
+    fs_hz : float
+        The sample rate of the cochleograms the model was trained on.
+    """
+
+    def __init__(self, run_dir, *, threads: int = ONNX_THREADS, parallel: int = 1):
+        import onnxruntime as ort
+
+        run = Path(run_dir)
+        onnx_path, cfg_path = run / "model.onnx", run / "config.json"
+        if not run.is_dir() or not onnx_path.is_file() or not cfg_path.is_file():
+            raise InputError("a model folder needs model.onnx and config.json",
+                             "give a folder written by `echomark train`, or a bundle with classify/ and orient/",
+                             str(run))
+        self.path = run
+        self.config = cfg = _read_config(run)
+        src = str(cfg_path)
+        self.task = cfg.get("task")
+        if self.task not in TASKS:
+            raise InputError(f"unknown task {self.task!r} in config.json", f"task must be one of {', '.join(TASKS)}",
+                             src)
+        self.class_names = None
+        self.offsets = None
+        if self.task != "orient":
+            self.class_names = check_class_names(cfg.get("class_names", list(CLASS_NAMES)), source=src)
+            try:
+                self.offsets = logit_offsets(cfg, len(self.class_names))
+            except ValueError as exc:
+                raise InputError(str(exc), "retrain, or rerun `echomark calibrate`", src) from None
+        t = cfg.get("temperature", 1.0)
+        # a temperature far below fitting's 0.5 bound makes every confidence 1, far above it 1/K
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.05 <= t <= 100:
+            raise InputError(f"temperature {t!r} in config.json is not a number within 0.05..100",
+                             "rerun `echomark calibrate`, or set it to 1.0 (uncalibrated confidence)", src)
+        self.temperature = float(t)
+        scale = cfg.get("orientation_scale_deg", ORIENTATION_SCALE_DEG)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 180:
+            raise InputError(f"orientation_scale_deg {scale!r} in config.json is not within (0, 180]",
+                             "restore the value written by `echomark train` (60)", src)
+        self.orientation_scale_deg = float(scale)
+        self.orientation_target = None
+        if self.task != "classify":
+            self.orientation_target = cfg.get("orientation_target", "signed")
+            if self.orientation_target not in ("signed", "unsigned"):
+                raise InputError(f"orientation_target {self.orientation_target!r} in config.json is unknown",
+                                 "use 'signed' or 'unsigned'", src)
+        fs = cfg.get("fs_hz", 450e3)
+        if isinstance(fs, bool) or not isinstance(fs, (int, float)) or not 1e3 <= fs <= 1e8:
+            raise InputError(f"fs_hz {fs!r} in config.json is not a sample rate in Hz",
+                             "restore the value written by `echomark train` (450000)", src)
+        self.fs_hz = float(fs)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        # no busy-waiting between runs: the numba stages of the next measurement need the cores
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        try:
+            self.session = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for a bad file
+            raise InputError(f"model.onnx cannot be loaded ({str(exc).splitlines()[0][:200]})",
+                             "re-export it with `echomark train` (it resumes and exports)", str(onnx_path)) from None
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        expected = {"classify": {"logits"}, "orient": {"orientation"}, "multitask": {"logits", "orientation"}}[self.task]
+        if set(self.outputs) != expected:
+            raise InputError(f"model.onnx has outputs {self.outputs}, a {self.task} model has {sorted(expected)}",
+                             "the config.json and model.onnx are from different runs", str(run))
+        self.parallel = max(1, int(parallel))
+
+    def run(self, cochleograms: np.ndarray) -> dict:
+        """The raw outputs (``logits`` (N, K), ``orientation`` (N,) in units of the scale) of one batch."""
+        x = np.ascontiguousarray(cochleograms, dtype=np.float32)
+        if x.ndim != 3 or x.shape[1:] != (40, 106):
+            raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}")
+        parts = min(self.parallel, len(x) // MIN_SPLIT)
+        if parts < 2:
+            return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
+        chunks = np.array_split(x, parts)
+        pool = _pool(parts - 1)
+        futures = [pool.submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
+        results = [self.session.run(None, {"cochleogram": chunks[0]})] + [f.result() for f in futures]
+        return {name: np.concatenate([r[k] for r in results]) for k, name in enumerate(self.outputs)}
+
+    __call__ = run
+
+    def predict(self, cochleograms: np.ndarray, *, batch: int = 512) -> dict:
+        """Outputs of any number of cochleograms, in batches: ``logits`` (N, K) and/or
+        ``orientation_deg`` (N,) (the regression times the orientation scale)."""
+        x = np.ascontiguousarray(cochleograms, dtype=np.float32)
+        outs: dict[str, list] = {n: [] for n in self.outputs}
+        for b in range(0, max(len(x), 1), batch):
+            for n, v in self.run(x[b:b + batch]).items():
+                outs[n].append(v)
+        res = {n: np.concatenate(v) for n, v in outs.items()}
+        if "orientation" in res:
+            res["orientation_deg"] = res.pop("orientation").astype(np.float64) * self.orientation_scale_deg
+        return res
+
+    def probabilities(self, logits: np.ndarray, *, calibrated: bool = True) -> np.ndarray:
+        """Class probabilities under the run's decision rule (offsets), temperature-scaled unless
+        ``calibrated=False``."""
+        if self.offsets is None:
+            raise InputError(f"a {self.task} model has no class probabilities", source=str(self.path))
+        z = np.asarray(logits, dtype=np.float64) + self.offsets
+        return softmax(z / (self.temperature if calibrated else 1.0))
