@@ -1,4 +1,9 @@
-"""The ``echomark`` command line."""
+"""The ``echomark`` command line: a thin layer over the library (each command parses its
+options, calls one library function and prints what it returned).
+
+Bad input ends with one line ``echomark: error: FILE: what is wrong (how to fix it)`` and exit
+status 2.
+"""
 
 from __future__ import annotations
 
@@ -14,70 +19,109 @@ from ._version import __version__
 from .errors import EchomarkError, InputError
 
 
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Shows an option's default beside its help (when it has one), keeps descriptions as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if default in (None, False, argparse.SUPPRESS) or "%(default)" in text or not action.option_strings:
+            return text
+        shown = ":".join(f"{v:g}" for v in default) if isinstance(default, tuple) and all(
+            isinstance(v, float) for v in default) else ",".join(map(str, default)) if isinstance(default, tuple) else default
+        return f"{text} (default: {shown})"
+
+
 def _parse_call_hz(text: str) -> tuple[float, float]:
     try:
         a, b = (float(v) for v in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--call-hz wants F_START:F_END in Hz (e.g. 80000:25000), got {text!r}") from None
+    if not (np.isfinite(a) and np.isfinite(b) and a > 0 and b > 0):
+        raise argparse.ArgumentTypeError(f"--call-hz {text!r}: both frequencies must be positive")
     return a, b
+
+
+def _parse_range_window(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--range-window-m wants MIN:MAX in metres (e.g. 0.5:5), got {text!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo < hi <= 50):
+        raise argparse.ArgumentTypeError(f"--range-window-m {text!r}: need 0 <= MIN < MAX <= 50")
+    return lo, hi
+
+
+def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None = "2d:181") -> None:
+    """What a recording needs besides its samples, and how the front end images it."""
+    p.add_argument("--fs-hz", type=float, help="sample rate of .npy/.npz input (e.g. 450000)")
+    p.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
+    p.add_argument("--call-hz", type=_parse_call_hz, help="the call as a sweep F_START:F_END in Hz "
+                   "(unset: the recording's own call, else the eRTIS 80000:25000)")
+    p.add_argument("--call-ms", type=float, help="the sweep's duration in ms (unset: 2.5)")
+    p.add_argument("--call-shape", choices=["hyperbolic", "linear"], help="the sweep's shape (unset: hyperbolic)")
+    p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
+    p.add_argument("--temperature-c", type=float,
+                   help="air temperature in degC, which sets the speed of sound (unset: the file's, else 20)")
+    p.add_argument("--grid", default=grid_default, help="directions: 2d:N azimuth fan or 3d:N hemisphere"
+                   + ("" if grid_default else " (unset: 2d:181)"))
+    p.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
+                   help="ranges imaged, in metres")
+    p.add_argument("--exclude-bad-channels", action="store_true",
+                   help="leave dead and clipped channels out of beamforming (they are always reported)")
 
 
 def _add_input(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="recording: .bin (vendor PDM), .h5 (echomark), .npy/.npz (channels x samples)")
-    p.add_argument("--fs-hz", type=float, help="sample rate of .npy/.npz input (e.g. 450000)")
-    p.add_argument("--layout", default=None, help="ertis-v3d1 (default) or a layout CSV")
-    p.add_argument("--call-hz", type=_parse_call_hz, help="sweep F_START:F_END in Hz (default 80000:25000)")
-    p.add_argument("--call-ms", type=float, help="sweep duration in ms (default 2.5)")
-    p.add_argument("--call-shape", choices=["hyperbolic", "linear"], help="sweep shape (default hyperbolic)")
-    p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
-    p.add_argument("--temperature-c", type=float, help="air temperature (sets the speed of sound; default 20)")
-    p.add_argument("--grid", default="2d:181", help="2d:N azimuth fan (default 2d:181) or 3d:N hemisphere")
-    p.add_argument("--range-window-m", default="0.5:5", help="ranges imaged, MIN:MAX in metres (default 0.5:5)")
-    p.add_argument("--exclude-bad-channels", action="store_true", help="leave dead/clipped channels out of beamforming")
+    _add_sensor_options(p)
 
 
-def _load(args):
-    from .sensor.call import DEFAULT_CALL, Call, load_call
+def _geometry(args):
     from .sensor.geometry import load_layout
-    from .sensor.recording import load_recording
 
-    geometry = load_layout(args.layout) if args.layout else None
-    rec = load_recording(args.recording, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
-    call = None
-    if args.call_file:
-        call = load_call(args.call_file, fs_hz=rec.fs_hz)
-        if abs(call.fs_hz - rec.fs_hz) > 1e-6 * rec.fs_hz:
-            raise InputError(f"call file is sampled at {call.fs_hz} Hz, the recording at {rec.fs_hz} Hz",
-                             source=args.call_file)
-    elif args.call_hz or args.call_ms or args.call_shape:
-        f0, f1 = args.call_hz or (DEFAULT_CALL["f_start_hz"], DEFAULT_CALL["f_end_hz"])
-        call = Call.sweep(f_start_hz=f0, f_end_hz=f1, duration_s=(args.call_ms or 2.5) * 1e-3, fs_hz=rec.fs_hz,
-                          shape=args.call_shape or "hyperbolic", taper_fraction=DEFAULT_CALL["taper_fraction"])
+    return load_layout(args.layout) if args.layout else None
+
+
+def _load_one(path, args, geometry):
+    """A recording with the call the options describe (the file's own when they describe none)."""
+    from .sensor.call import call_from_options
+    from .sensor.recording import Recording, load_recording
+
+    rec = load_recording(path, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
+    call = call_from_options(fs_hz=rec.fs_hz, call_hz=args.call_hz, call_ms=args.call_ms, call_shape=args.call_shape,
+                             call_file=args.call_file)
     if call is not None:
-        from .sensor.recording import Recording
-
         rec = Recording(rec.signals, rec.fs_hz, rec.geometry, call, rec.temperature_c, rec.provenance, rec.source)
     return rec
 
 
-def _frontend(args, rec):
-    from .frontend import FrontEnd
-
-    try:
-        lo, hi = (float(v) for v in args.range_window_m.split(":"))
-    except ValueError:
-        raise InputError(f"--range-window-m wants MIN:MAX in metres, got {args.range_window_m!r}") from None
-    return FrontEnd.for_recording(rec, grid=args.grid, range_min_m=lo, range_max_m=hi,
-                                  exclude_bad_channels=args.exclude_bad_channels)
+def _front_end_options(args) -> dict:
+    lo, hi = args.range_window_m
+    kw = dict(range_min_m=lo, range_max_m=hi, exclude_bad_channels=args.exclude_bad_channels)
+    if args.grid:
+        kw["grid"] = args.grid
+    return kw
 
 
 def _process(args):
-    rec = _load(args)
-    result = _frontend(args, rec).process(rec)
+    from .frontend import FrontEnd
+
+    rec = _load_one(args.recording, args, _geometry(args))
+    result = FrontEnd.for_recording(rec, **_front_end_options(args)).process(rec)
     if not result.health.ok:
         action = "excluded from beamforming" if result.excluded_channels else "used (pass --exclude-bad-channels)"
         print(f"echomark: warning: {rec.source}: {result.health.describe()}; {action}", file=sys.stderr)
     return rec, result
+
+
+def _png_path(out) -> Path:
+    """The path a PNG figure is written to (matplotlib adds .png to a name without a suffix)."""
+    out = Path(out)
+    if out.suffix == "":
+        return out.with_suffix(".png")
+    if out.suffix.lower() != ".png":
+        raise InputError(f"figures are PNG, not {out.suffix!r}", "give a .png path", str(out))
+    return out
 
 
 def cmd_echoes(args) -> int:
@@ -97,16 +141,19 @@ def cmd_echoes(args) -> int:
 def cmd_image(args) -> int:
     from .plotting import plot_energyscape
 
+    out = _png_path(args.out)
     _, result = _process(args)
-    plot_energyscape(result, args.out)
-    print(f"wrote {args.out}")
+    plot_energyscape(result, out)
+    print(f"wrote {out}")
     return 0
 
 
 def cmd_cochleogram(args) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() not in (".npy", ".png"):
+        raise InputError(f"unknown output type {out.suffix!r}", "use .png or .npy", str(out))
     _, result = _process(args)
     coch = result.cochleogram(range_m=args.range_m_echo, azimuth_deg=args.azimuth_deg, elevation_deg=args.elevation_deg)
-    out = Path(args.out)
     if out.suffix.lower() == ".npy":
         np.save(out, coch)
     elif out.suffix.lower() == ".png":
@@ -155,48 +202,18 @@ def _parse_freq_khz(text: str) -> np.ndarray:
 
 
 def cmd_ts(args) -> int:
-    from .simulate.landmarks import Dish
-    from .simulate.po import Scatterer, backscatter_far_field
-    from .simulate.sphere import rigid_sphere_backscatter
-    from .simulate.surfaces import Surface, sphere
+    from .simulate.target_strength import target_strength
 
-    freqs = args.freq_khz
-    element = args.element_mm * 1e-3
-    extra = {}
-    if args.dish_radius_mm is not None:
-        dish = Dish(radius_m=args.dish_radius_mm * 1e-3, cut=args.cut, backplate=None if args.no_backplate else "disk")
-        scat = dish.scatterer(element_m=element)
-        orders = 3 if args.orders is None else args.orders
-        obj = {"kind": "dish", **dish.to_dict()}
-    elif args.sphere_radius_mm is not None:
-        a = args.sphere_radius_mm * 1e-3
-        if a <= 0:
-            raise InputError(f"sphere radius must be positive, got {args.sphere_radius_mm} mm")
-        lam = 343.0 / freqs.max()
-        n_theta = max(60, int(np.ceil(np.pi * a / (lam / 12))))
-        scat = Scatterer.from_surface(sphere(a, n_theta=n_theta, n_phi=2 * n_theta))
-        orders = 1 if args.orders is None else args.orders
-        obj = {"kind": "sphere", "radius_m": a}
-        from .sensor.call import speed_of_sound
-
-        ka = 2 * np.pi * freqs / speed_of_sound(args.temperature_c) * a
-        extra["exact_ts_db"] = (20 * np.log10(np.abs(rigid_sphere_backscatter(ka, a)))).tolist()
-    else:
-        surf = Surface.load(args.mesh, scale=1e-3 if args.mesh_units == "mm" else 1.0)
-        orders = 1 if args.orders is None else args.orders
-        scat = Scatterer.from_surface(surf, cavity_parts=(0,) if orders > 1 else (), ray_cast=surf.n_elements <= 20000)
-        obj = {"kind": "mesh", "file": str(args.mesh), "n_triangles": int(surf.n_elements)}
-    a = np.deg2rad(args.incidence_deg)
-    f = backscatter_far_field(scat, freqs, [np.cos(a), np.sin(a), 0.0], orders=orders,
-                              temperature_c=args.temperature_c)
-    ts = 20 * np.log10(np.maximum(np.abs(f), 1e-30))
-    out = {"freq_hz": freqs.tolist(), "ts_db": ts.tolist(), "incidence_deg": args.incidence_deg, "orders": orders,
-           "object": obj, **extra}
+    kind, size = (("dish", args.dish_radius_mm) if args.dish_radius_mm is not None else
+                  ("sphere", args.sphere_radius_mm) if args.sphere_radius_mm is not None else ("mesh", None))
+    out = target_strength(kind, freqs_hz=args.freq_khz, size_mm=size, mesh=args.mesh, mesh_units=args.mesh_units,
+                          incidence_deg=args.incidence_deg, orders=args.orders, element_mm=args.element_mm,
+                          cut=args.cut, backplate=not args.no_backplate, temperature_c=args.temperature_c)
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"target strength (dB re 1 m), {obj['kind']}, incidence {args.incidence_deg} deg, {orders} order(s)")
-        for fr, t in zip(freqs, ts):
+        print(f"target strength (dB re 1 m), {kind}, incidence {out['incidence_deg']} deg, {out['orders']} order(s)")
+        for fr, t in zip(out["freq_hz"], out["ts_db"]):
             print(f"{fr / 1e3:8.2f} kHz {t:8.2f} dB")
     return 0
 
@@ -228,11 +245,12 @@ def cmd_dish(args) -> int:
 
 def cmd_dataset_build(args) -> int:
     from .dataset import DatasetConfig, build_dataset, load_dataset
+    from .schema import EMPTY
 
     cfg = DatasetConfig.from_file(args.config)
     out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
     d = load_dataset(out)
-    n_lm = int((d["label"] < 10).sum())
+    n_lm = int((d["label"] != EMPTY).sum())
     counts = " ".join(f"{n}={int((d['label'] == i).sum())}" for i, n in enumerate(d["class_names"]))
     print(f"wrote {out}: {len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty) "
           f"from {cfg.n_scenes} scenes; {counts}; splits train/val/test = "
@@ -306,14 +324,11 @@ def cmd_baseline(args) -> int:
     return 0
 
 
-def _detector(args):
+def _detector(args, front_end_options: dict | None = None):
     from .detect import Detector
 
-    kw = {}
-    if getattr(args, "grid", None):
-        kw["grid"] = args.grid
     return Detector(args.model, orient_model=getattr(args, "orient_model", None),
-                    min_confidence=args.min_confidence, **kw)
+                    min_confidence=args.min_confidence, **(front_end_options or {}))
 
 
 def _landmark_line(lm, unsigned: bool = False) -> str:
@@ -326,20 +341,20 @@ def _landmark_line(lm, unsigned: bool = False) -> str:
 
 
 def cmd_detect(args) -> int:
-    from .sensor.recording import load_recording
-
-    from .sensor.geometry import load_layout
-
-    det = _detector(args)
-    geometry = load_layout(args.layout) if args.layout else None
+    plot = _png_path(args.plot) if args.plot else None
+    det = _detector(args, _front_end_options(args))
+    geometry = _geometry(args)
+    unsigned = det.orientation_target == "unsigned"
     failed = 0
     for k, path in enumerate(args.files):
         try:
-            rec = load_recording(path, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
+            rec = _load_one(path, args, geometry)
             res, found, _ = det.analyse(rec)
         except Exception as exc:  # one bad file must not stop a batch; say which and why, go on
             failed += 1
             msg = str(exc) if isinstance(exc, EchomarkError) else f"{path}: {type(exc).__name__}: {exc}"
+            if isinstance(exc, EchomarkError) and getattr(exc, "source", None) is None:
+                msg = f"{path}: {msg}"
             print(f"echomark: error: {msg}", file=sys.stderr)
             if args.json:
                 print(json.dumps({"recording": str(path), "error": msg, "landmarks": []}))
@@ -352,220 +367,215 @@ def cmd_detect(args) -> int:
         else:
             print(f"{path}: {len(found)} landmark(s) among {len(res.echoes)} echo candidates")
             for lm in found:
-                print("  " + _landmark_line(lm, det.orientation_target == "unsigned"))
-        if args.plot:
+                print("  " + _landmark_line(lm, unsigned))
+        if plot is not None:
             from .plotting import plot_detections
 
-            out = Path(args.plot)
-            if len(args.files) > 1:
-                out = out.with_name(f"{out.stem}_{k:03d}{out.suffix}")
+            out = plot.with_name(f"{plot.stem}_{k:03d}{plot.suffix}") if len(args.files) > 1 else plot
             coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                                    elevation_deg=found[0].elevation_deg) if found else None
             plot_detections(res, found, out, cochleogram=coch, title=f"{Path(path).name}: {len(found)} landmark(s)",
-                            unsigned_orientation=det.orientation_target == "unsigned")
+                            unsigned_orientation=unsigned)
             if not args.json:
                 print(f"  wrote {out}")
     return 2 if failed else 0
 
 
 def cmd_demo(args) -> int:
-    from time import perf_counter
+    from .demo import plot_demo, run_demo
 
-    from .plotting import plot_detections
-    from .simulate.scene import SceneConfig, random_scene, render
-
-    seed = args.seed if args.seed is not None else int(np.random.default_rng().integers(1 << 31))
-    scene = random_scene(seed, config=SceneConfig())
-    t = scene.truth
-    print(f"echomark demo (seed {seed}; rerun with --seed {seed}): a {scene.room_m[0]:.1f} x {scene.room_m[1]:.1f} x "
-          f"{scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, {scene.temperature_c:.1f} C")
-    rec = render(scene)
+    out = _png_path(args.out)
     det = _detector(args)
-    det.analyse(rec)  # the first call builds the front end's plan for this temperature
-    times = []
-    for _ in range(5):  # the median of a few: one call on a busy machine says little
-        t0 = perf_counter()
-        res, found, _ = det.analyse(rec)
-        times.append(perf_counter() - t0)
-    ms = 1e3 * float(np.median(times))
+    d = run_demo(args.seed, detector=det)
+    scene, t = d.scene, d.truth
+    unsigned = det.orientation_target == "unsigned"
+    print(f"echomark demo (seed {d.seed}; rerun with --seed {d.seed}): a {scene.room_m[0]:.1f} x {scene.room_m[1]:.1f} x "
+          f"{scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, {scene.temperature_c:.1f} C")
     print(f"truth:     {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range {t['range_m']:5.2f} m  azimuth "
           f"{t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  orientation "
           f"{t['orientation_deg']:+5.1f} deg")
-    if not found:
+    if not d.landmarks:
         print("detected:  nothing")
-    for i, lm in enumerate(found):
-        print(("detected: " if i == 0 else "          ") + _landmark_line(lm, det.orientation_target == "unsigned"))
-    from .dataset.build import DatasetConfig
-    from .dsp.grids import same_place
-
-    tol = DatasetConfig()  # the dataset's labelling rule decides what is "at the landmark"
-    hit = [lm for lm in found if same_place(lm, t, range_m=tol.label_range_m, angle_deg=tol.label_angle_deg)]
-    verdict = ("correct" if hit and hit[0].class_name == t["class_name"] else
-               f"found at the right place but called {hit[0].class_name}" if hit else "missed")
-    extra = len(found) - (1 if hit else 0)
-    if extra:
-        verdict += f", and {extra} other detection(s) elsewhere"
-    print(f"verdict:   {verdict}; {len(res.echoes)} echo candidates, detector {ms:.0f} ms per measurement")
-    coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
-                           elevation_deg=found[0].elevation_deg) if found else None
-    plot_detections(res, found, args.out, truth=t, cochleogram=coch,
-                    title=f"demo seed {seed}: truth {t['class_name']} at {t['range_m']:.2f} m",
-                    unsigned_orientation=det.orientation_target == "unsigned")
-    print(f"wrote {args.out}")
+    for i, lm in enumerate(d.landmarks):
+        print(("detected: " if i == 0 else "          ") + _landmark_line(lm, unsigned))
+    print(f"verdict:   {d.verdict}; {len(d.result.echoes)} echo candidates, detector {d.ms_per_measurement:.0f} ms "
+          "per measurement")
+    plot_demo(d, out, unsigned_orientation=unsigned)
+    print(f"wrote {out}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="echomark", description=__doc__)
+    p = argparse.ArgumentParser(prog="echomark", description=__doc__, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    e = sub.add_parser("echoes", help="echo candidates of a recording, strongest first")
+    def command(name, help_text, func):
+        c = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Help)
+        c.set_defaults(func=func)
+        return c
+
+    e = command("echoes", "echo candidates of a recording, strongest first", cmd_echoes)
     _add_input(e)
     e.add_argument("--json", action="store_true", help="one JSON object with a list 'echoes'")
-    e.set_defaults(func=cmd_echoes)
 
-    i = sub.add_parser("image", help="the energyscape with the candidates marked, as PNG")
+    i = command("image", "the energyscape with the candidates marked, as PNG", cmd_image)
     _add_input(i)
-    i.add_argument("--out", required=True, help="output PNG")
-    i.set_defaults(func=cmd_image)
+    i.add_argument("--out", required=True, help="output PNG (.png is added to a name without a suffix)")
 
-    c = sub.add_parser("cochleogram", help="cochleogram (40 x 106) of the echo at a range and direction")
+    c = command("cochleogram", "cochleogram (40 x 106) of the echo at a range and direction", cmd_cochleogram)
     _add_input(c)
     c.add_argument("--range-m", dest="range_m_echo", type=float, required=True, help="echo range in metres")
-    c.add_argument("--azimuth-deg", type=float, required=True)
-    c.add_argument("--elevation-deg", type=float, default=0.0)
-    c.add_argument("--out", required=True, help="output .png or .npy")
-    c.set_defaults(func=cmd_cochleogram)
+    c.add_argument("--azimuth-deg", type=float, required=True, help="echo azimuth in degrees (+ = left)")
+    c.add_argument("--elevation-deg", type=float, default=0.0, help="echo elevation in degrees (+ = up)")
+    c.add_argument("--out", required=True, help="output .png (figure) or .npy (float32 array)")
 
-    t = sub.add_parser("ts", help="monostatic far-field target strength spectrum of a landmark (physical optics)")
+    t = command("ts", "monostatic far-field target strength spectrum of a landmark (physical optics)", cmd_ts)
     what = t.add_mutually_exclusive_group(required=True)
     what.add_argument("--dish-radius-mm", type=float, help="a dish landmark of this sphere radius")
     what.add_argument("--sphere-radius-mm", type=float, help="a rigid sphere (also prints the exact modal series)")
     what.add_argument("--mesh", help="any mesh file trimesh reads (STL, OBJ, PLY)")
-    t.add_argument("--cut", type=float, default=0.66, help="dish cut factor (default 0.66)")
-    t.add_argument("--no-backplate", action="store_true", help="the dish alone")
-    t.add_argument("--mesh-units", choices=["mm", "m"], default="mm")
-    t.add_argument("--freq-khz", type=_parse_freq_khz, required=True, help="START:STOP:STEP in kHz")
-    t.add_argument("--incidence-deg", type=float, default=0.0, help="angle from the axis, about the vertical")
-    t.add_argument("--orders", type=int, help="reflection orders (default 3 for dishes, 1 otherwise)")
-    t.add_argument("--element-mm", type=float, default=1.5, help="mesh element size (default 1.5 mm)")
-    t.add_argument("--temperature-c", type=float, default=20.0)
+    t.add_argument("--cut", type=float, default=0.66, help="dish cut factor")
+    t.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
+    t.add_argument("--mesh-units", choices=["mm", "m"], default="mm", help="units of the --mesh file")
+    t.add_argument("--freq-khz", type=_parse_freq_khz, required=True, help="START:STOP:STEP in kHz, e.g. 20:80:1")
+    t.add_argument("--incidence-deg", type=float, default=0.0, help="angle from the object's axis, about the vertical")
+    t.add_argument("--orders", type=int, help="reflection orders (unset: 3 for dishes, 1 otherwise)")
+    t.add_argument("--element-mm", type=float, default=1.5, help="mesh element size of a dish")
+    t.add_argument("--temperature-c", type=float, default=20.0, help="air temperature (speed of sound)")
     t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
-    t.set_defaults(func=cmd_ts)
 
-    m = sub.add_parser("simulate", help="simulate scenes (landmark on a tripod in a cluttered room) to files")
-    m.add_argument("--scenes", type=int, required=True)
+    m = command("simulate", "simulate scenes (a landmark on a tripod in a cluttered room) to files", cmd_simulate)
+    m.add_argument("--scenes", type=int, required=True, help="number of scenes")
     m.add_argument("--out", required=True, help="output folder (an interrupted run resumes there)")
-    m.add_argument("--seed", type=int, required=True)
-    m.add_argument("--workers", type=int, default=1)
-    m.add_argument("--format", choices=["h5", "bin"], default="h5", help="echomark HDF5 or vendor PDM .bin (+ .json)")
+    m.add_argument("--seed", type=int, required=True, help="seed of the scenes (the same seed, the same files)")
+    m.add_argument("--workers", type=int, default=1, help="local worker processes")
+    m.add_argument("--format", choices=["h5", "bin"], default="h5",
+                   help="echomark HDF5 (truth inside) or vendor PDM .bin (truth in a .json beside it)")
     m.add_argument("--empty-fraction", type=float, default=0.3, help="share of scenes with no landmark")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
-    m.add_argument("--scheduler", help="Dask scheduler address (or local:K) to simulate on a cluster, one shard per worker")
-    m.set_defaults(func=cmd_simulate)
+    m.add_argument("--scheduler", help="Dask scheduler address, or local:K for a local cluster of K workers "
+                                       "(one shard per worker)")
 
-    d = sub.add_parser("dish", help="write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing")
+    d = command("dish", "write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing", cmd_dish)
     d.add_argument("--radius-mm", type=float, required=True, help="sphere radius (the paper's classes: 10..55)")
-    d.add_argument("--cut", type=float, default=0.66)
-    d.add_argument("--no-backplate", action="store_true")
+    d.add_argument("--cut", type=float, default=0.66, help="cut factor: the cap's depth over the sphere's diameter")
+    d.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
     d.add_argument("--square-plate", action="store_true", help="a square backplate instead of a round one")
-    d.add_argument("--element-mm", type=float, default=0.5, help="mesh resolution (default 0.5 mm)")
-    d.add_argument("--out", required=True)
-    d.set_defaults(func=cmd_dish)
+    d.add_argument("--element-mm", type=float, default=0.5, help="mesh resolution")
+    d.add_argument("--out", required=True, help="output mesh (.stl, .obj or .ply)")
 
-    ds = sub.add_parser("dataset", help="datasets of labelled cochleograms")
-    dsub = ds.add_subparsers(dest="dataset_command", required=True)
-    b = dsub.add_parser("build", help="simulate scenes, run the front end, label and store every echo's cochleogram")
-    b.add_argument("--config", required=True, help="paper, small, or a JSON file (see echomark/dataset/presets)")
+    ds = sub.add_parser("dataset", help="datasets of labelled cochleograms", formatter_class=_Help)
+    dsub = ds.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
+    b = dsub.add_parser("build", help="simulate scenes, run the front end, label and store every echo's cochleogram",
+                        formatter_class=_Help)
+    b.add_argument("--config", required=True,
+                   help="a preset (paper: the paper's composition; small: CI-sized; ood: the out-of-distribution "
+                        "test set) or a JSON file with the same keys (see echomark/dataset/presets)")
     b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
-    b.add_argument("--workers", type=int, default=1)
-    b.add_argument("--quiet", action="store_true")
+    b.add_argument("--workers", type=int, default=1, help="local worker processes")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_dataset_build)
 
-    tr = sub.add_parser("train", help="train the paper's CNN on a dataset (needs the [train] extra: torch)")
-    tr.add_argument("--data", required=True)
-    tr.add_argument("--task", choices=["classify", "orient", "multitask"], required=True)
+    tr = command("train", "train the paper's CNN on a dataset (needs the [train] extra: torch)", cmd_train)
+    tr.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")
+    tr.add_argument("--task", choices=["classify", "orient", "multitask"], required=True,
+                    help="classify: 10 dishes + empty; orient: the orientation of dishes; multitask: both heads")
     tr.add_argument("--out", required=True, help="run folder (an interrupted run resumes from last.safetensors)")
-    tr.add_argument("--epochs", type=int, default=100)
-    tr.add_argument("--patience", type=int, default=20)
-    tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--batch-size", type=int, default=128)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--epochs", type=int, default=100, help="at most this many epochs in all (over resumes)")
+    tr.add_argument("--patience", type=int, default=20, help="stop after this many epochs without a better "
+                                                             "validation loss")
+    tr.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate")
+    tr.add_argument("--batch-size", type=int, default=128, help="cochleograms per step (use 16 on tiny data)")
+    tr.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batch order")
     tr.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                     help="bf16 autocast where the CPU has native bfloat16 (auto), or force one")
     tr.add_argument("--time-limit-min", type=float, help="stop after the epoch that passes this many minutes")
     tr.add_argument("--orientation", choices=["signed", "unsigned"], default="signed",
-                    help="regress the turn (signed, the paper's target) or its magnitude |turn|")
+                    help="regress the turn (signed, the paper's target) or its magnitude |turn| (what one echo "
+                         "can tell; the bundled model's)")
     tr.add_argument("--channels", type=_int_triple, default=(16, 32, 64),
-                    help="widths of the three convolutional layers, e.g. 8,16,32 (default 16,32,64)")
+                    help="widths of the three convolutional layers, e.g. 8,16,32")
     tr.add_argument("--hidden", type=int, default=128, help="width of the hidden fully connected layer")
     tr.add_argument("--orientation-weight", type=float, default=1.0,
-                    help="multitask: weight of the orientation loss against the cross-entropy (default 1)")
+                    help="multitask: weight of the orientation loss against the cross-entropy")
     tr.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
-                         "(if it raises the validation accuracy; default)")
-    tr.add_argument("--quiet", action="store_true")
-    tr.set_defaults(func=cmd_train)
+                         "(if it raises the validation accuracy)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    cb = sub.add_parser("calibrate", help="refit a classifier's decision rule (prior correction) and temperature "
-                                          "on a dataset's validation split, into its config.json (ONNX only)")
-    cb.add_argument("--data", required=True)
+    cb = command("calibrate", "refit a classifier's decision rule (prior correction) and temperature on a dataset's "
+                              "validation split, into its config.json (ONNX only)", cmd_calibrate)
+    cb.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")
     cb.add_argument("--model", required=True, help="a classify or multitask run folder")
-    cb.add_argument("--split", type=int, default=1, help="the split to fit on (default 1, validation)")
+    cb.add_argument("--split", type=int, choices=[0, 1, 2], default=1, help="the split to fit on: 1 is validation")
     cb.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
-                         "(if it raises the accuracy on the split; default)")
-    cb.set_defaults(func=cmd_calibrate)
-    ev = sub.add_parser("evaluate", help="evaluate a trained model (ONNX) on a dataset split: report.json/md, figures")
-    ev.add_argument("--data", required=True)
+                         "(if it raises the accuracy on the split)")
+
+    ev = command("evaluate", "evaluate a trained model (ONNX) on a dataset split: report.json/md, figures", cmd_evaluate)
+    ev.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")
     ev.add_argument("--model", required=True, help="run folder from echomark train")
-    ev.add_argument("--out", required=True)
-    ev.add_argument("--split", type=int, default=2, help="0 train, 1 validation, 2 test (default)")
-    ev.set_defaults(func=cmd_evaluate)
+    ev.add_argument("--out", required=True, help="folder for report.json, report.md and the figures")
+    ev.add_argument("--split", type=int, choices=[0, 1, 2], default=2, help="0 train, 1 validation, 2 test")
 
-    bl = sub.add_parser("baseline", help="the prior-work SVM on spectral features, same splits (scikit-learn)")
-    bl.add_argument("--data", required=True)
-    bl.add_argument("--out", help="folder for baseline.json")
+    bl = command("baseline", "the prior-work SVM on spectral features, same splits (scikit-learn)", cmd_baseline)
+    bl.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")
+    bl.add_argument("--out", help="folder for baseline.json (unset: print only)")
     bl.add_argument("--test-data", nargs="*", help="more datasets whose test split is scored (e.g. the OOD set)")
-    bl.set_defaults(func=cmd_baseline)
 
-    dt = sub.add_parser("detect", help="landmarks (class, size, range, bearing, orientation, confidence) in recordings")
+    dt = command("detect", "landmarks (class, size, range, bearing, orientation, confidence) in recordings", cmd_detect)
     dt.add_argument("files", nargs="+", help="recordings: .bin (vendor PDM), .h5 (echomark), .npy/.npz")
-    dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (default: bundled models)")
+    dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (unset: the bundled models)")
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
     dt.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
-    dt.add_argument("--fs-hz", type=float, help="sample rate of .npy input (e.g. 450000)")
-    dt.add_argument("--layout", default=None, help="ertis-v3d1 (default) or a layout CSV")
-    dt.add_argument("--temperature-c", type=float, help="air temperature (speed of sound; default 20 or the file's)")
-    dt.add_argument("--grid", default=None, help="2d:N (default 2d:181) or 3d:N")
+    _add_sensor_options(dt, grid_default=None)
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
-    dt.set_defaults(func=cmd_detect)
 
-    dm = sub.add_parser("demo", help="simulate a cluttered room with a random landmark, detect it, print truth "
-                        "beside detection, save a figure")
-    dm.add_argument("--seed", type=int, help="scene seed (default: a random one, printed)")
-    dm.add_argument("--out", default="echomark-demo.png", help="figure path (default echomark-demo.png)")
-    dm.add_argument("--model", help="model folder (default: bundled models)")
-    dm.add_argument("--min-confidence", type=float, default=0.5)
-    dm.set_defaults(func=cmd_demo)
+    dm = command("demo", "simulate a cluttered room with a random landmark, detect it, print truth beside "
+                         "detection, save a figure", cmd_demo)
+    dm.add_argument("--seed", type=int, help="scene seed (unset: a random one, printed)")
+    dm.add_argument("--out", default="echomark-demo.png", help="figure path")
+    dm.add_argument("--model", help="model folder (unset: the bundled models)")
+    dm.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
 
-    x = sub.add_parser("example", help="write an example recording of point reflectors (.h5, .bin or .npy)")
-    x.add_argument("out")
-    x.add_argument("--seed", type=int, default=0)
-    x.set_defaults(func=cmd_example)
+    x = command("example", "write an example recording of three point reflectors (.h5, .bin or .npy)", cmd_example)
+    x.add_argument("out", help="output file: .h5, .bin or .npy")
+    x.add_argument("--seed", type=int, default=0, help="seed of the noise")
     return p
+
+
+#: commands that run numba kernels (the first run in a fresh install compiles them)
+_COMPILING = {"echoes", "image", "cochleogram", "ts", "simulate", "dataset", "detect", "demo", "example"}
+
+
+def _kernels_cached() -> bool:
+    """Whether numba has cached echomark's kernels (their index files exist) in this install."""
+    import os
+
+    root = Path(os.environ["NUMBA_CACHE_DIR"]) if os.environ.get("NUMBA_CACHE_DIR") else Path(__file__).parent
+    return any(root.rglob("*_das_band*.nbi"))
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in _COMPILING and not _kernels_cached():
+        print("echomark: compiling the signal-processing kernels once for this install (20-40 s; cached after)",
+              file=sys.stderr)
+    from ._threads import tune_openmp_spin
+
+    tune_openmp_spin()  # before the first parallel stage (see echomark._threads)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
             return args.func(args)
     except EchomarkError as exc:
         print(f"echomark: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file the user named could not be read or written
+        where = exc.filename or "?"
+        print(f"echomark: error: {where}: {exc.strerror or exc} (check the path and its permissions)", file=sys.stderr)
         return 2
 
 

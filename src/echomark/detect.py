@@ -154,7 +154,7 @@ class Detector:
     def analyse(self, recording, *, fs_hz: float | None = None, geometry=None, timings: dict | None = None
                 ) -> tuple[FrontEndResult, list[Landmark], dict]:
         """Like :meth:`detect`, also returning the front end's result and every candidate's
-        class probabilities (``{"echoes": [...], "probabilities": (n, 11)}``).
+        class probabilities (``{"echoes": [...], "probabilities": (n, N_CLASSES)}``).
 
         ``timings``, if given, receives the seconds spent in ``front_end``, ``cochleograms`` and
         ``cnn`` (for ``benchmarks/detect.py``).

@@ -27,6 +27,7 @@ from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
 from .dsp.sidelobes import PointSpread, reject_sidelobes
 from .errors import InputError
+from .schema import same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
 from .features.gammatone import GammatoneBank
 from .sensor.call import Call, speed_of_sound
@@ -229,7 +230,7 @@ class FrontEnd:
         self.geometry = geometry or ertis_v3d1()
         self.fs_hz = float(fs_hz)
         self.call = call or Call.default(self.fs_hz)
-        if abs(self.call.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+        if not same_rate(self.call.fs_hz, self.fs_hz):
             raise InputError(f"call sampled at {self.call.fs_hz} Hz but the front end runs at {self.fs_hz} Hz")
         if speed_of_sound_m_s is not None:
             if not 200.0 <= float(speed_of_sound_m_s) <= 500.0:
@@ -351,7 +352,7 @@ class FrontEnd:
         if rec.n_channels != self.geometry.n_channels:
             raise InputError(f"recording has {rec.n_channels} channels, the front end's layout "
                              f"{self.geometry.n_channels}", source=rec.source)
-        if abs(rec.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+        if not same_rate(rec.fs_hz, self.fs_hz):
             raise InputError(f"recording at {rec.fs_hz} Hz, front end at {self.fs_hz} Hz", source=rec.source)
         health = check_channels(rec.signals)
         weights, excluded = None, ()

@@ -100,9 +100,19 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
                                                         else f", {lm.orientation_deg:+.0f} deg")
         ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%{orient}", (x, y), color=colour,
                     xytext=(10, 10 + 14 * k), textcoords="offset points", fontsize=9)
-    if truth and truth.get("class_index", -1) >= 0:
-        ax.plot(*pos(truth), "wx", ms=10, mew=2, label=f"truth {truth.get('class_name', '')}")
-        ax.legend(loc="upper right", fontsize=8)
+    has_truth = bool(truth and truth.get("class_index", -1) >= 0)
+    if has_truth:
+        ax.plot(*pos(truth), "wx", ms=10, mew=2)
+    # the legend explains every mark, whether or not this figure has one of each kind
+    from matplotlib.lines import Line2D
+
+    keys = [Line2D([], [], ls="none", marker="+", color="c", ms=7, mew=1, label=f"echo candidates ({len(result.echoes)})"),
+            Line2D([], [], ls="none", marker="o", mfc="none", mec="lime", ms=10, mew=2, label="landmark"),
+            Line2D([], [], ls="none", marker="o", mfc="none", mec="yellow", ms=10, mew=2, label="low confidence")]
+    if has_truth:
+        keys.append(Line2D([], [], ls="none", marker="x", color="w", mec="k", ms=9, mew=2,
+                           label=f"truth {truth.get('class_name', '')}"))
+    ax.legend(handles=keys, loc="upper right", fontsize=8, facecolor="0.85")
     fig.colorbar(m, ax=ax, label="dB re max")
     ax.set_title(title or f"energyscape: {len(result.echoes)} candidates, {len(landmarks)} landmarks")
     if cochleogram is not None:

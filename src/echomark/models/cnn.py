@@ -9,8 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-N_CLASSES = 11
-ORIENTATION_SCALE_DEG = 60.0
+from ..schema import N_CLASSES, ORIENTATION_SCALE_DEG  # noqa: F401 (the scale documents the orient head)
 
 
 class LandmarkCNN(nn.Module):

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..schema import EMPTY
+
 
 def spectral_features(cochleograms: np.ndarray) -> np.ndarray:
     c = np.asarray(cochleograms, dtype=np.float64)
@@ -52,8 +54,8 @@ def svm_baseline(data_path, out_dir=None, *, test_data=(), C: float = 10.0, max_
         p, yt = clf.predict(spectral_features(te["cochleograms"])), te["label"]
         rec = [float(np.mean(p[yt == c] == c)) for c in np.unique(yt)]
         return dict(data=str(path), n_test=int(len(yt)), accuracy=float(np.mean(p == yt)),
-                    empty_accuracy=float(np.mean(p[yt == 10] == 10)) if (yt == 10).any() else None,
-                    dish_accuracy=float(np.mean(p[yt != 10] == yt[yt != 10])) if (yt != 10).any() else None,
+                    empty_accuracy=float(np.mean(p[yt == EMPTY] == EMPTY)) if (yt == EMPTY).any() else None,
+                    dish_accuracy=float(np.mean(p[yt != EMPTY] == yt[yt != EMPTY])) if (yt != EMPTY).any() else None,
                     balanced_accuracy=float(np.mean(rec)))
 
     rep = dict(model="SVM (RBF, balanced) on spectral features", n_train=int(len(y)), **score(data_path),

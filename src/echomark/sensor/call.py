@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..schema import same_rate
 
 #: The eRTIS default call: 2.5 ms hyperbolic down-sweep 80 -> 25 kHz, 10 % Hann taper at each end.
 DEFAULT_CALL = dict(f_start_hz=80e3, f_end_hz=25e3, duration_s=2.5e-3, shape="hyperbolic", taper_fraction=0.1)
@@ -203,3 +204,34 @@ def load_call(path, *, fs_hz: float | None = None, band_hz: tuple[float, float] 
     lo, hi = band_hz if band_hz is not None else _estimate_band(samples, fs_hz)
     desc = dict(kind="measured", source=str(path), f_low_hz=float(lo), f_high_hz=float(hi))
     return Call(samples, float(fs_hz), float(lo), float(hi), desc)
+
+
+def call_from_options(*, fs_hz: float, call_hz: tuple[float, float] | None = None, call_ms: float | None = None,
+                      call_shape: str | None = None, call_file=None) -> Call | None:
+    """The call a user describes with the command line's options, or None for "the recording's own".
+
+    ``call_file``: a measured call (see :func:`load_call`), at ``fs_hz``. Otherwise a sweep from
+    ``call_hz`` = (start, end) Hz over ``call_ms`` ms of ``call_shape``; unset parts take the eRTIS
+    default (80 -> 25 kHz, 2.5 ms, hyperbolic).
+
+    >>> call_from_options(fs_hz=450e3) is None
+    True
+    >>> call_from_options(fs_hz=450e3, call_ms=1.0).samples.size
+    450
+    """
+    if call_file is not None:
+        if call_hz is not None or call_ms is not None or call_shape is not None:
+            raise InputError("a call file and sweep options were both given", "give --call-file or the --call-* sweep")
+        call = load_call(call_file, fs_hz=fs_hz)
+        if not same_rate(call.fs_hz, fs_hz):  # a .wav carries its own rate
+            raise InputError(f"the call file is sampled at {call.fs_hz:.0f} Hz, the recording at {fs_hz:.0f} Hz",
+                             "resample the call to the recording's rate", str(call_file))
+        return call
+    if call_hz is None and call_ms is None and call_shape is None:
+        return None
+    if call_ms is not None and not (np.isfinite(call_ms) and call_ms > 0):
+        raise InputError(f"the call's duration must be positive, got {call_ms} ms", "e.g. --call-ms 2.5")
+    f0, f1 = call_hz if call_hz is not None else (DEFAULT_CALL["f_start_hz"], DEFAULT_CALL["f_end_hz"])
+    duration_s = DEFAULT_CALL["duration_s"] if call_ms is None else call_ms * 1e-3
+    return Call.sweep(f_start_hz=f0, f_end_hz=f1, duration_s=duration_s, fs_hz=fs_hz,
+                      shape=call_shape or DEFAULT_CALL["shape"], taper_fraction=DEFAULT_CALL["taper_fraction"])

@@ -24,6 +24,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError
+from ..schema import same_rate
 from .call import Call, speed_of_sound
 from .geometry import ArrayGeometry, ertis_v3d1
 from .pdm import PCM_FS_HZ, decode_pdm, read_pdm_file
@@ -182,7 +183,7 @@ class Recording:
         object.__setattr__(self, "fs_hz", float(self.fs_hz))
         if self.call is None:
             object.__setattr__(self, "call", Call.default(self.fs_hz))
-        elif abs(self.call.fs_hz - self.fs_hz) > 1e-6 * self.fs_hz:
+        elif not same_rate(self.call.fs_hz, self.fs_hz):
             raise InputError(f"call sampled at {self.call.fs_hz} Hz, recording at {self.fs_hz} Hz", source=src)
 
     @property
@@ -301,7 +302,7 @@ def load_recording(
         raise InputError("file not found", source=src)
     ext = path.suffix.lower()
     if ext == ".bin":
-        if fs_hz is not None and abs(fs_hz - PCM_FS_HZ) > 1e-6:
+        if fs_hz is not None and not same_rate(fs_hz, PCM_FS_HZ):
             raise InputError(f"a .bin decodes to {PCM_FS_HZ:.0f} Hz; --fs-hz {fs_hz} does not apply", source=src)
         words, index = read_pdm_file(path)
         geometry = geometry or ertis_v3d1()
@@ -312,7 +313,7 @@ def load_recording(
         return Recording(pcm, PCM_FS_HZ, geometry, call, 20.0 if temperature_c is None else temperature_c, prov, src)
     if ext in (".h5", ".hdf5"):
         rec = _read_h5(path)
-        if fs_hz is not None and abs(fs_hz - rec.fs_hz) > 1e-6 * rec.fs_hz:
+        if fs_hz is not None and not same_rate(fs_hz, rec.fs_hz):
             raise InputError(f"file says fs = {rec.fs_hz} Hz but --fs-hz {fs_hz} was given", source=src)
         if geometry is not None or call is not None or temperature_c is not None:
             rec = Recording(rec.signals, rec.fs_hz, geometry or rec.geometry, call or rec.call,
