@@ -34,7 +34,9 @@ import numpy as np
 from _results import write_results
 
 from echomark import Detector, __version__
-from echomark.sensor.pdm import decode_pdm, pcm_to_pdm, read_pdm_file, write_pdm_file
+from echomark.sensor.pdm import decode_pdm
+from echomark.sensor.pdm_file import read_pdm_file, write_pdm_file
+from echomark.simulate.sigma_delta import pcm_to_pdm
 from echomark.sensor.recording import Recording
 from echomark.simulate.scene import random_scene, render
 

@@ -26,7 +26,8 @@ import numpy as np
 from _results import write_results
 
 from echomark import FrontEnd, __version__
-from echomark.sensor.pdm import decode_pdm, pcm_to_pdm
+from echomark.sensor.pdm import decode_pdm
+from echomark.simulate.sigma_delta import pcm_to_pdm
 from echomark.simulate import PointReflector, point_reflector_recording
 from scipy import fft as sfft
 

@@ -19,7 +19,7 @@ import numpy as np
 from _results import write_results
 
 from echomark import __version__
-from echomark.sensor.pdm import pcm_to_pdm
+from echomark.simulate.sigma_delta import pcm_to_pdm
 from echomark.simulate.landmarks import Dish
 from echomark.simulate.scene import SceneConfig, random_scene, render
 from echomark.simulate.tables import dish_table

@@ -9,7 +9,8 @@ from echomark import Detector, Landmark, Recording
 from echomark.cli import main
 from echomark.detect import bundled_model_dir
 from echomark.errors import InputError
-from echomark.sensor.pdm import pcm_to_pdm, write_pdm_file
+from echomark.sensor.pdm_file import write_pdm_file
+from echomark.simulate.sigma_delta import pcm_to_pdm
 from echomark.simulate.scene import random_scene, render
 
 SEEDS = list(range(500, 512))

@@ -257,3 +257,26 @@ def test_envelope_instants_outside_the_record_wrap_around_it():
                           count=count)
         want = ref[:, (first + np.arange(count)) % ref.shape[1]]
         assert np.max(np.abs(got - want)) < 1e-4 * ref.max(), (first, count)
+
+
+def test_front_end_is_configured_by_validated_config_objects():
+    from echomark.dsp.peaks import PeakConfig, SmoothingConfig
+    from echomark.dsp.sidelobes import SidelobeConfig
+    from echomark.errors import InputError
+
+    fe = FrontEnd(threshold_db=15.0, sidelobe_rule="level", median_bins=3)  # flat names set config fields
+    assert fe.peaks == PeakConfig(threshold_db=15.0) and fe.sidelobes == SidelobeConfig(rule="level")
+    assert fe.smoothing == SmoothingConfig(median_bins=3)
+    assert FrontEnd(peaks=PeakConfig(max_echoes=5)).peaks.max_echoes == 5
+    for bad, needle in ((dict(threshold_db=float("nan")), "threshold_db"), (dict(median_bins=4), "odd"),
+                        (dict(sidelobe_rule="magic"), "psf"), (dict(max_echoes=0), "max_echoes"),
+                        (dict(colour=3), "unknown front-end option"), (dict(range_max_m=float("inf")), "range_max_m"),
+                        (dict(envelope_cutoff_hz=-1.0), "cutoff_hz")):
+        with pytest.raises(InputError, match=needle):
+            FrontEnd(**bad)
+    # the threshold does what it says: a 15 dB rule keeps fewer candidates than the 12 dB default
+    rec = point_reflector_recording([PointReflector(1.5, 0.0, 0.0, 0.01), PointReflector(2.5, 30.0, 0.0, 0.001)],
+                                    noise_rms=0.01, seed=4)
+    weak = [e for e in FrontEnd().process(rec).echoes if e.snr_db < 15.0]
+    assert all(e.snr_db >= 15.0 for e in FrontEnd(threshold_db=15.0).process(rec).echoes)
+    assert len(FrontEnd(threshold_db=15.0).process(rec).echoes) == len(FrontEnd().process(rec).echoes) - len(weak)

@@ -4,10 +4,11 @@ from scipy import signal
 from scipy.signal import windows
 
 from echomark.errors import InputError
-from echomark.sensor.pdm import (DECODE_METHODS, PCM_FS_HZ, PDM_FS_HZ, SERIAL_FOOTER, SERIAL_HEADER,
-                                 build_serial_frame, cic_filter, compensation_filter, decode_pdm,
-                                 decoder_impulse_response, encode_pdm, read_pdm_file, sigma_delta_modulate,
-                                 unpack_bits, write_pdm_file)
+from echomark.sensor.pdm import (DECODE_METHODS, PCM_FS_HZ, PDM_FS_HZ, cic_filter, compensation_filter, decode_pdm,
+                                 decoder_impulse_response, unpack_bits)
+from echomark.sensor.pdm_file import (SERIAL_FOOTER, SERIAL_HEADER, build_serial_frame, encode_pdm, read_pdm_file,
+                                      write_pdm_file)
+from echomark.simulate.sigma_delta import sigma_delta_modulate
 
 
 def _inband_snr_db(x, fs, f0, band=(1e3, 100e3)):
@@ -85,7 +86,7 @@ def test_bare_and_framed_files_round_trip(tmp_path):
     assert index == 42 and np.array_equal(back, words)
     frame = build_serial_frame(words, 7)
     frame[-1] = 0
-    from echomark.sensor.pdm import parse_serial_frame
+    from echomark.sensor.pdm_file import parse_serial_frame
 
     with pytest.raises(InputError, match="footer"):
         parse_serial_frame(frame)
@@ -200,3 +201,15 @@ def test_multistage_agrees_with_fir511_on_a_modulated_multitone():
         assert abs(np.angle(a_ms / a_ref)) < 1e-4
     xc = signal.correlate(ms, ref, mode="full", method="fft")
     assert signal.correlation_lags(ms.size, ref.size)[np.argmax(xc)] == 0
+
+
+def test_a_fifo_or_device_is_refused_at_once_not_read_forever(tmp_path):
+    import os
+
+    fifo = tmp_path / "x.bin"
+    os.mkfifo(fifo)
+    with pytest.raises(InputError, match="not a regular file"):
+        read_pdm_file(fifo)
+    (tmp_path / "zero.bin").symlink_to("/dev/zero")
+    with pytest.raises(InputError, match="not a regular file"):
+        read_pdm_file(tmp_path / "zero.bin")

@@ -77,7 +77,8 @@ def test_dead_and_clipped_channels_are_found_and_can_be_excluded():
 
 
 def test_pdm_bin_loads_as_450_khz_pcm(tmp_path):
-    from echomark.sensor.pdm import pcm_to_pdm, write_pdm_file
+    from echomark.sensor.pdm_file import write_pdm_file
+    from echomark.simulate.sigma_delta import pcm_to_pdm
 
     rec = point_reflector_recording([PointReflector(1.0, 0.0, 0.0, 0.2)], n_samples=16384)
     words = pcm_to_pdm(rec.signals)

@@ -168,9 +168,10 @@ def cmd_cochleogram(args) -> int:
 
 
 def cmd_example(args) -> int:
-    from .sensor.pdm import pcm_to_pdm, write_pdm_file
+    from .sensor.pdm_file import write_pdm_file
     from .sensor.recording import save_recording
     from .simulate.points import PointReflector, point_reflector_recording
+    from .simulate.sigma_delta import pcm_to_pdm
 
     reflectors = [PointReflector(1.20, -30.0, 0.0, 0.02), PointReflector(2.00, 10.0, 0.0, 0.01),
                   PointReflector(3.10, 35.0, 0.0, 0.006)]

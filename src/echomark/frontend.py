@@ -13,7 +13,7 @@ and, for any echo, the steered signal and its cochleogram.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -21,11 +21,12 @@ from scipy import fft as sfft
 
 from ._timing import stage_timer
 from .dsp.beamform import DelayAndSum
-from .dsp.envelope import envelope_at
+from .dsp.envelope import EnvelopeConfig, envelope_at
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
-from .dsp.peaks import Echo, centroid_echoes, noise_floor_of, padded_neighbours, peak_candidates, smooth_energyscape
-from .dsp.sidelobes import PointSpread, reject_sidelobes
+from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
+                        peak_candidates, smooth_energyscape)
+from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
@@ -182,6 +183,19 @@ class FrontEndResult:
         }
 
 
+#: the flat keywords FrontEnd also takes, and the config field each one sets
+FLAT_OPTIONS = {
+    "band_margin_hz": ("envelope", "band_margin_hz"), "envelope_cutoff_hz": ("envelope", "cutoff_hz"),
+    "median_bins": ("smoothing", "median_bins"), "smooth_sigma_bins": ("smoothing", "sigma_bins"),
+    "smooth_sigma_deg": ("smoothing", "sigma_deg"),
+    "threshold_db": ("peaks", "threshold_db"), "dynamic_range_db": ("peaks", "dynamic_range_db"),
+    "peak_radius_deg": ("peaks", "peak_radius_deg"), "peak_range_m": ("peaks", "peak_range_m"),
+    "max_echoes": ("peaks", "max_echoes"),
+    "sidelobe_rule": ("sidelobes", "rule"), "sidelobe_margin_db": ("sidelobes", "margin_db"),
+    "sidelobe_db": ("sidelobes", "level_db"), "psf_table": ("sidelobes", "table"),
+}
+
+
 class FrontEnd:
     """The paper's pre-processing, configured once and applied to many recordings.
 
@@ -198,35 +212,42 @@ class FrontEnd:
         Overrides ``temperature_c``.
     grid : str or Directions, default ``"2d:181"`` (azimuth -90..90 deg); ``"3d:N"`` for the hemisphere
     range_min_m, range_max_m : float, default 0.5 and 5.0
-    band_margin_hz : float, default 5 kHz beyond the call band on each side
-    envelope_cutoff_hz : float, default 1 kHz
-    median_bins, smooth_sigma_bins, smooth_sigma_deg : smoothing (see :func:`smooth_energyscape`)
-    threshold_db, sidelobe_db, dynamic_range_db, peak_radius_deg, peak_range_m, max_echoes : peak picking (see
-        :func:`echomark.dsp.peaks.find_echoes`)
-    sidelobe_rule : "psf" (default) or "level"
-        ``"psf"``: a candidate is a side lobe when it is no more than ``sidelobe_margin_db`` above
-        what the stronger echoes at a similar range put there through their point-spread functions
-        (the array's response to each, computed through the same beamformer and envelope, summed).
-        ``"level"``: the cruder rule of :func:`find_echoes` (``sidelobe_db`` below a stronger one).
-    psf_table : bool, default True
-        For the 2D fan in front of a planar array, look the side-lobe test's point spreads up in a
-        table (:attr:`echomark.dsp.sidelobes.PointSpread.sine_table`); False computes each pair
-        directly (the same result, slower).
+    envelope : EnvelopeConfig
+        The processed band's margin beyond the call's, and the envelope's low-pass.
+    smoothing : SmoothingConfig
+        Median + Gaussian smoothing (see :func:`echomark.dsp.peaks.smooth_energyscape`).
+    peaks : PeakConfig
+        Which peaks become candidates (see :func:`echomark.dsp.peaks.find_echoes`).
+    sidelobes : SidelobeConfig
+        The side-lobe test (see :mod:`echomark.dsp.sidelobes`).
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
+    **options
+        Any field of the configs by its flat name (:data:`FLAT_OPTIONS`, e.g. ``threshold_db=15``
+        or ``sidelobe_rule="level"``), which overrides the config object's value.
     """
 
     def __init__(self, *, geometry: ArrayGeometry | None = None, call: Call | None = None, fs_hz: float = 450e3,
                  temperature_c: float | None = None, speed_of_sound_m_s: float | None = None,
                  grid: str | Directions = "2d:181", range_min_m: float = 0.5, range_max_m: float = 5.0,
-                 band_margin_hz: float = 5e3, envelope_cutoff_hz: float = 1e3,
-                 median_bins: int = 5, smooth_sigma_bins: float = 2.0, smooth_sigma_deg: float = 1.0,
-                 threshold_db: float = 12.0, sidelobe_db: float = 8.0, dynamic_range_db: float = 60.0,
-                 peak_radius_deg: float = 6.0,
-                 peak_range_m: float = 0.05, max_echoes: int = 64, sidelobe_rule: str = "psf",
-                 sidelobe_margin_db: float = 3.0, psf_table: bool = True, exclude_bad_channels: bool = False,
-                 cochleogram_config: CochleogramConfig = CochleogramConfig()):
+                 envelope: EnvelopeConfig = EnvelopeConfig(), smoothing: SmoothingConfig = SmoothingConfig(),
+                 peaks: PeakConfig = PeakConfig(), sidelobes: SidelobeConfig = SidelobeConfig(),
+                 exclude_bad_channels: bool = False, cochleogram_config: CochleogramConfig = CochleogramConfig(),
+                 **options):
+        unknown = sorted(set(options) - set(FLAT_OPTIONS))
+        if unknown:
+            raise InputError(f"unknown front-end option(s) {unknown}",
+                             f"use geometry, call, fs_hz, temperature_c, speed_of_sound_m_s, grid, range_min_m, "
+                             f"range_max_m, exclude_bad_channels, the config objects, or {', '.join(FLAT_OPTIONS)}")
+        configs = dict(envelope=envelope, smoothing=smoothing, peaks=peaks, sidelobes=sidelobes)
+        for key, value in options.items():
+            group, field_name = FLAT_OPTIONS[key]
+            configs[group] = replace(configs[group], **{field_name: value})
+        self.envelope, self.smoothing = configs["envelope"], configs["smoothing"]
+        self.peaks, self.sidelobes = configs["peaks"], configs["sidelobes"]
+        if not isinstance(fs_hz, (int, float)) or isinstance(fs_hz, bool) or not 1e3 <= fs_hz <= 1e8:
+            raise InputError(f"fs_hz {fs_hz!r} is not a sample rate in Hz", "e.g. fs_hz=450e3")
         self.geometry = geometry or ertis_v3d1()
         self.fs_hz = float(fs_hz)
         self.call = call or Call.default(self.fs_hz)
@@ -243,29 +264,19 @@ class FrontEnd:
             self.speed_of_sound_m_s = None  # each recording's own
         self.temperature_c = None if temperature_c is None else float(temperature_c)
         self.directions = parse_grid(grid) if isinstance(grid, str) else grid
-        if not 0 <= range_min_m < range_max_m:
-            raise InputError(f"need 0 <= range_min_m < range_max_m, got {range_min_m}, {range_max_m}")
+        finite = all(isinstance(v, (int, float)) and np.isfinite(v) for v in (range_min_m, range_max_m))
+        if not finite or not 0 <= range_min_m < range_max_m <= 50:
+            raise InputError(f"need 0 <= range_min_m < range_max_m <= 50 m, got {range_min_m}, {range_max_m}")
         self.range_min_m, self.range_max_m = float(range_min_m), float(range_max_m)
-        self.band_hz = (max(self.call.f_low_hz - band_margin_hz, 0.0), min(self.call.f_high_hz + band_margin_hz,
-                                                                            self.fs_hz / 2))
+        margin = self.envelope.band_margin_hz
+        self.band_hz = (max(self.call.f_low_hz - margin, 0.0), min(self.call.f_high_hz + margin, self.fs_hz / 2))
         width = self.band_hz[1] - self.band_hz[0]
         fitting = [q for q in ENVELOPE_Q_CHOICES if width < 0.9 * self.fs_hz / q]
         if not fitting:
             raise InputError(f"band {self.band_hz} Hz is too wide for this front end (at most {0.45 * self.fs_hz:.0f} Hz)")
         self.envelope_q = fitting[0]
-        self.envelope_cutoff_hz = float(envelope_cutoff_hz)
+        self.envelope_cutoff_hz = self.envelope.cutoff_hz
         self.envelope_fs_hz = self.fs_hz / ENERGYSCAPE_DECIMATION
-        self.smoothing = dict(median_bins=int(median_bins), sigma_bins=float(smooth_sigma_bins),
-                              sigma_deg=float(smooth_sigma_deg))
-        self.peak_params = dict(threshold_db=float(threshold_db), sidelobe_db=float(sidelobe_db),
-                                dynamic_range_db=float(dynamic_range_db),
-                                peak_radius_deg=float(peak_radius_deg), peak_range_m=float(peak_range_m),
-                                max_echoes=int(max_echoes))
-        if sidelobe_rule not in ("psf", "level"):
-            raise InputError(f"sidelobe_rule must be 'psf' or 'level', got {sidelobe_rule!r}")
-        self.sidelobe_rule = sidelobe_rule
-        self.sidelobe_margin_db = float(sidelobe_margin_db)
-        self.psf_table = bool(psf_table)
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
         self._plans: dict[tuple[int, float], _Plan] = {}
@@ -289,11 +300,11 @@ class FrontEnd:
 
     @cached_property
     def _smoothing_kernel(self):
-        return self.directions.gaussian_kernel(self.smoothing["sigma_deg"])
+        return self.directions.gaussian_kernel(self.smoothing.sigma_deg)
 
     @cached_property
     def _neighbours(self):
-        return padded_neighbours(self.directions.neighbours(self.peak_params["peak_radius_deg"]))
+        return padded_neighbours(self.directions.neighbours(self.peaks.peak_radius_deg))
 
     def plan(self, n_samples: int, speed_of_sound_m_s: float | None = None) -> _Plan:
         """The FFT size, beamformer and range axis for recordings of ``n_samples`` in air of
@@ -370,22 +381,22 @@ class FrontEnd:
                             cutoff_hz=self.envelope_cutoff_hz, first=int(plan.range_index[0]),
                             count=plan.range_index.size)
         lap("envelope")
-        smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **self.smoothing)
+        smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **asdict(self.smoothing))
         lap("smooth")
         noise = noise_floor_of(smoothed)
-        params = dict(self.peak_params)
-        if self.sidelobe_rule == "psf":
-            params.update(sidelobe_db=None, max_echoes=4 * params["max_echoes"])
-        cand = peak_candidates(smoothed, plan.range_m, self.directions, neighbours=self._neighbours,
-                               noise_floor=noise, **params)
-        if self.sidelobe_rule == "psf":
+        peaks, psf_rule = self.peaks, self.sidelobes.rule == "psf"
+        cand = peak_candidates(smoothed, plan.range_m, self.directions, neighbours=self._neighbours, noise_floor=noise,
+                               threshold_db=peaks.threshold_db, dynamic_range_db=peaks.dynamic_range_db,
+                               peak_radius_deg=peaks.peak_radius_deg, peak_range_m=peaks.peak_range_m,
+                               sidelobe_db=None if psf_rule else self.sidelobes.level_db,
+                               max_echoes=4 * peaks.max_echoes if psf_rule else peaks.max_echoes)
+        if psf_rule:
             keep = reject_sidelobes(plan.range_m[cand[1]], cand[2], self.directions.unit[cand[0]], self.point_spread_model,
-                                    speed_of_sound_m_s=plan.speed_of_sound_m_s,
-                                    peak_range_m=self.peak_params["peak_range_m"], margin_db=self.sidelobe_margin_db,
-                                    weights=weights, use_table=self.psf_table)
-            cand = tuple(a[keep][: self.peak_params["max_echoes"]] for a in cand)
+                                    speed_of_sound_m_s=plan.speed_of_sound_m_s, peak_range_m=peaks.peak_range_m,
+                                    margin_db=self.sidelobes.margin_db, weights=weights, use_table=self.sidelobes.table)
+            cand = tuple(a[keep][: peaks.max_echoes] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
-                                 peak_range_m=self.peak_params["peak_range_m"], noise_floor=noise)
+                                 peak_range_m=peaks.peak_range_m, noise_floor=noise)
         lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
                               self, band, plan, weights)
@@ -395,7 +406,7 @@ class FrontEnd:
         """The side-lobe test's point-spread model (same band, envelope and low-pass as the energyscape)."""
         return PointSpread(self.geometry, self.call, fs_hz=self.fs_hz, band_hz=self.band_hz,
                            envelope_q=self.envelope_q, envelope_fs_hz=self.envelope_fs_hz,
-                           envelope_cutoff_hz=self.envelope_cutoff_hz, peak_range_m=self.peak_params["peak_range_m"])
+                           envelope_cutoff_hz=self.envelope_cutoff_hz, peak_range_m=self.peaks.peak_range_m)
 
     def point_spread(self, source_unit, target_units, *, speed_of_sound_m_s: float | None = None,
                      weights=None) -> np.ndarray:

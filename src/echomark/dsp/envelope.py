@@ -9,12 +9,33 @@ and no delay, so echo ranges stay true) and resampled to the energyscape rate.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
 
 import numba
 import numpy as np
 from scipy import fft as sfft
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class EnvelopeConfig:
+    """The band the front end processes and the envelope's low-pass.
+
+    band_margin_hz : processed band = the call's band widened by this on each side
+    cutoff_hz : -3 dB frequency of the envelope's zero-phase Gaussian low-pass
+    """
+
+    band_margin_hz: float = 5e3
+    cutoff_hz: float = 1e3
+
+    def __post_init__(self):
+        for name, lo, hi in (("band_margin_hz", 0.0, 50e3), ("cutoff_hz", 10.0, 20e3)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
+                raise InputError(f"EnvelopeConfig.{name} must be a number within {lo:g}..{hi:g} Hz, got {v!r}")
 
 
 def fold_band(band_spectra: np.ndarray, first_bin: int, length: int) -> np.ndarray:

@@ -22,7 +22,69 @@ import numba
 import numpy as np
 from scipy import sparse
 
+from ..errors import InputError
 from .grids import Directions, angles_of
+
+
+def _number(cls_name: str, name: str, value, lo: float, hi: float, *, whole: bool = False, odd: bool = False):
+    """``value`` as a float (or int) within [lo, hi], else an InputError naming the field."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating)) and \
+        np.isfinite(value) and lo <= value <= hi and (not whole or float(value).is_integer()) and \
+        (not odd or int(value) % 2 == 1)
+    if not ok:
+        kind = "an odd whole number" if odd else "a whole number" if whole else "a number"
+        raise InputError(f"{cls_name}.{name} must be {kind} within {lo:g}..{hi:g}, got {value!r}")
+    return int(value) if whole else float(value)
+
+
+@dataclass(frozen=True)
+class SmoothingConfig:
+    """Median + Gaussian smoothing of the energyscape (see :func:`smooth_energyscape`).
+
+    >>> SmoothingConfig(median_bins=4)
+    Traceback (most recent call last):
+    ...
+    echomark.errors.InputError: SmoothingConfig.median_bins must be an odd whole number within 1..101, got 4
+    """
+
+    median_bins: int = 5
+    sigma_bins: float = 2.0
+    sigma_deg: float = 1.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "median_bins", _number("SmoothingConfig", "median_bins", self.median_bins, 1, 101,
+                                                        whole=True, odd=True))
+        object.__setattr__(self, "sigma_bins", _number("SmoothingConfig", "sigma_bins", self.sigma_bins, 0, 50))
+        object.__setattr__(self, "sigma_deg", _number("SmoothingConfig", "sigma_deg", self.sigma_deg, 0, 30))
+
+
+@dataclass(frozen=True)
+class PeakConfig:
+    """Which energyscape peaks become echo candidates (see :func:`find_echoes`).
+
+    threshold_db : above the noise floor (the smoothed energyscape's median)
+    dynamic_range_db : within this much of the image's maximum (matters only for noise-free data)
+    peak_radius_deg, peak_range_m : the neighbourhood a peak is the maximum of, and its centroid's
+    max_echoes : at most this many candidates, strongest first
+    """
+
+    threshold_db: float = 12.0
+    dynamic_range_db: float = 60.0
+    peak_radius_deg: float = 6.0
+    peak_range_m: float = 0.05
+    max_echoes: int = 64
+
+    def __post_init__(self):
+        for name, lo, hi, whole in (("threshold_db", 0, 120, False), ("dynamic_range_db", 1, 200, False),
+                                    ("peak_radius_deg", 0.1, 90, False), ("peak_range_m", 0.001, 1.0, False),
+                                    ("max_echoes", 1, 10000, True)):
+            object.__setattr__(self, name, _number("PeakConfig", name, getattr(self, name), lo, hi, whole=whole))
+
+
+_PEAKS = PeakConfig()
+_SMOOTHING = SmoothingConfig()
+#: the "level" side-lobe rule's default: drop a candidate this far below a stronger one at its range
+LEVEL_SIDELOBE_DB = 8.0
 
 
 @dataclass(frozen=True)
@@ -105,8 +167,9 @@ def _sparse_rows(indptr, indices, data, x):  # pragma: no cover - compiled
     return out
 
 
-def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins: int = 5,
-                       sigma_bins: float = 2.0, sigma_deg: float = 1.0, kernel=None) -> np.ndarray:
+def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins: int = _SMOOTHING.median_bins,
+                       sigma_bins: float = _SMOOTHING.sigma_bins, sigma_deg: float = _SMOOTHING.sigma_deg,
+                       kernel=None) -> np.ndarray:
     """Median filter along range, then Gaussian smoothing along range and across directions.
 
     The median (``median_bins`` range bins, odd) removes impulsive outliers; the Gaussian in
@@ -201,8 +264,9 @@ def _suppress(cd, cr, vals, unit, w, cos_radius, sidelobe_ratio, max_keep):  # p
 
 
 def peak_candidates(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
-                    threshold_db: float = 12.0, sidelobe_db: float | None = 8.0, dynamic_range_db: float = 60.0,
-                    peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
+                    threshold_db: float = _PEAKS.threshold_db, sidelobe_db: float | None = LEVEL_SIDELOBE_DB,
+                    dynamic_range_db: float = _PEAKS.dynamic_range_db, peak_radius_deg: float = _PEAKS.peak_radius_deg,
+                    peak_range_m: float = _PEAKS.peak_range_m, max_echoes: int = _PEAKS.max_echoes,
                     neighbours: np.ndarray | None = None, noise_floor: float | None = None):
     """Peaks of a (smoothed) energyscape as grid indices, strongest first, before centroiding.
 
@@ -288,8 +352,9 @@ def centroid_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directio
 
 
 def find_echoes(image: np.ndarray, range_m: np.ndarray, directions: Directions, *,
-                threshold_db: float = 12.0, sidelobe_db: float | None = 8.0, dynamic_range_db: float = 60.0,
-                peak_radius_deg: float = 6.0, peak_range_m: float = 0.05, max_echoes: int = 64,
+                threshold_db: float = _PEAKS.threshold_db, sidelobe_db: float | None = LEVEL_SIDELOBE_DB,
+                dynamic_range_db: float = _PEAKS.dynamic_range_db, peak_radius_deg: float = _PEAKS.peak_radius_deg,
+                peak_range_m: float = _PEAKS.peak_range_m, max_echoes: int = _PEAKS.max_echoes,
                 neighbours: np.ndarray | None = None, noise_floor: float | None = None) -> list[Echo]:
     """Weighted-centroid peaks of a (smoothed) energyscape (D, R), strongest first.
 

@@ -25,11 +25,13 @@ that the same table serves every speed of sound (every air temperature).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 from scipy import fft as sfft
 
+from ..errors import InputError
 from ..sensor.call import Call
 from ..sensor.geometry import ArrayGeometry
 from .beamform import DelayAndSum
@@ -44,6 +46,35 @@ TABLE_SPAN = 2.4
 #: table step, in the same units: some 200 points across the main lobe's half-power width, so
 #: linear interpolation stays within 0.1 % of the direct computation (tested)
 TABLE_STEP = 1e-3
+
+
+@dataclass(frozen=True)
+class SidelobeConfig:
+    """How the front end tells side lobes from echoes.
+
+    rule : "psf" (default) or "level"
+        ``"psf"``: a candidate is a side lobe when it is no more than ``margin_db`` above what the
+        stronger echoes at a similar range put there through their point spreads
+        (:func:`reject_sidelobes`). ``"level"``: the cruder rule of
+        :func:`echomark.dsp.peaks.find_echoes`, anything ``level_db`` below a stronger candidate
+        at a similar range.
+    table : for the 2D fan in front of a planar array, look the point spreads up in
+        :attr:`PointSpread.sine_table` (False computes each pair: the same result, slower).
+    """
+
+    rule: str = "psf"
+    margin_db: float = 3.0
+    level_db: float = 8.0
+    table: bool = True
+
+    def __post_init__(self):
+        if self.rule not in ("psf", "level"):
+            raise InputError(f"SidelobeConfig.rule must be 'psf' or 'level', got {self.rule!r}")
+        for name, hi in (("margin_db", 40.0), ("level_db", 60.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not 0 <= v <= hi:
+                raise InputError(f"SidelobeConfig.{name} must be a number within 0..{hi:g} dB, got {v!r}")
+        object.__setattr__(self, "table", bool(self.table))
 
 
 class PointSpread:

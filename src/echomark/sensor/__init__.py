@@ -2,7 +2,8 @@
 
 from .call import Call, fm_sweep, load_call, speed_of_sound
 from .geometry import ArrayGeometry, ertis_v3d1
-from .pdm import decode_pdm, encode_pdm, read_pdm_file, sigma_delta_modulate, write_pdm_file
+from .pdm import decode_pdm
+from .pdm_file import encode_pdm, read_pdm_file, write_pdm_file
 from .recording import ChannelHealth, Recording, check_channels, load_recording, save_recording
 
 __all__ = [
@@ -19,7 +20,6 @@ __all__ = [
     "load_recording",
     "read_pdm_file",
     "save_recording",
-    "sigma_delta_modulate",
     "speed_of_sound",
     "write_pdm_file",
 ]

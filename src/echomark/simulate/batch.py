@@ -42,7 +42,8 @@ def scene_path(out_dir: Path, index: int, fmt: str) -> Path:
 def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: float,
                  config: SceneConfig = SceneConfig()) -> dict:
     """Render and write scene ``index``; returns its manifest entry."""
-    from ..sensor.pdm import pcm_to_pdm, write_pdm_file
+    from ..sensor.pdm_file import write_pdm_file
+    from .sigma_delta import pcm_to_pdm
     from ..sensor.recording import save_recording
 
     out = Path(out_dir)
