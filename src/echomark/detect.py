@@ -95,11 +95,11 @@ class Detector:
     >>> from echomark import Detector
     >>> from echomark.simulate import random_scene, render
     >>> det = Detector()
-    >>> scene = random_scene(3)
+    >>> scene = random_scene(4)
     >>> scene.truth["class_name"], round(scene.truth["range_m"], 2)
-    ('R50', 1.97)
+    ('R50', 2.16)
     >>> [(l.class_name, round(l.range_m, 1)) for l in det.detect(render(scene)) if not l.low_confidence]
-    [('R50', 2.0)]
+    [('R50', 2.2)]
     """
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,

@@ -45,7 +45,7 @@ def erb_centre_frequencies(f_low_hz: float, f_high_hz: float, n: int) -> np.ndar
     Examples
     --------
     >>> fc = erb_centre_frequencies(20e3, 110e3, 40)
-    >>> fc[0], fc[-1]
+    >>> float(fc[0]), float(fc[-1])
     (20000.0, 110000.0)
     """
     if not 0 < f_low_hz < f_high_hz or n < 2:

@@ -26,7 +26,7 @@ def speed_of_sound(temperature_c: float = 20.0) -> float:
     t = float(temperature_c)
     if not np.isfinite(t) or t <= -273.15:
         raise InputError(f"temperature {temperature_c} degC is not physical")
-    return 331.3 * np.sqrt(1.0 + t / 273.15)
+    return float(331.3 * np.sqrt(1.0 + t / 273.15))
 
 
 def _edge_taper(n: int, taper_fraction: float) -> np.ndarray:

@@ -143,8 +143,9 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
 
         bar = tqdm(total=n_scenes, initial=n_scenes - len(todo), unit="scene", desc="simulate")
     # the existing files' entries are cheap to rebuild (scene drawing only)
+    pending = set(todo)
     for i in range(n_scenes):
-        if i not in set(todo):
+        if i not in pending:
             s = scene_seed(seed, i)
             entries[i] = dict(index=i, file=scene_path(out, i, fmt).name, seed=s,
                               truth=random_scene(s, empty=_is_empty(seed, i, empty_fraction), config=config).truth)

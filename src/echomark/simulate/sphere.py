@@ -15,7 +15,7 @@ def rigid_sphere_backscatter(ka, radius_m: float = 1.0) -> np.ndarray:
 
     Examples
     --------
-    >>> round(float(abs(rigid_sphere_backscatter(200.0))), 2)
+    >>> round(float(abs(rigid_sphere_backscatter(200.0)[0])), 2)
     0.5
     """
     ka = np.atleast_1d(np.asarray(ka, dtype=np.float64))

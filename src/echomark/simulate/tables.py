@@ -4,8 +4,8 @@ Iterated PO of a large dish over the whole band is too slow at scene time, so ea
 far-field backscatter amplitude f(freq, angle) is computed once (angle between the shape's axis
 and the direction to the sensor; rotational symmetry makes it the only angle) and cached as a
 small NPZ. At scene time it is interpolated and combined with the exact delays and spreading of
-each emitter-landmark-microphone path. ``validation/table_accuracy.py`` measures the error of
-that far-field synthesis against the direct near-field computation.
+each emitter-landmark-microphone path. ``validation/report.py`` (its ``table_rows``) measures
+the error of that synthesis against the direct near-field computation (docs/validation.md).
 """
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ _SOURCES: dict = {}
 
 
 def loaded_table_files() -> dict:
-    """{file name: path} of every table this process has used (``validation/bundle_tables.py``)."""
+    """{file name: path} of every table this process has used (``scripts/bundle_tables.py``)."""
     return dict(_SOURCES)
 
 
