@@ -37,15 +37,27 @@ def test_bundled_models_are_there_and_small():
         for f in ("model.onnx", "model.safetensors", "config.json"):
             assert (root / run / f).stat().st_size < 4e6
     cfg = json.loads((root / "classify" / "config.json").read_text())
-    assert cfg["task"] == "classify" and cfg["data_config"]["n_scenes"] >= 1000 and 0.05 < cfg["temperature"] < 20
+    assert cfg["task"] == "classify" and cfg["data_config"]["n_scenes"] >= 1000
+    # the decision rule it ships is the prior correction of its own training's class weights
+    w, off = np.array(cfg["class_weights"]), np.array(cfg["logit_offsets"])
+    assert cfg["decision"]["applied"] and np.allclose(off[w > 0], -np.log(w[w > 0]))
+    ori = json.loads((root / "orient" / "config.json").read_text())
+    assert ori["task"] == "orient" and ori["orientation_target"] == "unsigned"
+    # both trained on the same data, made by a recorded code version
+    assert ori["data_config"] == cfg["data_config"] and cfg["data_code_version"].startswith("0.")
 
 
 def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
     found_right_place, right_class, orient_err, false_alarms = 0, 0, [], 0
     for scene in scenes:
         t = scene.truth
-        found = det.detect(render(scene))
-        assert all(isinstance(lm, Landmark) and 0 <= lm.confidence <= 1 for lm in found)
+        res, found, extra = det.analyse(render(scene))
+        # each landmark's confidence is its candidate's calibrated probability of the class named
+        probs = extra["probabilities"]
+        for lm in found:
+            i = next(k for k, e in enumerate(extra["echoes"]) if e.range_m == lm.range_m and e.azimuth_deg == lm.azimuth_deg)
+            assert isinstance(lm, Landmark) and lm.confidence == pytest.approx(float(probs[i].max()), rel=1e-6)
+            assert det.class_names[int(probs[i].argmax())] == lm.class_name
         hit = _match(found, t)
         false_alarms += len(found) - (1 if hit else 0)
         if hit:

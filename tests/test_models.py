@@ -9,7 +9,10 @@ import torch  # noqa: E402  (the [test] extra installs torch==2.13.0, CPU)
 
 from echomark.cli import main  # noqa: E402
 from echomark.dataset import DatasetConfig, build_dataset, load_dataset  # noqa: E402
+from echomark.inference import OnnxModel  # noqa: E402
+from echomark.models.calibrate import fit_temperature, reliability  # noqa: E402
 from echomark.models.train import load_model  # noqa: E402
+from echomark.schema import EMPTY, N_CLASSES  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -86,13 +89,25 @@ def test_evaluate_writes_the_report(data, tmp_path, capsys):
     assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(rep_dir), "--split", "0"]) == 0
     rep = json.loads((rep_dir / "report.json").read_text())
     tr = load_dataset(data, split=0)
-    assert rep["n"] == len(tr["label"]) and 0 <= rep["accuracy"] <= 1
+    # the report's numbers, recomputed from the ONNX model's own outputs
+    model = OnnxModel(run)
+    out = model.predict(tr["cochleograms"])
+    y = tr["label"]
+    pred = (out["logits"] + model.offsets).argmax(1)
+    assert rep["n"] == len(y) and rep["accuracy"] == pytest.approx(np.mean(pred == y), abs=1e-12)
     cm = np.array(rep["confusion"])
-    assert cm.shape == (11, 11) and cm.sum() == rep["n"]
-    assert np.array_equal(cm.sum(axis=1), np.bincount(tr["label"], minlength=11))
-    assert rep["orientation_rmse_deg"] >= 0
-    assert 0 <= rep["ece"] <= 1 and rep["temperature"] == json.loads((run / "config.json").read_text())["temperature"]
+    assert cm.shape == (N_CLASSES, N_CLASSES) and np.trace(cm) == np.sum(pred == y)
+    assert np.array_equal(cm.sum(axis=1), np.bincount(y, minlength=N_CLASSES))
+    lm = y != EMPTY
+    rmse = np.sqrt(np.mean((out["orientation_deg"][lm] - tr["orientation_deg"][lm]) ** 2))  # the signed target
+    assert rep["orientation_rmse_deg"] == pytest.approx(rmse, rel=1e-5)
+    assert rep["ece"] == pytest.approx(reliability(model.probabilities(out["logits"]), y)["ece"], abs=1e-9)
+    assert rep["temperature"] == json.loads((run / "config.json").read_text())["temperature"]
     assert sum(b["n"] for b in rep["reliability"]) == rep["n"]
+    md = (rep_dir / "report.md").read_text()
+    assert "| class | orientation RMSE (deg) |" in md  # per class, in the report too
+    for name, value in rep["orientation_rmse_per_class"].items():
+        assert f"| {name} | {value:.2f} |" in md
     for f in ("report.md", "confusion.png", "orientation.png", "reliability.png"):
         assert (rep_dir / f).stat().st_size > 0
 
@@ -104,7 +119,13 @@ def test_svm_baseline_on_spectral_features(data, tmp_path, capsys):
     assert spectral_features(x).shape == (3, 160)
     assert main(["baseline", "--data", str(data), "--out", str(tmp_path)]) == 0
     rep = json.loads((tmp_path / "baseline.json").read_text())
-    assert rep["n_test"] > 0 and 0 <= rep["accuracy"] <= 1
+    te = load_dataset(data, split=2)["label"]
+    n_empty = int(np.sum(te == EMPTY))
+    assert rep["n_test"] == len(te)
+    # the overall accuracy is the support-weighted mean of the empty and dish accuracies
+    assert rep["accuracy"] == pytest.approx((n_empty * rep["empty_accuracy"] + (len(te) - n_empty)
+                                             * rep["dish_accuracy"]) / len(te), abs=1e-12)
+    assert rep["balanced_accuracy"] > 1.5 / len(np.unique(te))  # well above chance
     assert "SVM baseline: accuracy" in capsys.readouterr().out
 
 
@@ -116,12 +137,15 @@ def test_unsigned_orientation_target_is_recorded_and_scored(data, tmp_path):
     assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep"), "--split",
                  "0"]) == 0
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
-    # scored against |turn|; folding the prediction too (| |p| - |t| | <= |p - |t||) can only lower it
     assert rep["orientation_target"] == "unsigned"
-    assert 0 < rep["orientation_magnitude_rmse_deg"] <= rep["orientation_rmse_deg"] + 1e-9
     tr = load_dataset(data, split=0)
-    lm = tr["label"] < 10
-    assert rep["orientation_rmse_deg"] < 2 * np.sqrt(np.mean(tr["orientation_deg"][lm] ** 2))
+    lm = tr["label"] != EMPTY
+    p, t = OnnxModel(run).predict(tr["cochleograms"][lm])["orientation_deg"], tr["orientation_deg"][lm]
+    # scored against |turn|: the prediction against the magnitude, and (for every model) |p| against it
+    assert rep["orientation_rmse_deg"] == pytest.approx(np.sqrt(np.mean((p - np.abs(t)) ** 2)), rel=1e-5)
+    assert rep["orientation_magnitude_rmse_deg"] == pytest.approx(np.sqrt(np.mean((np.abs(p) - np.abs(t)) ** 2)),
+                                                                  rel=1e-5)
+    assert rep["orientation_rmse_deg"] < 2 * np.sqrt(np.mean(t**2))
 
 
 def test_calibrate_refits_the_decision_rule_with_onnx_only(data, tmp_path, capsys):
@@ -134,8 +158,14 @@ def test_calibrate_refits_the_decision_rule_with_onnx_only(data, tmp_path, capsy
     cfg = json.loads((run / "config.json").read_text())
     w, off = np.array(cfg["class_weights"]), np.array(cfg["logit_offsets"])
     assert cfg["decision"]["applied"] and np.allclose(off[w > 0], -np.log(w[w > 0])) and not off[w == 0].any()
-    assert 0.5 <= cfg["temperature"] <= 20 and cfg["calibrated_on"]["split"] == 1
+    # the temperature is the NLL minimiser over the validation split's corrected logits
+    va = load_dataset(data, split=1)
+    z = OnnxModel(run).predict(va["cochleograms"])["logits"] + off
+    assert cfg["temperature"] == pytest.approx(fit_temperature(z, va["label"]), rel=1e-6)
+    assert cfg["calibrated_on"] == dict(data=str(data), split=1, n=len(va["label"]))
     assert "prior correction applied" in capsys.readouterr().out
     assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep")]) == 0
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
-    assert rep["prior_correction"] and 0 <= rep["plain_argmax"]["accuracy"] <= 1
+    te = load_dataset(data, split=2)
+    plain = OnnxModel(run).predict(te["cochleograms"])["logits"].argmax(1) == te["label"]
+    assert rep["prior_correction"] and rep["plain_argmax"]["accuracy"] == pytest.approx(plain.mean(), abs=1e-12)
