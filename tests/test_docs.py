@@ -115,3 +115,21 @@ def test_the_readme_command_synopsis_matches_the_parser():
             mismatches.append(f"{name}: only in --help {sorted(options - documented)}, "
                               f"only in the README {sorted(documented - options)}")
     assert not mismatches, "\n".join(mismatches)
+
+
+def test_the_api_reference_builds_for_every_public_module(tmp_path):
+    import importlib.util
+    import warnings
+
+    spec = importlib.util.spec_from_file_location("api_docs", ROOT / "scripts" / "api_docs.py")
+    api_docs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(api_docs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a docstring pdoc cannot parse, or a broken import, fails here
+        modules = api_docs.build(tmp_path)
+    for name in ("echomark.frontend", "echomark.inference", "echomark.schema", "echomark.dsp.sidelobes",
+                 "echomark.sensor.pdm_file", "echomark.simulate.sigma_delta", "echomark.models.train"):
+        assert name in modules
+        page = tmp_path / (name.replace(".", "/") + ".html")
+        assert page.stat().st_size > 2000, name
+    assert "PeakConfig" in (tmp_path / "echomark/dsp/peaks.html").read_text()
