@@ -51,7 +51,17 @@ def test_classifier_learns_well_above_chance(data, tmp_path):
 
 
 def test_onnx_export_matches_torch_and_runs_without_it(data, tmp_path):
+    import warnings
+
     import onnxruntime as ort
+
+    from echomark.models.cnn import LandmarkCNN
+    from echomark.models.train import export_onnx
+
+    with warnings.catch_warnings(record=True) as caught:  # no deprecation notices the user cannot act on
+        warnings.simplefilter("always")
+        export_onnx(LandmarkCNN("classify", channels=(2, 2, 2), hidden=4), tmp_path / "tiny.onnx")
+    assert not [w for w in caught if issubclass(w.category, DeprecationWarning)], [str(w.message) for w in caught]
 
     run = tmp_path / "mt"
     assert main(["train", "--data", str(data), "--task", "multitask", "--out", str(run), "--epochs", "2",
@@ -75,6 +85,12 @@ def test_training_resumes_from_the_last_checkpoint(data, tmp_path, capsys):
     assert [int(r.split(",")[0]) for r in rows] == [0, 1, 2, 3]
     assert json.loads((run / "config.json").read_text())["epochs_run"] == 4
     capsys.readouterr()
+    # asked again for the same epochs: nothing to run, and it says so (not "best epoch x of 5")
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "4", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert " of 4 " in out and "no epoch left to run" in out
+    assert json.loads((run / "config.json").read_text())["epochs_run"] == 4
+    assert len((run / "log.csv").read_text().splitlines()) == 5
     assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5",
                  "--channels", "4,8,8", "--quiet"]) != 0  # another network cannot resume this one
     assert "channels = [16, 32, 64], not [4, 8, 8]" in capsys.readouterr().err
@@ -134,8 +150,13 @@ def test_unsigned_orientation_target_is_recorded_and_scored(data, tmp_path):
     assert main(["train", "--data", str(data), "--task", "orient", "--orientation", "unsigned", "--out", str(run),
                  "--epochs", "2", "--batch-size", "16", "--quiet"]) == 0
     assert json.loads((run / "config.json").read_text())["orientation_target"] == "unsigned"
-    assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep"), "--split",
-                 "0"]) == 0
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["evaluate", "--data", str(data), "--model", str(run), "--out", str(tmp_path / "rep"), "--split",
+                     "0"]) == 0
+    assert not [w for w in caught if "artists" in str(w.message)]  # the figure has its points and legend
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert rep["orientation_target"] == "unsigned"
     tr = load_dataset(data, split=0)
