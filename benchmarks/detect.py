@@ -13,6 +13,9 @@ the default so that the machine's noise hits them alike:
 * ``serial CNN``: the candidates classified in one batch on one core (``cnn_parallel=1``);
 * ``direct PSF``: the side-lobe test computing every pair's point spread instead of looking it
   up in the 2D fan's table;
+* ``drifting air``: the default detector, the recording's temperature 0.1 degC higher at every
+  call (a robot with a live thermometer): every call needs a new beamformer plan for its speed
+  of sound. The goal is at most twice the steady default.
 * ``--compare-model DIR``: another classifier (e.g. the wider network), same everything else.
 
 The goal is a median total <= 15 ms for the 2D grid on two cores, i.e. at least twice the rate
@@ -69,13 +72,14 @@ def time_once(det: Detector, path: Path, temperature_c: float, method: str) -> d
 
 
 def _variants(args) -> dict:
-    """name -> (detector, PDM decode method)."""
+    """name -> (detector, PDM decode method, degC added per call)."""
     default = Detector(args.model)
-    v = {"default": (default, "multistage"), "fir511": (default, "fir511"),
-         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage"),
-         "direct PSF": (Detector(args.model, psf_table=False), "multistage")}
+    v = {"default": (default, "multistage", 0.0), "fir511": (default, "fir511", 0.0),
+         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage", 0.0),
+         "direct PSF": (Detector(args.model, psf_table=False), "multistage", 0.0),
+         "drifting air": (Detector(args.model), "multistage", 0.1)}
     if args.compare_model:
-        v["compare model"] = (Detector(args.compare_model), "multistage")
+        v["compare model"] = (Detector(args.compare_model), "multistage", 0.0)
     return v
 
 
@@ -90,9 +94,10 @@ def main(argv=None) -> int:
     variants = _variants(args)
     with tempfile.TemporaryDirectory() as tmp:
         bins = make_bins(Path(tmp), args.scenes)
-        for det, method in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels
+        for det, method, _ in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels
             for p, tc in bins:
                 time_once(det, p, tc, method)
+        calls = 0
         api, per, cand = [], {name: {k: [] for k in STAGES} for name in variants}, []
         det = variants["default"][0]
         for _ in range(max(1, args.repeats // len(bins))):
@@ -101,8 +106,9 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 det.detect(p)
                 api.append(time.perf_counter() - t0)
-                for name, (d, method) in variants.items():
-                    t = time_once(d, p, tc, method)
+                calls += 1
+                for name, (d, method, drift_c) in variants.items():
+                    t = time_once(d, p, tc + drift_c * calls, method)
                     for k in STAGES:
                         per[name][k].append(t[k])
                     if name == "default":
@@ -118,6 +124,8 @@ def main(argv=None) -> int:
     print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>15.2f}" for name in rows))
     print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
+    print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "
+          "(goal <= 2)")
     write_results(args.out, dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
                                    runs=len(api), candidates=float(np.median(cand)), detect_api_ms=api_ms,
