@@ -82,7 +82,7 @@ def test_ts_dish_alone_and_bad_arguments(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["object"]["backplate"] is None and len(out["ts_db"]) == 2 and out["orders"] == 3
     assert main(["ts", "--dish-radius-mm", "10", "--cut", "1.5", "--freq-khz", "30:40:10"]) == 2
-    assert "cut factor" in capsys.readouterr().err
+    assert "--cut" in capsys.readouterr().err
     assert main(["ts", "--mesh", "/nonexistent.stl", "--freq-khz", "30:40:10"]) == 2
 
 

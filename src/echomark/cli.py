@@ -32,6 +32,46 @@ class _Help(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: {shown})"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error format: one line ``echomark: error: ...`` and exit 2."""
+
+    def error(self, message):
+        print(f"echomark: error: {message} (see `{self.prog} --help`)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _number(lo: float, hi: float, *, whole: bool = False, what: str = "a number"):
+    """An argparse type: a finite number (a whole one if ``whole``) within [lo, hi]."""
+    def parse(text: str):
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if not np.isfinite(v) or not lo <= v <= hi or (whole and not v.is_integer()):
+            kind = "a whole number" if whole else what
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind} within {lo:g}..{hi:g}")
+        return int(v) if whole else v
+    return parse
+
+
+def _grid(text: str) -> str:
+    from .dsp.grids import parse_grid
+
+    try:
+        parse_grid(text)
+    except EchomarkError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _scheduler(text: str) -> str:
+    if text.startswith("local:"):
+        _number(1, 256, whole=True)(text[6:])
+    elif not text or ":" not in text:
+        raise argparse.ArgumentTypeError(f"{text!r} is not local:K or a scheduler address HOST:PORT")
+    return text
+
+
 def _parse_call_hz(text: str) -> tuple[float, float]:
     try:
         a, b = (float(v) for v in text.split(":"))
@@ -54,16 +94,16 @@ def _parse_range_window(text: str) -> tuple[float, float]:
 
 def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None = "2d:181") -> None:
     """What a recording needs besides its samples, and how the front end images it."""
-    p.add_argument("--fs-hz", type=float, help="sample rate of .npy/.npz input (e.g. 450000)")
+    p.add_argument("--fs-hz", type=_number(1e3, 1e8), help="sample rate of .npy/.npz input (e.g. 450000)")
     p.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
     p.add_argument("--call-hz", type=_parse_call_hz, help="the call as a sweep F_START:F_END in Hz "
                    "(unset: the recording's own call, else the eRTIS 80000:25000)")
-    p.add_argument("--call-ms", type=float, help="the sweep's duration in ms (unset: 2.5)")
+    p.add_argument("--call-ms", type=_number(0.05, 20.0), help="the sweep's duration in ms (unset: 2.5)")
     p.add_argument("--call-shape", choices=["hyperbolic", "linear"], help="the sweep's shape (unset: hyperbolic)")
     p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
-    p.add_argument("--temperature-c", type=float,
+    p.add_argument("--temperature-c", type=_number(-60.0, 80.0),
                    help="air temperature in degC, which sets the speed of sound (unset: the file's, else 20)")
-    p.add_argument("--grid", default=grid_default, help="directions: 2d:N azimuth fan or 3d:N hemisphere"
+    p.add_argument("--grid", type=_grid, default=grid_default, help="directions: 2d:N azimuth fan or 3d:N hemisphere"
                    + ("" if grid_default else " (unset: 2d:181)"))
     p.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
                    help="ranges imaged, in metres")
@@ -114,9 +154,27 @@ def _process(args):
     return rec, result
 
 
+def _writable(out, *, folder: bool = False) -> Path:
+    """``out`` if it can be written: its folder (or, for a folder to create, its nearest existing
+    ancestor) exists and is writable. Checked before any work is done."""
+    import os
+
+    out = Path(out)
+    parent = out if folder else out.parent
+    while folder and not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.exists() or not parent.is_dir():
+        raise InputError("the folder to write into does not exist", "create it, or give another path", str(parent))
+    if not os.access(parent, os.W_OK):
+        raise InputError("cannot write into this folder (permission denied)", "give a writable path", str(parent))
+    if not folder and out.is_dir():
+        raise InputError("is a folder, not a file", "give a file name", str(out))
+    return out
+
+
 def _png_path(out) -> Path:
     """The path a PNG figure is written to (matplotlib adds .png to a name without a suffix)."""
-    out = Path(out)
+    out = _writable(out)
     if out.suffix == "":
         return out.with_suffix(".png")
     if out.suffix.lower() != ".png":
@@ -149,7 +207,7 @@ def cmd_image(args) -> int:
 
 
 def cmd_cochleogram(args) -> int:
-    out = Path(args.out)
+    out = _writable(args.out)
     if out.suffix.lower() not in (".npy", ".png"):
         raise InputError(f"unknown output type {out.suffix!r}", "use .png or .npy", str(out))
     _, result = _process(args)
@@ -175,9 +233,11 @@ def cmd_example(args) -> int:
 
     reflectors = [PointReflector(1.20, -30.0, 0.0, 0.02), PointReflector(2.00, 10.0, 0.0, 0.01),
                   PointReflector(3.10, 35.0, 0.0, 0.006)]
-    rec = point_reflector_recording(reflectors, noise_rms=0.005, seed=args.seed)
-    out = Path(args.out)
+    out = _writable(args.out)
     ext = out.suffix.lower()
+    if ext not in (".h5", ".bin", ".npy"):
+        raise InputError(f"unknown output type {ext!r}", "use .h5, .bin or .npy", str(out))
+    rec = point_reflector_recording(reflectors, noise_rms=0.005, seed=args.seed)
     if ext == ".h5":
         save_recording(out, rec)
     elif ext == ".bin":
@@ -197,8 +257,10 @@ def _parse_freq_khz(text: str) -> np.ndarray:
         a, b, c = (float(v) for v in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--freq-khz wants START:STOP:STEP in kHz (e.g. 20:80:1), got {text!r}") from None
-    if c <= 0 or b < a or a <= 0:
-        raise argparse.ArgumentTypeError(f"--freq-khz {text!r}: need 0 < START <= STOP and STEP > 0")
+    if not all(np.isfinite(v) for v in (a, b, c)) or c <= 0 or b < a or a <= 0 or b > 10000:
+        raise argparse.ArgumentTypeError(f"--freq-khz {text!r}: need 0 < START <= STOP <= 10000 and STEP > 0")
+    if (b - a) / c > 20000:
+        raise argparse.ArgumentTypeError(f"--freq-khz {text!r} asks for {(b - a) / c:.3g} frequencies: at most 20,000")
     return np.arange(a, b + 0.5 * c, c) * 1e3
 
 
@@ -222,6 +284,7 @@ def cmd_ts(args) -> int:
 def cmd_simulate(args) -> int:
     from .simulate.batch import simulate_dataset
 
+    _writable(args.out, folder=True)
     m = simulate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, workers=args.workers, fmt=args.format,
                          empty_fraction=args.empty_fraction, progress=not args.quiet, scheduler=args.scheduler)
     n_empty = sum(1 for s in m["scenes"] if s["truth"]["class_index"] < 0)
@@ -233,11 +296,11 @@ def cmd_dish(args) -> int:
     from .simulate.landmarks import Dish
 
     backplate = None if args.no_backplate else ("square" if args.square_plate else "disk")
-    dish = Dish(radius_m=args.radius_mm * 1e-3, cut=args.cut, backplate=backplate)
-    surf = dish.surface(element_m=args.element_mm * 1e-3)
-    out = Path(args.out)
+    out = _writable(args.out)
     if out.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise InputError(f"unknown mesh type {out.suffix!r}", "use .stl, .obj or .ply", str(out))
+    dish = Dish(radius_m=args.radius_mm * 1e-3, cut=args.cut, backplate=backplate)
+    surf = dish.surface(element_m=args.element_mm * 1e-3)
     surf.export(out)
     print(f"wrote {out}: dish R = {args.radius_mm} mm, cut {args.cut}, depth {dish.depth_m * 1e3:.1f} mm, opening "
           f"radius {dish.opening_radius_m * 1e3:.1f} mm, {surf.n_elements} triangles (millimetres)")
@@ -249,6 +312,7 @@ def cmd_dataset_build(args) -> int:
     from .schema import EMPTY
 
     cfg = DatasetConfig.from_file(args.config)
+    _writable(args.out)
     out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
     d = load_dataset(out)
     n_lm = int((d["label"] != EMPTY).sum())
@@ -272,6 +336,7 @@ def _int_triple(text: str) -> tuple:
 def cmd_train(args) -> int:
     from .models.train import train
 
+    _writable(args.out, folder=True)
     r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
@@ -303,6 +368,7 @@ def cmd_calibrate(args) -> int:
 def cmd_evaluate(args) -> int:
     from .models.evaluate import evaluate
 
+    _writable(args.out, folder=True)
     rep = evaluate(args.model, args.data, args.out, split=args.split)
     parts = [f"{rep['n']} cochleograms"]
     if "accuracy" in rep:
@@ -407,9 +473,9 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="echomark", description=__doc__, formatter_class=_Help)
+    p = _Parser(prog="echomark", description=__doc__, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     def command(name, help_text, func):
         c = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Help)
@@ -426,55 +492,60 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = command("cochleogram", "cochleogram (40 x 106) of the echo at a range and direction", cmd_cochleogram)
     _add_input(c)
-    c.add_argument("--range-m", dest="range_m_echo", type=float, required=True, help="echo range in metres")
-    c.add_argument("--azimuth-deg", type=float, required=True, help="echo azimuth in degrees (+ = left)")
-    c.add_argument("--elevation-deg", type=float, default=0.0, help="echo elevation in degrees (+ = up)")
+    c.add_argument("--range-m", dest="range_m_echo", type=_number(0.0, 50.0), required=True, help="echo range in metres")
+    c.add_argument("--azimuth-deg", type=_number(-180.0, 180.0), required=True, help="echo azimuth in degrees (+ = left)")
+    c.add_argument("--elevation-deg", type=_number(-90.0, 90.0), default=0.0, help="echo elevation in degrees (+ = up)")
     c.add_argument("--out", required=True, help="output .png (figure) or .npy (float32 array)")
 
     t = command("ts", "monostatic far-field target strength spectrum of a landmark (physical optics)", cmd_ts)
     what = t.add_mutually_exclusive_group(required=True)
-    what.add_argument("--dish-radius-mm", type=float, help="a dish landmark of this sphere radius")
-    what.add_argument("--sphere-radius-mm", type=float, help="a rigid sphere (also prints the exact modal series)")
+    what.add_argument("--dish-radius-mm", type=_number(1.0, 500.0), help="a dish landmark of this sphere radius")
+    what.add_argument("--sphere-radius-mm", type=_number(0.1, 500.0),
+                      help="a rigid sphere (also prints the exact modal series)")
     what.add_argument("--mesh", help="any mesh file trimesh reads (STL, OBJ, PLY)")
-    t.add_argument("--cut", type=float, default=0.66, help="dish cut factor")
+    t.add_argument("--cut", type=_number(0.05, 0.95), default=0.66, help="dish cut factor")
     t.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
     t.add_argument("--mesh-units", choices=["mm", "m"], default="mm", help="units of the --mesh file")
     t.add_argument("--freq-khz", type=_parse_freq_khz, required=True, help="START:STOP:STEP in kHz, e.g. 20:80:1")
-    t.add_argument("--incidence-deg", type=float, default=0.0, help="angle from the object's axis, about the vertical")
-    t.add_argument("--orders", type=int, help="reflection orders (unset: 3 for dishes, 1 otherwise)")
-    t.add_argument("--element-mm", type=float, default=1.5, help="mesh element size of a dish")
-    t.add_argument("--temperature-c", type=float, default=20.0, help="air temperature (speed of sound)")
+    t.add_argument("--incidence-deg", type=_number(-180.0, 180.0), default=0.0,
+                   help="angle from the object's axis, about the vertical")
+    t.add_argument("--orders", type=_number(1, 10, whole=True), help="reflection orders (unset: 3 for dishes, 1 otherwise)")
+    t.add_argument("--element-mm", type=_number(0.1, 20.0), default=1.5, help="mesh element size of a dish")
+    t.add_argument("--temperature-c", type=_number(-60.0, 80.0), default=20.0, help="air temperature (speed of sound)")
     t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
 
     m = command("simulate", "simulate scenes (a landmark on a tripod in a cluttered room) to files", cmd_simulate)
-    m.add_argument("--scenes", type=int, required=True, help="number of scenes")
+    m.add_argument("--scenes", type=_number(1, 10**7, whole=True), required=True, help="number of scenes")
     m.add_argument("--out", required=True, help="output folder (an interrupted run resumes there)")
-    m.add_argument("--seed", type=int, required=True, help="seed of the scenes (the same seed, the same files)")
-    m.add_argument("--workers", type=int, default=1, help="local worker processes")
+    m.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), required=True,
+                   help="seed of the scenes (the same seed, the same files)")
+    m.add_argument("--workers", type=_number(1, 256, whole=True), default=1, help="local worker processes")
     m.add_argument("--format", choices=["h5", "bin"], default="h5",
                    help="echomark HDF5 (truth inside) or vendor PDM .bin (truth in a .json beside it)")
-    m.add_argument("--empty-fraction", type=float, default=0.3, help="share of scenes with no landmark")
+    m.add_argument("--empty-fraction", type=_number(0.0, 1.0), default=0.3, help="share of scenes with no landmark")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
-    m.add_argument("--scheduler", help="Dask scheduler address, or local:K for a local cluster of K workers "
+    m.add_argument("--scheduler", type=_scheduler, help="Dask scheduler address, or local:K for a local cluster of K workers "
                                        "(one shard per worker)")
 
     d = command("dish", "write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing", cmd_dish)
-    d.add_argument("--radius-mm", type=float, required=True, help="sphere radius (the paper's classes: 10..55)")
-    d.add_argument("--cut", type=float, default=0.66, help="cut factor: the cap's depth over the sphere's diameter")
+    d.add_argument("--radius-mm", type=_number(1.0, 500.0), required=True,
+                   help="sphere radius (the paper's classes: 10..55)")
+    d.add_argument("--cut", type=_number(0.05, 0.95), default=0.66,
+                   help="cut factor: the cap's depth over the sphere's diameter")
     d.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
     d.add_argument("--square-plate", action="store_true", help="a square backplate instead of a round one")
-    d.add_argument("--element-mm", type=float, default=0.5, help="mesh resolution")
+    d.add_argument("--element-mm", type=_number(0.05, 20.0), default=0.5, help="mesh resolution")
     d.add_argument("--out", required=True, help="output mesh (.stl, .obj or .ply)")
 
     ds = sub.add_parser("dataset", help="datasets of labelled cochleograms", formatter_class=_Help)
-    dsub = ds.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND")
+    dsub = ds.add_subparsers(dest="dataset_command", required=True, metavar="SUBCOMMAND", parser_class=_Parser)
     b = dsub.add_parser("build", help="simulate scenes, run the front end, label and store every echo's cochleogram",
                         formatter_class=_Help)
     b.add_argument("--config", required=True,
                    help="a preset (paper: the paper's composition; small: CI-sized; ood: the out-of-distribution "
                         "test set) or a JSON file with the same keys (see echomark/dataset/presets)")
     b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
-    b.add_argument("--workers", type=int, default=1, help="local worker processes")
+    b.add_argument("--workers", type=_number(1, 256, whole=True), default=1, help="local worker processes")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_dataset_build)
 
@@ -483,22 +554,25 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--task", choices=["classify", "orient", "multitask"], required=True,
                     help="classify: 10 dishes + empty; orient: the orientation of dishes; multitask: both heads")
     tr.add_argument("--out", required=True, help="run folder (an interrupted run resumes from last.safetensors)")
-    tr.add_argument("--epochs", type=int, default=100, help="at most this many epochs in all (over resumes)")
-    tr.add_argument("--patience", type=int, default=20, help="stop after this many epochs without a better "
+    tr.add_argument("--epochs", type=_number(1, 100000, whole=True), default=100, help="at most this many epochs in all (over resumes)")
+    tr.add_argument("--patience", type=_number(1, 100000, whole=True), default=20, help="stop after this many epochs without a better "
                                                              "validation loss")
-    tr.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate")
-    tr.add_argument("--batch-size", type=int, default=128, help="cochleograms per step (use 16 on tiny data)")
-    tr.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batch order")
+    tr.add_argument("--lr", type=_number(1e-8, 0.5), default=1e-3, help="Adam's learning rate")
+    tr.add_argument("--batch-size", type=_number(2, 65536, whole=True), default=128,
+                    help="cochleograms per step (use 16 on tiny data)")
+    tr.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), default=0,
+                    help="seed of the initial weights and the batch order")
     tr.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                     help="bf16 autocast where the CPU has native bfloat16 (auto), or force one")
-    tr.add_argument("--time-limit-min", type=float, help="stop after the epoch that passes this many minutes")
+    tr.add_argument("--time-limit-min", type=_number(0.01, 1e6), help="stop after the epoch that passes this many minutes")
     tr.add_argument("--orientation", choices=["signed", "unsigned"], default="signed",
                     help="regress the turn (signed, the paper's target) or its magnitude |turn| (what one echo "
                          "can tell; the bundled model's)")
     tr.add_argument("--channels", type=_int_triple, default=(16, 32, 64),
                     help="widths of the three convolutional layers, e.g. 8,16,32")
-    tr.add_argument("--hidden", type=int, default=128, help="width of the hidden fully connected layer")
-    tr.add_argument("--orientation-weight", type=float, default=1.0,
+    tr.add_argument("--hidden", type=_number(1, 65536, whole=True), default=128,
+                    help="width of the hidden fully connected layer")
+    tr.add_argument("--orientation-weight", type=_number(0.0, 1e6), default=1.0,
                     help="multitask: weight of the orientation loss against the cross-entropy")
     tr.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
@@ -529,21 +603,21 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("files", nargs="+", help="recordings: .bin (vendor PDM), .h5 (echomark), .npy/.npz")
     dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (unset: the bundled models)")
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
-    dt.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
+    dt.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
     _add_sensor_options(dt, grid_default=None)
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
 
     dm = command("demo", "simulate a cluttered room with a random landmark, detect it, print truth beside "
                          "detection, save a figure", cmd_demo)
-    dm.add_argument("--seed", type=int, help="scene seed (unset: a random one, printed)")
+    dm.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), help="scene seed (unset: a random one, printed)")
     dm.add_argument("--out", default="echomark-demo.png", help="figure path")
     dm.add_argument("--model", help="model folder (unset: the bundled models)")
-    dm.add_argument("--min-confidence", type=float, default=0.5, help="below it a detection is marked low confidence")
+    dm.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
 
     x = command("example", "write an example recording of three point reflectors (.h5, .bin or .npy)", cmd_example)
     x.add_argument("out", help="output file: .h5, .bin or .npy")
-    x.add_argument("--seed", type=int, default=0, help="seed of the noise")
+    x.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), default=0, help="seed of the noise")
     return p
 
 
@@ -560,7 +634,10 @@ def _kernels_cached() -> bool:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or a refused option (2, its error line printed)
+        return int(exc.code or 0)
     if args.command in _COMPILING and not _kernels_cached():
         print("echomark: compiling the signal-processing kernels once for this install (20-40 s; cached after)",
               file=sys.stderr)

@@ -88,6 +88,8 @@ class FrontEndResult:
     _band: tuple = field(repr=False)  # DelayAndSum.prepare() output
     _plan: _Plan = field(repr=False)
     _weights: np.ndarray | None = field(repr=False)
+    #: why the recording gave no echoes without being looked at (e.g. every channel dead), else None
+    no_echoes_because: str | None = None
 
     def steer(self, azimuth_deg, elevation_deg=0.0) -> np.ndarray:
         """The matched-filtered, band-limited, beamformed signal toward one or more directions.
@@ -180,6 +182,7 @@ class FrontEndResult:
             "dead_channels": list(self.health.dead),
             "clipped_channels": list(self.health.clipped),
             "excluded_channels": list(self.excluded_channels),
+            **({"no_echoes_because": self.no_echoes_because} if self.no_echoes_because else {}),
         }
 
 
@@ -333,7 +336,8 @@ class FrontEnd:
         last = int(np.floor(min(2 * self.range_max_m / c, last_time) * fe + 1e-9))
         if last <= first:
             raise InputError(f"a recording of {n_samples} samples ({n_samples / fs * 1e3:.1f} ms) does not reach "
-                             f"range_min_m = {self.range_min_m} m", "record longer or lower range_min_m")
+                             f"range_min_m = {self.range_min_m} m with a {n_call / fs * 1e3:.2g} ms call",
+                             "record longer, or lower the range window (--range-window-m / range_min_m)")
         idx = np.arange(first, last + 1)
         plan = _Plan(n_samples, c, n_used, n_fft, das, mf, idx * c / (2 * fe), idx)
         if len(self._plans) >= 16:  # a live thermometer: keep the latest few speeds, not all
@@ -357,15 +361,30 @@ class FrontEnd:
 
         ``timings``, if given, receives the seconds spent in each stage (for ``benchmarks/``).
         """
-        lap = stage_timer(timings)
         rec = recording if isinstance(recording, Recording) else Recording(recording, self.fs_hz, self.geometry,
                                                                           self.call)
+        try:
+            return self._process(rec, timings)
+        except InputError as exc:
+            if exc.source is None and rec.source is not None:  # say which recording it was
+                raise InputError(exc.problem, exc.fix, rec.source) from None
+            raise
+
+    def _process(self, rec: Recording, timings: dict | None) -> FrontEndResult:
+        lap = stage_timer(timings)
         if rec.n_channels != self.geometry.n_channels:
             raise InputError(f"recording has {rec.n_channels} channels, the front end's layout "
-                             f"{self.geometry.n_channels}", source=rec.source)
+                             f"{self.geometry.n_channels}", "use the layout the recording was made with (--layout)",
+                             rec.source)
         if not same_rate(rec.fs_hz, self.fs_hz):
-            raise InputError(f"recording at {rec.fs_hz} Hz, front end at {self.fs_hz} Hz", source=rec.source)
+            raise InputError(f"recording at {rec.fs_hz} Hz, front end at {self.fs_hz} Hz",
+                             "build the front end for the recording (FrontEnd.for_recording)", rec.source)
         health = check_channels(rec.signals)
+        enabled = set(np.flatnonzero(self.geometry.enabled).tolist())
+        # a recording whose every channel is dead (silent, constant or DC) has no echoes: whatever
+        # peaks it shows are the filters' transients. Clipped channels still time real echoes (a
+        # saturated echo keeps its arrival) and are only reported.
+        dead_all = enabled <= set(health.dead)
         weights, excluded = None, ()
         if self.exclude_bad_channels and health.bad:
             excluded = tuple(k for k in health.bad if self.geometry.enabled[k])
@@ -397,9 +416,12 @@ class FrontEnd:
             cand = tuple(a[keep][: peaks.max_echoes] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
                                  peak_range_m=peaks.peak_range_m, noise_floor=noise)
+        because = None
+        if dead_all:
+            echoes, because = [], f"every channel is dead ({health.describe()}): no signal to find echoes in"
         lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
-                              self, band, plan, weights)
+                              self, band, plan, weights, because)
 
     @cached_property
     def point_spread_model(self) -> PointSpread:

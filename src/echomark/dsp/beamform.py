@@ -132,7 +132,8 @@ class DelayAndSum:
                  band_hz: tuple[float, float], speed_of_sound_m_s: float):
         lo, hi = band_hz
         if not 0 <= lo < hi <= fs_hz / 2:
-            raise InputError(f"band {lo:.0f}-{hi:.0f} Hz is not within 0..fs/2")
+            raise InputError(f"band {lo:.0f}-{hi:.0f} Hz is not within 0..fs/2",
+                             f"give band_hz as (lo, hi) with 0 <= lo < hi <= {fs_hz / 2:.0f} Hz, e.g. (20000, 85000)")
         df = fs_hz / n_fft
         k0, k1 = int(np.ceil(lo / df)), int(np.floor(hi / df)) + 1
         self.geometry = geometry
@@ -164,14 +165,16 @@ class DelayAndSum:
         x = np.asarray(band_spectra)
         if x.shape != (self.n_bins, self.geometry.n_channels):
             raise InputError(f"band spectra must have shape (bins, channels) = {(self.n_bins, self.geometry.n_channels)}, "
-                             f"got {x.shape}")
+                             f"got {x.shape}", "pass the spectra of every channel of the geometry over the bins, "
+                             "e.g. np.fft.rfft(signals, n_fft)[:, beamformer.bins].T")
         if self.channels.size != self.geometry.n_channels:
             x = x[:, self.channels]
         scale = 1.0 / self.channels.size
         if channel_weights is not None:
             w = np.asarray(channel_weights, np.float32)[self.channels]
             if not w.any():
-                raise InputError("every enabled channel has zero weight")
+                raise InputError("every enabled channel has zero weight",
+                                 "give at least one enabled channel a weight of 1, or pass channel_weights=None")
             x = x * w
             scale = 1.0 / float(w.sum())
         return np.ascontiguousarray(x.real, np.float32), np.ascontiguousarray(x.imag, np.float32), scale
@@ -187,7 +190,8 @@ class DelayAndSum:
         if channel_weights is not None:
             w = np.asarray(channel_weights, np.float32)[self.channels]
             if not w.any():
-                raise InputError("every enabled channel has zero weight")
+                raise InputError("every enabled channel has zero weight",
+                                 "give at least one enabled channel a weight of 1, or pass channel_weights=None")
             scale = 1.0 / float(w.sum())
         xr, xi = _filter_split(spectra, self.bins.start, np.asarray(transfer, np.complex64), self.channels, w)
         return xr, xi, scale
@@ -215,7 +219,8 @@ class DelayAndSum:
             first = 0
         else:
             if fold < self.n_bins:
-                raise InputError(f"cannot fold {self.n_bins} bins into {fold}")
+                raise InputError(f"cannot fold {self.n_bins} bins into {fold}",
+                                 f"give fold >= {self.n_bins}, e.g. n_fft = {self.n_fft}")
             out = np.empty((len(self.directions), fold), np.complex64)
             first = self.bins.start % fold
         _das_band(xr, xi, self._z0r, self._z0i, self._sr, self._si, np.float32(scale), out, first,

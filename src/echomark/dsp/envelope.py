@@ -35,7 +35,9 @@ class EnvelopeConfig:
         for name, lo, hi in (("band_margin_hz", 0.0, 50e3), ("cutoff_hz", 10.0, 20e3)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
-                raise InputError(f"EnvelopeConfig.{name} must be a number within {lo:g}..{hi:g} Hz, got {v!r}")
+                raise InputError(f"EnvelopeConfig.{name} must be a number within {lo:g}..{hi:g} Hz, got {v!r}",
+                                 f"give {name} in Hz within {lo:g}..{hi:g}, e.g. the default "
+                                 f"{getattr(type(self), name):g}")
 
 
 def fold_band(band_spectra: np.ndarray, first_bin: int, length: int) -> np.ndarray:

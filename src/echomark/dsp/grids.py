@@ -106,7 +106,8 @@ def fan_2d(n: int = 181, *, azimuth_min_deg: float = -90.0, azimuth_max_deg: flo
     [-90.0, 0.0, 90.0]
     """
     if n < 2:
-        raise InputError(f"a 2D fan needs at least 2 directions, got {n}")
+        raise InputError(f"a 2D fan needs at least 2 directions, got {n}",
+                         "use --grid 2d:N with N >= 2, e.g. 2d:181 (or 3d:N with N >= 10)")
     az = np.linspace(azimuth_min_deg, azimuth_max_deg, n)
     return Directions(az, np.full(n, float(elevation_deg)), "2d", float(az[1] - az[0]))
 
@@ -119,7 +120,8 @@ def hemisphere_3d(n: int = 1000) -> Directions:
     golden angle. Every direction represents 2 pi / n steradians.
     """
     if n < 10:
-        raise InputError(f"a 3D grid needs at least 10 directions, got {n}")
+        raise InputError(f"a 3D grid needs at least 10 directions, got {n}",
+                         "use --grid 3d:N with N >= 10, e.g. 3d:1000 (or 2d:N with N >= 2)")
     i = np.arange(n)
     x = (i + 0.5) / n
     psi = i * np.pi * (3.0 - np.sqrt(5.0))

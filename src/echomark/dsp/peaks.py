@@ -33,7 +33,8 @@ def _number(cls_name: str, name: str, value, lo: float, hi: float, *, whole: boo
         (not odd or int(value) % 2 == 1)
     if not ok:
         kind = "an odd whole number" if odd else "a whole number" if whole else "a number"
-        raise InputError(f"{cls_name}.{name} must be {kind} within {lo:g}..{hi:g}, got {value!r}")
+        raise InputError(f"{cls_name}.{name} must be {kind} within {lo:g}..{hi:g}, got {value!r}",
+                         f"set {name} to {kind} from {lo:g} to {hi:g}, or leave it at its default")
     return int(value) if whole else float(value)
 
 
@@ -41,10 +42,10 @@ def _number(cls_name: str, name: str, value, lo: float, hi: float, *, whole: boo
 class SmoothingConfig:
     """Median + Gaussian smoothing of the energyscape (see :func:`smooth_energyscape`).
 
-    >>> SmoothingConfig(median_bins=4)
+    >>> SmoothingConfig(median_bins=4)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    echomark.errors.InputError: SmoothingConfig.median_bins must be an odd whole number within 1..101, got 4
+    echomark.errors.InputError: SmoothingConfig.median_bins must be an odd whole number within 1..101, got 4 (...)
     """
 
     median_bins: int = 5

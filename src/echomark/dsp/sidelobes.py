@@ -69,11 +69,13 @@ class SidelobeConfig:
 
     def __post_init__(self):
         if self.rule not in ("psf", "level"):
-            raise InputError(f"SidelobeConfig.rule must be 'psf' or 'level', got {self.rule!r}")
+            raise InputError(f"SidelobeConfig.rule must be 'psf' or 'level', got {self.rule!r}",
+                             "use rule='psf' (point-spread test, the default) or rule='level'")
         for name, hi in (("margin_db", 40.0), ("level_db", 60.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not 0 <= v <= hi:
-                raise InputError(f"SidelobeConfig.{name} must be a number within 0..{hi:g} dB, got {v!r}")
+                raise InputError(f"SidelobeConfig.{name} must be a number within 0..{hi:g} dB, got {v!r}",
+                                 f"give {name} in dB within 0..{hi:g}, e.g. the default {getattr(type(self), name):g}")
         object.__setattr__(self, "table", bool(self.table))
 
 

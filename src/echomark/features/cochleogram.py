@@ -97,9 +97,12 @@ def cochleograms(windows, *, fs_hz: float, config: CochleogramConfig = Cochleogr
     """Cochleograms (B, n_filters, n_frames) of several windows (B, window_samples), filtered in parallel."""
     x = np.asarray(windows)
     if x.ndim != 2 or x.shape[1] != config.window_samples:
-        raise InputError(f"cochleogram windows must have shape (B, {config.window_samples}), got {x.shape}")
+        raise InputError(f"cochleogram windows must have shape (B, {config.window_samples}), got {x.shape}",
+                         f"stack windows of exactly {config.window_samples} samples as rows of a 2-D array, "
+                         "or use a config whose window_samples matches")
     if not np.all(np.isfinite(x)):
-        raise InputError("cochleogram window contains NaN or Inf")
+        raise InputError("cochleogram window contains NaN or Inf",
+                         "replace the non-finite samples or leave that window out")
     # each window scaled to a peak of 1 before float32 filtering: the image is relative to its own
     # maximum anyway, and this keeps squared filter outputs far from float32's under- and overflow
     peak = np.abs(x).max(axis=1, keepdims=True) if len(x) else np.ones((0, 1))
@@ -140,5 +143,7 @@ def cochleogram(window, *, fs_hz: float, config: CochleogramConfig = Cochleogram
     """
     x = np.asarray(window)
     if x.shape != (config.window_samples,):
-        raise InputError(f"cochleogram window must have {config.window_samples} samples, got shape {x.shape}")
+        raise InputError(f"cochleogram window must have {config.window_samples} samples, got shape {x.shape}",
+                         f"pass a 1-D window of {config.window_samples} samples, or a config whose window_samples "
+                         "matches; use cochleograms() for several")
     return cochleograms(x[None], fs_hz=fs_hz, config=config, bank=bank)[0]

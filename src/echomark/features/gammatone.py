@@ -49,7 +49,8 @@ def erb_centre_frequencies(f_low_hz: float, f_high_hz: float, n: int) -> np.ndar
     (20000.0, 110000.0)
     """
     if not 0 < f_low_hz < f_high_hz or n < 2:
-        raise InputError(f"need 0 < f_low < f_high and n >= 2, got {f_low_hz}, {f_high_hz}, {n}")
+        raise InputError(f"need 0 < f_low < f_high and n >= 2, got {f_low_hz}, {f_high_hz}, {n}",
+                         "give 0 < f_low_hz < f_high_hz and n >= 2, e.g. 20000, 110000 and 40")
     fc = erb_rate_inverse(np.linspace(erb_rate(f_low_hz), erb_rate(f_high_hz), n))
     fc[0], fc[-1] = f_low_hz, f_high_hz  # exact ends despite rounding
     return fc
@@ -175,7 +176,10 @@ class GammatoneBank:
 
     def __post_init__(self):
         if self.f_high_hz >= self.fs_hz / 2:
-            raise InputError(f"highest centre frequency {self.f_high_hz} Hz is not below Nyquist ({self.fs_hz / 2} Hz)")
+            raise InputError(f"highest centre frequency {self.f_high_hz} Hz is not below Nyquist "
+                             f"({self.fs_hz / 2} Hz)",
+                             f"give f_high_hz below {self.fs_hz / 2:g} Hz, e.g. 110000 at fs_hz 450000, "
+                             "or raise fs_hz")
 
     @cached_property
     def centre_frequencies_hz(self) -> np.ndarray:
@@ -200,7 +204,8 @@ class GammatoneBank:
         """Filter a 1-D signal through every filter (from rest): (n_filters, n)."""
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 1:
-            raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}")
+            raise InputError(f"gammatone filtering takes a 1-D signal, got shape {x.shape}",
+                             "pass one signal as a 1-D array; use filter_many for signals (B, n)")
         return _bank_filter(np.ascontiguousarray(x), self._coef)
 
     def half_overlap_frame_energy(self, x, *, hop: int, weights, dtype=np.float64) -> np.ndarray:
@@ -213,16 +218,18 @@ class GammatoneBank:
         """
         dtype = np.dtype(dtype)
         if dtype not in (np.float32, np.float64):
-            raise InputError(f"dtype must be float32 or float64, got {dtype}")
+            raise InputError(f"dtype must be float32 or float64, got {dtype}", "pass dtype=np.float32 or np.float64")
         x = np.ascontiguousarray(x, dtype=dtype)
         w = np.asarray(weights, dtype=dtype)
         if x.ndim != 2 or w.shape != (2 * hop,):
-            raise InputError(f"need signals (B, n) and 2 * hop weights, got {x.shape} and {w.shape}")
+            raise InputError(f"need signals (B, n) and 2 * hop weights, got {x.shape} and {w.shape}",
+                             f"pass x as a 2-D array (B, n) and weights of length 2 * hop = {2 * hop}")
         return _bank_half_frame_energy(x, self._coef.astype(dtype, copy=False), int(hop), w)
 
     def filter_many(self, x) -> np.ndarray:
         """Filter several signals (B, n), in parallel: (B, n_filters, n)."""
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2:
-            raise InputError(f"filter_many takes signals of shape (B, n), got {x.shape}")
+            raise InputError(f"filter_many takes signals of shape (B, n), got {x.shape}",
+                             "pass signals as rows of a 2-D array; use filter for a single 1-D signal")
         return _bank_filter_many(np.ascontiguousarray(x), self._coef)

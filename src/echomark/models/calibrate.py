@@ -131,7 +131,8 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
         raise InputError(f"a {model.task!r} run has no classifier to calibrate", "give a classify or multitask run",
                          str(run))
     if prior_correction not in PRIOR_CORRECTION:
-        raise InputError(f"prior correction must be one of {PRIOR_CORRECTION}, got {prior_correction!r}")
+        raise InputError(f"prior correction must be one of {PRIOR_CORRECTION}, got {prior_correction!r}",
+                         "use --prior-correction auto, on or off (prior_correction='auto' is the default)")
     d = load_dataset(data_path, split=split)
     if len(d["label"]) == 0:
         raise InputError(f"split {split} of the dataset is empty", "build a larger dataset", str(data_path))
@@ -148,7 +149,8 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
     try:
         offsets, decision = choose_offsets(z, d["label"], weights, prior_correction)
     except ValueError as exc:
-        raise InputError(str(exc)) from None
+        raise InputError(str(exc), "give one non-negative class weight per class in the run's config.json "
+                         "class_weights, or retrain the run") from None
     new = dict(logit_offsets=offsets.tolist(), decision=decision,
                temperature=fit_temperature(z + offsets, d["label"]),
                calibrated_on=dict(data=str(data_path), split=int(split), n=int(len(d["label"]))))

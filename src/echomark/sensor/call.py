@@ -11,6 +11,11 @@ import numpy as np
 from ..errors import InputError
 from ..schema import same_rate
 
+#: air temperatures (degC) a sensor works in; outside them a temperature is an input error
+AIR_TEMPERATURE_C = (-60.0, 80.0)
+#: a call's duration, ms: at least a few periods of its lowest frequency, at most a whole record
+CALL_MS_RANGE = (0.05, 20.0)
+
 #: The eRTIS default call: 2.5 ms hyperbolic down-sweep 80 -> 25 kHz, 10 % Hann taper at each end.
 DEFAULT_CALL = dict(f_start_hz=80e3, f_end_hz=25e3, duration_s=2.5e-3, shape="hyperbolic", taper_fraction=0.1)
 
@@ -23,9 +28,13 @@ def speed_of_sound(temperature_c: float = 20.0) -> float:
     >>> round(speed_of_sound(20.0), 1)
     343.2
     """
-    t = float(temperature_c)
-    if not np.isfinite(t) or t <= -273.15:
-        raise InputError(f"temperature {temperature_c} degC is not physical")
+    try:
+        t = float(temperature_c)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not np.isfinite(t) or not AIR_TEMPERATURE_C[0] <= t <= AIR_TEMPERATURE_C[1]:
+        raise InputError(f"air temperature {temperature_c} degC is outside {AIR_TEMPERATURE_C[0]:g}.."
+                         f"{AIR_TEMPERATURE_C[1]:g} degC", "give the air temperature in degC (--temperature-c), e.g. 20")
     return float(331.3 * np.sqrt(1.0 + t / 273.15))
 
 
@@ -73,15 +82,17 @@ def fm_sweep(
     """
     for name, v in (("f_start_hz", f_start_hz), ("f_end_hz", f_end_hz), ("duration_s", duration_s), ("fs_hz", fs_hz)):
         if not np.isfinite(v) or v <= 0:
-            raise InputError(f"{name} must be positive, got {v}")
+            raise InputError(f"{name} must be positive, got {v}", "e.g. an 80 -> 25 kHz sweep of 2.5 ms at 450 kHz")
     nyq = fs_hz / 2
     if max(f_start_hz, f_end_hz) >= nyq:
-        raise InputError(f"sweep reaches {max(f_start_hz, f_end_hz):.0f} Hz, at or above Nyquist ({nyq:.0f} Hz)")
+        raise InputError(f"sweep reaches {max(f_start_hz, f_end_hz):.0f} Hz, at or above Nyquist ({nyq:.0f} Hz)",
+                         "lower the sweep's frequencies (--call-hz) or check the sample rate (--fs-hz)")
     if not 0 <= taper_fraction <= 0.5:
-        raise InputError(f"taper_fraction must be within [0, 0.5], got {taper_fraction}")
+        raise InputError(f"taper_fraction must be within [0, 0.5], got {taper_fraction}", "the eRTIS call uses 0.1")
     n = int(round(duration_s * fs_hz))
     if n < 2:
-        raise InputError(f"a {duration_s * 1e3:.3f} ms call at {fs_hz:.0f} Hz has fewer than two samples")
+        raise InputError(f"a {duration_s * 1e3:.3f} ms call at {fs_hz:.0f} Hz has fewer than two samples",
+                         "give a longer call (--call-ms 2.5)")
     t = np.arange(n) / fs_hz
     f0, f1, T = float(f_start_hz), float(f_end_hz), float(duration_s)
     if shape == "linear":
@@ -115,11 +126,12 @@ class Call:
     def __post_init__(self):
         s = np.asarray(self.samples, dtype=np.float64)
         if s.ndim != 1 or s.size < 2 or not np.all(np.isfinite(s)) or not np.any(s):
-            raise InputError("a call must be a finite, non-zero 1-D array of at least two samples")
+            raise InputError("a call must be a finite, non-zero 1-D array of at least two samples",
+                             "give the emitted call's samples")
         if not 0 < self.f_low_hz < self.f_high_hz <= self.fs_hz / 2:
             raise InputError(
-                f"call band {self.f_low_hz:.0f}-{self.f_high_hz:.0f} Hz is not within (0, fs/2 = {self.fs_hz / 2:.0f}]"
-            )
+                f"call band {self.f_low_hz:.0f}-{self.f_high_hz:.0f} Hz is not within (0, fs/2 = {self.fs_hz / 2:.0f}]",
+                "a sweep needs two different frequencies below the Nyquist frequency (--call-hz 80000:25000)")
         s.setflags(write=False)
         object.__setattr__(self, "samples", s)
 
@@ -150,7 +162,7 @@ class Call:
         if desc.get("kind") == "sweep":
             return cls.sweep(fs_hz=fs_hz, **{k: desc[k] for k in DEFAULT_CALL})
         if samples is None:
-            raise InputError("a measured call needs its samples")
+            raise InputError("a measured call needs its samples", "the recording's call/samples are missing: re-save it")
         return cls(np.asarray(samples), fs_hz, float(desc["f_low_hz"]), float(desc["f_high_hz"]), dict(desc))
 
 
@@ -180,7 +192,8 @@ def load_call(path, *, fs_hz: float | None = None, band_hz: tuple[float, float] 
         elif ext == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 if "call" not in z:
-                    raise InputError("NPZ call file needs an array named 'call'", source=str(path))
+                    raise InputError("NPZ call file needs an array named 'call'", "save it with np.savez(path, call=..., "
+                                     "fs_hz=...)", str(path))
                 samples = z["call"]
                 if "fs_hz" in z:
                     fs_hz = float(z["fs_hz"])
@@ -192,15 +205,19 @@ def load_call(path, *, fs_hz: float | None = None, band_hz: tuple[float, float] 
             samples = samples.astype(np.float64)
         else:
             raise InputError(f"unknown call file type {ext!r}", "use .npy, .npz or .wav", str(path))
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:
         if isinstance(exc, InputError):
             raise
-        raise InputError(f"cannot read call file: {exc}", source=str(path)) from None
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)[:200]
+        raise InputError(f"cannot read the call file ({why})",
+                         "give a measured call as a 1-D .npy, an .npz with 'call' and 'fs_hz', or a .wav",
+                         str(path)) from None
     if fs_hz is None:
         raise InputError("the sample rate of a .npy call is unknown", "pass fs_hz", str(path))
     samples = np.asarray(samples, dtype=np.float64).squeeze()
     if samples.ndim != 1 or samples.size < 2 or not np.all(np.isfinite(samples)) or not samples.any():
-        raise InputError("the call must be a finite, non-zero 1-D array", source=str(path))
+        raise InputError("the call must be a finite, non-zero 1-D array",
+                         "save the emitted call's samples as one 1-D array", str(path))
     lo, hi = band_hz if band_hz is not None else _estimate_band(samples, fs_hz)
     desc = dict(kind="measured", source=str(path), f_low_hz=float(lo), f_high_hz=float(hi))
     return Call(samples, float(fs_hz), float(lo), float(hi), desc)
@@ -229,9 +246,13 @@ def call_from_options(*, fs_hz: float, call_hz: tuple[float, float] | None = Non
         return call
     if call_hz is None and call_ms is None and call_shape is None:
         return None
-    if call_ms is not None and not (np.isfinite(call_ms) and call_ms > 0):
-        raise InputError(f"the call's duration must be positive, got {call_ms} ms", "e.g. --call-ms 2.5")
+    if call_ms is not None and not (np.isfinite(call_ms) and CALL_MS_RANGE[0] <= call_ms <= CALL_MS_RANGE[1]):
+        raise InputError(f"--call-ms {call_ms}: the call's duration must be {CALL_MS_RANGE[0]:g}..{CALL_MS_RANGE[1]:g} ms",
+                         "e.g. --call-ms 2.5 (the eRTIS default)")
     f0, f1 = call_hz if call_hz is not None else (DEFAULT_CALL["f_start_hz"], DEFAULT_CALL["f_end_hz"])
+    if not (np.isfinite(f0) and np.isfinite(f1) and 0 < f0 < fs_hz / 2 and 0 < f1 < fs_hz / 2) or f0 == f1:
+        raise InputError(f"--call-hz {f0:g}:{f1:g}: a sweep needs two different frequencies between 0 and the "
+                         f"Nyquist frequency ({fs_hz / 2:.0f} Hz)", "e.g. --call-hz 80000:25000 (the eRTIS call)")
     duration_s = DEFAULT_CALL["duration_s"] if call_ms is None else call_ms * 1e-3
     return Call.sweep(f_start_hz=f0, f_end_hz=f1, duration_s=duration_s, fs_hz=fs_hz,
                       shape=call_shape or DEFAULT_CALL["shape"], taper_fraction=DEFAULT_CALL["taper_fraction"])

@@ -51,13 +51,26 @@ class ArrayGeometry:
                 "give one row of x, y, z in metres per microphone",
             )
         if not np.all(np.isfinite(pos)):
-            raise InputError("microphone positions contain NaN or Inf")
+            raise InputError("microphone positions contain NaN or Inf", "give every microphone's x, y, z in metres")
         enabled = np.ones(pos.shape[0], bool) if self.enabled is None else np.asarray(self.enabled, bool)
         if enabled.shape != (pos.shape[0],):
-            raise InputError(f"'enabled' must have one flag per microphone ({pos.shape[0]}), got {enabled.shape}")
+            raise InputError(f"'enabled' must have one flag per microphone ({pos.shape[0]}), got {enabled.shape}",
+                             "give one 1/0 flag per microphone")
         if not enabled.any():
             raise InputError("every microphone is disabled", "enable at least one channel")
         emitter = np.asarray(self.emitter_m, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(emitter)):
+            raise InputError("the emitter position contains NaN or Inf", "give the emitter's x, y, z in metres")
+        live = pos[enabled]
+        # an array with no aperture cannot steer (every direction looks alike: confident nonsense);
+        # one wider than a room is a layout in the wrong units
+        aperture = float(np.max(np.ptp(live, axis=0))) if len(live) > 1 else 0.0
+        if len(live) > 1 and aperture < 1e-3:
+            raise InputError(f"the enabled microphones span {aperture * 1e3:.3g} mm: the array has no aperture",
+                             "give each microphone its own position (x, y, z in metres; a layout CSV in mm)")
+        if aperture > 10.0 or np.max(np.abs(pos)) > 100.0 or np.max(np.abs(emitter)) > 100.0:
+            raise InputError(f"microphone positions span {aperture:.3g} m: not an in-air array's centimetres",
+                             "give positions in metres (a layout CSV in millimetres: x_mm, y_mm, z_mm)")
         pos.setflags(write=False)
         enabled.setflags(write=False)
         emitter.setflags(write=False)
@@ -110,8 +123,17 @@ class ArrayGeometry:
         try:
             text = path.read_text()
         except OSError as exc:
-            raise InputError(f"cannot read layout file: {exc.strerror}", source=str(path)) from None
-        return cls._parse_csv(text, source=str(path), name=name or path.stem)
+            raise InputError(f"cannot read layout file: {exc.strerror}",
+                             "give a layout CSV (channel,x_mm,y_mm,z_mm) or ertis-v3d1", str(path)) from None
+        except UnicodeDecodeError:
+            raise InputError("the layout file is not text", "give a layout CSV (channel,x_mm,y_mm,z_mm)",
+                             str(path)) from None
+        try:
+            return cls._parse_csv(text, source=str(path), name=name or str(path))
+        except InputError as exc:
+            if exc.source is None:
+                raise InputError(exc.problem, exc.fix, str(path)) from None
+            raise
 
     @classmethod
     def _parse_csv(cls, text: str, *, source: str, name: str) -> "ArrayGeometry":
@@ -122,7 +144,8 @@ class ArrayGeometry:
         cols = [c.strip() for c in (reader.fieldnames or [])]
         reader.fieldnames = cols
         if "channel" not in cols:
-            raise InputError(f"layout CSV needs a 'channel' column, found {cols}", source=source)
+            raise InputError(f"layout CSV needs a 'channel' column, found {cols}",
+                             "the header must be channel,x_mm,y_mm,z_mm or channel,col0_mm,col1_mm", source)
         vendor = {"col0_mm", "col1_mm"} <= set(cols)
         explicit = bool({"x_mm", "y_mm", "z_mm"} & set(cols))
         if not (vendor or explicit):
@@ -142,7 +165,8 @@ class ArrayGeometry:
                 en = str(row.get("enabled", "1")).strip().lower() not in ("0", "false", "no")
                 rows.append((ch, xyz, en))
         except (TypeError, ValueError) as exc:
-            raise InputError(f"layout CSV has a malformed row: {exc}", source=source) from None
+            raise InputError(f"layout CSV has a malformed row: {exc}", "every row needs a channel number and "
+                             "its coordinates in mm", source) from None
         channels = sorted(r[0] for r in rows)
         if channels != list(range(len(rows))):
             raise InputError(

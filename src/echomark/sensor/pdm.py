@@ -348,7 +348,8 @@ def decode_pdm(words, *, n_channels: int = N_BITS, method: str = "multistage", s
     method = _check_method(method)
     words = _check_words(words, source)
     if not 1 <= n_channels <= N_BITS:
-        raise InputError(f"n_channels must be within 1..32, got {n_channels}")
+        raise InputError(f"n_channels must be within 1..32, got {n_channels}",
+                         "a PDM word carries 32 microphones: give a layout of at most 32", source)
     if method == "multistage":
         return _cic_fir_decimate_words(np.ascontiguousarray(words), n_channels, _stage2_kernel_taps())
     bits = unpack_bits(words, n_channels)

@@ -34,9 +34,11 @@ MAX_FILE_BYTES = 256 * 1024 * 1024
 def _check_words(words, source: str | None) -> np.ndarray:
     words = np.asarray(words)
     if words.dtype.kind not in "ui" or words.dtype.itemsize != 4:
-        raise InputError(f"PDM words must be 32-bit unsigned integers, got dtype {words.dtype}", source=source)
+        raise InputError(f"PDM words must be 32-bit unsigned integers, got dtype {words.dtype}",
+                         "give the raw uint32 words the sensor sent", source)
     if words.ndim != 1:
-        raise InputError(f"PDM words must be a 1-D array, got shape {words.shape}", source=source)
+        raise InputError(f"PDM words must be a 1-D array, got shape {words.shape}", "give the words as one sequence",
+                         source)
     if words.size == 0:
         raise InputError("the recording is empty (0 PDM words)", "check that the measurement was saved", source)
     if words.size % WORD_BLOCK:
@@ -53,7 +55,8 @@ def encode_pdm(bits) -> np.ndarray:
     """Pack 1-bit streams (C, T) of 0/1 (C <= 32) into PDM words (T,), channel ``k`` in bit ``k``."""
     bits = np.asarray(bits)
     if bits.ndim != 2 or bits.shape[0] > N_BITS:
-        raise InputError(f"bits must have shape (channels <= 32, T), got {bits.shape}")
+        raise InputError(f"bits must have shape (channels <= 32, T), got {bits.shape}",
+                         "give one row of 0/1 samples per microphone")
     full = np.zeros((bits.shape[1], N_BITS), np.uint8)
     full[:, : bits.shape[0]] = bits.T != 0
     return np.packbits(full, axis=1, bitorder="little").view("<u4").ravel()
@@ -63,7 +66,8 @@ def parse_serial_frame(words, *, source: str | None = None) -> tuple[int, np.nda
     """Split a serial frame (header, index, words, footer) into ``(index, words)``."""
     w = np.asarray(words).astype("<u4", copy=False)
     if w.size < 3 or int(w[0]) != SERIAL_HEADER:
-        raise InputError(f"not a serial frame: first word is not the header 0x{SERIAL_HEADER:08X}", source=source)
+        raise InputError(f"not a serial frame: first word is not the header 0x{SERIAL_HEADER:08X}",
+                         "give a whole frame as the sensor sends it (header, index, words, footer)", source)
     if int(w[-1]) != SERIAL_FOOTER:
         raise InputError(
             f"serial frame has no footer 0x{SERIAL_FOOTER:08X}: the frame is truncated",
@@ -91,13 +95,13 @@ def read_pdm_file(path) -> tuple[np.ndarray, int | None]:
                              "give one measurement per file", str(path))
         raw = path.read_bytes()
     except OSError as exc:
-        raise InputError(f"cannot read file: {exc.strerror}", source=str(path)) from None
+        raise InputError(f"cannot read file: {exc.strerror}", "check the path and its permissions", str(path)) from None
     if len(raw) == 0:
         raise InputError("file is empty", "the measurement was not written", str(path))
     if len(raw) % 4:
         raise InputError(
             f"file size {len(raw)} bytes is not a whole number of 32-bit words: the file is truncated",
-            source=str(path),
+            f"copy the whole measurement ({DEFAULT_WORDS * 4} bytes by default)", str(path),
         )
     words = np.frombuffer(raw, dtype="<u4")
     if words.size >= 3 and int(words[0]) == SERIAL_HEADER and (words.size - 3) % WORD_BLOCK == 0:

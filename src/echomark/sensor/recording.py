@@ -25,12 +25,17 @@ import numpy as np
 
 from ..errors import InputError
 from ..schema import same_rate
-from .call import Call, speed_of_sound
+from .call import AIR_TEMPERATURE_C, DEFAULT_CALL, Call, speed_of_sound
 from .geometry import ArrayGeometry, ertis_v3d1
 from .pdm import PCM_FS_HZ, decode_pdm, read_pdm_file
 
 FORMAT_NAME = "echomark-recording"
 FORMAT_VERSION = 1
+#: sample rates a recording may have (the eRTIS: 450 kHz)
+MIN_FS_HZ, MAX_FS_HZ = 1e3, 1e8
+#: at most this many samples in one recording (a default measurement has 32 x 16384 = 524,288):
+#: sizes are checked before anything is allocated
+MAX_SAMPLES = 2**28
 
 
 @dataclass(frozen=True)
@@ -150,7 +155,19 @@ class Recording:
         src = self.source
         x = np.asarray(self.signals)
         if x.dtype.kind not in "fiu":
-            raise InputError(f"signals must be numeric, got dtype {x.dtype}", source=src)
+            raise InputError(f"signals must be real numeric samples, got dtype {x.dtype}",
+                             "store float32 (or integer) samples, one row per microphone", src)
+        fs = self.fs_hz
+        if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)) or not np.isfinite(fs) \
+                or not MIN_FS_HZ <= fs <= MAX_FS_HZ:
+            raise InputError(f"sample rate {fs!r} Hz is not one a microphone array records at",
+                             f"pass the recording's rate with --fs-hz / fs_hz= ({MIN_FS_HZ:.0f}..{MAX_FS_HZ:.0f} Hz; "
+                             "the eRTIS: 450000)", src)
+        t = self.temperature_c
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)) or not np.isfinite(t) \
+                or not AIR_TEMPERATURE_C[0] <= t <= AIR_TEMPERATURE_C[1]:
+            raise InputError(f"air temperature {t!r} degC is outside {AIR_TEMPERATURE_C[0]:g}..{AIR_TEMPERATURE_C[1]:g} degC",
+                             "give the air's temperature in degC with --temperature-c / temperature_c=", src)
         if x.ndim != 2:
             raise InputError(
                 f"signals must have shape (channels, samples), got {x.shape}",
@@ -164,13 +181,15 @@ class Recording:
                 src,
             )
         if x.shape[1] < 64:
-            raise InputError(f"only {x.shape[1]} samples per channel: the recording is truncated", source=src)
-        if not np.isfinite(self.fs_hz) or self.fs_hz <= 0:
-            raise InputError(f"sample rate must be positive, got {self.fs_hz}", source=src)
+            raise InputError(f"only {x.shape[1]} samples per channel: the recording is truncated",
+                             "record or save the whole measurement (16384 samples at 450 kHz by default)", src)
+        if x.dtype.kind == "f" and x.dtype != np.float32:
+            with np.errstate(over="ignore"):
+                x = x.astype(np.float32)  # what is processed: values beyond float32 become Inf, refused below
         if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
             bad = np.unique(np.nonzero(~np.isfinite(x))[0])
-            raise InputError(f"signals contain NaN or Inf (channels {bad.tolist()[:10]})",
-                             "repair or drop the recording", src)
+            raise InputError(f"signals contain NaN or Inf, or values beyond float32 (channels {bad.tolist()[:10]})",
+                             "repair or drop the recording (samples are expected within +/-1 full scale)", src)
         if x.shape[0] != self.geometry.n_channels:
             raise InputError(
                 f"{x.shape[0]} channels but the layout {self.geometry.name!r} has {self.geometry.n_channels} microphones",
@@ -181,10 +200,16 @@ class Recording:
             x = x.astype(np.float32) / float(np.iinfo(x.dtype).max)
         object.__setattr__(self, "signals", np.ascontiguousarray(x, dtype=np.float32))
         object.__setattr__(self, "fs_hz", float(self.fs_hz))
+        object.__setattr__(self, "temperature_c", float(self.temperature_c))
         if self.call is None:
+            if self.fs_hz <= 2 * DEFAULT_CALL["f_start_hz"]:
+                raise InputError(f"at {self.fs_hz:.0f} Hz the default call (25-80 kHz) is above the Nyquist frequency",
+                                 "pass the true rate with --fs-hz (450000 for the eRTIS), or the call with "
+                                 "--call-hz / --call-file", src)
             object.__setattr__(self, "call", Call.default(self.fs_hz))
         elif not same_rate(self.call.fs_hz, self.fs_hz):
-            raise InputError(f"call sampled at {self.call.fs_hz} Hz, recording at {self.fs_hz} Hz", source=src)
+            raise InputError(f"call sampled at {self.call.fs_hz} Hz, recording at {self.fs_hz} Hz",
+                             "give the call at the recording's rate", src)
 
     @property
     def n_channels(self) -> int:
@@ -248,34 +273,147 @@ def save_recording(path, rec: Recording, *, compression: str | None = "gzip") ->
     tmp.replace(path)
 
 
+def _h5_array(node, name: str, src: str, *, max_size: int, kinds: str = "fiub") -> np.ndarray:
+    """A dataset of the file read safely: a dataset (not a group), self-contained (no external or
+    virtual storage: those would read other files), of a numeric dtype, not larger than
+    ``max_size`` elements, checked before anything is read."""
+    import h5py
+
+    obj = node.get(name)
+    if obj is None:
+        raise InputError(f"echomark recording lacks {name!r}", "the file is damaged or incomplete: re-save it", src)
+    if not isinstance(obj, h5py.Dataset):
+        raise InputError(f"{name!r} is a {type(obj).__name__}, not an array", "the file is damaged: re-save it", src)
+    if obj.external or obj.is_virtual:
+        raise InputError(f"{name!r} is stored outside the file (external or virtual storage)",
+                         "echomark reads self-contained recordings only: re-save it with save_recording", src)
+    if obj.dtype.kind not in kinds:
+        raise InputError(f"{name!r} holds {obj.dtype} values, not numbers", "the file is damaged: re-save it", src)
+    if obj.size > max_size:
+        raise InputError(f"{name!r} has shape {obj.shape}: more than {max_size} values",
+                         "give one measurement per file", src)
+    return obj[()]
+
+
+def _h5_number(attrs, name: str, src: str, default=None) -> float:
+    v = attrs.get(name, default)
+    try:
+        v = np.asarray(v)
+        if v.shape != () or v.dtype.kind not in "fiu":
+            raise ValueError
+        return float(v)
+    except (TypeError, ValueError):
+        raise InputError(f"attribute {name!r} is {attrs.get(name)!r}, not a number",
+                         "the file is damaged: re-save it with save_recording", src) from None
+
+
+def _h5_json(text, what: str, src: str, kind=dict):
+    try:
+        v = json.loads(text)
+    except (TypeError, ValueError):
+        raise InputError(f"the {what} is not valid JSON", "the file is damaged: re-save it with save_recording",
+                         src) from None
+    if kind is not None and not isinstance(v, kind):
+        raise InputError(f"the {what} is a {type(v).__name__}, not an object", "the file is damaged: re-save it", src)
+    return v
+
+
 def _read_h5(path: Path) -> Recording:
     import h5py
 
+    src = str(path)
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(f"not a readable HDF5 file ({exc})", "is the file complete?", str(path)) from None
-    with f:
-        if f.attrs.get("format") != FORMAT_NAME:
-            raise InputError("HDF5 file is not an echomark recording (no format attribute)",
-                             "write recordings with echomark.sensor.save_recording", str(path))
-        if int(f.attrs.get("format_version", 0)) > FORMAT_VERSION:
-            raise InputError(f"recording format version {f.attrs['format_version']} is newer than this echomark",
-                             "upgrade echomark", str(path))
-        try:
+        raise InputError(f"not a readable HDF5 file ({str(exc)[:120]})", "is the file complete?", src) from None
+    try:
+        with f:
+            if f.attrs.get("format") != FORMAT_NAME:
+                raise InputError("HDF5 file is not an echomark recording (no format attribute)",
+                                 "write recordings with echomark.sensor.save_recording", src)
+            version = _h5_number(f.attrs, "format_version", src, 0)
+            if version > FORMAT_VERSION:
+                raise InputError(f"recording format version {version:g} is newer than this echomark",
+                                 "upgrade echomark", src)
+            signals = _h5_array(f, "signals", src, max_size=MAX_SAMPLES)
             sig = f["signals"]
-            signals = sig[()]
-            fs = float(sig.attrs["fs_hz"])
-            temperature = float(sig.attrs.get("temperature_c", 20.0))
-            geometry = ArrayGeometry(f["geometry/positions_m"][()], f["geometry/enabled"][()],
-                                     f["geometry/emitter_m"][()], str(f["geometry"].attrs.get("name", "custom")))
-            desc = json.loads(f["call"].attrs["description"])
-            call = Call.from_description(desc, fs, f["call/samples"][()])
-            prov = {k: json.loads(v) for k, v in f["provenance"].attrs.items() if k != "echomark_version"}
-            prov["echomark_version"] = str(f["provenance"].attrs.get("echomark_version", "?"))
-        except KeyError as exc:
-            raise InputError(f"echomark recording lacks {exc}", "the file is damaged or incomplete", str(path)) from None
-    return Recording(signals, fs, geometry, call, temperature, prov, str(path))
+            fs = _h5_number(sig.attrs, "fs_hz", src)
+            temperature = _h5_number(sig.attrs, "temperature_c", src, 20.0)
+            g = f.get("geometry")
+            if not isinstance(g, h5py.Group):
+                raise InputError("echomark recording lacks its geometry", "the file is damaged: re-save it", src)
+            geometry = ArrayGeometry(_h5_array(g, "positions_m", src, max_size=3 * 4096, kinds="fiu"),
+                                     _h5_array(g, "enabled", src, max_size=4096),
+                                     _h5_array(g, "emitter_m", src, max_size=3, kinds="fiu"),
+                                     str(g.attrs.get("name", "custom")))
+            c = f.get("call")
+            if not isinstance(c, h5py.Group) or "description" not in c.attrs:
+                raise InputError("echomark recording lacks its call", "the file is damaged: re-save it", src)
+            desc = _h5_json(c.attrs["description"], "call description", src)
+            call = Call.from_description(desc, fs, _h5_array(c, "samples", src, max_size=10**7, kinds="fiu"))
+            prov_group = f.get("provenance")
+            prov = {}
+            if isinstance(prov_group, h5py.Group):
+                prov = {k: _h5_json(v, f"provenance attribute {k!r}", src, kind=None)
+                        for k, v in prov_group.attrs.items() if k != "echomark_version"}
+                prov["echomark_version"] = str(prov_group.attrs.get("echomark_version", "?"))
+    except InputError as exc:
+        if exc.source is None:
+            raise InputError(exc.problem, exc.fix, src) from None
+        raise
+    except (OSError, KeyError, TypeError, ValueError) as exc:  # h5py's own errors for a damaged file
+        raise InputError(f"the recording cannot be read ({type(exc).__name__}: {str(exc)[:120]})",
+                         "the file is damaged or incomplete: re-save or re-copy it", src) from None
+    return Recording(signals, fs, geometry, call, temperature, prov, src)
+
+
+def _npy_header(fh, src: str):
+    """(shape, dtype) of a .npy stream, checked before its data is read."""
+    try:
+        fmt = np.lib.format
+        version = fmt.read_magic(fh)
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, fortran, dtype = read(fh, max_header_size=10000)
+    except (ValueError, OSError, EOFError) as exc:
+        raise InputError(f"not a NumPy array file ({str(exc)[:120]})",
+                         "save the recording with numpy.save (a (channels, samples) float array)", src) from None
+    size = int(np.prod(shape, dtype=np.float64))
+    if size > MAX_SAMPLES:
+        raise InputError(f"the array's header asks for shape {shape}: more than {MAX_SAMPLES} samples",
+                         "give one measurement per file", src)
+    return shape, dtype
+
+
+def _load_npy(path: Path, src: str) -> np.ndarray:
+    with open(path, "rb") as fh:
+        shape, dtype = _npy_header(fh, src)
+    return np.load(path, allow_pickle=False)
+
+
+def _load_npz(path: Path, src: str, fs_hz):
+    import zipfile
+
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(f"not a readable .npz file ({str(exc)[:120]})", "save it with numpy.savez(signals=..., "
+                         "fs_hz=...)", src) from None
+    with z:
+        keys = list(z.keys())
+        key = "signals" if "signals" in keys else (keys[0] if len(keys) == 1 else None)
+        if key is None:
+            raise InputError(f"NPZ holds {keys}; cannot tell which is the recording", "name the array 'signals'", src)
+        for k in {key, "fs_hz"} & set(keys):
+            with z.zip.open(f"{k}.npy") as fh:
+                _npy_header(fh, src)
+        arr = z[key]
+        if fs_hz is None and "fs_hz" in keys:
+            v = z["fs_hz"]
+            if v.shape != () or v.dtype.kind not in "fiu":
+                raise InputError(f"fs_hz in the file is {v.dtype} of shape {v.shape}, not a number",
+                                 "store the sample rate as one number (np.savez(..., fs_hz=450e3)) or pass --fs-hz", src)
+            fs_hz = float(v)
+    return arr, fs_hz
 
 
 def load_recording(
@@ -299,11 +437,14 @@ def load_recording(
     path = Path(path)
     src = str(path)
     if not path.exists():
-        raise InputError("file not found", source=src)
+        raise InputError("file not found", "check the path", src)
+    if not path.is_file():
+        raise InputError("not a regular file", "give a recording file (.bin, .h5, .npy or .npz)", src)
     ext = path.suffix.lower()
     if ext == ".bin":
         if fs_hz is not None and not same_rate(fs_hz, PCM_FS_HZ):
-            raise InputError(f"a .bin decodes to {PCM_FS_HZ:.0f} Hz; --fs-hz {fs_hz} does not apply", source=src)
+            raise InputError(f"a .bin decodes to {PCM_FS_HZ:.0f} Hz; --fs-hz {fs_hz} does not apply",
+                             "leave --fs-hz out for .bin files", src)
         words, index = read_pdm_file(path)
         geometry = geometry or ertis_v3d1()
         pcm = decode_pdm(words, n_channels=geometry.n_channels, source=src)
@@ -314,7 +455,8 @@ def load_recording(
     if ext in (".h5", ".hdf5"):
         rec = _read_h5(path)
         if fs_hz is not None and not same_rate(fs_hz, rec.fs_hz):
-            raise InputError(f"file says fs = {rec.fs_hz} Hz but --fs-hz {fs_hz} was given", source=src)
+            raise InputError(f"file says fs = {rec.fs_hz} Hz but --fs-hz {fs_hz} was given",
+                             "leave --fs-hz out: the .h5 file records its rate", src)
         if geometry is not None or call is not None or temperature_c is not None:
             rec = Recording(rec.signals, rec.fs_hz, geometry or rec.geometry, call or rec.call,
                             rec.temperature_c if temperature_c is None else temperature_c, rec.provenance, src)
@@ -322,22 +464,14 @@ def load_recording(
     if ext in (".npy", ".npz"):
         try:
             if ext == ".npy":
-                arr = np.load(path, allow_pickle=False)
+                arr = _load_npy(path, src)
             else:
-                with np.load(path, allow_pickle=False) as z:
-                    keys = list(z.keys())
-                    key = "signals" if "signals" in keys else (keys[0] if len(keys) == 1 else None)
-                    if key is None:
-                        raise InputError(f"NPZ holds {keys}; cannot tell which is the recording",
-                                         "name the array 'signals'", src)
-                    arr = z[key]
-                    if fs_hz is None and "fs_hz" in keys:
-                        fs_hz = float(z["fs_hz"])
+                arr, fs_hz = _load_npz(path, src, fs_hz)
         except InputError:
             raise
         except (ValueError, OSError, EOFError) as exc:
-            raise InputError(f"not a readable NumPy file ({exc})", "is the file complete? object arrays are refused",
-                             src) from None
+            raise InputError(f"not a readable NumPy file ({str(exc)[:120]})",
+                             "is the file complete? object arrays are refused", src) from None
         if fs_hz is None:
             raise InputError("the sample rate of a NumPy recording is unknown", "pass --fs-hz (e.g. --fs-hz 450000)", src)
         return Recording(arr, fs_hz, geometry or ertis_v3d1(), call, 20.0 if temperature_c is None else temperature_c,

@@ -52,21 +52,28 @@ class Dish:
 
     def __post_init__(self):
         if not (np.isfinite(self.radius_m) and self.radius_m > 0):
-            raise InputError(f"dish radius must be positive, got {self.radius_m} m")
+            raise InputError(f"dish radius must be positive, got {self.radius_m} m",
+                             "give radius_m > 0 in metres (--radius-mm in mm), e.g. 0.025; the paper's are 10-55 mm")
         if not 0 < self.cut <= 1:
             raise InputError(f"cut factor must be within (0, 1], got {self.cut}", "0.66 is the paper's")
         for name in ("shell_thickness_m", "rim_taper_m", "plate_thickness_m"):
             if getattr(self, name) < 0:
-                raise InputError(f"{name} must not be negative, got {getattr(self, name)}")
+                raise InputError(f"{name} must not be negative, got {getattr(self, name)}",
+                                 f"give {name} >= 0 in metres, e.g. 0.002 (2 mm)")
         if self.shell_thickness_m <= 0:
-            raise InputError("shell_thickness_m must be positive")
+            raise InputError("shell_thickness_m must be positive",
+                             "give shell_thickness_m > 0, e.g. 0.0015 (1.5 mm, the default)")
         if self.backplate not in (None, "disk", "square"):
-            raise InputError(f"backplate must be 'disk', 'square' or None, got {self.backplate!r}")
+            raise InputError(f"backplate must be 'disk', 'square' or None, got {self.backplate!r}",
+                             "use backplate='disk' (default), 'square' (--square-plate) or None (--no-backplate)")
         if self.plate_size_m is not None and self.plate_size_m <= self.outer_radius_m:
             raise InputError(f"plate_size_m {self.plate_size_m} does not reach beyond the dish "
-                             f"({self.outer_radius_m:.4f} m)")
+                             f"({self.outer_radius_m:.4f} m)",
+                             f"give plate_size_m above {self.outer_radius_m:.4f} m, or None (opening radius + 10 mm)")
         if self.rim_taper_m >= self.depth_m:
-            raise InputError(f"rim taper {self.rim_taper_m} m is deeper than the dish ({self.depth_m:.4f} m)")
+            raise InputError(f"rim taper {self.rim_taper_m} m is deeper than the dish ({self.depth_m:.4f} m)",
+                             f"give rim_taper_m below {self.depth_m:.4f} m, or a larger radius_m (--radius-mm) "
+                             "or cut (--cut)")
 
     @classmethod
     def paper(cls, radius_mm: float, **kw) -> "Dish":
@@ -106,7 +113,8 @@ class Dish:
     def surface(self, *, element_m: float = 1.0e-3) -> Surface:
         """Triangle mesh (local frame), parts INTERIOR, RIM, SHELL, PLATE_FRONT, PLATE_EDGE, PLATE_BACK."""
         if element_m <= 0:
-            raise InputError("element size must be positive")
+            raise InputError("element size must be positive",
+                             "give element_m > 0 in metres (--element-mm in mm), e.g. 0.0005")
         R, t, alpha = self.radius_m, self.shell_thickness_m, self.opening_half_angle_rad
         xc = self.sphere_centre_x_m
         centre = np.array([xc, 0.0, 0.0])

@@ -195,7 +195,8 @@ class Scatterer:
         self.part = np.asarray(self.part, dtype=np.int64)
         n = self.areas.size
         if self.centroids.shape != (n, 3) or self.normals.shape != (n, 3) or self.part.shape != (n,):
-            raise InputError("scatterer arrays disagree in length")
+            raise InputError("scatterer arrays disagree in length",
+                             "give centroids (N, 3), normals (N, 3), areas (N,) and part (N,) for the same N elements")
         self.element_size_m = float(np.sqrt(np.median(self.areas)) * 1.5)
 
     @classmethod
@@ -230,7 +231,8 @@ class Scatterer:
         ``p_inc`` may hold B incident fields as columns (one coupling kernel serves them all).
         """
         if orders < 1:
-            raise InputError(f"orders must be at least 1, got {orders}")
+            raise InputError(f"orders must be at least 1, got {orders}",
+                             "give orders >= 1 (--orders): 1 for a single reflection, 3 for dishes")
         total = 2.0 * np.asarray(p_inc, dtype=np.complex128)
         for cav in self.cavities:
             idx = cav.index

@@ -75,7 +75,8 @@ def point_reflector_recording(reflectors, *, geometry: ArrayGeometry | None = No
     delays, amps = [], []
     for r in reflectors:
         if r.range_m <= 0:
-            raise InputError(f"reflector range must be positive, got {r.range_m}")
+            raise InputError(f"reflector range must be positive, got {r.range_m}",
+                             "give each PointReflector a range_m in metres above 0, e.g. 2.0")
         p = r.position_m
         path = np.linalg.norm(p - geometry.emitter_m) + np.linalg.norm(geometry.positions_m - p, axis=1)
         delays.append(path / c)

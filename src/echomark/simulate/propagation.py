@@ -35,13 +35,16 @@ def absorption_db_per_m(f_hz, *, temperature_c: float = 20.0, humidity_pct: floa
     4.66
     """
     if not 0 <= humidity_pct <= 100:
-        raise InputError(f"relative humidity must be within 0-100 %, got {humidity_pct}")
+        raise InputError(f"relative humidity must be within 0-100 %, got {humidity_pct}",
+                         "give humidity_pct in percent within 0-100, e.g. 50 (not a fraction)")
     if pressure_kpa <= 0:
-        raise InputError(f"pressure must be positive, got {pressure_kpa} kPa")
+        raise InputError(f"pressure must be positive, got {pressure_kpa} kPa",
+                         "give pressure_kpa in kPa above 0, e.g. 101.325 (sea level)")
     f = np.asarray(f_hz, dtype=np.float64)
     T = temperature_c + 273.15
     if T <= 0:
-        raise InputError(f"temperature {temperature_c} degC is not physical")
+        raise InputError(f"temperature {temperature_c} degC is not physical",
+                         "give temperature_c (--temperature-c) in degC above -273.15, e.g. 20")
     pr = pressure_kpa / REFERENCE_PRESSURE_KPA
     psat_rel = 10 ** (-6.8346 * (TRIPLE_POINT_K / T) ** 1.261 + 4.6151)
     h = humidity_pct * psat_rel / pr  # molar concentration of water vapour, %
@@ -66,7 +69,8 @@ def propagation_factor(f_hz, distance_m, *, temperature_c: float = 20.0, humidit
     f = np.asarray(f_hz, dtype=np.float64)
     d = np.asarray(distance_m, dtype=np.float64)
     if np.any(d <= 0):
-        raise InputError("path lengths must be positive")
+        raise InputError("path lengths must be positive",
+                         "give every distance_m in metres above 0 (no point on the emitter or a microphone)")
     c = speed_of_sound(temperature_c)
     alpha = absorption_db_per_m(f, temperature_c=temperature_c, humidity_pct=humidity_pct, pressure_kpa=pressure_kpa)
     out = np.exp(-2j * np.pi * f * d / c) * 10 ** (-alpha * d / 20)

@@ -70,9 +70,11 @@ class SensorModel:
 
     def __post_init__(self):
         if self.emitter_radius_m <= 0 or self.mic_port_radius_m < 0:
-            raise InputError("emitter radius must be positive and the microphone port radius not negative")
+            raise InputError("emitter radius must be positive and the microphone port radius not negative",
+                             "give emitter_radius_m > 0, e.g. 0.005, and mic_port_radius_m >= 0 (0 = omnidirectional)")
         if self.n_samples < 1024:
-            raise InputError(f"n_samples must be at least 1024, got {self.n_samples}")
+            raise InputError(f"n_samples must be at least 1024, got {self.n_samples}",
+                             "give n_samples >= 1024, e.g. 16384 (the default)")
 
     def the_call(self) -> Call:
         return self.call or Call.default(self.fs_hz)
@@ -136,13 +138,15 @@ class SceneConfig:
 
     def __post_init__(self):
         if not 0 < self.range_m[0] <= self.range_m[1]:
-            raise InputError(f"landmark range must be positive, got {self.range_m}")
+            raise InputError(f"landmark range must be positive, got {self.range_m}",
+                             "give range_m as (min, max) in metres with 0 < min <= max, e.g. (0.5, 3.0)")
         if max(abs(self.bearing_deg[0]), abs(self.bearing_deg[1])) >= 90 or \
                 max(abs(self.elevation_deg[0]), abs(self.elevation_deg[1])) >= 90:
             raise InputError(f"bearing {self.bearing_deg} / elevation {self.elevation_deg} puts the landmark behind "
                              "the sensor", "keep both within (-90, 90) degrees")
         if not self.classes_mm or min(self.classes_mm) <= 0:
-            raise InputError(f"classes must be positive radii in mm, got {self.classes_mm}")
+            raise InputError(f"classes must be positive radii in mm, got {self.classes_mm}",
+                             "give classes_mm as one or more radii > 0, e.g. the paper's PAPER_RADII_MM (10-55 mm)")
 
 
 def _rot_z(deg):

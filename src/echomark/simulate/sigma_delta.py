@@ -57,7 +57,7 @@ def sigma_delta_modulate(x) -> np.ndarray:
     """
     x = np.atleast_2d(np.asarray(x, dtype=np.float64))
     if not np.all(np.isfinite(x)):
-        raise InputError("cannot modulate NaN or Inf")
+        raise InputError("cannot modulate NaN or Inf", "replace or remove non-finite samples before modulating")
     peak = np.abs(x).max(initial=0.0)
     if peak > 0.9:
         raise InputError(f"peak {peak:.2f} overloads the 1-bit modulator", "scale the signal below 0.7 full scale")
@@ -71,7 +71,8 @@ def pcm_to_pdm(pcm, *, fs_hz: float = PCM_FS_HZ) -> np.ndarray:
     exactly the default 163,840 words).
     """
     if fs_hz != PCM_FS_HZ:
-        raise InputError(f"PDM encoding needs PCM at {PCM_FS_HZ:.0f} Hz, got {fs_hz}")
+        raise InputError(f"PDM encoding needs PCM at {PCM_FS_HZ:.0f} Hz, got {fs_hz}",
+                         f"resample the PCM to {PCM_FS_HZ:.0f} Hz and pass fs_hz={PCM_FS_HZ:.0f}")
     pcm = np.atleast_2d(np.asarray(pcm, dtype=np.float64))
     up = signal.resample_poly(pcm, DECIMATION, 1, axis=1)
     pad = -up.shape[1] % WORD_BLOCK

@@ -35,9 +35,11 @@ class Surface:
         v = np.asarray(self.vertices, dtype=np.float64)
         f = np.asarray(self.faces, dtype=np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
-            raise InputError(f"a surface needs vertices (V, 3) and faces (N, 3), got {v.shape} and {f.shape}")
+            raise InputError(f"a surface needs vertices (V, 3) and faces (N, 3), got {v.shape} and {f.shape}",
+                             "pass vertices as a (V, 3) array of points and faces as a non-empty (N, 3) index array")
         if f.min() < 0 or f.max() >= len(v):
-            raise InputError("face indices out of range")
+            raise InputError("face indices out of range",
+                             f"keep every face index within 0..{len(v) - 1}, one per vertex given")
         part = np.zeros(len(f), np.int64) if self.part is None else np.asarray(self.part, np.int64)
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "faces", f)
@@ -108,14 +110,16 @@ class Surface:
 
         path = Path(path)
         if not path.exists():
-            raise InputError("mesh file not found", source=str(path))
+            raise InputError("mesh file not found", "check the path; give an existing STL, OBJ or PLY file",
+                             source=str(path))
         try:
             mesh = trimesh.load(str(path), force="mesh")
         except Exception as exc:  # trimesh raises many kinds on bad files
             raise InputError(f"unreadable mesh ({type(exc).__name__}: {exc})", "is it a valid STL/OBJ/PLY?",
                              str(path)) from None
         if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
-            raise InputError("the mesh has no triangles", source=str(path))
+            raise InputError("the mesh has no triangles", "export a triangulated surface (not a point cloud or lines)",
+                             source=str(path))
         return cls(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces))
 
 
@@ -129,7 +133,8 @@ def revolve(profile_x, profile_rho, n_phi: int, *, part: int = 0) -> Surface:
     x = np.asarray(profile_x, dtype=np.float64)
     rho = np.asarray(profile_rho, dtype=np.float64)
     if x.shape != rho.shape or x.ndim != 1 or x.size < 2 or np.any(rho < 0):
-        raise InputError("a profile needs matching 1-D x and rho >= 0 with at least two points")
+        raise InputError("a profile needs matching 1-D x and rho >= 0 with at least two points",
+                         "give profile_x and profile_rho as 1-D arrays of equal length >= 2, every rho >= 0")
     phi = 2 * np.pi * np.arange(n_phi) / n_phi
     verts, index = [], []
     for xk, rk in zip(x, rho):
@@ -156,7 +161,8 @@ def revolve(profile_x, profile_rho, n_phi: int, *, part: int = 0) -> Surface:
 def sphere(radius_m: float, *, n_theta: int = 90, n_phi: int = 180) -> Surface:
     """A sphere centred at the origin (polar axis x)."""
     if radius_m <= 0:
-        raise InputError(f"sphere radius must be positive, got {radius_m}")
+        raise InputError(f"sphere radius must be positive, got {radius_m}",
+                         "give radius_m in metres above 0, e.g. 0.025")
     t = np.linspace(np.pi, 0, n_theta + 1)
     return _oriented(revolve(radius_m * np.cos(t), radius_m * np.sin(t), n_phi), outward_from=np.zeros(3))
 
@@ -164,7 +170,8 @@ def sphere(radius_m: float, *, n_theta: int = 90, n_phi: int = 180) -> Surface:
 def disk(radius_m: float, *, n_rings: int = 60, n_phi: int = 180) -> Surface:
     """A flat disk in the plane x = 0, normal +x, radius ``radius_m`` (one-sided)."""
     if radius_m <= 0:
-        raise InputError(f"disk radius must be positive, got {radius_m}")
+        raise InputError(f"disk radius must be positive, got {radius_m}",
+                         "give radius_m in metres above 0, e.g. 0.025")
     rho = np.linspace(0, radius_m, n_rings + 1)
     s = revolve(np.zeros_like(rho), rho, n_phi)
     return _flip_to(s, np.array([1.0, 0, 0]))
@@ -189,7 +196,8 @@ def _flip_to(s: Surface, direction: np.ndarray) -> Surface:
 def cylinder(radius_m: float, length_m: float, *, element_m: float = 1.5e-3, caps: bool = True) -> Surface:
     """A closed circular cylinder along the x axis, centred at the origin."""
     if radius_m <= 0 or length_m <= 0:
-        raise InputError(f"cylinder radius and length must be positive, got {radius_m}, {length_m}")
+        raise InputError(f"cylinder radius and length must be positive, got {radius_m}, {length_m}",
+                         "give radius_m and length_m in metres above 0, e.g. 0.02 and 0.8")
     n_phi = max(16, int(np.ceil(2 * np.pi * radius_m / element_m)))
     n_len = max(2, int(np.ceil(length_m / element_m)))
     h = length_m / 2

@@ -86,7 +86,9 @@ class BackscatterTable:
                 ranges = z["ranges_m"] if "ranges_m" in z.files and z["ranges_m"].size else None
                 return cls(z["freqs_hz"], z["angles_deg"], z["f_re"] + 1j * z["f_im"], json.loads(str(z["meta"])), ranges)
         except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"not a backscatter table ({exc})", source=str(path)) from None
+            raise InputError(f"not a backscatter table ({exc})",
+                             "delete the file to have it recomputed, or load an .npz written by BackscatterTable.save",
+                             source=str(path)) from None
 
 
 def compute_table(scatterer: Scatterer, *, freqs_hz=DEFAULT_FREQS_HZ, angles_deg=DEFAULT_ANGLES_DEG, orders: int = 3,
