@@ -106,10 +106,12 @@ class Detector:
                  front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
         tune_openmp_spin()
-        if not isinstance(min_confidence, (int, float)) or not 0 <= min_confidence <= 1:
-            raise InputError(f"min_confidence must be within 0..1, got {min_confidence}")
+        if isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float)) or \
+                not 0 <= min_confidence <= 1:
+            raise InputError(f"min_confidence must be within 0..1, got {min_confidence}", "e.g. 0.5 (the default)")
         if int(onnx_threads) < 1 or int(cnn_parallel) < 1:
-            raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}")
+            raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}",
+                             "e.g. onnx_threads=1, cnn_parallel=2 (the defaults on two cores)")
         self.classifier, self.orienter = load_models(model, orient_model, threads=int(onnx_threads),
                                                      parallel=int(cnn_parallel))
         self.class_names = list(self.classifier.class_names)

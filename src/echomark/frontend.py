@@ -124,7 +124,7 @@ class FrontEndResult:
             lo = cfg.pre_s * fe.fs_hz * to_m
             hi = (n_valid - cfg.window_samples + cfg.pre_s * fe.fs_hz) * to_m
             raise InputError(f"range {np.asarray(ranges_m)[bad][0]:.3f} m is outside what this recording can "
-                             f"window ({lo:.3f}-{hi:.3f} m)")
+                             f"window ({lo:.3f}-{hi:.3f} m)", f"give a range (--range-m) within {lo:.2f}-{hi:.2f} m")
         return starts
 
     def can_window(self, range_m):
@@ -143,7 +143,7 @@ class FrontEndResult:
             azimuth_deg = [e.azimuth_deg for e in echoes]
             elevation_deg = [e.elevation_deg for e in echoes]
         if range_m is None or azimuth_deg is None:
-            raise InputError("give echoes, or range_m and azimuth_deg")
+            raise InputError("give echoes, or range_m and azimuth_deg", "e.g. cochleograms(range_m=[2.0], azimuth_deg=[10.0])")
         range_m, azimuth_deg, elevation_deg = np.broadcast_arrays(np.atleast_1d(range_m), np.atleast_1d(azimuth_deg),
                                                                   np.atleast_1d(elevation_deg))
         n_win = self.frontend.cochleogram_config.window_samples
@@ -255,7 +255,8 @@ class FrontEnd:
         self.fs_hz = float(fs_hz)
         self.call = call or Call.default(self.fs_hz)
         if not same_rate(self.call.fs_hz, self.fs_hz):
-            raise InputError(f"call sampled at {self.call.fs_hz} Hz but the front end runs at {self.fs_hz} Hz")
+            raise InputError(f"call sampled at {self.call.fs_hz} Hz but the front end runs at {self.fs_hz} Hz",
+                             "give the call at the front end's rate (FrontEnd.for_recording does)")
         if speed_of_sound_m_s is not None:
             if not 200.0 <= float(speed_of_sound_m_s) <= 500.0:
                 raise InputError(f"speed of sound {speed_of_sound_m_s} m/s is not that of air",
@@ -269,14 +270,16 @@ class FrontEnd:
         self.directions = parse_grid(grid) if isinstance(grid, str) else grid
         finite = all(isinstance(v, (int, float)) and np.isfinite(v) for v in (range_min_m, range_max_m))
         if not finite or not 0 <= range_min_m < range_max_m <= 50:
-            raise InputError(f"need 0 <= range_min_m < range_max_m <= 50 m, got {range_min_m}, {range_max_m}")
+            raise InputError(f"need 0 <= range_min_m < range_max_m <= 50 m, got {range_min_m}, {range_max_m}",
+                             "e.g. --range-window-m 0.5:5 (the default)")
         self.range_min_m, self.range_max_m = float(range_min_m), float(range_max_m)
         margin = self.envelope.band_margin_hz
         self.band_hz = (max(self.call.f_low_hz - margin, 0.0), min(self.call.f_high_hz + margin, self.fs_hz / 2))
         width = self.band_hz[1] - self.band_hz[0]
         fitting = [q for q in ENVELOPE_Q_CHOICES if width < 0.9 * self.fs_hz / q]
         if not fitting:
-            raise InputError(f"band {self.band_hz} Hz is too wide for this front end (at most {0.45 * self.fs_hz:.0f} Hz)")
+            raise InputError(f"band {self.band_hz} Hz is too wide for this front end (at most {0.45 * self.fs_hz:.0f} Hz)",
+                             "use a narrower call (--call-hz) or a higher sample rate")
         self.envelope_q = fitting[0]
         self.envelope_cutoff_hz = self.envelope.cutoff_hz
         self.envelope_fs_hz = self.fs_hz / ENERGYSCAPE_DECIMATION

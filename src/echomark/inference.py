@@ -186,7 +186,8 @@ class OnnxModel:
         """The raw outputs (``logits`` (N, K), ``orientation`` (N,) in units of the scale) of one batch."""
         x = np.ascontiguousarray(cochleograms, dtype=np.float32)
         if x.ndim != 3 or x.shape[1:] != (40, 106):
-            raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}")
+            raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}",
+                             "make them with FrontEndResult.cochleograms")
         parts = min(self.parallel, len(x) // MIN_SPLIT)
         if parts < 2:
             return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
@@ -215,6 +216,7 @@ class OnnxModel:
         """Class probabilities under the run's decision rule (offsets), temperature-scaled unless
         ``calibrated=False``."""
         if self.offsets is None:
-            raise InputError(f"a {self.task} model has no class probabilities", source=str(self.path))
+            raise InputError(f"a {self.task} model has no class probabilities", "use a classify or multitask run",
+                             str(self.path))
         z = np.asarray(logits, dtype=np.float64) + self.offsets
         return softmax(z / (self.temperature if calibrated else 1.0))

@@ -50,7 +50,11 @@ def check_class_names(names, *, source: str | None = None) -> tuple[str, ...]:
     if not names or names[-1] != "empty" or len(names) < 2:
         raise InputError(f"class names {names} must be dishes R<mm> followed by 'empty'",
                          "retrain, or restore the class_names written by `echomark train`", source)
-    radii = [radius_mm(n) for n in names[:-1]]
+    try:
+        radii = [radius_mm(n) for n in names[:-1]]
+    except InputError as exc:
+        raise InputError(f"class names {list(names)}: {exc.problem}",
+                         "retrain, or restore the class_names written by `echomark train`", source) from None
     if any(b <= a for a, b in zip(radii, radii[1:])) or radii[0] <= 0:
         raise InputError(f"class names {list(names)} are not dishes of increasing radius",
                          "retrain, or restore the class_names written by `echomark train`", source)

@@ -24,6 +24,7 @@ when all chunks exist.
 from __future__ import annotations
 
 import json
+import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -59,10 +60,43 @@ class DatasetConfig:
     chunk: int = 50
 
     def __post_init__(self):
-        if self.n_scenes < 1 or self.chunk < 1 or self.empty_per_scene < 0:
-            raise InputError("n_scenes and chunk must be positive, empty_per_scene not negative")
-        if abs(sum(self.splits) - 1) > 1e-9 or len(self.splits) != 3:
-            raise InputError(f"splits must be three fractions summing to 1, got {self.splits}")
+        def whole(name, lo, hi):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise InputError(f"{name} must be a whole number within {lo}..{hi}, got {v!r}",
+                                 f"set \"{name}\" in the config to e.g. {getattr(DatasetConfig, name)}")
+
+        def number(name, lo, hi, *, open_lo=False):
+            v = getattr(self, name)
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and \
+                (lo < v if open_lo else lo <= v) and v <= hi
+            if not ok:
+                raise InputError(f"{name} must be a number within {lo:g}{' (exclusive)' if open_lo else ''}..{hi:g}, "
+                                 f"got {v!r}", f"set \"{name}\" in the config to e.g. {getattr(DatasetConfig, name)}")
+
+        whole("n_scenes", 1, 10**7)
+        whole("seed", 0, 2**32 - 1)
+        whole("empty_per_scene", 0, 1000)
+        whole("chunk", 1, 100000)
+        number("empty_fraction", 0.0, 1.0)
+        number("label_range_m", 0.0, 1.0, open_lo=True)
+        number("label_angle_deg", 0.0, 45.0, open_lo=True)
+        sp = self.splits
+        if not isinstance(sp, (tuple, list)) or len(sp) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in sp) \
+                or abs(sum(sp) - 1) > 1e-9:
+            raise InputError(f"splits must be three non-negative fractions summing to 1, got {sp!r}",
+                             "e.g. \"splits\": [0.64, 0.16, 0.2] (train, validation, test)")
+        object.__setattr__(self, "splits", tuple(float(v) for v in sp))
+        if not isinstance(self.grid, str):
+            raise InputError(f"grid must be a string like 2d:181, got {self.grid!r}", "e.g. \"grid\": \"2d:181\"")
+        from ..dsp.grids import parse_grid
+
+        parse_grid(self.grid)
+        if not isinstance(self.scene, dict):
+            raise InputError(f"scene must be an object of SceneConfig fields, got {self.scene!r}",
+                             "e.g. \"scene\": {\"classes_mm\": [10, 15]}")
+        self.scene_config()  # every scene override checked now, not in a worker
 
     @classmethod
     def from_file(cls, path) -> "DatasetConfig":
@@ -77,17 +111,49 @@ class DatasetConfig:
         try:
             raw = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read dataset config ({exc})", "give a JSON file", str(path)) from None
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)[:120]
+            raise InputError(f"cannot read dataset config ({why})",
+                             f"give a JSON object, a preset ({', '.join(PRESETS)}) or an existing file", str(path)) from None
+        if not isinstance(raw, dict):
+            raise InputError(f"the config is a JSON {type(raw).__name__}, not an object",
+                             "write {\"n_scenes\": ..., ...} (see echomark/dataset/presets)", str(path))
         unknown = set(raw) - set(cls.__dataclass_fields__)
         if unknown:
-            raise InputError(f"unknown config keys {sorted(unknown)}", source=str(path))
-        if "splits" in raw:
-            raw["splits"] = tuple(raw["splits"])
-        return cls(**raw)
+            raise InputError(f"unknown config keys {sorted(unknown)}",
+                             f"the keys are {', '.join(cls.__dataclass_fields__)}", str(path))
+        try:
+            return cls(**raw)
+        except InputError as exc:
+            raise InputError(exc.problem, exc.fix, str(path)) from None
 
     def scene_config(self) -> SceneConfig:
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in self.scene.items()}
-        return SceneConfig(**kw)
+        """The scene overrides as a :class:`SceneConfig` (InputError naming a bad key)."""
+        fields = SceneConfig.__dataclass_fields__
+        unknown = sorted(set(self.scene) - set(fields))
+        if unknown:
+            raise InputError(f"unknown scene keys {unknown}", f"the scene keys are {', '.join(fields)}")
+        kw = {}
+        for k, v in self.scene.items():
+            default = getattr(SceneConfig, k, None)
+            if isinstance(default, tuple):
+                ok = isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                          and math.isfinite(x) for x in v)
+                if not ok or (len(default) == 2 and len(v) != 2) or not v:
+                    raise InputError(f"scene.{k} must be a list of numbers like {list(default)}, got {v!r}",
+                                     f"e.g. \"{k}\": {json.dumps(list(default))}")
+                if len(default) == 2 and v[0] > v[1]:
+                    raise InputError(f"scene.{k} is a range [low, high], got {v!r}", f"e.g. {json.dumps(list(default))}")
+                kw[k] = tuple(v)
+            else:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise InputError(f"scene.{k} must be a number, got {v!r}", f"e.g. \"{k}\": {default}")
+                kw[k] = v
+        try:
+            return SceneConfig(**kw)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"the scene overrides are not valid ({exc})", "see echomark.simulate.SceneConfig") from None
 
 
 def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
@@ -247,7 +313,8 @@ def load_dataset(path, *, split: int | None = None) -> dict:
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(f"not a readable dataset ({exc})", source=str(path)) from None
+        raise InputError(f"not a readable dataset ({str(exc)[:120]})", "give a file written by `echomark dataset build`",
+                         str(path)) from None
     with f:
         if f.attrs.get("format") != "echomark-dataset":
             raise InputError("not an echomark dataset", "build one with `echomark dataset build`", str(path))

@@ -131,15 +131,26 @@ def hemisphere_3d(n: int = 1000) -> Directions:
     return Directions(az, el, "3d", float(np.rad2deg(np.sqrt(2 * np.pi / n))))
 
 
+#: the most directions a grid may have: 0.05 deg steps for the fan, ~1 deg for the hemisphere
+#: (beyond, delay-and-sum alone would take seconds per measurement)
+MAX_DIRECTIONS = {"2d": 3601, "3d": 50000}
+
+
 def parse_grid(spec: str) -> Directions:
-    """``"2d:181"`` or ``"3d:1000"`` -> :class:`Directions`."""
+    """``"2d:181"`` or ``"3d:1000"`` -> :class:`Directions`.
+
+    >>> len(parse_grid("3d:500"))
+    500
+    """
     try:
-        kind, n = spec.lower().split(":")
+        kind, n = str(spec).lower().split(":")
         n = int(n)
     except ValueError:
-        raise InputError(f"grid {spec!r} is not understood", "use 2d:N (azimuth fan) or 3d:N (hemisphere)") from None
-    if kind == "2d":
-        return fan_2d(n)
-    if kind == "3d":
-        return hemisphere_3d(n)
-    raise InputError(f"grid kind {kind!r} is not understood", "use 2d:N or 3d:N")
+        raise InputError(f"grid {spec!r} is not understood",
+                         "use --grid 2d:N (azimuth fan, e.g. 2d:181) or 3d:N (hemisphere, e.g. 3d:1000)") from None
+    if kind not in MAX_DIRECTIONS:
+        raise InputError(f"grid kind {kind!r} is not understood", "use --grid 2d:N or 3d:N, e.g. 2d:181")
+    if n > MAX_DIRECTIONS[kind]:
+        raise InputError(f"grid {spec!r} has more than {MAX_DIRECTIONS[kind]} directions",
+                         f"use --grid {kind}:N with N <= {MAX_DIRECTIONS[kind]}")
+    return fan_2d(n) if kind == "2d" else hemisphere_3d(n)

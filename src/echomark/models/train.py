@@ -7,7 +7,7 @@ JSON config; ONNX export. Nothing is ever unpickled: checkpoints are safetensors
 >>> TrainConfig(task="classify", epochs=0)
 Traceback (most recent call last):
 ...
-echomark.errors.InputError: epochs must be a whole number >= 1, got 0
+echomark.errors.InputError: epochs must be a whole number >= 1, got 0 (e.g. --epochs 100)
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def _torch():
 
 def _whole(name: str, value, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise InputError(f"{name} must be a whole number >= {lo}, got {value!r}")
+        raise InputError(f"{name} must be a whole number >= {lo}, got {value!r}", f"e.g. --{name.replace('_', '-')} "
+                         f"{ {'epochs': 100, 'patience': 20, 'batch_size': 128, 'seed': 0, 'hidden': 128}.get(name, lo)}")
     return int(value)
 
 
@@ -84,7 +85,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.task not in TASKS:
-            raise InputError(f"task must be one of {', '.join(TASKS)}, got {self.task!r}")
+            raise InputError(f"task must be one of {', '.join(TASKS)}, got {self.task!r}", "e.g. --task classify")
         _whole("epochs", self.epochs, 1)
         _whole("patience", self.patience, 1)
         _whole("batch_size", self.batch_size, 2)
@@ -93,23 +94,25 @@ class TrainConfig:
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not (0 < self.lr < 1):
             raise InputError(f"lr must be a learning rate within (0, 1), got {self.lr!r}", "the paper uses 1e-3")
         if self.orientation not in ("signed", "unsigned"):
-            raise InputError(f"orientation must be signed or unsigned, got {self.orientation!r}")
+            raise InputError(f"orientation must be signed or unsigned, got {self.orientation!r}",
+                             "e.g. --orientation unsigned (|turn|, what one echo can tell)")
         w = self.orientation_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0):
-            raise InputError(f"orientation_weight must be a non-negative number, got {w!r}")
+            raise InputError(f"orientation_weight must be a non-negative number, got {w!r}", "e.g. --orientation-weight 1")
         if self.prior_correction not in PRIOR_CORRECTION:
-            raise InputError(f"prior_correction must be one of {', '.join(PRIOR_CORRECTION)}, got {self.prior_correction!r}")
+            raise InputError(f"prior_correction must be one of {', '.join(PRIOR_CORRECTION)}, got {self.prior_correction!r}",
+                             "e.g. --prior-correction auto")
         if self.precision not in ("auto", "fp32", "bf16"):
-            raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+            raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}", "e.g. --precision auto")
         t = self.time_limit_s
         if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0 or not math.isfinite(t)):
-            raise InputError(f"the time limit must be a positive number of seconds, got {t!r}")
+            raise InputError(f"the time limit must be a positive number of seconds, got {t!r}", "e.g. --time-limit-min 30")
         try:
             channels = tuple(int(c) for c in self.channels)
         except (TypeError, ValueError):
             channels = ()
         if len(channels) != 3 or min(channels) < 1:
-            raise InputError(f"need three positive convolution widths, got {self.channels!r}")
+            raise InputError(f"need three positive convolution widths, got {self.channels!r}", "e.g. --channels 16,32,64")
         object.__setattr__(self, "channels", channels)
 
     @property

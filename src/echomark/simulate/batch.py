@@ -121,13 +121,13 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
     ``scheduler``: a Dask scheduler address, or ``"local:K"``; None uses ``workers`` local processes.
     """
     if n_scenes < 1:
-        raise InputError(f"--scenes must be at least 1, got {n_scenes}")
+        raise InputError(f"--scenes must be at least 1, got {n_scenes}", "e.g. --scenes 20")
     if fmt not in ("h5", "bin"):
         raise InputError(f"unknown format {fmt!r}", "use h5 or bin")
     if not 0 <= empty_fraction <= 1:
-        raise InputError(f"--empty-fraction must be within [0, 1], got {empty_fraction}")
+        raise InputError(f"--empty-fraction must be within [0, 1], got {empty_fraction}", "e.g. --empty-fraction 0.3")
     if workers < 1:
-        raise InputError(f"--workers must be at least 1, got {workers}")
+        raise InputError(f"--workers must be at least 1, got {workers}", "e.g. --workers 2 (one per core)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.partial"):

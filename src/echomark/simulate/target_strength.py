@@ -53,14 +53,15 @@ def target_strength(kind: str, *, freqs_hz: np.ndarray, size_mm: float | None = 
     if not np.isfinite(incidence_deg):
         raise InputError(f"incidence {incidence_deg} deg is not a number", "e.g. --incidence-deg 30")
     if orders is not None and not 1 <= orders <= 10:
-        raise InputError(f"orders must be within 1..10, got {orders}")
+        raise InputError(f"orders must be within 1..10, got {orders}", "e.g. --orders 3 (the dish's default)")
     if not (np.isfinite(element_mm) and 0.05 <= element_mm <= 50):
         raise InputError(f"element size {element_mm} mm is outside 0.05..50 mm", "e.g. --element-mm 1.5")
     c = speed_of_sound(temperature_c)
     extra = {}
     if kind in ("dish", "sphere"):
         if size_mm is None or not np.isfinite(size_mm) or size_mm <= 0:
-            raise InputError(f"the {kind}'s radius must be a positive number of mm, got {size_mm}")
+            raise InputError(f"the {kind}'s radius must be a positive number of mm, got {size_mm}",
+                             f"e.g. --{kind}-radius-mm 25")
     if kind == "dish":
         dish = Dish(radius_m=size_mm * 1e-3, cut=cut, backplate="disk" if backplate else None)
         scat = dish.scatterer(element_m=element_mm * 1e-3)
@@ -71,7 +72,7 @@ def target_strength(kind: str, *, freqs_hz: np.ndarray, size_mm: float | None = 
         lam = c / freqs.max()
         n_theta = max(60, int(np.ceil(np.pi * a / (lam / 12))))  # 12 elements per wavelength
         if n_theta > 2000:
-            raise InputError(f"a {size_mm} mm sphere at {freqs.max() / 1e3:.0f} kHz needs too fine a mesh",
+            raise InputError(f"a sphere of radius {size_mm} mm at {freqs.max() / 1e3:.0f} kHz needs too fine a mesh",
                              "use a smaller sphere or lower frequencies")
         scat = Scatterer.from_surface(sphere(a, n_theta=n_theta, n_phi=2 * n_theta))
         orders = 1 if orders is None else orders
@@ -80,7 +81,7 @@ def target_strength(kind: str, *, freqs_hz: np.ndarray, size_mm: float | None = 
         extra["exact_ts_db"] = (20 * np.log10(np.abs(rigid_sphere_backscatter(ka, a)))).tolist()
     elif kind == "mesh":
         if mesh_units not in ("mm", "m"):
-            raise InputError(f"mesh units must be mm or m, got {mesh_units!r}")
+            raise InputError(f"mesh units must be mm or m, got {mesh_units!r}", "--mesh-units mm or m")
         surf = Surface.load(mesh, scale=1e-3 if mesh_units == "mm" else 1.0)
         orders = 1 if orders is None else orders
         scat = Scatterer.from_surface(surf, cavity_parts=(0,) if orders > 1 else (), ray_cast=surf.n_elements <= 20000)
