@@ -40,16 +40,55 @@ def test_labels_splits_and_shapes(small):
     assert json.loads(json.dumps(d["config"]))["seed"] == cfg.seed
 
 
-def test_build_resumes_and_is_deterministic(small, tmp_path):
+def test_build_resumes_and_is_deterministic(small, tmp_path, monkeypatch):
+    import dataclasses
+
+    import echomark.dataset.build as build
+
     cfg, out = small
     ref = load_dataset(out)
     again = tmp_path / "again.h5"
-    build_dataset(cfg, again, progress=False)
-    parts = sorted((tmp_path / "again.h5.parts").glob("chunk_*.npz"))
-    parts[1].unlink()
+    real, done = build._process_chunk, []
+
+    def interrupted(*args):  # the build is stopped (Ctrl-C) after two chunks
+        if len(done) == 2:
+            raise KeyboardInterrupt
+        done.append(args[1])
+        return real(*args)
+
+    monkeypatch.setattr(build, "_process_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(cfg, again, progress=False)
+    parts = tmp_path / "again.h5.parts"
+    assert len(list(parts.glob("chunk_*.npz"))) == 2 and not again.exists()
+    assert not (parts / "echomark-run.lock").exists()  # the interrupted run released its lock
+    monkeypatch.undo()
+    # another config cannot resume into these chunks
+    with pytest.raises(InputError, match="seed = 7, not 8"):
+        build_dataset(dataclasses.replace(cfg, seed=8), again, progress=False)
     build_dataset(cfg, again, progress=False)
     d = load_dataset(again)
     assert np.array_equal(d["cochleograms"], ref["cochleograms"]) and np.array_equal(d["label"], ref["label"])
+    assert not parts.exists()  # removed once the dataset is complete
+    assert build_dataset(cfg, again, progress=False) == again  # done: returned as it is
+    with pytest.raises(InputError, match="another config"):
+        build_dataset(dataclasses.replace(cfg, empty_per_scene=2), again, progress=False)
+
+
+def test_a_second_build_into_the_same_place_is_refused(tmp_path):
+    import os
+
+    from echomark._runs import LOCK
+
+    parts = tmp_path / "x.h5.parts"
+    parts.mkdir()
+    (parts / LOCK).write_text(str(os.getppid()))  # a live process holds the lock
+    with pytest.raises(InputError, match="another echomark run"):
+        build_dataset(DatasetConfig.from_file("small"), tmp_path / "x.h5", progress=False)
+    (parts / LOCK).write_text("999999999")  # a dead one: the stale lock is taken over
+    cfg = DatasetConfig(n_scenes=2, chunk=1, scene={"classes_mm": [10], "n_points": [0, 2]})
+    build_dataset(cfg, tmp_path / "x.h5", progress=False)
+    assert (tmp_path / "x.h5").exists()
 
 
 def test_labelling_rule():

@@ -94,6 +94,15 @@ def test_training_resumes_from_the_last_checkpoint(data, tmp_path, capsys):
     assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5",
                  "--channels", "4,8,8", "--quiet"]) != 0  # another network cannot resume this one
     assert "channels = [16, 32, 64], not [4, 8, 8]" in capsys.readouterr().err
+    for option, value, needle in (("--lr", "0.01", "lr = 0.001, not 0.01"), ("--seed", "3", "seed = 0, not 3"),
+                                  ("--batch-size", "64", "batch_size = 128, not 64")):
+        assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5", option,
+                     value, "--quiet"]) == 2  # another run's settings cannot resume this one
+        assert needle in capsys.readouterr().err
+    with open(run / "last.safetensors", "r+b") as fh:  # a damaged checkpoint is refused, not unpickled or crashed on
+        fh.write(b"garbage" * 20)
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5", "--quiet"]) == 2
+    assert "last.safetensors" in capsys.readouterr().err
 
 
 def test_evaluate_writes_the_report(data, tmp_path, capsys):

@@ -107,7 +107,8 @@ def test_dask_cluster_writes_shards_and_joins_their_manifests(tmp_path):
     local = simulate_dataset(tmp_path / "local", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False)
     dist = simulate_dataset(tmp_path / "dask", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False,
                             scheduler="local:2")
-    assert sorted(p.name for p in (tmp_path / "dask").iterdir()) == ["manifest.json", "shard_000", "shard_001"]
+    assert sorted(p.name for p in (tmp_path / "dask").iterdir()) == ["echomark-run.json", "manifest.json", "shard_000",
+                                                                     "shard_001"]
     assert json.loads((tmp_path / "dask" / "shard_001" / "manifest.json").read_text())["shard"] == "shard_001"
     assert [s["truth"] for s in dist["scenes"]] == [s["truth"] for s in local["scenes"]]
     f = dist["scenes"][3]["file"]
@@ -168,3 +169,49 @@ def test_each_room_image_source_is_rendered_once_with_the_image_method_amplitude
     d[:2] *= -1
     expected_F = 0.9**2 * r.emitter_directivity(d) * np.exp(-r.alpha_np * L.mean())
     np.testing.assert_allclose(r.paths.F[k], expected_F, rtol=1e-12)
+
+
+def test_a_folder_of_one_seed_refuses_another_and_a_second_writer(tmp_path, capsys):
+    import os
+
+    from echomark._runs import LOCK
+    from echomark.cli import main
+
+    out = tmp_path / "sim"
+    assert main(["simulate", "--scenes", "2", "--out", str(out), "--seed", "11", "--quiet"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["simulate", "--scenes", "2", "--out", str(out), "--seed", "12", "--quiet"]) == 2
+    assert "seed = 11, not 12" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing touched
+    # more scenes of the same seed resume into it
+    assert main(["simulate", "--scenes", "3", "--out", str(out), "--seed", "11", "--quiet"]) == 0
+    assert all((out / n).read_bytes() == b for n, b in before.items() if n.startswith("scene_"))
+    (out / LOCK).write_text(str(os.getppid()))  # another live run holds the folder
+    assert main(["simulate", "--scenes", "3", "--out", str(out), "--seed", "11", "--quiet"]) == 2
+    assert "another echomark run" in capsys.readouterr().err
+
+
+def test_a_killed_simulation_resumes_to_the_same_files(tmp_path):
+    """SIGKILL in the middle of a run: the rerun gives the same scenes as an uninterrupted run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    simulate_dataset(whole, n_scenes=6, seed=5, config=SMALL, progress=False)
+    code = (f"from echomark.simulate.batch import simulate_dataset; from echomark.simulate.scene import SceneConfig; "
+            f"simulate_dataset({str(cut)!r}, n_scenes=6, seed=5, progress=False, "
+            f"config=SceneConfig(classes_mm=(10, 15), n_legs=(0, 1), n_boxes=(0, 1), n_points=(0, 3)))")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(cut.glob("scene_*.h5"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert len(list(cut.glob("scene_*.h5"))) < 6  # it really was cut short
+    simulate_dataset(cut, n_scenes=6, seed=5, config=SMALL, progress=False)  # the stale lock is taken over
+    for i in range(6):
+        a, b = load_recording(whole / f"scene_{i:06d}.h5"), load_recording(cut / f"scene_{i:06d}.h5")
+        assert np.array_equal(a.signals, b.signals) and a.provenance["truth"] == b.provenance["truth"]
+    assert not list(cut.glob("*.partial"))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._runs import atomic_path
+
 
 def _plt():
     import matplotlib
@@ -41,7 +43,8 @@ def plot_energyscape(result, out, *, dynamic_range_db: float = 40.0) -> None:
     fig.colorbar(m, ax=ax, label="dB re max")
     ax.set_title(f"energyscape, {len(result.echoes)} echo candidates")
     fig.tight_layout()
-    fig.savefig(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -61,7 +64,8 @@ def plot_cochleogram(coch, out, *, title: str = "", centre_frequencies_hz=None, 
     ax.set_title(f"cochleogram {title}")
     fig.colorbar(m, ax=ax, label="normalised level")
     fig.tight_layout()
-    fig.savefig(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -130,5 +134,6 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
         ax2.set_title("cochleogram of the first detection" if landmarks else "cochleogram of the strongest echo")
         fig.colorbar(im, ax=ax2, label="normalised level")
     fig.tight_layout()
-    fig.savefig(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -237,18 +238,46 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
 
 
 def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: bool = True) -> Path:
-    """Build (or resume building) the dataset file ``out`` (HDF5)."""
+    """Build (or resume building) the dataset file ``out`` (HDF5).
+
+    Chunks go to ``OUT.parts/`` (fingerprinted and locked: a resume with another config, or a
+    second build into the same place, is refused), removed once ``out`` is complete. An existing
+    ``out`` built with the same config is returned as it is.
+    """
     import h5py
 
+    from .._runs import RunGuard
+
     out = Path(out)
+    cfg_dict = asdict(config)
+    if out.exists():  # built before: the same config is done, another is refused
+        try:
+            with h5py.File(out, "r") as f:
+                made = json.loads(f.attrs["config"])
+        except (OSError, KeyError, ValueError):
+            raise InputError("the output exists and is not an echomark dataset", "give another --out, or delete it",
+                             str(out)) from None
+        if made != json.loads(json.dumps(cfg_dict, default=list)):
+            diff = sorted(k for k in set(made) | set(cfg_dict) if made.get(k) != json.loads(json.dumps(cfg_dict.get(k),
+                                                                                                       default=list)))
+            raise InputError(f"the output holds a dataset built with another config (differs in {diff})",
+                             "give another --out, or the same config", str(out))
+        return out
     parts = out.with_name(out.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
+    with RunGuard(parts, "dataset build", cfg_dict, label=str(out)):
+        _build_parts(config, cfg_dict, out, parts, workers=workers, progress=progress)
+    shutil.rmtree(parts, ignore_errors=True)  # the dataset is complete: its chunks are no longer needed
+    return out
+
+
+def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, *, workers: int, progress: bool):
+    import h5py
+
     for stale in parts.glob("*.partial.npz"):
         stale.unlink()
     chunks = [list(range(a, min(a + config.chunk, config.n_scenes))) for a in range(0, config.n_scenes, config.chunk)]
     paths = [parts / f"chunk_{k:05d}.npz" for k in range(len(chunks))]
     todo = [(c, p) for c, p in zip(chunks, paths) if not p.exists()]
-    cfg_dict = asdict(config)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -302,7 +331,6 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
         f["scene"] = data["scene"].astype(np.int32)
         f["split"] = split
     os.replace(tmp, out)
-    return out
 
 
 def load_dataset(path, *, split: int | None = None) -> dict:

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.special import log_softmax
 
+from .._runs import atomic_write_text
 from ..dataset import load_dataset
 from ..errors import InputError
 from ..inference import OnnxModel, logit_offsets, softmax
@@ -154,5 +155,5 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
     new = dict(logit_offsets=offsets.tolist(), decision=decision,
                temperature=fit_temperature(z + offsets, d["label"]),
                calibrated_on=dict(data=str(data_path), split=int(split), n=int(len(d["label"]))))
-    cfg_path.write_text(json.dumps(dict(cfg, **new), indent=1))
+    atomic_write_text(cfg_path, json.dumps(dict(cfg, **new), indent=1))
     return new

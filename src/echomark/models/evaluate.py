@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._runs import atomic_path, atomic_write_text
 from ..dataset import load_dataset
 from ..errors import InputError
 from ..inference import OnnxModel
@@ -93,8 +94,8 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
         if lm.any():
             _plot_orientation(true, pred["orientation_deg"][lm], out / "orientation.png",
                               lo_deg=-ORIENTATION_SCALE_DEG if target == "signed" else 0.0)
-    (out / "report.json").write_text(json.dumps(rep, indent=1))
-    (out / "report.md").write_text(_markdown(rep))
+    atomic_write_text(out / "report.json", json.dumps(rep, indent=1))
+    atomic_write_text(out / "report.md", _markdown(rep))
     return rep
 
 
@@ -150,7 +151,8 @@ def _plot_confusion(cm, names, path):
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -180,7 +182,8 @@ def _plot_orientation(true_deg, pred_deg, path, *, bin_deg: float = 10.0, lo_deg
     ax.set_ylabel("prediction error (deg)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -201,5 +204,6 @@ def _plot_reliability(bins, raw_bins, path):
     ax.set_ylim(0, 1)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)

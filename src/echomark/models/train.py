@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._runs import atomic_path, atomic_write_text
 from .._version import __version__, code_version
 from ..dataset import load_dataset
 from ..errors import InputError
@@ -249,9 +250,13 @@ class _Training:
         try:
             with safe_open(str(self.last), framework="pt") as f:  # the checkpoint carries the run's config
                 prev = json.loads(f.metadata()["meta"])
-            for key in ("task", "channels", "hidden", "orientation_target"):
+            # the run's identity: another value of any of these is another run, not a resume
+            for key in ("task", "channels", "hidden", "orientation_target", "data_config", "lr", "batch_size", "seed",
+                        "precision", "orientation_weight"):
                 if key in prev and prev[key] != self.config[key]:
-                    raise InputError(f"the folder holds a run with {key} = {prev[key]}, not {self.config[key]}",
+                    shown = lambda v: json.dumps(v)[:80]  # noqa: E731
+                    raise InputError(f"the folder holds a run with {key} = {shown(prev[key])}, not "
+                                     f"{shown(self.config[key])}",
                                      "use another --out folder, or the same options to resume", str(self.out))
             meta = _load_state(self.last, self.model, self.opt)
         except (SafetensorError, OSError, KeyError, ValueError, RuntimeError) as exc:
@@ -369,10 +374,11 @@ class _Training:
                 stopped_by = "epochs"
         _load_state(out / "model.safetensors", self.model)
         extra = self._decision_rule() if cfg.task != "orient" else {}
-        (out / "config.json").write_text(json.dumps(dict(self.config, best_epoch=self.best_epoch,
-                                                         best_val_loss=self.best, epochs_run=epochs_run,
-                                                         stopped_by=stopped_by, **extra), indent=1))
-        export_onnx(self.model, out / "model.onnx")
+        atomic_write_text(out / "config.json", json.dumps(dict(self.config, best_epoch=self.best_epoch,
+                                                               best_val_loss=self.best, epochs_run=epochs_run,
+                                                               stopped_by=stopped_by, **extra), indent=1))
+        with atomic_path(out / "model.onnx") as tmp:
+            export_onnx(self.model, tmp)
         return dict(best_epoch=self.best_epoch, best_val_loss=self.best, epochs_run=epochs_run, epochs_this_call=ran,
                     stopped_by=stopped_by)
 

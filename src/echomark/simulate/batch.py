@@ -128,10 +128,19 @@ def simulate_dataset(out_dir, *, n_scenes: int, seed: int, workers: int = 1, fmt
         raise InputError(f"--empty-fraction must be within [0, 1], got {empty_fraction}", "e.g. --empty-fraction 0.3")
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}", "e.g. --workers 2 (one per core)")
+    from dataclasses import asdict
+
+    from .._runs import RunGuard
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with RunGuard(out, "simulate", dict(seed=int(seed), format=fmt, empty_fraction=float(empty_fraction),
+                                        config=asdict(config))):
+        return _simulate_into(out, n_scenes, seed, workers, fmt, empty_fraction, config, progress, scheduler)
+
+
+def _simulate_into(out: Path, n_scenes, seed, workers, fmt, empty_fraction, config, progress, scheduler) -> dict:
     for stale in out.glob("*.partial"):
-        stale.unlink()  # leftovers of an interrupted run are never mistaken for scenes
+        stale.unlink()  # leftovers of an interrupted run (this folder is locked: none of another's)
     if scheduler is not None:
         entries = _simulate_on_dask(out, n_scenes, seed, fmt, empty_fraction, config, scheduler, progress)
         return _write_manifest(out, entries, n_scenes, seed, fmt, empty_fraction, config, engine=f"dask {scheduler}")
