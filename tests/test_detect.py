@@ -66,9 +66,9 @@ def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
             # the bundled orientation network gives |turn| (the sign is not observable, see README)
             orient_err.append(hit[0].orientation_deg - abs(t["orientation_deg"]))
     n = len(scenes)
-    # on 40 such scenes (seeds 500-539), with the prior-corrected decision the bundled classifier
-    # uses: 36 found, 36 classified right, |turn| RMSE 6.9 deg, 2 false alarms (the paper's plain
-    # argmax: 40 found, 37 right, 7.4 deg, 6 false alarms); on these 12: 12, 12, 5.9 deg, 0
+    # on 40 such scenes (seeds 500-539) the bundled models (retrained after the image-source and
+    # speed-of-sound fixes) find 38, name 37 right, |turn| RMSE 7.2 deg, 1 false detection
+    # (flagged low confidence); on these 12: 12 found, 11 right, 6.9 deg, 0 false
     assert found_right_place >= n - 1
     assert right_class >= 0.75 * n
     assert np.sqrt(np.mean(np.square(orient_err))) < 12
