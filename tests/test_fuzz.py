@@ -367,6 +367,8 @@ def build_corpus(d: Path) -> list[Case]:
         needle = {"sim_seed_neg": "seed", "sim_scenes_0": "scenes", "sim_scenes_neg": "scenes", "sim_workers_0": "workers",
                   "sim_scheduler_bad": "scheduler", "sim_empty_5": "empty", "sim_empty_nan": "empty"}[name]
         add(name, argv, needle)
+    add("sim_remote_scheduler", ["simulate", "--out", d / "sim_remote", "--seed", "1", "--scenes", "1", "--scheduler",
+                                 "tcp://203.0.113.5:8786"], "--allow-remote-scheduler")
     add("sim_unwritable", ["simulate", "--out", "/proc/nope/sim", "--seed", "1", "--scenes", "1"], "/proc/nope")
 
     # dataset configs

@@ -122,6 +122,17 @@ def test_no_bare_class_counts_or_orientation_scale_in_the_code():
     assert not offenders, "\n".join(offenders)
 
 
+def test_every_input_error_says_how_to_fix_it():
+    """An InputError is for the user: each one gives a fix (its second argument or ``fix=``)."""
+    missing = []
+    for module, path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "InputError":
+                if not (len(node.args) >= 2 or any(k.arg == "fix" for k in node.keywords)):
+                    missing.append(f"{path.relative_to(SRC)}:{node.lineno}")
+    assert not missing, missing
+
+
 def test_there_is_one_onnx_session_factory():
     users = [str(p.relative_to(SRC)) for _, p in _modules() if "InferenceSession(" in p.read_text()]
     assert users == ["inference.py"], users

@@ -17,6 +17,14 @@ def code_version() -> str:
     from pathlib import Path
 
     here = Path(__file__).resolve().parent
+    checkout = here.parent.parent  # src/echomark -> the repository, when run from a checkout
+    # git runs only in echomark's own checkout (its pyproject names it), never in whatever
+    # repository an installed package happens to sit in
+    try:
+        if "name = \"echomark\"" not in (checkout / "pyproject.toml").read_text():
+            return __version__
+    except OSError:
+        return __version__
     try:
         commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                                 text=True, timeout=5, check=True).stdout.strip()

@@ -64,12 +64,28 @@ def _grid(text: str) -> str:
     return text
 
 
+#: hosts a Dask scheduler may be on without --allow-remote-scheduler
+LOOPBACK = ("localhost", "127.", "::1", "[::1]")
+
+
 def _scheduler(text: str) -> str:
     if text.startswith("local:"):
         _number(1, 256, whole=True)(text[6:])
     elif not text or ":" not in text:
         raise argparse.ArgumentTypeError(f"{text!r} is not local:K or a scheduler address HOST:PORT")
     return text
+
+
+def _check_scheduler(args) -> None:
+    """Dask exchanges pickles with its scheduler and workers: whoever answers at the address can
+    run code here. Only this machine's scheduler is used unless the user says otherwise."""
+    s = args.scheduler
+    if s is None or s.startswith("local:"):
+        return
+    host = s.split("://", 1)[-1].rsplit(":", 1)[0]
+    if not host.startswith(LOOPBACK) and not args.allow_remote_scheduler:
+        raise InputError(f"the scheduler {s!r} is not on this machine, and Dask exchanges pickled code with it",
+                         "use a scheduler you control and pass --allow-remote-scheduler, or local:K")
 
 
 def _parse_call_hz(text: str) -> tuple[float, float]:
@@ -285,6 +301,7 @@ def cmd_simulate(args) -> int:
     from .simulate.batch import simulate_dataset
 
     _writable(args.out, folder=True)
+    _check_scheduler(args)
     m = simulate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, workers=args.workers, fmt=args.format,
                          empty_fraction=args.empty_fraction, progress=not args.quiet, scheduler=args.scheduler)
     n_empty = sum(1 for s in m["scenes"] if s["truth"]["class_index"] < 0)
@@ -526,6 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     m.add_argument("--scheduler", type=_scheduler, help="Dask scheduler address, or local:K for a local cluster of K workers "
                                        "(one shard per worker)")
+    m.add_argument("--allow-remote-scheduler", action="store_true",
+                   help="use a --scheduler on another machine (Dask runs pickled code: only one you control)")
 
     d = command("dish", "write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing", cmd_dish)
     d.add_argument("--radius-mm", type=_number(1.0, 500.0), required=True,

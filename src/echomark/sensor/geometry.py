@@ -100,7 +100,8 @@ class ArrayGeometry:
         channels = np.atleast_1d(np.asarray(channels, dtype=int))
         if channels.size and (channels.min() < 0 or channels.max() >= self.n_channels):
             raise InputError(
-                f"cannot disable channels {channels.tolist()}: valid channels are 0..{self.n_channels - 1}"
+                f"cannot disable channels {channels.tolist()}: valid channels are 0..{self.n_channels - 1}",
+                "give channel numbers of this layout",
             )
         enabled = self.enabled.copy()
         enabled[channels] = False
