@@ -199,3 +199,19 @@ def test_calibrate_refits_the_decision_rule_with_onnx_only(data, tmp_path, capsy
     te = load_dataset(data, split=2)
     plain = OnnxModel(run).predict(te["cochleograms"])["logits"].argmax(1) == te["label"]
     assert rep["prior_correction"] and rep["plain_argmax"]["accuracy"] == pytest.approx(plain.mean(), abs=1e-12)
+
+
+def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(data, tmp_path):
+    from safetensors.numpy import load_file
+
+    opts = ["--data", str(data), "--task", "classify", "--channels", "4,8,8", "--hidden", "16", "--batch-size", "16",
+            "--precision", "fp32", "--quiet"]
+    assert main(["train", *opts, "--out", str(tmp_path / "whole"), "--epochs", "4"]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--epochs", "2"]) == 0  # stopped after epoch 2
+    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--epochs", "4"]) == 0  # and resumed
+    a, b = load_file(str(tmp_path / "whole" / "last.safetensors")), load_file(str(tmp_path / "cut" / "last.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, err_msg=k)
+    losses = lambda run: [r.split(",")[1:3] for r in (tmp_path / run / "log.csv").read_text().splitlines()[1:]]  # noqa: E731
+    assert losses("whole") == losses("cut")  # the same training and validation losses, epoch by epoch

@@ -225,8 +225,7 @@ class _Training:
         except OSError as exc:
             raise InputError(f"cannot create the run folder ({exc.strerror})", "give a writable --out",
                              str(self.out)) from None
-        torch.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)  # the initial weights
         self.weights = class_weights(self.yt)
         # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
         self.model = LandmarkCNN(cfg.task, channels=cfg.channels, hidden=cfg.hidden).to(memory_format=torch.channels_last)
@@ -265,7 +264,6 @@ class _Training:
             raise InputError(f"last.safetensors is not a checkpoint of this run ({type(exc).__name__})",
                              "delete it to start afresh, or use another --out folder", str(self.last)) from None
         self.start, self.best, self.best_epoch = meta["epoch"] + 1, meta["best"], meta["best_epoch"]
-        self.rng = np.random.default_rng([self.cfg.seed, self.start])
 
     def _autocast(self):
         return self.torch.autocast("cpu", dtype=self.torch.bfloat16, enabled=self.use_bf16)
@@ -307,10 +305,13 @@ class _Training:
             rmse = float(torch.sqrt(torch.mean((orient[lm] - oo[lm]) ** 2)) * ORIENTATION_SCALE_DEG)
         return loss, acc, rmse
 
-    def _epoch(self) -> float:
+    def _epoch(self, epoch: int) -> float:
         torch, cfg = self.torch, self.cfg
         self.model.train()
-        order = self.rng.permutation(len(self.yt))
+        # each epoch's batch order and dropout masks come from (seed, epoch) alone, so a run resumed
+        # after epoch k trains epoch k + 1 exactly as an uninterrupted run would
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(self.yt))
+        torch.manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, 1]).generate_state(1)[0]))
         total = 0.0
         for b in range(0, len(order), cfg.batch_size):
             idx = order[b:b + cfg.batch_size]
@@ -343,7 +344,7 @@ class _Training:
         stopped_by, t_start, ran = "epochs", time.perf_counter(), 0
         for epoch in range(self.start, cfg.epochs):
             t_epoch = time.perf_counter()
-            train_loss = self._epoch()
+            train_loss = self._epoch(epoch)
             vl, vacc, vrmse = self._validate()
             ran += 1
             with open(log_path, "a", newline="") as fh:
