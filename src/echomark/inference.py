@@ -73,7 +73,8 @@ def logit_offsets(config: dict, n_classes: int) -> np.ndarray:
     except (TypeError, ValueError):
         off = np.array([np.nan])
     if off.shape != (n_classes,) or not np.all(np.isfinite(off)):
-        raise ValueError(f"logit_offsets in config.json must be {n_classes} finite numbers, got {raw!r}")
+        raise InputError(f"logit_offsets in config.json must be {n_classes} finite numbers, got {raw!r}",
+                         "rerun `echomark calibrate` to refit them")
     return off
 
 

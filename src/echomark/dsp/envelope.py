@@ -44,7 +44,7 @@ def fold_band(band_spectra: np.ndarray, first_bin: int, length: int) -> np.ndarr
     """Place band bins (D, K) of an rfft at columns ``(first_bin + k) % length`` of a zeroed (D, length)."""
     d, k = band_spectra.shape
     if k > length:
-        raise ValueError(f"band of {k} bins does not fit {length} samples")
+        raise InputError(f"band of {k} bins does not fit {length} samples", "use a longer FFT or a narrower band")
     y = np.zeros((d, length), np.complex64)
     start = first_bin % length
     head = min(k, length - start)  # the band folds into at most two contiguous runs
@@ -79,13 +79,15 @@ def lowpass_decimate(env: np.ndarray, fs_hz: float, *, cutoff_hz: float, out_fs_
     n = env.shape[-1]
     n_out = int(round(n * out_fs_hz / fs_hz))
     if abs(n_out - n * out_fs_hz / fs_hz) > 1e-9:
-        raise ValueError(f"{n} samples at {fs_hz} Hz is not a whole number at {out_fs_hz} Hz")
+        raise InputError(f"{n} samples at {fs_hz} Hz is not a whole number at {out_fs_hz} Hz",
+                         "use an output rate that divides the input rate")
     spec = sfft.rfft(env, axis=-1, workers=workers)
     n_keep = min(n_out // 2 + 1, spec.shape[-1])
     f = np.arange(n_keep) * fs_hz / n
     h = gaussian_lowpass_response(f, cutoff_hz)
     if h[-1] > 1e-4:
-        raise ValueError(f"cut-off {cutoff_hz} Hz too close to the output Nyquist {out_fs_hz / 2} Hz")
+        raise InputError(f"cut-off {cutoff_hz} Hz too close to the output Nyquist {out_fs_hz / 2} Hz",
+                         "lower the cut-off (the default is 1 kHz)")
     spec = spec[..., :n_keep] * h.astype(np.float32)
     return sfft.irfft(spec, n_out, axis=-1, workers=workers) * np.float32(n_out / n)
 
@@ -203,7 +205,8 @@ def envelope_at(folded: np.ndarray, q: int, *, fs_hz: float, out_fs_hz: float, c
     """
     ratio = Fraction(fs_hz / q / out_fs_hz).limit_denominator(64)
     if abs(float(ratio) - fs_hz / q / out_fs_hz) > 1e-9 * float(ratio):
-        raise ValueError(f"envelope rate {fs_hz / q} Hz is not a small rational multiple of {out_fs_hz} Hz")
+        raise InputError(f"envelope rate {fs_hz / q} Hz is not a small rational multiple of {out_fs_hz} Hz",
+                         "use a sample rate that is a simple multiple of the energyscape rate (e.g. 450 kHz)")
     taps = _lowpass_taps(float(cutoff_hz), float(fs_hz / q), int(ratio.denominator)) * np.float32(2.0 / q)
     a = sfft.ifft(folded, axis=1, workers=workers, overwrite_x=True)
     num, den, first, count = int(ratio.numerator), int(ratio.denominator), int(first), int(count)

@@ -179,7 +179,7 @@ def smooth_energyscape(image: np.ndarray, directions: Directions, *, median_bins
     grids. ``kernel`` may pass a precomputed ``directions.gaussian_kernel(sigma_deg)``.
     """
     if median_bins < 1 or median_bins % 2 == 0:
-        raise ValueError(f"median_bins must be odd and positive, got {median_bins}")
+        raise InputError(f"median_bins must be odd and positive, got {median_bins}", "e.g. median_bins=5")
     if sigma_bins > 0:
         g = int(np.ceil(3 * sigma_bins))
         taps = np.exp(-0.5 * (np.arange(-g, g + 1) / sigma_bins) ** 2)

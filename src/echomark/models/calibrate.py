@@ -42,7 +42,8 @@ def prior_offsets(class_weights) -> np.ndarray:
     which never appeared in training)."""
     w = np.asarray(class_weights, dtype=np.float64)
     if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
-        raise ValueError(f"class weights must be a 1-D array of non-negative numbers, got {w!r}")
+        raise InputError(f"class weights must be a 1-D array of non-negative numbers, got {w!r}",
+                         "use the class_weights a training run wrote")
     return np.where(w > 0, -np.log(np.where(w > 0, w, 1.0)), 0.0)
 
 
@@ -57,12 +58,13 @@ def choose_offsets(logits: np.ndarray, labels: np.ndarray, class_weights, mode: 
     estimate the weighted posterior well; a weak one loses more dishes than it gains empties).
     """
     if mode not in PRIOR_CORRECTION:
-        raise ValueError(f"prior correction must be one of {PRIOR_CORRECTION}, got {mode!r}")
+        raise InputError(f"prior correction must be one of {PRIOR_CORRECTION}, got {mode!r}", "e.g. --prior-correction auto")
     z = np.asarray(logits, dtype=np.float64)
     y = np.asarray(labels)
     corrected = prior_offsets(class_weights)
     if z.ndim != 2 or corrected.shape != (z.shape[1],):
-        raise ValueError(f"{corrected.size} class weights for logits of shape {z.shape}")
+        raise InputError(f"{corrected.size} class weights for logits of shape {z.shape}",
+                         "give one weight per class of the model")
     acc_plain = float(np.mean(z.argmax(1) == y))
     acc_corr = float(np.mean((z + corrected).argmax(1) == y))
     use = mode == "on" or (mode == "auto" and acc_corr > acc_plain)
@@ -84,9 +86,10 @@ def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
     z = np.asarray(logits, dtype=np.float64)
     y = np.asarray(labels, dtype=np.int64)
     if z.ndim != 2 or len(z) != len(y) or len(y) == 0:
-        raise ValueError(f"need logits (N, K) and N labels, got {z.shape} and {y.shape}")
+        raise InputError(f"need logits (N, K) and N labels, got {z.shape} and {y.shape}",
+                         "give a non-empty split with one label per row")
     if not np.all(np.isfinite(z)):
-        raise ValueError("logits contain NaN or infinity: the network diverged; retrain (lower --lr)")
+        raise InputError("logits contain NaN or infinity: the network diverged", "retrain with a lower --lr")
 
     def nll(log_t):
         return -np.mean(log_softmax(z / np.exp(log_t), axis=1)[np.arange(len(y)), y])
@@ -149,9 +152,9 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
         weights = np.ones(z.shape[1])  # nothing to undo: the correction is zero
     try:
         offsets, decision = choose_offsets(z, d["label"], weights, prior_correction)
-    except ValueError as exc:
-        raise InputError(str(exc), "give one non-negative class weight per class in the run's config.json "
-                         "class_weights, or retrain the run") from None
+    except InputError as exc:
+        raise InputError(exc.problem, "give one non-negative class weight per class in the run's config.json "
+                         "class_weights, or retrain the run", str(cfg_path)) from None
     new = dict(logit_offsets=offsets.tolist(), decision=decision,
                temperature=fit_temperature(z + offsets, d["label"]),
                calibrated_on=dict(data=str(data_path), split=int(split), n=int(len(d["label"]))))

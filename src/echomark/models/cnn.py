@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import InputError
 from ..schema import N_CLASSES, ORIENTATION_SCALE_DEG  # noqa: F401 (the scale documents the orient head)
 
 
@@ -16,7 +17,7 @@ class LandmarkCNN(nn.Module):
     def __init__(self, task: str = "classify", *, channels=(16, 32, 64), hidden: int = 128, dropout: float = 0.3):
         super().__init__()
         if task not in ("classify", "orient", "multitask"):
-            raise ValueError(f"task must be classify, orient or multitask, got {task!r}")
+            raise InputError(f"task must be classify, orient or multitask, got {task!r}", "e.g. task=\"classify\"")
         self.task = task
         layers, c_in = [], 1
         for c in channels:
