@@ -318,7 +318,10 @@ def cmd_dish(args) -> int:
         raise InputError(f"unknown mesh type {out.suffix!r}", "use .stl, .obj or .ply", str(out))
     dish = Dish(radius_m=args.radius_mm * 1e-3, cut=args.cut, backplate=backplate)
     surf = dish.surface(element_m=args.element_mm * 1e-3)
-    surf.export(out)
+    from ._runs import atomic_path
+
+    with atomic_path(out) as tmp:
+        surf.export(tmp)
     print(f"wrote {out}: dish R = {args.radius_mm} mm, cut {args.cut}, depth {dish.depth_m * 1e3:.1f} mm, opening "
           f"radius {dish.opening_radius_m * 1e3:.1f} mm, {surf.n_elements} triangles (millimetres)")
     return 0
