@@ -126,3 +126,17 @@ def test_ranges_are_measured_in_each_scene_s_own_air(small):
     assert np.ptp(fixed_air_error) > 0.02  # the scenes' air differs enough to tell
     slope = np.polyfit(fixed_air_error, residual, 1)[0]
     assert abs(slope) < 0.3, slope  # 1.0 when every scene is processed at 20 degC
+
+
+def test_a_dask_cluster_builds_the_same_dataset(small, tmp_path, capsys):
+    from echomark.cli import main
+
+    cfg, out = small
+    ref = load_dataset(out)
+    assert main(["dataset", "build", "--config", "small", "--out", str(tmp_path / "d.h5"), "--scheduler", "local:2",
+                 "--quiet"]) == 0
+    d = load_dataset(tmp_path / "d.h5")
+    assert np.array_equal(d["cochleograms"], ref["cochleograms"]) and np.array_equal(d["split"], ref["split"])
+    assert main(["dataset", "build", "--config", "small", "--out", str(tmp_path / "e.h5"), "--scheduler",
+                 "tcp://198.51.100.7:8786"]) == 2  # not this machine's: refused unless asked
+    assert "--allow-remote-scheduler" in capsys.readouterr().err

@@ -333,7 +333,8 @@ def cmd_dataset_build(args) -> int:
 
     cfg = DatasetConfig.from_file(args.config)
     _writable(args.out)
-    out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
+    _check_scheduler(args)
+    out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet, scheduler=args.scheduler)
     d = load_dataset(out)
     n_lm = int((d["label"] != EMPTY).sum())
     counts = " ".join(f"{n}={int((d['label'] == i).sum())}" for i, n in enumerate(d["class_names"]))
@@ -568,6 +569,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "test set) or a JSON file with the same keys (see echomark/dataset/presets)")
     b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
     b.add_argument("--workers", type=_number(1, 256, whole=True), default=1, help="local worker processes")
+    b.add_argument("--scheduler", type=_scheduler, help="Dask scheduler address, or local:K for a local cluster of K "
+                                                        "workers (one task per chunk; the workers must see the output)")
+    b.add_argument("--allow-remote-scheduler", action="store_true",
+                   help="use a --scheduler on another machine (Dask runs pickled code: only one you control)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_dataset_build)
 

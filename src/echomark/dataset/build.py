@@ -237,12 +237,17 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     return str(out)
 
 
-def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: bool = True) -> Path:
+def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: bool = True,
+                  scheduler: str | None = None) -> Path:
     """Build (or resume building) the dataset file ``out`` (HDF5).
 
     Chunks go to ``OUT.parts/`` (fingerprinted and locked: a resume with another config, or a
     second build into the same place, is refused), removed once ``out`` is complete. An existing
     ``out`` built with the same config is returned as it is.
+
+    ``scheduler``: a Dask scheduler address, or ``"local:K"`` for a local cluster of K worker
+    processes; each chunk is one task (its workers must see ``OUT.parts/``, e.g. a shared
+    filesystem). None uses ``workers`` local processes. The dataset is the same either way.
     """
     import h5py
 
@@ -265,12 +270,13 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
         return out
     parts = out.with_name(out.name + ".parts")
     with RunGuard(parts, "dataset build", cfg_dict, label=str(out)):
-        _build_parts(config, cfg_dict, out, parts, workers=workers, progress=progress)
+        _build_parts(config, cfg_dict, out, parts, workers=workers, progress=progress, scheduler=scheduler)
     shutil.rmtree(parts, ignore_errors=True)  # the dataset is complete: its chunks are no longer needed
     return out
 
 
-def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, *, workers: int, progress: bool):
+def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, *, workers: int, progress: bool,
+                 scheduler: str | None = None):
     import h5py
 
     for stale in parts.glob("*.partial.npz"):
@@ -283,7 +289,9 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         from tqdm import tqdm
 
         bar = tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", desc="dataset")
-    if workers == 1:
+    if scheduler is not None:
+        _chunks_on_dask(scheduler, cfg_dict, todo, bar)
+    elif workers == 1:
         for c, p in todo:
             _process_chunk(cfg_dict, c, str(p))
             if bar:
@@ -331,6 +339,30 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         f["scene"] = data["scene"].astype(np.int32)
         f["split"] = split
     os.replace(tmp, out)
+
+
+def _chunks_on_dask(scheduler: str, cfg_dict: dict, todo: list, bar) -> None:
+    """Each chunk a Dask task; the workers write the chunk files themselves (atomic renames)."""
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise InputError("a Dask scheduler needs dask.distributed", 'pip install -e ".[cluster]"') from None
+    if scheduler.startswith("local:"):
+        cluster = LocalCluster(n_workers=int(scheduler.split(":")[1]), threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        cluster, client = None, Client(scheduler)
+    try:
+        futures = [client.submit(_process_chunk, cfg_dict, c, str(p), pure=False) for c, p in todo]
+        for fut in as_completed(futures):
+            fut.result()
+            if bar:
+                bar.update()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def load_dataset(path, *, split: int | None = None) -> dict:
