@@ -127,7 +127,7 @@ def test_cli_detect_json_on_a_vendor_bin_and_a_bad_file(tmp_path, scenes, capsys
     assert len(lines) == 2 and "error" in lines[1] and lines[1]["landmarks"] == []
     lms = lines[0]["landmarks"]
     keys = {"class_name", "radius_mm", "range_m", "azimuth_deg", "elevation_deg", "orientation_deg", "confidence",
-            "snr_db", "low_confidence"}
+            "snr_db", "low_confidence", "position_m", "covariance_m2", "timestamp_s"}
     assert all(set(lm) == keys for lm in lms)
     assert _match([Landmark(**lm) for lm in lms], scenes[0].truth)
     assert (tmp_path / "det_000.png").read_bytes()[:4] == b"\x89PNG"
@@ -157,3 +157,32 @@ def test_the_models_decision_offsets_are_applied_and_validated(tmp_path, scenes)
     cfg_path.write_text(json.dumps(cfg))
     with pytest.raises(InputError, match="logit_offsets"):
         Detector(bundle)
+
+
+def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_errors(det):
+    """On fresh scenes (not those the bowl offset and error model were measured on, 2000-2149):
+    the position is the rim-plane centre the truth refers to, and the covariance is neither far
+    too tight nor far too loose (squared Mahalanobis distances of a 3-D Gaussian: mean 3, 95 %
+    below 7.81)."""
+    from echomark.dsp.grids import unit_vectors
+    from echomark.sensor import Recording
+
+    d2, radial = [], []
+    for seed in range(3000, 3040):
+        scene = random_scene(seed)
+        t = scene.truth
+        rec = render(scene)
+        rec = Recording(rec.signals, rec.fs_hz, rec.geometry, rec.call, rec.temperature_c, rec.provenance,
+                        timestamp_s=1.7e9 + seed)
+        hit = _match(det.detect(rec), t)
+        if not hit:
+            continue
+        lm = hit[0]
+        assert lm.timestamp_s == 1.7e9 + seed
+        truth = t["range_m"] * unit_vectors(t["azimuth_deg"], t["elevation_deg"]).reshape(3)
+        err = np.array(lm.position_m) - truth
+        d2.append(float(err @ np.linalg.solve(np.array(lm.covariance_m2), err)))
+        radial.append(float(err @ truth / np.linalg.norm(truth)))
+    assert len(d2) >= 30
+    assert abs(np.median(radial)) < 0.01  # the bowl offset removed: no range bias left (it was up to 5 cm)
+    assert 0.3 < np.mean(d2) < 8 and np.mean(np.array(d2) < 7.81) >= 0.8

@@ -89,3 +89,20 @@ def test_pdm_bin_loads_as_450_khz_pcm(tmp_path):
     err = back.signals[:, 200:-200] - rec.signals[:, 200:-200]
     assert np.sqrt(np.mean(err**2)) < 0.01 * 0.2
     assert back.geometry.name == ertis_v3d1().name
+
+
+def test_a_recording_keeps_its_timestamp_through_hdf5(tmp_path):
+    import pytest
+
+    from echomark.errors import InputError
+    from echomark.sensor import Recording, load_recording, save_recording
+
+    rec = point_reflector_recording([PointReflector(1.5, 5.0)], seed=1)
+    stamped = Recording(rec.signals, rec.fs_hz, rec.geometry, rec.call, timestamp_s=1765700000.25)
+    save_recording(tmp_path / "t.h5", stamped)
+    assert load_recording(tmp_path / "t.h5").timestamp_s == 1765700000.25
+    assert load_recording(tmp_path / "t.h5", timestamp_s=5.0).timestamp_s == 5.0
+    save_recording(tmp_path / "u.h5", rec)
+    assert load_recording(tmp_path / "u.h5").timestamp_s is None
+    with pytest.raises(InputError, match="timestamp"):
+        Recording(rec.signals, rec.fs_hz, timestamp_s=float("nan"))

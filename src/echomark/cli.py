@@ -8,6 +8,7 @@ status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import warnings
@@ -141,13 +142,13 @@ def _geometry(args):
 def _load_one(path, args, geometry):
     """A recording with the call the options describe (the file's own when they describe none)."""
     from .sensor.call import call_from_options
-    from .sensor.recording import Recording, load_recording
+    from .sensor.recording import load_recording
 
     rec = load_recording(path, fs_hz=args.fs_hz, geometry=geometry, temperature_c=args.temperature_c)
     call = call_from_options(fs_hz=rec.fs_hz, call_hz=args.call_hz, call_ms=args.call_ms, call_shape=args.call_shape,
                              call_file=args.call_file)
     if call is not None:
-        rec = Recording(rec.signals, rec.fs_hz, rec.geometry, call, rec.temperature_c, rec.provenance, rec.source)
+        rec = dataclasses.replace(rec, call=call)
     return rec
 
 

@@ -39,7 +39,44 @@ from .sensor.recording import Recording, load_recording
 #: benchmarks/detect.py)
 CNN_PARALLEL = 2
 
-__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir"]
+__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "landmark_position"]
+
+#: The echo of a dish forms inside its bowl (the reflections between its walls), behind the rim
+#: plane the landmark's position refers to: the reported echo range exceeds the rim's by about
+#: this times the dish's sphere radius. Measured on 146 simulated dishes (seeds 2000-2149, all ten
+#: classes): the offset grows from ~0 for R10 to 49 mm for R55 (least squares through the origin:
+#: 0.73); the residual range error after removing it is 12 mm rms.
+ECHO_DEPTH_PER_RADIUS = 0.73
+#: The measurement's one-sigma errors, measured on the same dishes: range (after the bowl offset)
+#: 12 mm rms; azimuth 0.77 deg rms, which does not fall with SNR over 40-80 dB (clutter and the
+#: centroid dominate, not noise). The 2D fan does not measure elevation: a dish is found within
+#: about +/- 5 deg of the fan's plane, which is taken as its one-sigma width.
+RANGE_SIGMA_M = 0.012
+AZIMUTH_SIGMA_DEG = 0.77
+ELEVATION_SIGMA_2D_DEG = 5.0
+
+
+def landmark_position(range_m: float, azimuth_deg: float, elevation_deg: float, radius_mm: float, *,
+                      elevation_measured: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The dish's rim-plane centre in the sensor frame (x forward, y left, z up; metres) and its
+    3 x 3 covariance (m^2), from one echo: the echo range less the bowl offset
+    (:data:`ECHO_DEPTH_PER_RADIUS`), with the measured errors along range, azimuth and elevation.
+
+    >>> p, cov = landmark_position(2.0, 0.0, 0.0, 50.0)
+    >>> [round(float(v), 4) for v in p], round(float(np.sqrt(cov[0, 0])), 3)
+    ([1.9635, 0.0, 0.0], 0.012)
+    """
+    from .dsp.grids import unit_vectors
+
+    az, el = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
+    r = max(float(range_m) - ECHO_DEPTH_PER_RADIUS * radius_mm * 1e-3, 0.0)
+    radial = unit_vectors(azimuth_deg, elevation_deg).reshape(3)
+    along_az = np.array([-np.sin(az), np.cos(az), 0.0])
+    along_el = np.array([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)])
+    sigma_el = AZIMUTH_SIGMA_DEG if elevation_measured else ELEVATION_SIGMA_2D_DEG
+    basis = np.stack([radial, along_az, along_el], axis=1)
+    spread = np.diag([RANGE_SIGMA_M**2, (r * np.deg2rad(AZIMUTH_SIGMA_DEG)) ** 2, (r * np.deg2rad(sigma_el)) ** 2])
+    return r * radial, basis @ spread @ basis.T
 
 
 @dataclass(frozen=True)
@@ -52,6 +89,12 @@ class Landmark:
     echoes alike, so one echo cannot tell the sign). ``None`` without an orientation model.
     ``confidence``: the calibrated probability of ``class_name``; ``low_confidence`` when it is
     below the detector's ``min_confidence``.
+
+    ``range_m``, ``azimuth_deg``, ``elevation_deg`` are the echo's. ``position_m`` is the dish's
+    rim-plane centre (x, y, z in metres, sensor frame): the echo forms inside the bowl, so its range
+    is corrected by the bowl offset (:data:`ECHO_DEPTH_PER_RADIUS`, about 0.73 x the sphere
+    radius). ``covariance_m2`` is its 3 x 3 covariance (:func:`landmark_position`). ``timestamp_s``
+    is the recording's (seconds since 1970), if it has one.
     """
 
     class_name: str
@@ -63,6 +106,9 @@ class Landmark:
     confidence: float
     snr_db: float
     low_confidence: bool
+    position_m: tuple | None = None
+    covariance_m2: tuple | None = None
+    timestamp_s: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -194,10 +240,15 @@ class Detector:
             e, c = echoes[i], int(cls[i])
             name = self.class_names[c]
             conf = float(prob[i, c])
+            pos, cov = landmark_position(e.range_m, e.azimuth_deg, e.elevation_deg, self.radii_mm[c],
+                                         elevation_measured=res.directions.kind == "3d")
             found.append(Landmark(class_name=name, radius_mm=self.radii_mm[c], range_m=float(e.range_m),
                                   azimuth_deg=float(e.azimuth_deg), elevation_deg=float(e.elevation_deg),
                                   orientation_deg=None if orient is None else float(orient[k]), confidence=conf,
-                                  snr_db=float(e.snr_db), low_confidence=conf < self.min_confidence))
+                                  snr_db=float(e.snr_db), low_confidence=conf < self.min_confidence,
+                                  position_m=tuple(float(v) for v in pos),
+                                  covariance_m2=tuple(tuple(float(v) for v in row) for row in cov),
+                                  timestamp_s=rec.timestamp_s))
         found = _suppress_duplicates(found)
         return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32))
 

@@ -17,7 +17,7 @@ HDF5 layout (``format = "echomark-recording"``, ``format_version = 1``)::
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numba
@@ -140,7 +140,9 @@ def check_channels(
 class Recording:
     """One measurement: signals (channels, samples) at ``fs_hz``, with what is needed to process it.
 
-    Sample 0 is the start of the emission; ranges are measured from there.
+    Sample 0 is the start of the emission; ranges are measured from there. ``timestamp_s``: when
+    the measurement was made (seconds since the Unix epoch, UTC), if known: stored in echomark's
+    HDF5, given by the caller otherwise (a vendor ``.bin`` carries none).
     """
 
     signals: np.ndarray
@@ -150,6 +152,7 @@ class Recording:
     temperature_c: float = 20.0
     provenance: dict = field(default_factory=dict)
     source: str | None = None
+    timestamp_s: float | None = None
 
     def __post_init__(self):
         src = self.source
@@ -201,6 +204,13 @@ class Recording:
         object.__setattr__(self, "signals", np.ascontiguousarray(x, dtype=np.float32))
         object.__setattr__(self, "fs_hz", float(self.fs_hz))
         object.__setattr__(self, "temperature_c", float(self.temperature_c))
+        ts = self.timestamp_s
+        if ts is not None:
+            if isinstance(ts, bool) or not isinstance(ts, (int, float, np.integer, np.floating)) or \
+                    not np.isfinite(ts) or not 0 <= ts < 1e11:
+                raise InputError(f"timestamp {ts!r} is not a time in seconds since 1970", "give time.time() at the "
+                                 "measurement, or leave it out", src)
+            object.__setattr__(self, "timestamp_s", float(ts))
         if self.call is None:
             if self.fs_hz <= 2 * DEFAULT_CALL["f_start_hz"]:
                 raise InputError(f"at {self.fs_hz:.0f} Hz the default call (25-80 kHz) is above the Nyquist frequency",
@@ -237,8 +247,7 @@ class Recording:
         if not health.bad:
             return self
         geometry = self.geometry.with_disabled(list(health.bad))
-        return Recording(self.signals, self.fs_hz, geometry, self.call, self.temperature_c,
-                         dict(self.provenance, excluded_channels=list(health.bad)), self.source)
+        return replace(self, geometry=geometry, provenance=dict(self.provenance, excluded_channels=list(health.bad)))
 
 
 def save_recording(path, rec: Recording, *, compression: str | None = "gzip") -> None:
@@ -255,6 +264,8 @@ def save_recording(path, rec: Recording, *, compression: str | None = "gzip") ->
         d = f.create_dataset("signals", data=rec.signals, compression=compression)
         d.attrs["fs_hz"] = rec.fs_hz
         d.attrs["temperature_c"] = rec.temperature_c
+        if rec.timestamp_s is not None:
+            d.attrs["timestamp_s"] = rec.timestamp_s
         d.attrs["speed_of_sound_m_s"] = rec.speed_of_sound_m_s
         g = f.create_group("geometry")
         g.attrs["name"] = rec.geometry.name
@@ -339,6 +350,7 @@ def _read_h5(path: Path) -> Recording:
             sig = f["signals"]
             fs = _h5_number(sig.attrs, "fs_hz", src)
             temperature = _h5_number(sig.attrs, "temperature_c", src, 20.0)
+            timestamp = _h5_number(sig.attrs, "timestamp_s", src) if "timestamp_s" in sig.attrs else None
             g = f.get("geometry")
             if not isinstance(g, h5py.Group):
                 raise InputError("echomark recording lacks its geometry", "the file is damaged: re-save it", src)
@@ -364,7 +376,7 @@ def _read_h5(path: Path) -> Recording:
     except (OSError, KeyError, TypeError, ValueError) as exc:  # h5py's own errors for a damaged file
         raise InputError(f"the recording cannot be read ({type(exc).__name__}: {str(exc)[:120]})",
                          "the file is damaged or incomplete: re-save or re-copy it", src) from None
-    return Recording(signals, fs, geometry, call, temperature, prov, src)
+    return Recording(signals, fs, geometry, call, temperature, prov, src, timestamp)
 
 
 def _npy_header(fh, src: str):
@@ -423,8 +435,11 @@ def load_recording(
     geometry: ArrayGeometry | None = None,
     call: Call | None = None,
     temperature_c: float | None = None,
+    timestamp_s: float | None = None,
 ) -> Recording:
     """Load a recording, with the type taken from the extension.
+
+    ``timestamp_s`` (seconds since 1970) overrides the file's own (only echomark's HDF5 has one).
 
     * ``.bin``: vendor PDM words (bare or one serial frame), decoded to 450 kHz;
     * ``.h5`` / ``.hdf5``: echomark recording (geometry, call and temperature from the file
@@ -451,15 +466,17 @@ def load_recording(
         prov = {"source_format": "pdm-bin", "n_words": int(words.size)}
         if index is not None:
             prov["frame_index"] = index
-        return Recording(pcm, PCM_FS_HZ, geometry, call, 20.0 if temperature_c is None else temperature_c, prov, src)
+        return Recording(pcm, PCM_FS_HZ, geometry, call, 20.0 if temperature_c is None else temperature_c, prov, src,
+                         timestamp_s)
     if ext in (".h5", ".hdf5"):
         rec = _read_h5(path)
         if fs_hz is not None and not same_rate(fs_hz, rec.fs_hz):
             raise InputError(f"file says fs = {rec.fs_hz} Hz but --fs-hz {fs_hz} was given",
                              "leave --fs-hz out: the .h5 file records its rate", src)
-        if geometry is not None or call is not None or temperature_c is not None:
+        if geometry is not None or call is not None or temperature_c is not None or timestamp_s is not None:
             rec = Recording(rec.signals, rec.fs_hz, geometry or rec.geometry, call or rec.call,
-                            rec.temperature_c if temperature_c is None else temperature_c, rec.provenance, src)
+                            rec.temperature_c if temperature_c is None else temperature_c, rec.provenance, src,
+                            rec.timestamp_s if timestamp_s is None else timestamp_s)
         return rec
     if ext in (".npy", ".npz"):
         try:
@@ -475,5 +492,5 @@ def load_recording(
         if fs_hz is None:
             raise InputError("the sample rate of a NumPy recording is unknown", "pass --fs-hz (e.g. --fs-hz 450000)", src)
         return Recording(arr, fs_hz, geometry or ertis_v3d1(), call, 20.0 if temperature_c is None else temperature_c,
-                         {"source_format": ext[1:]}, src)
+                         {"source_format": ext[1:]}, src, timestamp_s)
     raise InputError(f"unknown recording type {ext!r}", "use .bin (vendor PDM), .h5 (echomark) or .npy/.npz", src)
