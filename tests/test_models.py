@@ -99,6 +99,14 @@ def test_training_resumes_from_the_last_checkpoint(data, tmp_path, capsys):
         assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5", option,
                      value, "--quiet"]) == 2  # another run's settings cannot resume this one
         assert needle in capsys.readouterr().err
+    import os
+
+    from echomark._runs import LOCK
+
+    (run / LOCK).write_text(str(os.getppid()))  # another live trainer holds the folder
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5", "--quiet"]) == 2
+    assert "another echomark run" in capsys.readouterr().err
+    (run / LOCK).unlink()
     with open(run / "last.safetensors", "r+b") as fh:  # a damaged checkpoint is refused, not unpickled or crashed on
         fh.write(b"garbage" * 20)
     assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--epochs", "5", "--quiet"]) == 2

@@ -201,7 +201,13 @@ def train(data_path, task: str, out_dir, *, progress: bool = True, **options) ->
     if unknown:
         raise InputError(f"unknown training options {sorted(unknown)}",
                          f"use {', '.join(sorted(set(TrainConfig.__dataclass_fields__) - {'task'}))}")
-    return _Training(TrainConfig(task=task, **options), data_path, out_dir, progress=progress).run()
+    from .._runs import RunGuard
+
+    cfg = TrainConfig(task=task, **options)
+    # the lock alone (a second live trainer into the folder is refused): what may resume is
+    # decided by the checkpoint's own config, see _Training._resume
+    with RunGuard(out_dir, "train", {}):
+        return _Training(cfg, data_path, out_dir, progress=progress).run()
 
 
 class _Training:
