@@ -136,7 +136,11 @@ def test_a_dask_cluster_builds_the_same_dataset(small, tmp_path, capsys):
     assert main(["dataset", "build", "--config", "small", "--out", str(tmp_path / "d.h5"), "--scheduler", "local:2",
                  "--quiet"]) == 0
     d = load_dataset(tmp_path / "d.h5")
-    assert np.array_equal(d["cochleograms"], ref["cochleograms"]) and np.array_equal(d["split"], ref["split"])
+    # the same rows, labels and splits; the cochleograms to float32 rounding (Dask's workers run
+    # numba with one thread, so parallel sums add in another order)
+    for k in ("label", "split", "scene"):
+        assert np.array_equal(d[k], ref[k]), k
+    np.testing.assert_allclose(d["cochleograms"], ref["cochleograms"], rtol=0, atol=1e-5)
     assert main(["dataset", "build", "--config", "small", "--out", str(tmp_path / "e.h5"), "--scheduler",
                  "tcp://198.51.100.7:8786"]) == 2  # not this machine's: refused unless asked
     assert "--allow-remote-scheduler" in capsys.readouterr().err

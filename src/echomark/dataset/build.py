@@ -247,7 +247,8 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
 
     ``scheduler``: a Dask scheduler address, or ``"local:K"`` for a local cluster of K worker
     processes; each chunk is one task (its workers must see ``OUT.parts/``, e.g. a shared
-    filesystem). None uses ``workers`` local processes. The dataset is the same either way.
+    filesystem). None uses ``workers`` local processes. The dataset is the same either way (its
+    cochleograms to float32 rounding: Dask's workers run numba's parallel stages on one thread).
     """
     import h5py
 
