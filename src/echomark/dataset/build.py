@@ -247,8 +247,9 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
 
     ``scheduler``: a Dask scheduler address, or ``"local:K"`` for a local cluster of K worker
     processes; each chunk is one task (its workers must see ``OUT.parts/``, e.g. a shared
-    filesystem). None uses ``workers`` local processes. The dataset is the same either way (its
-    cochleograms to float32 rounding: Dask's workers run numba's parallel stages on one thread).
+    filesystem). None uses ``workers`` local processes. The dataset is the same either way: the
+    same rows, labels and splits. The cochleograms match to ~1e-3, not bitwise: numba's fastmath
+    kernels, compiled in one process and loaded from the cache in another, differ in the last bits.
     """
     import h5py
 
