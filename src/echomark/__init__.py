@@ -17,7 +17,16 @@ Layers, each importing only from those before it (``tests/test_structure.py`` ch
 
 from __future__ import annotations
 
+from ._threads import tune_openmp_spin
 from ._version import __version__, code_version
+
+# Why at import: libgomp reads GOMP_SPINCOUNT once, when numba's first parallel kernel loads it,
+# and any echomark stage can be that first one (the simulator, a FrontEnd, the detector). Set only
+# by the detector's entry points, a process that simulates or runs a front end before creating its
+# Detector lost the 2-3 ms this saves (benchmarks/detect.py renders its scenes first: 22.3 ms
+# against 20.2 ms for the release that set it here). A value the user set always wins; see
+# echomark/_threads.py.
+tune_openmp_spin()
 
 _LAZY = {
     "Detector": "detect", "Landmark": "detect",

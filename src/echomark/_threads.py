@@ -7,9 +7,9 @@ and no more: 2-3 ms (12-15 %) off the detector's latency on two cores (``benchma
 2,000 and 100,000 were both slower). Training epochs take the same time either way.
 
 libgomp reads ``GOMP_SPINCOUNT`` once, when it loads (numba loads it with its first parallel
-kernel, torch at import). So the detector's entry points (:class:`echomark.Detector` and the
-command line) set it before their first parallel stage; importing echomark changes nothing.
-A value the user has set always wins.
+kernel, torch at import), and any of echomark's stages may be the first. So importing echomark
+sets it (see ``echomark/__init__.py``), and :class:`echomark.Detector` and the command line set
+it again in case the variable was removed in between. A value the user has set always wins.
 """
 
 from __future__ import annotations
