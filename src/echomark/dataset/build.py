@@ -345,26 +345,16 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
 
 def _chunks_on_dask(scheduler: str, cfg_dict: dict, todo: list, bar) -> None:
     """Each chunk a Dask task; the workers write the chunk files themselves (atomic renames)."""
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise InputError("a Dask scheduler needs dask.distributed", 'pip install -e ".[cluster]"') from None
-    if scheduler.startswith("local:"):
-        cluster = LocalCluster(n_workers=int(scheduler.split(":")[1]), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    else:
-        cluster, client = None, Client(scheduler)
-    try:
+    from dask.distributed import as_completed
+
+    from .._cluster import dask_client
+
+    with dask_client(scheduler) as client:
         futures = [client.submit(_process_chunk, cfg_dict, c, str(p), pure=False) for c, p in todo]
         for fut in as_completed(futures):
             fut.result()
             if bar:
                 bar.update()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def load_dataset(path, *, split: int | None = None) -> dict:

@@ -87,15 +87,11 @@ def simulate_shard(out_dir: str, indices: list, seed: int, fmt: str, empty_fract
 
 
 def _simulate_on_dask(out: Path, n_scenes, seed, fmt, empty_fraction, config, scheduler, progress) -> dict:
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import as_completed
 
-    if scheduler.startswith("local:"):
-        cluster = LocalCluster(n_workers=int(scheduler.split(":")[1]), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    else:
-        cluster, client = None, Client(scheduler)
-    try:
+    from .._cluster import dask_client
+
+    with dask_client(scheduler) as client:
         n_workers = max(1, len(client.scheduler_info()["workers"]))
         shards = np.array_split(np.arange(n_scenes), n_workers)
         futures = [client.submit(simulate_shard, str(out / f"shard_{k:03d}"), [int(i) for i in idx], seed, fmt,
@@ -106,10 +102,6 @@ def _simulate_on_dask(out: Path, n_scenes, seed, fmt, empty_fraction, config, sc
                 entries[e["index"]] = e
             if progress:
                 print(f"simulate: shard done ({len(entries)}/{n_scenes} scenes)", flush=True)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
     return entries
 
 
