@@ -101,6 +101,7 @@ def test_importing_the_sensor_layer_loads_nothing_above_it():
     (r"^\s*(LABEL_RANGE_M|LABEL_ANGLE_DEG)\s*=", "schema.py"),
     (r"^\s*CLASS_NAMES\s*(:[^=]*)?=", "schema.py"),
     (r"^\s*__version__\s*=", "_version.py"),
+    (r"^\s*FS_RANGE_HZ\s*=", "schema.py"),
 ])
 def test_each_fact_is_defined_once(pattern, home):
     where = [str(p.relative_to(SRC)) for _, p in _modules() if re.search(pattern, p.read_text(), re.M)]

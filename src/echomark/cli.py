@@ -18,6 +18,8 @@ import numpy as np
 
 from ._version import __version__
 from .errors import EchomarkError, InputError
+from .schema import FS_RANGE_HZ
+from .sensor.call import AIR_TEMPERATURE_C, CALL_MS_RANGE
 
 
 class _Help(argparse.RawDescriptionHelpFormatter):
@@ -111,14 +113,14 @@ def _parse_range_window(text: str) -> tuple[float, float]:
 
 def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None = "2d:181") -> None:
     """What a recording needs besides its samples, and how the front end images it."""
-    p.add_argument("--fs-hz", type=_number(1e3, 1e8), help="sample rate of .npy/.npz input (e.g. 450000)")
+    p.add_argument("--fs-hz", type=_number(*FS_RANGE_HZ), help="sample rate of .npy/.npz input (e.g. 450000)")
     p.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
     p.add_argument("--call-hz", type=_parse_call_hz, help="the call as a sweep F_START:F_END in Hz "
                    "(unset: the recording's own call, else the eRTIS 80000:25000)")
-    p.add_argument("--call-ms", type=_number(0.05, 20.0), help="the sweep's duration in ms (unset: 2.5)")
+    p.add_argument("--call-ms", type=_number(*CALL_MS_RANGE), help="the sweep's duration in ms (unset: 2.5)")
     p.add_argument("--call-shape", choices=["hyperbolic", "linear"], help="the sweep's shape (unset: hyperbolic)")
     p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
-    p.add_argument("--temperature-c", type=_number(-60.0, 80.0),
+    p.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C),
                    help="air temperature in degC, which sets the speed of sound (unset: the file's, else 20)")
     p.add_argument("--grid", type=_grid, default=grid_default, help="directions: 2d:N azimuth fan or 3d:N hemisphere"
                    + ("" if grid_default else " (unset: 2d:181)"))
@@ -533,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="angle from the object's axis, about the vertical")
     t.add_argument("--orders", type=_number(1, 10, whole=True), help="reflection orders (unset: 3 for dishes, 1 otherwise)")
     t.add_argument("--element-mm", type=_number(0.1, 20.0), default=1.5, help="mesh element size of a dish")
-    t.add_argument("--temperature-c", type=_number(-60.0, 80.0), default=20.0, help="air temperature (speed of sound)")
+    t.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), default=20.0, help="air temperature (speed of sound)")
     t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
 
     m = command("simulate", "simulate scenes (a landmark on a tripod in a cluttered room) to files", cmd_simulate)

@@ -28,7 +28,7 @@ from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, nois
                         peak_candidates, smooth_energyscape)
 from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
-from .schema import same_rate
+from .schema import FS_RANGE_HZ, same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
 from .features.gammatone import GammatoneBank
 from .sensor.call import Call, speed_of_sound
@@ -249,7 +249,7 @@ class FrontEnd:
             configs[group] = replace(configs[group], **{field_name: value})
         self.envelope, self.smoothing = configs["envelope"], configs["smoothing"]
         self.peaks, self.sidelobes = configs["peaks"], configs["sidelobes"]
-        if not isinstance(fs_hz, (int, float)) or isinstance(fs_hz, bool) or not 1e3 <= fs_hz <= 1e8:
+        if not isinstance(fs_hz, (int, float)) or isinstance(fs_hz, bool) or not FS_RANGE_HZ[0] <= fs_hz <= FS_RANGE_HZ[1]:
             raise InputError(f"fs_hz {fs_hz!r} is not a sample rate in Hz", "e.g. fs_hz=450e3")
         self.geometry = geometry or ertis_v3d1()
         self.fs_hz = float(fs_hz)
@@ -266,7 +266,6 @@ class FrontEnd:
             self.speed_of_sound_m_s = speed_of_sound(temperature_c)
         else:
             self.speed_of_sound_m_s = None  # each recording's own
-        self.temperature_c = None if temperature_c is None else float(temperature_c)
         self.directions = parse_grid(grid) if isinstance(grid, str) else grid
         finite = all(isinstance(v, (int, float)) and np.isfinite(v) for v in (range_min_m, range_max_m))
         if not finite or not 0 <= range_min_m < range_max_m <= 50:
@@ -281,7 +280,6 @@ class FrontEnd:
             raise InputError(f"band {self.band_hz} Hz is too wide for this front end (at most {0.45 * self.fs_hz:.0f} Hz)",
                              "use a narrower call (--call-hz) or a higher sample rate")
         self.envelope_q = fitting[0]
-        self.envelope_cutoff_hz = self.envelope.cutoff_hz
         self.envelope_fs_hz = self.fs_hz / ENERGYSCAPE_DECIMATION
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
@@ -292,6 +290,14 @@ class FrontEnd:
         """A front end matching a recording's geometry, call and rate (and, unless ``temperature_c``
         or ``speed_of_sound_m_s`` is given, following each recording's temperature)."""
         return cls(geometry=rec.geometry, call=rec.call, fs_hz=rec.fs_hz, **kwargs)
+
+    @property
+    def envelope_cutoff_hz(self) -> float:
+        return self.envelope.cutoff_hz
+
+    def _speed(self, speed_of_sound_m_s: float | None = None) -> float:
+        """The speed given, else the front end's own, else that of 20 degC air."""
+        return float(speed_of_sound_m_s or self.speed_of_sound_m_s or speed_of_sound(20.0))
 
     def speed_of_sound_for(self, rec: Recording) -> float:
         """The speed of sound used for ``rec``: the front end's own, else the recording's air."""
@@ -316,8 +322,7 @@ class FrontEnd:
         """The FFT size, beamformer and range axis for recordings of ``n_samples`` in air of
         ``speed_of_sound_m_s`` (default the front end's own, or 20 degC air). Plans are cached
         for the last few speeds (to 0.01 m/s, 0.15 mm of range at 5 m)."""
-        c = speed_of_sound_m_s or self.speed_of_sound_m_s or speed_of_sound(20.0)
-        c = round(float(c), 2)
+        c = round(self._speed(speed_of_sound_m_s), 2)
         key = (int(n_samples), c)
         if key in self._plans:
             return self._plans[key]
@@ -439,5 +444,5 @@ class FrontEnd:
 
         Computed through the same beamformer, envelope and low-pass as the energyscape.
         """
-        c = speed_of_sound_m_s or self.speed_of_sound_m_s or speed_of_sound(20.0)
-        return self.point_spread_model.between(source_unit, target_units, speed_of_sound_m_s=c, weights=weights)
+        return self.point_spread_model.between(source_unit, target_units, speed_of_sound_m_s=self._speed(speed_of_sound_m_s),
+                                               weights=weights)

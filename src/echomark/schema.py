@@ -27,6 +27,8 @@ LABEL_RANGE_M = 0.10
 #: ... and within this angle (the front end's accuracy plus the main lobe's width) of it; the
 #: same tolerance merges the detector's duplicates and scores the demo
 LABEL_ANGLE_DEG = 5.0
+#: the sample rates a recording (and a front end) may have, Hz (the eRTIS: 450 kHz)
+FS_RANGE_HZ = (1e3, 1e8)
 #: two sample rates are the same when they agree to this fraction
 FS_RELATIVE_TOLERANCE = 1e-6
 #: the tasks a model folder can hold

@@ -264,9 +264,9 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
         except (OSError, KeyError, ValueError):
             raise InputError("the output exists and is not an echomark dataset", "give another --out, or delete it",
                              str(out)) from None
-        if made != json.loads(json.dumps(cfg_dict, default=list)):
-            diff = sorted(k for k in set(made) | set(cfg_dict) if made.get(k) != json.loads(json.dumps(cfg_dict.get(k),
-                                                                                                       default=list)))
+        wanted = json.loads(json.dumps(cfg_dict, default=list))  # as the file stores it
+        if made != wanted:
+            diff = sorted(k for k in set(made) | set(wanted) if made.get(k) != wanted.get(k))
             raise InputError(f"the output holds a dataset built with another config (differs in {diff})",
                              "give another --out, or the same config", str(out))
         return out

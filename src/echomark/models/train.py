@@ -41,8 +41,8 @@ def _torch():
 
 def _whole(name: str, value, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise InputError(f"{name} must be a whole number >= {lo}, got {value!r}", f"e.g. --{name.replace('_', '-')} "
-                         f"{ {'epochs': 100, 'patience': 20, 'batch_size': 128, 'seed': 0, 'hidden': 128}.get(name, lo)}")
+        raise InputError(f"{name} must be a whole number >= {lo}, got {value!r}",
+                         f"e.g. --{name.replace('_', '-')} {getattr(TrainConfig, name, lo)}")
     return int(value)
 
 

@@ -24,15 +24,13 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from ..schema import same_rate
+from ..schema import FS_RANGE_HZ, same_rate
 from .call import AIR_TEMPERATURE_C, DEFAULT_CALL, Call, speed_of_sound
 from .geometry import ArrayGeometry, ertis_v3d1
 from .pdm import PCM_FS_HZ, decode_pdm, read_pdm_file
 
 FORMAT_NAME = "echomark-recording"
 FORMAT_VERSION = 1
-#: sample rates a recording may have (the eRTIS: 450 kHz)
-MIN_FS_HZ, MAX_FS_HZ = 1e3, 1e8
 #: at most this many samples in one recording (a default measurement has 32 x 16384 = 524,288):
 #: sizes are checked before anything is allocated
 MAX_SAMPLES = 2**28
@@ -162,9 +160,10 @@ class Recording:
                              "store float32 (or integer) samples, one row per microphone", src)
         fs = self.fs_hz
         if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)) or not np.isfinite(fs) \
-                or not MIN_FS_HZ <= fs <= MAX_FS_HZ:
+                or not FS_RANGE_HZ[0] <= fs <= FS_RANGE_HZ[1]:
             raise InputError(f"sample rate {fs!r} Hz is not one a microphone array records at",
-                             f"pass the recording's rate with --fs-hz / fs_hz= ({MIN_FS_HZ:.0f}..{MAX_FS_HZ:.0f} Hz; "
+                             f"pass the recording's rate with --fs-hz / fs_hz= "
+                             f"({FS_RANGE_HZ[0]:.0f}..{FS_RANGE_HZ[1]:.0f} Hz; "
                              "the eRTIS: 450000)", src)
         t = self.temperature_c
         if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)) or not np.isfinite(t) \
@@ -398,7 +397,7 @@ def _npy_header(fh, src: str):
 
 def _load_npy(path: Path, src: str) -> np.ndarray:
     with open(path, "rb") as fh:
-        shape, dtype = _npy_header(fh, src)
+        _npy_header(fh, src)  # refuses a header that asks for a huge array before it is allocated
     return np.load(path, allow_pickle=False)
 
 

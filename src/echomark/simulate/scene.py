@@ -301,9 +301,10 @@ def piston_directivity(ka: np.ndarray, sin_theta: float) -> np.ndarray:
 #: image sources of the room's planes: every plane once (order 1) and every pair of perpendicular
 #: planes once (order 2: the corner reflections). Mirrors in perpendicular planes commute, so the
 #: pair (a, b) and the pair (b, a) are the same image; listing both would double every corner echo.
-ROOM_PLANES = ((0, "x0"), (0, "x1"), (1, "y0"), (1, "y1"), (2, "z0"), (2, "z1"))
+#: the axis each room plane is perpendicular to: x = 0, x = Lx, y = 0, y = Ly, z = 0, z = Lz
+ROOM_PLANE_AXES = (0, 0, 1, 1, 2, 2)
 IMAGE_ORDERS = tuple((p,) for p in range(6)) + tuple(
-    (a, b) for a in range(6) for b in range(a + 1, 6) if ROOM_PLANES[a][0] != ROOM_PLANES[b][0])
+    (a, b) for a in range(6) for b in range(a + 1, 6) if ROOM_PLANE_AXES[a] != ROOM_PLANE_AXES[b])
 
 
 class _Paths:
@@ -494,7 +495,7 @@ class SceneRenderer:
         for seq in IMAGE_ORDERS:
             img = self.emitter.copy()
             for p in seq:
-                ax = ROOM_PLANES[p][0]
+                ax = ROOM_PLANE_AXES[p]
                 img[ax] = 2 * at[p] - img[ax]
             out.append((seq, img))
         return out
@@ -510,7 +511,7 @@ class SceneRenderer:
             # departure direction from the emitter: unfold the path from the array centre backwards
             d = centre - img
             for p in reversed(seq):
-                d[ROOM_PLANES[p][0]] *= -1
+                d[ROOM_PLANE_AXES[p]] *= -1
             F = self.scene.wall_reflection ** len(seq) * self.emitter_directivity(d) * np.exp(-self.alpha_np * L.mean())
             self.paths.add(F, 1.0 / L, L / self.c)
 
