@@ -1,0 +1,36 @@
+"""The benchmark scripts the README quotes run (on one scene, a few repeats: a smoke test, not a timing)."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _script(name):
+    sys.path.insert(0, str(BENCH))  # for their shared _results module
+    try:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(BENCH))
+    return mod
+
+
+def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
+    out = tmp_path / "c.json"
+    assert _script("conditions").main(["--scenes", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["conditions"]) == set(_script("conditions").CONDITIONS)
+    for row in res["conditions"].values():
+        assert row["scenes"] == 1 and abs(row["found"] + row["wrong_class"] + row["missed"] - 1) < 1e-12
+
+
+def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
+    out = tmp_path / "d.json"
+    assert _script("detect").main(["--repeats", "1", "--scenes", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air"} <= set(res["stages_ms"])
+    assert res["ratio_to_default"]["default"] == 1.0
