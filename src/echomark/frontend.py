@@ -32,6 +32,7 @@ from .schema import FS_RANGE_HZ, same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
 from .features.gammatone import GammatoneBank
 from .sensor.call import Call, speed_of_sound
+from .sensor.directivity import Directivity
 from .sensor.geometry import ArrayGeometry, ertis_v3d1
 from .sensor.recording import ChannelHealth, Recording, check_channels
 
@@ -100,6 +101,13 @@ class FrontEndResult:
         """
         plan = self._plan
         b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
+        eq = self.frontend.equaliser
+        if eq is not None:  # the sensor's colouring of echoes from these directions divided out
+            from .dsp.grids import unit_vectors
+
+            u = unit_vectors(*np.broadcast_arrays(np.atleast_1d(azimuth_deg), np.atleast_1d(elevation_deg)))
+            g = eq.equaliser(plan.das.freqs_hz, u, speed_of_sound_m_s=plan.speed_of_sound_m_s)
+            b = b * (g[0] if b.ndim == 1 else g)
         full = np.zeros(b.shape[:-1] + (plan.n_fft // 2 + 1,), np.complex64)
         full[..., plan.das.bins] = b
         # irfft of complex64 is float32 already: a view, no copy of the whole record
@@ -226,6 +234,11 @@ class FrontEnd:
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
+    equaliser : Directivity or None, default None
+        Divide the sensor's directivity (the emitter's beam, the microphones' ports) out of every
+        steered echo before its cochleogram, so that an echo off the axis is classified by the
+        spectrum it would have on the axis (:mod:`echomark.sensor.directivity`). The energyscape
+        and the echo candidates are not changed. ``None`` leaves the echoes as they are heard.
     **options
         Any field of the configs by its flat name (:data:`FLAT_OPTIONS`, e.g. ``threshold_db=15``
         or ``sidelobe_rule="level"``), which overrides the config object's value.
@@ -237,7 +250,7 @@ class FrontEnd:
                  envelope: EnvelopeConfig = EnvelopeConfig(), smoothing: SmoothingConfig = SmoothingConfig(),
                  peaks: PeakConfig = PeakConfig(), sidelobes: SidelobeConfig = SidelobeConfig(),
                  exclude_bad_channels: bool = False, cochleogram_config: CochleogramConfig = CochleogramConfig(),
-                 **options):
+                 equaliser: Directivity | None = None, **options):
         unknown = sorted(set(options) - set(FLAT_OPTIONS))
         if unknown:
             raise InputError(f"unknown front-end option(s) {unknown}",
@@ -283,6 +296,10 @@ class FrontEnd:
         self.envelope_fs_hz = self.fs_hz / ENERGYSCAPE_DECIMATION
         self.exclude_bad_channels = bool(exclude_bad_channels)
         self.cochleogram_config = cochleogram_config
+        if equaliser is not None and not isinstance(equaliser, Directivity):
+            raise InputError(f"equaliser must be a Directivity or None, got {type(equaliser).__name__}",
+                             "e.g. equaliser=Directivity() (the eRTIS-like sensor) or SensorModel().directivity()")
+        self.equaliser = equaliser
         self._plans: dict[tuple[int, float], _Plan] = {}
 
     @classmethod

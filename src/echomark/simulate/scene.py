@@ -27,10 +27,10 @@ from dataclasses import asdict, dataclass, field
 import numba
 import numpy as np
 from scipy import fft as sfft
-from scipy.special import j1
 
 from ..errors import InputError
 from ..sensor.call import Call, speed_of_sound
+from ..sensor.directivity import Directivity, piston_directivity
 from ..sensor.geometry import ArrayGeometry, ertis_v3d1
 from ..sensor.recording import Recording
 from .landmarks import PAPER_RADII_MM, Dish
@@ -78,6 +78,10 @@ class SensorModel:
 
     def the_call(self) -> Call:
         return self.call or Call.default(self.fs_hz)
+
+    def directivity(self) -> Directivity:
+        """This sensor's emitter and microphone directivity, as the front end's equaliser takes it."""
+        return Directivity(emitter_radius_m=self.emitter_radius_m, mic_port_radius_m=self.mic_port_radius_m)
 
     @property
     def fs_per_pa(self) -> float:
@@ -287,15 +291,6 @@ def _accumulate(Fr, Fi, Ar, tau, f0, df):  # pragma: no cover - compiled
                     zr[m] = a * sr[m] - e * si[m]
                     zi[m] = a * si[m] + e * sr[m]
     return Xr, Xi
-
-
-_PISTON_X = np.linspace(0.0, 60.0, 24001)
-_PISTON_D = np.concatenate([[1.0], 2 * j1(_PISTON_X[1:]) / _PISTON_X[1:]])
-
-
-def piston_directivity(ka: np.ndarray, sin_theta: float) -> np.ndarray:
-    """Baffled piston: 2 J1(ka sin t) / (ka sin t), tabulated finely (ka sin t <= 60)."""
-    return np.interp(ka * sin_theta, _PISTON_X, _PISTON_D)
 
 
 #: image sources of the room's planes: every plane once (order 1) and every pair of perpendicular
