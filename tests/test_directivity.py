@@ -60,7 +60,7 @@ def _point_scene(azimuth_deg: float) -> Scene:
 
 def test_equalised_off_axis_echo_has_the_on_axis_spectrum():
     """A point echo 25 deg off the axis, equalised, has the spectrum of the same echo on the axis
-    (to 1.5 dB over 30-70 kHz, where the matched call has its energy and the beam is within 12 dB of its peak); unequalised its top
+    (median 0.5 dB, at most 2 dB, over 30-70 kHz, where the matched call has its energy and the beam is within 12 dB of its peak); unequalised its top
     octave is 6-15 dB down."""
     sensor = SensorModel(gain_mismatch_db=0.0, delay_mismatch_s=0.0)
     spectra = {}
@@ -78,6 +78,8 @@ def test_equalised_off_axis_echo_has_the_on_axis_spectrum():
     db = lambda x: 20 * np.log10(x[band])  # noqa: E731
     on_axis = db(spectra[0.0, False])
     assert np.allclose(db(spectra[0.0, True]), on_axis, atol=1e-3)  # the axis: unchanged
-    assert np.max(np.abs(db(spectra[25.0, True]) - on_axis)) < 1.5
+    error = np.abs(db(spectra[25.0, True]) - on_axis)
+    assert np.median(error) < 0.5 and error.max() < 2.0  # the fine ripple: noise and clutter-free residue
+    assert np.median(np.abs(db(spectra[25.0, False]) - on_axis)) > 3.0
     top = band & (f > 60e3)
     assert np.median(20 * np.log10(spectra[0.0, False][top] / spectra[25.0, False][top])) > 6.0
