@@ -31,6 +31,7 @@ from .errors import InputError
 from .frontend import FrontEnd, FrontEndResult
 from .inference import ONNX_THREADS, OnnxModel, bundled_model_dir
 from .schema import EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M, N_CLASSES, radius_mm, same_rate
+from .sensor.directivity import Directivity
 from .sensor.recording import Recording, load_recording
 
 #: a measurement's candidates are split into this many batches that run at once, one per core
@@ -132,9 +133,11 @@ class Detector:
         Split a measurement's candidates into up to this many batches that run at the same time
         (at least 4 cochleograms each); 1 runs them as one batch on the calling thread.
     front_end : FrontEnd, optional
-        Default: one built for each recording's geometry, call, rate and temperature (cached).
+        Default: one built for each recording's geometry, call, rate and temperature (cached),
+        with the grid and equaliser of the classifier's training data (its ``data_config``).
     **front_end_kwargs
-        Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``).
+        Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``); they
+        override the training data's grid and equaliser.
 
     Examples
     --------
@@ -170,6 +173,15 @@ class Detector:
         orienting = self.orienter or (self.classifier if self.classifier.task == "multitask" else None)
         self.orientation_target = orienting.orientation_target if orienting is not None else None
         self._front_end = front_end
+        # the front end the classifier's training data was made with (its grid, its equaliser),
+        # unless the caller says otherwise
+        made = self.classifier.config.get("data_config") or {}
+        trained = {}
+        if isinstance(made.get("grid"), str):
+            trained["grid"] = made["grid"]
+        if made.get("equaliser") is True:
+            trained["equaliser"] = Directivity()
+        front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:
             FrontEnd(**front_end_kwargs)  # bad front-end options fail here, not at the first recording

@@ -37,12 +37,14 @@ from .._version import __version__, code_version
 from ..dsp.grids import same_place
 from ..errors import InputError
 from ..frontend import FrontEnd
+from ..sensor.directivity import Directivity
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
 from ..simulate.batch import _is_empty, scene_seed
-from ..simulate.scene import SceneConfig, random_scene, render
+from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
 #: (larger, deader rooms, 3.0-3.6 m, off-axis bearings, hot humid air, more clutter: all outside ``paper``)
-PRESETS = ("paper", "small", "ood")
+#: and ``robot``: landmarks as a robot meets them (issue 12: ``echomark.simulate.scene.ROBOT_SCENE``), 3D
+PRESETS = ("paper", "small", "ood", "robot")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,9 @@ class DatasetConfig:
     grid: str = "2d:181"
     scene: dict = field(default_factory=dict)  # SceneConfig overrides
     chunk: int = 50
+    #: divide the sensor's directivity out of every steered echo (FrontEnd ``equaliser``); a model
+    #: trained on such data is run the same way by the Detector
+    equaliser: bool = False
 
     def __post_init__(self):
         def whole(name, lo, hi):
@@ -94,6 +99,8 @@ class DatasetConfig:
         from ..dsp.grids import parse_grid
 
         parse_grid(self.grid)
+        if not isinstance(self.equaliser, bool):
+            raise InputError(f"equaliser must be true or false, got {self.equaliser!r}", "e.g. \"equaliser\": true")
         if not isinstance(self.scene, dict):
             raise InputError(f"scene must be an object of SceneConfig fields, got {self.scene!r}",
                              "e.g. \"scene\": {\"classes_mm\": [10, 15]}")
@@ -106,6 +113,10 @@ class DatasetConfig:
             from importlib import resources
 
             raw = json.loads(resources.files("echomark.dataset.presets").joinpath(f"{path}.json").read_text())
+            if raw.get("scene") == "ROBOT_SCENE":  # one definition of the robot's scenes, in the simulator
+                from ..simulate.scene import ROBOT_SCENE
+
+                raw["scene"] = json.loads(json.dumps(ROBOT_SCENE))
             raw["splits"] = tuple(raw.get("splits", (0.64, 0.16, 0.20)))
             return cls(**raw)
         path = Path(path)
@@ -136,7 +147,11 @@ class DatasetConfig:
         kw = {}
         for k, v in self.scene.items():
             default = getattr(SceneConfig, k, None)
-            if isinstance(default, tuple):
+            if isinstance(default, bool):
+                if not isinstance(v, bool):
+                    raise InputError(f"scene.{k} must be true or false, got {v!r}", f"e.g. \"{k}\": {str(default).lower()}")
+                kw[k] = v
+            elif isinstance(default, tuple):
                 ok = isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                           and math.isfinite(x) for x in v)
                 if not ok or (len(default) == 2 and len(v) != 2) or not v:
@@ -157,16 +172,23 @@ class DatasetConfig:
             raise InputError(f"the scene overrides are not valid ({exc})", "see echomark.simulate.SceneConfig") from None
 
 
+def match_landmarks(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
+    """For each echo, the index of the landmark (in :func:`truth_landmarks` order) it is, else -1:
+    each landmark is the strongest candidate within the tolerance of it not already taken."""
+    which = np.full(len(echoes), -1, np.int64)
+    for j, t in enumerate(truth_landmarks(truth)):
+        for i, e in enumerate(echoes):  # strongest first
+            if which[i] < 0 and same_place(e, t, range_m=range_m, angle_deg=angle_deg):
+                which[i] = j
+                break
+    return which
+
+
 def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
-    """Label per echo: the class index for the one candidate that is the landmark, else EMPTY."""
-    labels = np.full(len(echoes), EMPTY, np.int8)
-    if truth.get("class_index", -1) < 0:
-        return labels
-    for i, e in enumerate(echoes):  # strongest first
-        if same_place(e, truth, range_m=range_m, angle_deg=angle_deg):
-            labels[i] = truth["class_index"]
-            break
-    return labels
+    """Label per echo: the class index for the one candidate that is each landmark, else EMPTY."""
+    classes = [t["class_index"] for t in truth_landmarks(truth)]
+    which = match_landmarks(echoes, truth, range_m=range_m, angle_deg=angle_deg)
+    return np.array([classes[j] if j >= 0 else EMPTY for j in which], np.int8)
 
 
 def scene_splits(cfg: DatasetConfig, scenes: np.ndarray, classes: np.ndarray) -> dict:
@@ -189,24 +211,28 @@ def scene_splits(cfg: DatasetConfig, scenes: np.ndarray, classes: np.ndarray) ->
 def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
     scfg = cfg.scene_config()
-    fe = FrontEnd(grid=cfg.grid)  # each scene in its own air, as the detector processes it
+    # each scene in its own air, as the detector processes it
+    fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
-    missed = []
+    missed, n_landmarks = [], 0
     for i in indices:
         s = scene_seed(cfg.seed, i)
         scene = random_scene(s, empty=_is_empty(cfg.seed, i, cfg.empty_fraction), config=scfg)
         res = fe.process(render(scene))
         echoes = res.echoes
-        labels = label_echoes(echoes, scene.truth, range_m=cfg.label_range_m, angle_deg=cfg.label_angle_deg)
+        which = match_landmarks(echoes, scene.truth, range_m=cfg.label_range_m, angle_deg=cfg.label_angle_deg)
+        truths = truth_landmarks(scene.truth)
+        labels = np.array([truths[j]["class_index"] if j >= 0 else EMPTY for j in which], np.int8)
         keep = list(np.flatnonzero(labels != EMPTY))
         empties = np.flatnonzero(labels == EMPTY)
         rng = np.random.default_rng([cfg.seed, i, 3])
         keep += sorted(rng.permutation(empties)[: cfg.empty_per_scene].tolist())
         # echoes too close to the record's ends for a cochleogram window are dropped (counted)
         ok = [j for j in keep if res.can_window(echoes[j].range_m)]
-        if scene.truth["class_index"] >= 0 and not any(labels[j] != EMPTY for j in ok):
-            missed.append(i)  # no (windowable) candidate at the landmark
+        n_landmarks += len(truths)
+        n_missed = len(truths) - len({int(which[j]) for j in ok if which[j] >= 0})
+        missed += [i] * n_missed  # landmarks with no (windowable) candidate at them
         if not ok:
             continue
         cochs = res.cochleograms([echoes[j] for j in ok])
@@ -214,8 +240,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
             e = echoes[j]
             rows["cochleograms"].append(c)
             rows["label"].append(labels[j])
-            rows["orientation_deg"].append(scene.truth.get("orientation_deg", np.nan) if labels[j] != EMPTY
-                                           else np.nan)
+            rows["orientation_deg"].append(truths[which[j]]["orientation_deg"] if which[j] >= 0 else np.nan)
             rows["range_m"].append(e.range_m)
             rows["azimuth_deg"].append(e.azimuth_deg)
             rows["elevation_deg"].append(e.elevation_deg)
@@ -231,6 +256,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     if not rows["cochleograms"]:
         arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
     arrays["missed_scenes"] = np.asarray(missed, np.int32)
+    arrays["n_landmarks"] = np.asarray([n_landmarks], np.int64)
     arrays["code_version"] = np.array(code_version())  # per chunk: a resumed build may mix code versions
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
@@ -318,6 +344,7 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
                     data.setdefault(k, []).append(z[k])
     data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
     missed = data.pop("missed_scenes", np.zeros(0, np.int32))
+    n_landmarks = int(data.pop("n_landmarks", np.zeros(1, np.int64)).sum())
     assign = scene_splits(config, data["scene"], data["class_of_scene"])
     split = np.array([assign[int(s)] for s in data["scene"]], np.int8)
     tmp = out.with_name(out.name + ".partial")
@@ -328,8 +355,10 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         f.attrs["class_names"] = json.dumps(CLASS_NAMES)
         f.attrs["echomark_version"] = __version__
         f.attrs["code_version"] = "; ".join(sorted(versions)) or code_version()
-        # scenes with a landmark for which no echo candidate lay within the labelling tolerance
+        # the scene of each landmark for which no echo candidate lay within the labelling tolerance
+        # (a scene appears once per landmark it missed)
         f.attrs["missed_landmark_scenes"] = json.dumps([int(v) for v in missed])
+        f.attrs["n_landmarks"] = n_landmarks
         f.attrs["n_landmark_scenes"] = int(sum(not _is_empty(config.seed, i, config.empty_fraction)
                                                for i in range(config.n_scenes)))
         f.create_dataset("cochleograms", data=data["cochleograms"].astype(np.float32), compression="gzip",
@@ -376,5 +405,6 @@ def load_dataset(path, *, split: int | None = None) -> dict:
         out["class_names"] = json.loads(f.attrs["class_names"])
         out["missed_landmark_scenes"] = json.loads(f.attrs.get("missed_landmark_scenes", "[]"))
         out["n_landmark_scenes"] = int(f.attrs.get("n_landmark_scenes", -1))
+        out["n_landmarks"] = int(f.attrs.get("n_landmarks", out["n_landmark_scenes"]))
         out["code_version"] = str(f.attrs.get("code_version", f.attrs.get("echomark_version", "")))
     return out

@@ -53,7 +53,7 @@ def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: 
     entry = dict(index=index, file=path.name, seed=s, truth=scene.truth)
     if path.exists():
         return entry
-    rec = render(scene, SensorModel())
+    rec = render(scene)  # with the scene's own sensor
     if fmt == "h5":
         save_recording(path, rec)
     else:

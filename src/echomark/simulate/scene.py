@@ -109,12 +109,36 @@ class Scene:
     humidity_pct: float
     source_level_db: float
     landmark: dict | None  # class_index, radius_mm, tolerance_mm, position_m, orientation_deg, axis
-    mount: dict
+    mount: dict  # the first landmark's (an empty scene's lone tripod); "kind": tripod (default), pole, wall
     clutter: list
     truth: dict = field(default_factory=dict)
+    #: the second to fourth landmark of a robot scene, each with its own "mount"
+    more_landmarks: list = field(default_factory=list)
+    sensor_roll_deg: float = 0.0
+    #: the landmarks' echoes also by way of the floor (emitter -> dish -> floor -> microphones and
+    #: back): the ghost at a mirrored elevation a robot must not map
+    floor_multipath: bool = False
+    #: this scene's sensor: SensorModel fields that differ from the defaults (see :meth:`sensor_model`)
+    sensor: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def sensor_model(self, base: "SensorModel | None" = None) -> "SensorModel":
+        """The sensor this scene was drawn with: ``base`` (default :class:`SensorModel`) with the
+        scene's own noise, burst, mismatch and emitter response."""
+        from dataclasses import replace
+
+        kw = dict(self.sensor)
+        if "emitter_response_db" in kw:
+            kw["emitter_response_db"] = tuple(tuple(v) for v in kw["emitter_response_db"])
+        return replace(base or SensorModel(), **kw)
+
+    @property
+    def landmarks(self) -> list[tuple[dict, dict]]:
+        """Every landmark with its mount: ``[(landmark, mount), ...]`` (empty for an empty scene)."""
+        first = [] if self.landmark is None else [(self.landmark, self.mount)]
+        return first + [(lm, lm["mount"]) for lm in self.more_landmarks]
 
 
 @dataclass(frozen=True)
@@ -139,6 +163,30 @@ class SceneConfig:
     n_points: tuple = (5, 40)
     n_wall_points: tuple = (10, 60)
     classes_mm: tuple = PAPER_RADII_MM
+    # -- as a robot meets landmarks (the defaults are the paper's set-up; these draw from their own
+    #    random stream, so the paper's scenes stay what they were) --
+    #: landmarks in a landmark scene, (min, max) inclusive
+    n_landmarks: tuple = (1, 1)
+    #: the chance that a further landmark stands near one already placed (6-20 deg, +/-0.3 m away)
+    cluster_fraction: float = 0.0
+    sensor_pitch_deg: tuple = (0.0, 0.0)
+    sensor_roll_deg: tuple = (0.0, 0.0)
+    #: the dish's axis tilted up or down from the horizontal
+    tilt_deg: tuple = (0.0, 0.0)
+    #: of the landmarks, the fraction on a pole and the fraction flat on a wall (the rest on tripods)
+    pole_fraction: float = 0.0
+    wall_fraction: float = 0.0
+    #: whether the landmarks' echoes also arrive by way of the floor (see :class:`Scene`)
+    floor_multipath: bool = False
+    # -- the sensor, drawn per scene (defaults: the datasheet's sensor, SensorModel()); the one real
+    #    recording is noisier and has a stronger direct burst (SENSOR_FACTS), so a robot set spans both --
+    #: microphone self-noise above the datasheet's (dB)
+    noise_excess_db: tuple = (0.0, 0.0)
+    direct_path_gain: tuple = (0.02, 0.02)
+    gain_mismatch_db: tuple = (1.0, 1.0)
+    delay_mismatch_us: tuple = (0.2, 0.2)
+    #: the emitter's response tilted across 20-90 kHz by this many dB (high end minus low end)
+    emitter_slope_db: tuple = (0.0, 0.0)
 
     def __post_init__(self):
         if not 0 < self.range_m[0] <= self.range_m[1]:
@@ -148,9 +196,35 @@ class SceneConfig:
                 max(abs(self.elevation_deg[0]), abs(self.elevation_deg[1])) >= 90:
             raise InputError(f"bearing {self.bearing_deg} / elevation {self.elevation_deg} puts the landmark behind "
                              "the sensor", "keep both within (-90, 90) degrees")
+        lo, hi = self.n_landmarks
+        if not (float(lo).is_integer() and float(hi).is_integer() and 1 <= lo <= hi <= 8):
+            raise InputError(f"n_landmarks must be whole numbers 1 <= min <= max <= 8, got {self.n_landmarks}",
+                             "e.g. n_landmarks=(1, 4)")
+        fractions = (self.cluster_fraction, self.pole_fraction, self.wall_fraction)
+        if not all(0 <= f <= 1 for f in fractions) or self.pole_fraction + self.wall_fraction > 1:
+            raise InputError(f"cluster / pole / wall fractions must be within 0..1 (pole + wall <= 1), got {fractions}",
+                             "e.g. cluster_fraction=0.3, pole_fraction=0.25, wall_fraction=0.25")
+        for name in ("sensor_pitch_deg", "sensor_roll_deg", "tilt_deg"):
+            if max(abs(v) for v in getattr(self, name)) > 45:
+                raise InputError(f"{name} {getattr(self, name)} is beyond +/-45 deg", f"e.g. {name}=(-10.0, 10.0)")
         if not self.classes_mm or min(self.classes_mm) <= 0:
             raise InputError(f"classes must be positive radii in mm, got {self.classes_mm}",
                              "give classes_mm as one or more radii > 0, e.g. the paper's PAPER_RADII_MM (10-55 mm)")
+
+
+#: Scenes as a robot meets landmarks (issue 12): any bearing, elevation and range in view, 1-4
+#: landmarks (some close together) on tripods, poles and walls, turned and tilted, the sensor low
+#: or high, pitched and rolled, in rooms and halls up to 14 m, 0-40 degC air, and a sensor whose
+#: noise, direct burst, mismatch and emitter response span the datasheet's and the real sample's.
+ROBOT_SCENE = dict(room_x_m=(6.0, 14.0), room_y_m=(3.0, 10.0), room_z_m=(2.6, 4.5), wall_reflection=(0.6, 0.97),
+                   sensor_height_m=(0.2, 1.5), range_m=(0.5, 5.0), bearing_deg=(-70.0, 70.0),
+                   elevation_deg=(-40.0, 40.0), temperature_c=(0.0, 40.0), humidity_pct=(10.0, 95.0),
+                   source_level_db=(100.0, 110.0), n_legs=(0, 12), n_boxes=(0, 6), n_points=(5, 60),
+                   n_wall_points=(10, 100), n_landmarks=(1, 4), cluster_fraction=0.3,
+                   sensor_pitch_deg=(-10.0, 10.0), sensor_roll_deg=(-10.0, 10.0), tilt_deg=(-15.0, 15.0),
+                   pole_fraction=0.25, wall_fraction=0.25, floor_multipath=True, noise_excess_db=(0.0, 15.0),
+                   direct_path_gain=(0.02, 0.25), gain_mismatch_db=(0.5, 2.0), delay_mismatch_us=(0.1, 0.5),
+                   emitter_slope_db=(-6.0, 6.0))
 
 
 def _rot_z(deg):
@@ -163,56 +237,193 @@ def _rot_y(deg):
     return np.array([[np.cos(a), 0, np.sin(a)], [0, 1.0, 0], [-np.sin(a), 0, np.cos(a)]])
 
 
-def sensor_rotation(yaw_deg, pitch_deg) -> np.ndarray:
-    """Sensor-to-world rotation: yaw about z (toward +y), then pitch up (toward +z)."""
-    return _rot_z(yaw_deg) @ _rot_y(-pitch_deg)
+def _rot_x(deg):
+    a = np.deg2rad(deg)
+    return np.array([[1.0, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def sensor_rotation(yaw_deg, pitch_deg, roll_deg=0.0) -> np.ndarray:
+    """Sensor-to-world rotation: yaw about z (toward +y), pitch up (toward +z), then roll about the
+    sensor's forward axis (its left side up for positive roll)."""
+    return _rot_z(yaw_deg) @ _rot_y(-pitch_deg) @ _rot_x(roll_deg)
+
+
+#: the mount kinds a landmark stands on
+MOUNT_KINDS = ("tripod", "pole", "wall")
+#: dish centres closer than this would overlap (the largest dish with its plate is 0.13 m across)
+MIN_LANDMARK_SEPARATION_M = 0.25
+
+
+def _wall_hit(origin, direction, room) -> tuple[np.ndarray, int] | None:
+    """Where a ray from inside the room first meets a side wall (x or y plane): (point, plane);
+    None when it meets the floor or ceiling first."""
+    best = None
+    for plane in range(6):
+        ax = ROOM_PLANE_AXES[plane]
+        at = 0.0 if plane % 2 == 0 else room[ax]
+        if abs(direction[ax]) < 1e-12:
+            continue
+        t = (at - origin[ax]) / direction[ax]
+        if t > 1e-9 and (best is None or t < best[0]):
+            best = (t, plane)
+    if best is None or ROOM_PLANE_AXES[best[1]] == 2:
+        return None
+    return origin + best[0] * direction, best[1]
+
+
+def _signed_turn_deg(axis, towards_sensor) -> float:
+    """The dish's turn about the vertical away from facing the sensor (deg, counter-clockwise +)."""
+    a = np.arctan2(axis[1], axis[0]) - np.arctan2(towards_sensor[1], towards_sensor[0])
+    return float(np.rad2deg((a + np.pi) % (2 * np.pi) - np.pi))
+
+
+def _tilted(axis_h, tilt_deg) -> np.ndarray:
+    t = np.deg2rad(tilt_deg)
+    return np.cos(t) * axis_h + np.sin(t) * np.array([0.0, 0.0, 1.0])
+
+
+def _mount_kind(extra, config) -> str:
+    x = extra.random()
+    return "pole" if x < config.pole_fraction else ("wall" if x < config.pole_fraction + config.wall_fraction
+                                                     else "tripod")
+
+
+def _mount_for(kind: str, lm: np.ndarray, axis: np.ndarray, depth_m: float, plane: int | None) -> dict:
+    back = lm - axis * (depth_m + 0.02)  # behind the backplate
+    if kind == "tripod":
+        return dict(kind="tripod", head_m=back.tolist(), head_radius_m=0.03, head_length_m=0.06)
+    if kind == "pole":
+        return dict(kind="pole", top_m=back.tolist(), radius_m=0.02)
+    return dict(kind="wall", plane=int(plane))
 
 
 def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneConfig()) -> Scene:
     """Draw a scene. ``empty``: no landmark (the mount still stands somewhere), the sensor at a random
-    place looking in a random direction."""
+    place looking in a random direction.
+
+    With the default config it is the paper's set-up: one dish on a tripod, facing the sensor at
+    its own height, turned about the vertical. The robot fields of :class:`SceneConfig` add more
+    landmarks, sensor pitch and roll, tilted dishes, poles and wall mounts; they draw from a second
+    random stream, so that the paper's scenes do not change with them.
+    """
+    from ..dsp.grids import unit_vectors
+
     rng = np.random.default_rng(seed)
+    extra = np.random.default_rng([int(seed), 0x5EC0])  # the robot fields' own stream
     u = lambda r: float(rng.uniform(*r))  # noqa: E731
+    ue = lambda r: float(extra.uniform(*r))  # noqa: E731
     room = (u(config.room_x_m), u(config.room_y_m), u(config.room_z_m))
     margin = 0.4
     h = min(u(config.sensor_height_m), room[2] - 0.3)
-    landmark = None
+    roll = ue(config.sensor_roll_deg)
+    paper = [float(r) for r in PAPER_RADII_MM]
+
+    def inside(p) -> bool:
+        return margin < p[0] < room[0] - margin and margin < p[1] < room[1] - margin and 0.3 < p[2] < room[2] - 0.2
+
+    def place(kind, s_pos, R, r, bearing, elev, radius_mm):
+        """The dish's rim-plane centre for a landmark drawn at (r, bearing, elev), or None."""
+        d = R @ unit_vectors(bearing, elev)
+        if kind != "wall":
+            lm = s_pos + r * d
+            return (lm, None) if inside(lm) else None
+        hit = _wall_hit(s_pos, d, room)
+        if hit is None:
+            return None
+        point, plane = hit
+        inward = np.zeros(3)
+        inward[ROOM_PLANE_AXES[plane]] = 1.0 if plane % 2 == 0 else -1.0
+        dish = Dish.paper(radius_mm)
+        lm = point + inward * (dish.depth_m + dish.plate_thickness_m)
+        r_lm = np.linalg.norm(lm - s_pos)
+        ok = config.range_m[0] <= r_lm <= config.range_m[1] and 0.3 < lm[2] < room[2] - 0.2
+        return (lm, plane) if ok else None
+
+    def landmark_dict(k, lm, s_pos, kind, plane, gamma, tolerance):
+        radius = float(config.classes_mm[k])
+        to_sensor = s_pos - lm
+        if kind == "wall":  # the plate flat on the wall: the rim plane a dish's depth and a plate in front
+            ax = ROOM_PLANE_AXES[plane]
+            inward = np.zeros(3)
+            inward[ax] = 1.0 if plane % 2 == 0 else -1.0
+            dish = Dish.paper(radius)
+            lm = lm.copy()
+            lm[ax] = (0.0 if plane % 2 == 0 else room[ax]) + inward[ax] * (dish.depth_m + dish.plate_thickness_m)
+            to_sensor = s_pos - lm
+            axis, gamma, tilt = inward, _signed_turn_deg(inward, to_sensor), 0.0
+        else:
+            heading = np.rad2deg(np.arctan2(to_sensor[1], to_sensor[0]))
+            tilt = ue(config.tilt_deg)
+            axis = _tilted(_rot_z(heading + gamma) @ np.array([1.0, 0, 0]), tilt)
+        # the class is the paper's class index whenever the radius is one of the ten (datasets use
+        # those names), else the index within config.classes_mm
+        out = dict(class_index=paper.index(radius) if radius in paper else k, radius_mm=radius,
+                   tolerance_mm=tolerance, position_m=lm.tolist(), orientation_deg=gamma, axis=axis.tolist())
+        if tilt or kind != "tripod":
+            out["tilt_deg"] = tilt
+        return out, _mount_for(kind, lm, axis, Dish.paper(radius).depth_m, plane)
+
+    landmark, more = None, []
     if not empty:
+        pitch = ue(config.sensor_pitch_deg)
+        kind = _mount_kind(extra, config)
+        k = None
         # the sensor faces the landmark; both inside the room with a margin
-        for _ in range(100):
+        for _ in range(200):
             r = u(config.range_m)
             yaw = float(rng.uniform(-180, 180))
             bearing, elev = u(config.bearing_deg), u(config.elevation_deg)
             s_pos = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin), h])
-            R = sensor_rotation(yaw, 0.0)
-            from ..dsp.grids import unit_vectors
-
-            lm = s_pos + R @ (r * unit_vectors(bearing, elev))
-            if margin < lm[0] < room[0] - margin and margin < lm[1] < room[1] - margin and 0.3 < lm[2] < room[2] - 0.2:
+            R = sensor_rotation(yaw, pitch, roll)
+            placed = place(kind, s_pos, R, r, bearing, elev, config.classes_mm[0] if kind != "wall" else 55.0)
+            if placed is not None:
+                lm, plane = placed
+                if kind == "wall":  # a plate flat on the wall turns as the sensor sees it: keep it in range
+                    inward = np.zeros(3)
+                    inward[ROOM_PLANE_AXES[plane]] = 1.0 if plane % 2 == 0 else -1.0
+                    if not config.orientation_deg[0] <= _signed_turn_deg(inward, s_pos - lm) <= config.orientation_deg[1]:
+                        continue
                 break
         else:
             raise InputError("could not place the landmark inside the room", "widen the room or shorten the range")
         k = int(rng.integers(len(config.classes_mm)))
         gamma = u(config.orientation_deg)
-        to_sensor = s_pos - lm
-        heading = np.rad2deg(np.arctan2(to_sensor[1], to_sensor[0]))
-        axis = _rot_z(heading + gamma) @ np.array([1.0, 0, 0])
-        radius = float(config.classes_mm[k])
-        # the class is the paper's class index whenever the radius is one of the ten (datasets use
-        # those names), else the index within config.classes_mm
-        paper = [float(r) for r in PAPER_RADII_MM]
-        landmark = dict(class_index=paper.index(radius) if radius in paper else k, radius_mm=radius,
-                        tolerance_mm=float(rng.normal(0, config.tolerance_mm / 2)), position_m=lm.tolist(),
-                        orientation_deg=gamma, axis=axis.tolist())
-        mount_top = lm - axis * (Dish.paper(config.classes_mm[k]).depth_m + 0.02)
-        pitch = 0.0
+        landmark, mount = landmark_dict(k, lm, s_pos, kind, plane, gamma, float(rng.normal(0, config.tolerance_mm / 2)))
+        if kind == "tripod" and not landmark.get("tilt_deg"):
+            mount.pop("kind")  # the paper's mount, as it always was
+        placed_at = [(lm, r, bearing, elev)]
+        n_more = int(extra.integers(config.n_landmarks[0], config.n_landmarks[1] + 1)) - 1
+        for _ in range(n_more):
+            for _try in range(100):
+                if extra.random() < config.cluster_fraction:
+                    _, r0, b0, e0 = placed_at[int(extra.integers(len(placed_at)))]
+                    r_j = float(np.clip(r0 + ue((-0.3, 0.3)), *config.range_m))
+                    b_j = float(np.clip(b0 + extra.choice([-1, 1]) * ue((6.0, 20.0)), *config.bearing_deg))
+                    e_j = float(np.clip(e0 + ue((-5.0, 5.0)), *config.elevation_deg))
+                else:
+                    r_j, b_j, e_j = ue(config.range_m), ue(config.bearing_deg), ue(config.elevation_deg)
+                kind_j = _mount_kind(extra, config)
+                k_j = int(extra.integers(len(config.classes_mm)))
+                got = place(kind_j, s_pos, R, r_j, b_j, e_j, config.classes_mm[k_j])
+                if got is None or min(np.linalg.norm(got[0] - p[0]) for p in placed_at) < MIN_LANDMARK_SEPARATION_M:
+                    continue
+                lm_j, plane_j = got
+                gamma_j = ue(config.orientation_deg)
+                lmd, mount_j = landmark_dict(k_j, lm_j, s_pos, kind_j, plane_j, gamma_j,
+                                             float(extra.normal(0, config.tolerance_mm / 2)))
+                if not config.orientation_deg[0] <= lmd["orientation_deg"] <= config.orientation_deg[1]:
+                    continue
+                lmd["mount"] = mount_j
+                more.append(lmd)
+                placed_at.append((lm_j, r_j, b_j, e_j))
+                break
     else:
         s_pos = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin), h])
         yaw = float(rng.uniform(-180, 180))
         pitch = float(rng.uniform(-10, 10))
         mount_top = np.array([rng.uniform(margin, room[0] - margin), rng.uniform(margin, room[1] - margin),
                               u(config.sensor_height_m)])
-    mount = dict(head_m=mount_top.tolist(), head_radius_m=0.03, head_length_m=0.06)
+        mount = dict(head_m=mount_top.tolist(), head_radius_m=0.03, head_length_m=0.06)
     clutter = []
     for _ in range(int(rng.integers(*config.n_legs))):
         clutter.append(dict(kind="leg", position_m=[rng.uniform(0, room[0]), rng.uniform(0, room[1]), 0.0],
@@ -233,23 +444,58 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
                                                       rng.uniform(0, room[2])],
                             amplitude_m=float(rng.rayleigh(0.003)), exponent=float(rng.uniform(0.0, 2.0)),
                             phase=float(rng.uniform(0, 2 * np.pi))))
+    sensor = {}
+    defaults = SceneConfig()
+    if config.noise_excess_db != defaults.noise_excess_db:
+        sensor["snr_dba"] = SensorModel.snr_dba - ue(config.noise_excess_db)
+    if config.direct_path_gain != defaults.direct_path_gain:
+        sensor["direct_path_gain"] = ue(config.direct_path_gain)
+    if config.gain_mismatch_db != defaults.gain_mismatch_db:
+        sensor["gain_mismatch_db"] = ue(config.gain_mismatch_db)
+    if config.delay_mismatch_us != defaults.delay_mismatch_us:
+        sensor["delay_mismatch_s"] = ue(config.delay_mismatch_us) * 1e-6
+    if config.emitter_slope_db != defaults.emitter_slope_db:
+        slope = ue(config.emitter_slope_db)
+        sensor["emitter_response_db"] = ((20e3, 90e3), (-slope / 2, slope / 2))
     scene = Scene(seed, room, u(config.wall_reflection), tuple(s_pos.tolist()), yaw, pitch, u(config.temperature_c),
-                  u(config.humidity_pct), u(config.source_level_db), landmark, mount, clutter)
+                  u(config.humidity_pct), u(config.source_level_db), landmark, mount, clutter,
+                  more_landmarks=more, sensor_roll_deg=roll, floor_multipath=bool(config.floor_multipath),
+                  sensor=sensor)
     scene.truth = scene_truth(scene)
     return scene
 
 
+def landmark_truth(scene: Scene, landmark: dict, mount: dict | None = None) -> dict:
+    """One landmark's class, pose and range / azimuth / elevation from the sensor (array centre)."""
+    R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg, scene.sensor_roll_deg)
+    local = R.T @ (np.asarray(landmark["position_m"]) - np.asarray(scene.sensor_position_m))
+    rng = float(np.linalg.norm(local))
+    out = dict(class_index=landmark["class_index"], class_name=f"R{landmark['radius_mm']:.0f}",
+               radius_mm=landmark["radius_mm"], orientation_deg=landmark["orientation_deg"],
+               range_m=rng, azimuth_deg=float(np.rad2deg(np.arctan2(local[1], local[0]))),
+               elevation_deg=float(np.rad2deg(np.arcsin(local[2] / rng))))
+    if "tilt_deg" in landmark or (mount or {}).get("kind", "tripod") != "tripod":
+        out.update(tilt_deg=float(landmark.get("tilt_deg", 0.0)), mount=(mount or {}).get("kind", "tripod"),
+                   position_sensor_m=local.tolist())
+    return out
+
+
 def scene_truth(scene: Scene) -> dict:
-    """The landmark's class, pose and range / azimuth / elevation from the sensor (array centre)."""
+    """The (first) landmark's truth (:func:`landmark_truth`), and under ``"landmarks"`` every
+    landmark's when the scene has more than one."""
     if scene.landmark is None:
         return dict(class_index=-1, class_name="empty")
-    R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
-    local = R.T @ (np.asarray(scene.landmark["position_m"]) - np.asarray(scene.sensor_position_m))
-    rng = float(np.linalg.norm(local))
-    return dict(class_index=scene.landmark["class_index"], class_name=f"R{scene.landmark['radius_mm']:.0f}",
-                radius_mm=scene.landmark["radius_mm"], orientation_deg=scene.landmark["orientation_deg"],
-                range_m=rng, azimuth_deg=float(np.rad2deg(np.arctan2(local[1], local[0]))),
-                elevation_deg=float(np.rad2deg(np.arcsin(local[2] / rng))))
+    out = landmark_truth(scene, scene.landmark, scene.mount)
+    if scene.more_landmarks:
+        out["landmarks"] = [landmark_truth(scene, lm, m) for lm, m in scene.landmarks]
+    return out
+
+
+def truth_landmarks(truth: dict) -> list[dict]:
+    """Every landmark of a scene's truth (the one of a paper scene, all of a robot scene)."""
+    if truth.get("class_index", -1) < 0:
+        return []
+    return truth.get("landmarks", [truth])
 
 
 @numba.njit(parallel=True, cache=True)
@@ -315,12 +561,15 @@ class _Paths:
         self.tau.append(np.broadcast_to(tau, (self.n_mics,)))
 
 
-def render(scene: Scene, sensor: SensorModel = SensorModel(), *, noise_seed: int | None = None,
+def render(scene: Scene, sensor: SensorModel | None = None, *, noise_seed: int | None = None,
            band_hz=(15e3, 90e3)) -> Recording:
     """Simulate the measurement of a scene: a :class:`Recording` with the scene in its provenance.
 
-    ``noise_seed`` (default the scene's seed) draws the microphones' noise and mismatch.
+    ``sensor``: default the scene's own (:meth:`Scene.sensor_model`; the datasheet sensor unless
+    the scene was drawn with sensor ranges). ``noise_seed`` (default the scene's seed) draws the
+    microphones' noise and mismatch.
     """
+    sensor = scene.sensor_model() if sensor is None else sensor
     return SceneRenderer(scene, sensor, band_hz=band_hz).recording(noise_seed=noise_seed)
 
 
@@ -332,12 +581,13 @@ class SceneRenderer:
     adds the sensor's noise.
     """
 
-    def __init__(self, scene: Scene, sensor: SensorModel = SensorModel(), *, band_hz=(15e3, 90e3)):
+    def __init__(self, scene: Scene, sensor: SensorModel | None = None, *, band_hz=(15e3, 90e3)):
+        sensor = scene.sensor_model() if sensor is None else sensor
         self.scene, self.sensor = scene, sensor
         self.call = sensor.the_call()
         fs, n = sensor.fs_hz, sensor.n_samples
         self.c = speed_of_sound(scene.temperature_c)
-        R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg)
+        R = sensor_rotation(scene.sensor_yaw_deg, scene.sensor_pitch_deg, scene.sensor_roll_deg)
         self.sensor_m = np.asarray(scene.sensor_position_m, dtype=np.float64)
         self.mics = self.sensor_m + sensor.geometry.positions_m @ R.T
         self.emitter = self.sensor_m + R @ sensor.geometry.emitter_m
@@ -353,9 +603,13 @@ class SceneRenderer:
         self._ka = self.k * sensor.emitter_radius_m
         self._cylinder_tables: dict = {}
         self.paths = _Paths(len(self.mics))
-        if scene.landmark is not None:
-            self.add_landmark(scene.landmark)
-        self.add_mount(scene.mount)
+        for lm, mount in scene.landmarks:
+            self.add_landmark(lm)
+            if scene.floor_multipath:
+                self.add_landmark_via_floor(lm)
+            self.add_mount(mount)
+        if scene.landmark is None:
+            self.add_mount(scene.mount)
         for obj in scene.clutter:
             self.add_clutter(obj)
         self.add_room_images()
@@ -423,7 +677,48 @@ class SceneRenderer:
             P = centre + axis * ((s + 0.5) * segment_m - length / 2)
             self.add_point(P, lambda P: table(self.freqs, self.axis_angle(P, axis)))
 
+    def add_landmark_via_floor(self, lm: dict) -> None:
+        """The dish's echo by way of the floor (z = 0, the scene's wall reflection coefficient):
+        emitter -> dish -> floor -> microphones, which arrives from below, and emitter -> floor ->
+        dish -> microphones, which arrives from the dish. Each is a bistatic echo; the dish's
+        monostatic table is read at the bisector of its incoming and outgoing directions (the
+        bistatic-equivalence approximation of physical optics)."""
+        table = dish_table(Dish.paper(lm["radius_mm"]))
+        scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
+        axis, P = np.asarray(lm["axis"]), np.asarray(lm["position_m"])
+        mirror = np.array([1.0, 1.0, -1.0])
+        centre = self.sensor_m
+        for src, rcv_mics, rcv_centre, arrival in ((self.emitter, self.mics * mirror, centre * mirror, P * mirror - centre),
+                                                   (self.emitter * mirror, self.mics, centre, P - centre)):
+            d_in = np.linalg.norm(P - src)
+            d_m = np.linalg.norm(rcv_mics - P, axis=1)
+            if (d_in + d_m.min()) / self.c > self.t_max:
+                continue
+            v = (src - P) / d_in + (rcv_centre - P) / np.linalg.norm(rcv_centre - P)
+            aspect = float(np.rad2deg(np.arccos(np.clip(v / np.linalg.norm(v) @ axis, -1, 1))))
+            f = scale * table(self.freqs * scale, aspect, range_m=float(np.linalg.norm(P - centre)))
+            # the emitter's beam toward the first leg: the dish, or (second path) the floor point on the way
+            first_leg = P - src if src is self.emitter else (P * mirror - self.emitter)
+            F = (self.scene.wall_reflection * f * self.emitter_directivity(first_leg)
+                 * self.mic_directivity(arrival) * np.exp(-self.alpha_np * (d_in + d_m.mean())))
+            self.paths.add(F, 1.0 / (d_in * d_m), (d_in + d_m) / self.c)
+
     def add_mount(self, mount: dict) -> None:
+        """A landmark's mount: a tripod (default), a pole, or nothing for a plate on the wall (the
+        wall is one of the room's planes)."""
+        kind = mount.get("kind", "tripod")
+        if kind == "wall":
+            return
+        if kind == "pole":
+            top = np.asarray(mount["top_m"], dtype=np.float64)
+            self.add_cylinder(np.array([top[0], top[1], top[2] / 2]), np.array([0, 0, 1.0]), mount["radius_m"],
+                              max(top[2], 0.05))
+            return
+        if kind != "tripod":
+            raise InputError(f"unknown mount kind {kind!r}", f"use one of {', '.join(MOUNT_KINDS)}")
+        self.add_tripod(mount)
+
+    def add_tripod(self, mount: dict) -> None:
         """The pan-tilt head (vertical cylinder), column and three legs, as cylinder segments."""
         head = np.asarray(mount["head_m"])
         z = np.array([0, 0, 1.0])

@@ -1,0 +1,122 @@
+"""Scenes as a robot meets landmarks: several dishes, any bearing and height, poles and walls,
+pitch and roll, the floor's ghost, a randomised sensor."""
+
+import numpy as np
+import pytest
+
+from echomark.dataset.build import label_echoes, match_landmarks
+from echomark.errors import InputError
+from echomark.frontend import FrontEnd
+from echomark.simulate.scene import (MIN_LANDMARK_SEPARATION_M, ROBOT_SCENE, Scene, SceneConfig, SensorModel,
+                                     random_scene, render, scene_truth, sensor_rotation, truth_landmarks)
+
+ROBOT = SceneConfig(**ROBOT_SCENE)
+
+
+def test_paper_scenes_do_not_depend_on_the_robot_fields():
+    """The robot fields draw from their own stream: the paper's first landmark, room and clutter
+    are the same whatever they say."""
+    paper = random_scene(5)
+    more = random_scene(5, config=SceneConfig(n_landmarks=(3, 3), noise_excess_db=(0.0, 10.0)))
+    assert more.landmark == paper.landmark and more.clutter == paper.clutter and more.room_m == paper.room_m
+    assert len(more.more_landmarks) == 2 and not paper.more_landmarks
+    assert paper.sensor == {} and "snr_dba" in more.sensor
+    assert "landmarks" not in paper.truth and len(more.truth["landmarks"]) == 3
+
+
+def test_robot_scenes_hold_what_they_promise():
+    kinds, counts = set(), []
+    for seed in range(40):
+        s = random_scene(seed, config=ROBOT)
+        marks = truth_landmarks(s.truth)
+        counts.append(len(marks))
+        pos = np.array([lm["position_m"] for lm, _ in s.landmarks])
+        if len(pos) > 1:
+            d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)[np.triu_indices(len(pos), 1)]
+            assert d.min() >= MIN_LANDMARK_SEPARATION_M
+        R = sensor_rotation(s.sensor_yaw_deg, s.sensor_pitch_deg, s.sensor_roll_deg)
+        for (lm, mount), t in zip(s.landmarks, marks):
+            kinds.add(mount.get("kind", "tripod"))
+            local = R.T @ (np.asarray(lm["position_m"]) - s.sensor_position_m)
+            assert np.linalg.norm(local) == pytest.approx(t["range_m"])
+            assert 0.5 <= t["range_m"] <= 5.0 + 0.02 and -60.0 <= t["orientation_deg"] <= 60.0
+            assert np.all(np.asarray(lm["position_m"]) > 0) and np.all(np.asarray(lm["position_m"]) < s.room_m)
+            if mount.get("kind") == "wall":  # the plate's back on a side wall, its axis the wall's normal
+                ax = mount["plane"] // 2
+                at = 0.0 if mount["plane"] % 2 == 0 else s.room_m[ax]
+                assert abs(lm["position_m"][ax] - at) < 0.05 and abs(abs(lm["axis"][ax]) - 1) < 1e-12
+            else:
+                assert abs(lm["tilt_deg"]) <= 15.0
+        assert abs(s.sensor_pitch_deg) <= 10 and abs(s.sensor_roll_deg) <= 10
+    assert kinds == {"tripod", "pole", "wall"}
+    assert min(counts) == 1 and max(counts) == 4
+
+
+def test_pitch_and_roll_keep_the_drawn_bearing_and_elevation_in_the_sensor_frame():
+    cfg = SceneConfig(bearing_deg=(30.0, 30.0), elevation_deg=(-12.0, -12.0), sensor_pitch_deg=(8.0, 8.0),
+                      sensor_roll_deg=(-9.0, -9.0))
+    t = random_scene(21, config=cfg).truth
+    assert t["azimuth_deg"] == pytest.approx(30.0, abs=1e-9) and t["elevation_deg"] == pytest.approx(-12.0, abs=1e-9)
+
+
+def test_bad_robot_fields_are_refused():
+    for bad in (dict(n_landmarks=(0, 2)), dict(n_landmarks=(3, 2)), dict(wall_fraction=0.7, pole_fraction=0.5),
+                dict(tilt_deg=(-50.0, 0.0))):
+        with pytest.raises(InputError):
+            SceneConfig(**bad)
+
+
+def test_every_landmark_is_labelled_once():
+    s = random_scene(101, config=ROBOT)
+    res = FrontEnd(grid="3d:1500").process(render(s))
+    which = match_landmarks(res.echoes, s.truth, range_m=0.1, angle_deg=5.0)
+    labels = label_echoes(res.echoes, s.truth, range_m=0.1, angle_deg=5.0)
+    marks = truth_landmarks(s.truth)
+    hit = which[which >= 0]
+    assert len(hit) == len(set(hit.tolist())) >= 2  # each matched landmark takes one candidate
+    assert [labels[i] for i in np.flatnonzero(which >= 0)] == [marks[j]["class_index"] for j in hit]
+    assert np.all(labels[which < 0] == 10)
+
+
+def _dish_over_floor(floor: bool) -> Scene:
+    s_pos = np.array([3.0, 5.0, 1.0])
+    lm = np.array([5.0, 5.0, 0.8])
+    to = (s_pos - lm) / np.linalg.norm(s_pos - lm)
+    axis = np.array([to[0], to[1], 0.0]) / np.hypot(to[0], to[1])
+    scene = Scene(seed=2, room_m=(30.0, 10.0, 8.0), wall_reflection=0.9, sensor_position_m=tuple(s_pos),
+                  sensor_yaw_deg=0.0, sensor_pitch_deg=0.0, temperature_c=20.0, humidity_pct=50.0,
+                  source_level_db=105.0,
+                  landmark=dict(class_index=8, radius_mm=50.0, tolerance_mm=0.0, position_m=lm.tolist(),
+                                orientation_deg=0.0, axis=axis.tolist()),
+                  mount=dict(kind="wall", plane=0), clutter=[], floor_multipath=floor)
+    scene.truth = scene_truth(scene)
+    return scene
+
+
+def test_the_floor_makes_a_ghost_at_the_mirrored_elevation():
+    """A dish 2 m ahead, 0.2 m below the sensor (1 m up): by way of the floor its echo also
+    arrives from the dish's image under the floor, at elevation -atan(1.8 / 2) = -42 deg and the
+    mean range of the two legs, (|E - P| + |P' - M|) / 2 = 2.35 m."""
+    fe = FrontEnd(grid="3d:3000")
+    quiet = SensorModel(gain_mismatch_db=0.0, delay_mismatch_s=0.0)
+    ghost_el = -np.rad2deg(np.arctan2(1.8, 2.0))
+    ghost_r = (np.hypot(2.0, 0.2) + np.hypot(2.0, 1.8)) / 2
+    found = {}
+    for floor in (False, True):
+        res = fe.process(render(_dish_over_floor(floor), quiet))
+        found[floor] = [e for e in res.echoes if abs(e.range_m - ghost_r) < 0.1 and abs(e.elevation_deg - ghost_el) < 4
+                        and abs(e.azimuth_deg) < 5]
+        direct = [e for e in res.echoes if abs(e.range_m - np.hypot(2.0, 0.2)) < 0.1 and abs(e.azimuth_deg) < 3]
+        assert direct and abs(direct[0].elevation_deg + np.rad2deg(np.arctan2(0.2, 2.0))) < 2.0
+    assert not found[False] and found[True]
+    assert found[True][0].snr_db > 20
+
+
+def test_a_scene_renders_with_its_own_sensor():
+    s = random_scene(7, config=ROBOT)
+    model = s.sensor_model()
+    assert 49.0 <= model.snr_dba <= 64.0 and 0.02 <= model.direct_path_gain <= 0.25
+    assert np.array_equal(render(s).signals, render(s, model).signals)
+    assert not np.array_equal(render(s).signals, render(s, SensorModel()).signals)
+    paper = random_scene(7)
+    assert paper.sensor == {} and np.array_equal(render(paper).signals, render(paper, SensorModel()).signals)
