@@ -280,3 +280,54 @@ def test_front_end_is_configured_by_validated_config_objects():
     weak = [e for e in FrontEnd().process(rec).echoes if e.snr_db < 15.0]
     assert all(e.snr_db >= 15.0 for e in FrontEnd(threshold_db=15.0).process(rec).echoes)
     assert len(FrontEnd(threshold_db=15.0).process(rec).echoes) == len(FrontEnd().process(rec).echoes) - len(weak)
+
+
+# -- 3D sector grids and direction refinement (issue 12) ------------------------------------------
+
+def test_sector_grid_spacing_and_extent():
+    from echomark.dsp.grids import parse_grid, separation_deg
+
+    d = parse_grid("sector:70:40:2.5")
+    assert d.kind == "3d" and d.azimuth_deg.min() == -70 and d.azimuth_deg.max() == 70
+    assert d.elevation_deg.min() == -40 and d.elevation_deg.max() == 40
+    # every point of the sector lies within half a diagonal step of a grid direction
+    rng = np.random.default_rng(0)
+    az, el = rng.uniform(-70, 70, 400), rng.uniform(-40, 40, 400)
+    worst = max(min(separation_deg(a, e, x, y) for x, y in zip(d.azimuth_deg, d.elevation_deg)
+                    if abs(y - e) < 3 and abs(x - a) < 6) for a, e in zip(az[:60], el[:60]))
+    assert worst <= 2.5 / np.sqrt(2) + 0.05
+    with pytest.raises(InputError, match="sector"):
+        parse_grid("sector:95:40:2.5")
+    with pytest.raises(InputError, match="not understood"):
+        parse_grid("sector:70:40")
+
+
+@pytest.mark.parametrize("grid", ["2d:181", "sector:70:40:5"])
+def test_refined_directions_of_isolated_echoes(grid):
+    """Point echoes anywhere in view: the refined directions are within 0.3 deg rms of the truth
+    (the issue's target) on the 1-deg fan and on a 5-deg sector grid alike."""
+    from echomark.dsp.grids import separation_deg
+    from echomark.dsp.refine import RefineConfig
+    from echomark.simulate.points import PointReflector, point_reflector_recording
+
+    fe = FrontEnd(grid=grid, refine=RefineConfig())
+    rng = np.random.default_rng(1)
+    errors = []
+    for i in range(12):
+        az, el, r = rng.uniform(-60, 60), (rng.uniform(-30, 30) if grid.startswith("sector") else 0.0), rng.uniform(1, 4)
+        e = fe.process(point_reflector_recording([PointReflector(r, az, el)], noise_rms=1e-3, seed=i)).echoes[0]
+        assert abs(e.range_m - r) < 0.01
+        errors.append(separation_deg(e.azimuth_deg, e.elevation_deg, az, el))
+    assert np.sqrt(np.mean(np.square(errors))) < 0.3 and max(errors) < 0.6
+
+
+def test_refinement_separates_two_echoes_at_one_range():
+    """Two equal point echoes 15 deg apart at one range near the axis: the energyscape's centroids
+    are pulled ~0.6 deg toward each other; refined, each is within 0.35 deg."""
+    from echomark.dsp.refine import RefineConfig
+    from echomark.simulate.points import PointReflector, point_reflector_recording
+
+    rec = point_reflector_recording([PointReflector(2.0, 0.0), PointReflector(2.0, 15.0)], noise_rms=1e-3, seed=1)
+    for fe, tol in ((FrontEnd(), 1.0), (FrontEnd(refine=RefineConfig()), 0.35)):
+        az = sorted(e.azimuth_deg for e in fe.process(rec).echoes[:2])
+        assert abs(az[0] - 0.0) < tol and abs(az[1] - 15.0) < tol

@@ -26,6 +26,7 @@ from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
                         peak_candidates, smooth_energyscape)
+from .dsp.refine import RefineConfig, refine_directions
 from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import FS_RANGE_HZ, same_rate
@@ -234,6 +235,10 @@ class FrontEnd:
     exclude_bad_channels : bool, default False
         Leave dead and clipped channels out of beamforming (they are always reported).
     cochleogram_config : CochleogramConfig
+    refine : RefineConfig or None, default None
+        Re-estimate each echo's direction from the steered power in a short window around it on a
+        fine local grid (:mod:`echomark.dsp.refine`): what lets a coarse 3D grid keep sub-degree
+        bearings, and keeps two echoes at one range from pulling each other's centroid.
     equaliser : Directivity or None, default None
         Divide the sensor's directivity (the emitter's beam, the microphones' ports) out of every
         steered echo before its cochleogram, so that an echo off the axis is classified by the
@@ -250,7 +255,7 @@ class FrontEnd:
                  envelope: EnvelopeConfig = EnvelopeConfig(), smoothing: SmoothingConfig = SmoothingConfig(),
                  peaks: PeakConfig = PeakConfig(), sidelobes: SidelobeConfig = SidelobeConfig(),
                  exclude_bad_channels: bool = False, cochleogram_config: CochleogramConfig = CochleogramConfig(),
-                 equaliser: Directivity | None = None, **options):
+                 refine: RefineConfig | None = None, equaliser: Directivity | None = None, **options):
         unknown = sorted(set(options) - set(FLAT_OPTIONS))
         if unknown:
             raise InputError(f"unknown front-end option(s) {unknown}",
@@ -300,6 +305,10 @@ class FrontEnd:
             raise InputError(f"equaliser must be a Directivity or None, got {type(equaliser).__name__}",
                              "e.g. equaliser=Directivity() (the eRTIS-like sensor) or SensorModel().directivity()")
         self.equaliser = equaliser
+        if refine is not None and not isinstance(refine, RefineConfig):
+            raise InputError(f"refine must be a RefineConfig or None, got {type(refine).__name__}",
+                             "e.g. refine=RefineConfig() (1 deg steps within 3 deg)")
+        self.refine = refine
         self._plans: dict[tuple[int, float], _Plan] = {}
 
     @classmethod
@@ -441,12 +450,45 @@ class FrontEnd:
             cand = tuple(a[keep][: peaks.max_echoes] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
                                  peak_range_m=peaks.peak_range_m, noise_floor=noise)
+        if self.refine is not None and echoes:
+            echoes = self._refined(echoes, band, plan)
+        lap("peaks")
         because = None
         if dead_all:
             echoes, because = [], f"every channel is dead ({health.describe()}): no signal to find echoes in"
-        lap("peaks")
         return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
                               self, band, plan, weights, because)
+
+    def channel_signals(self, band: tuple, plan: _Plan) -> np.ndarray:
+        """The used microphones' matched-filtered, band-limited signals (M, n_used), from the
+        beamformer's input (``matched_band``)."""
+        xr, xi, _ = band
+        full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex64)
+        full[:, plan.das.bins] = (xr + 1j * xi).T
+        return sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[:, : plan.n_used]
+
+    def _refined(self, echoes: list, band: tuple, plan: _Plan) -> list:
+        from dataclasses import replace as with_
+
+        from .dsp.grids import angles_of, unit_vectors
+
+        c = plan.speed_of_sound_m_s
+        units = unit_vectors([e.azimuth_deg for e in echoes], [e.elevation_deg for e in echoes])
+        new, _ = refine_directions(self.channel_signals(band, plan), self.geometry.positions_m[plan.das.channels],
+                                   fs_hz=self.fs_hz, speed_of_sound_m_s=c,
+                                   times_s=[2 * e.range_m / c for e in echoes], units=units, band_hz=self.band_hz,
+                                   config=self.refine, elevation=self.directions.kind == "3d")
+        az, el = angles_of(new)
+        if self.directions.kind != "3d":
+            el = np.array([e.elevation_deg for e in echoes])
+        out: list = []
+        for e, a, b in zip(echoes, az, el):  # strongest first: a weaker one refined onto it is the same echo
+            cand = with_(e, azimuth_deg=float(a), elevation_deg=float(b))
+            if not any(abs(k.range_m - cand.range_m) < self.peaks.peak_range_m and
+                       float(unit_vectors(k.azimuth_deg, k.elevation_deg) @ unit_vectors(a, b)) >
+                       np.cos(np.deg2rad(self.refine.step_deg)) for k in out):
+                out.append(cand)
+        return out
 
     @cached_property
     def point_spread_model(self) -> PointSpread:

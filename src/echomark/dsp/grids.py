@@ -131,17 +131,52 @@ def hemisphere_3d(n: int = 1000) -> Directions:
     return Directions(az, el, "3d", float(np.rad2deg(np.sqrt(2 * np.pi / n))))
 
 
+def sector_3d(azimuth_max_deg: float = 70.0, elevation_max_deg: float = 40.0, spacing_deg: float = 2.5) -> Directions:
+    """Directions within +/-``azimuth_max_deg`` and +/-``elevation_max_deg``, no two neighbours more
+    than ``spacing_deg`` apart: rows of constant elevation ``spacing_deg`` apart, each row's
+    azimuths ``spacing_deg / cos(elevation)`` apart (so that they are ``spacing_deg`` apart on the
+    sphere), both ends of every row and column included.
+
+    >>> d = sector_3d(70, 40, 2.5)
+    >>> d.kind, len(d), float(d.elevation_deg.max()), float(d.azimuth_deg.min())
+    ('3d', 1739, 40.0, -70.0)
+    """
+    if not (0 < azimuth_max_deg < 90 and 0 <= elevation_max_deg < 90 and 0.1 <= spacing_deg <= 30):
+        raise InputError(f"sector {azimuth_max_deg} x {elevation_max_deg} deg at {spacing_deg} deg is not a grid",
+                         "use --grid sector:AZ:EL:STEP with 0 < AZ < 90, 0 <= EL < 90, 0.1 <= STEP <= 30, e.g. sector:70:40:2.5")
+    n_el = int(np.ceil(2 * elevation_max_deg / spacing_deg)) + 1
+    rows_el = np.linspace(-elevation_max_deg, elevation_max_deg, n_el) if n_el > 1 else np.zeros(1)
+    az, el = [], []
+    for e in rows_el:
+        step = spacing_deg / np.cos(np.deg2rad(abs(e)))
+        n_az = int(np.ceil(2 * azimuth_max_deg / step)) + 1
+        row = np.linspace(-azimuth_max_deg, azimuth_max_deg, n_az)
+        az.append(row)
+        el.append(np.full(n_az, e))
+    return Directions(np.concatenate(az), np.concatenate(el), "3d", float(spacing_deg))
+
+
 #: the most directions a grid may have: 0.05 deg steps for the fan, ~1 deg for the hemisphere
 #: (beyond, delay-and-sum alone would take seconds per measurement)
 MAX_DIRECTIONS = {"2d": 3601, "3d": 50000}
 
 
 def parse_grid(spec: str) -> Directions:
-    """``"2d:181"`` or ``"3d:1000"`` -> :class:`Directions`.
+    """``"2d:181"``, ``"3d:1000"`` or ``"sector:70:40:2.5"`` -> :class:`Directions`.
 
-    >>> len(parse_grid("3d:500"))
-    500
+    >>> len(parse_grid("3d:500")), len(parse_grid("sector:70:40:5"))
+    (500, 459)
     """
+    if str(spec).lower().startswith("sector:"):
+        try:
+            az, el, step = (float(v) for v in str(spec).split(":")[1:])
+        except ValueError:
+            raise InputError(f"grid {spec!r} is not understood",
+                             "use --grid sector:AZ:EL:STEP (degrees), e.g. sector:70:40:2.5") from None
+        d = sector_3d(az, el, step)
+        if len(d) > MAX_DIRECTIONS["3d"]:
+            raise InputError(f"grid {spec!r} has more than {MAX_DIRECTIONS['3d']} directions", "use a larger STEP")
+        return d
     try:
         kind, n = str(spec).lower().split(":")
         n = int(n)
