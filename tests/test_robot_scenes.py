@@ -120,3 +120,23 @@ def test_a_scene_renders_with_its_own_sensor():
     assert not np.array_equal(render(s).signals, render(s, SensorModel()).signals)
     paper = random_scene(7)
     assert paper.sensor == {} and np.array_equal(render(paper).signals, render(paper, SensorModel()).signals)
+
+
+def test_the_floor_ghost_is_recognised_as_one():
+    """The ghost of the dish over the floor (previous test) is flagged by its geometry alone; the
+    dish itself is not, and with the sensor's height known, anything under the floor is a ghost."""
+    from echomark.detect import Landmark, floor_ghosts, landmark_position
+
+    res = FrontEnd(grid="3d:3000").process(render(_dish_over_floor(True), SensorModel(gain_mismatch_db=0.0,
+                                                                                      delay_mismatch_s=0.0)))
+    as_landmark = lambda e: Landmark("R50", 50.0, e.range_m, e.azimuth_deg, e.elevation_deg, None, 0.9, e.snr_db,  # noqa: E731
+                                     False, position_m=tuple(landmark_position(e.range_m, e.azimuth_deg,
+                                                                               e.elevation_deg, 50.0)[0]))
+    direct = next(e for e in res.echoes if abs(e.range_m - np.hypot(2.0, 0.2)) < 0.1 and abs(e.azimuth_deg) < 3)
+    ghost = next(e for e in res.echoes if abs(e.range_m - 2.35) < 0.1 and e.elevation_deg < -35)
+    others = [e for e in res.echoes[:10] if e not in (direct, ghost)]
+    flags = floor_ghosts([as_landmark(e) for e in [direct, ghost] + others])
+    assert flags[:2] == [False, True]
+    assert floor_ghosts([as_landmark(ghost)]) == [False]  # alone it cannot be told by geometry
+    assert floor_ghosts([as_landmark(ghost)], sensor_height_m=1.0) == [True]
+    assert floor_ghosts([as_landmark(direct)], sensor_height_m=1.0) == [False]

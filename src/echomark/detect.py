@@ -20,7 +20,7 @@ detector loads either one folder (a ``classify`` or ``multitask`` run) or a bund
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -40,7 +40,7 @@ from .sensor.recording import Recording, load_recording
 #: benchmarks/detect.py)
 CNN_PARALLEL = 2
 
-__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "landmark_position"]
+__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "floor_ghosts", "landmark_position"]
 
 #: The echo of a dish forms inside its bowl (the reflections between its walls), behind the rim
 #: plane the landmark's position refers to: the reported echo range exceeds the rim's by about
@@ -110,6 +110,8 @@ class Landmark:
     position_m: tuple | None = None
     covariance_m2: tuple | None = None
     timestamp_s: float | None = None
+    #: the echo is this landmark's image in the floor (see :func:`floor_ghosts`), not a landmark
+    ghost: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -132,6 +134,12 @@ class Detector:
     cnn_parallel : int, default 2
         Split a measurement's candidates into up to this many batches that run at the same time
         (at least 4 cochleograms each); 1 runs them as one batch on the calling thread.
+    ghosts : "drop" or "keep", default "drop"
+        Detections that are a landmark's image in the floor (:func:`floor_ghosts`): dropped, or
+        kept with ``ghost=True``.
+    sensor_height_m : float, optional
+        The floor's distance below the array centre, if known: then any detection under the
+        floor is a ghost too.
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
         with the grid and equaliser of the classifier's training data (its ``data_config``).
@@ -151,13 +159,20 @@ class Detector:
     [('R50', 2.2)]
     """
 
-    def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5,
-                 front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
+    def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5, ghosts: str = "drop",
+                 sensor_height_m: float | None = None, front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
         tune_openmp_spin()
         if isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float)) or \
                 not 0 <= min_confidence <= 1:
             raise InputError(f"min_confidence must be within 0..1, got {min_confidence}", "e.g. 0.5 (the default)")
+        if ghosts not in ("drop", "keep"):
+            raise InputError(f"ghosts must be 'drop' or 'keep', got {ghosts!r}", "e.g. ghosts='keep' to see them flagged")
+        if sensor_height_m is not None and (isinstance(sensor_height_m, bool) or not isinstance(sensor_height_m, (int, float))
+                                            or not 0 < sensor_height_m < 20):
+            raise InputError(f"sensor_height_m must be a height in metres (0-20), got {sensor_height_m!r}",
+                             "give the array centre's height above the floor, e.g. 0.8, or None")
+        self.ghosts, self.sensor_height_m = ghosts, sensor_height_m
         if int(onnx_threads) < 1 or int(cnn_parallel) < 1:
             raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}",
                              "e.g. onnx_threads=1, cnn_parallel=2 (the defaults on two cores)")
@@ -262,6 +277,10 @@ class Detector:
                                   covariance_m2=tuple(tuple(float(v) for v in row) for row in cov),
                                   timestamp_s=rec.timestamp_s))
         found = _suppress_duplicates(found)
+        flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m)
+        found = [replace(lm, ghost=True) if g else lm for lm, g in zip(found, flags)]
+        if self.ghosts == "drop":
+            found = [lm for lm in found if not lm.ghost]
         return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32))
 
     def detect(self, recording, *, fs_hz: float | None = None, geometry=None) -> list[Landmark]:
@@ -290,6 +309,49 @@ class Detector:
             return Recording(recording, fs_hz, **({} if geometry is None else dict(geometry=geometry)))
         raise InputError(f"cannot detect in a {type(recording).__name__}",
                          "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (channels, samples)")
+
+
+def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None, azimuth_tol_deg: float = 4.0,
+                 range_tol_m: float = 0.10) -> list[bool]:
+    """Which detections are a landmark's image in the floor.
+
+    An echo can reach the sensor by way of the floor (emitter -> dish -> floor -> microphones):
+    it arrives from the dish's mirror image under the floor, at the dish's azimuth, a lower
+    elevation, and half the sum of the two paths' lengths as its range. A detection B is such a
+    ghost of a stronger detection A when some floor height h below the sensor makes them agree:
+    h from B's elevation, A's image in the floor at -2h - z_A, and B's range within
+    ``range_tol_m`` of (r_A + |image|) / 2. The sensor is taken to be level (its pitch and roll
+    within a few degrees). With ``sensor_height_m`` (the floor's distance below the array
+    centre) any detection below the floor is a ghost too.
+
+    >>> a = Landmark("R50", 50.0, 2.0, 0.0, 0.0, None, 0.99, 60.0, False, position_m=(2.0, 0.0, 0.0))
+    >>> z_img = -2 * 1.0  # a floor 1 m below: the image 2 m under the dish
+    >>> r_img = float(np.hypot(2.0, z_img))
+    >>> b = Landmark("R50", 50.0, (2.0 + r_img) / 2, 0.0, float(np.rad2deg(np.arctan2(z_img, 2.0))), None, 0.9,
+    ...              40.0, False, position_m=(1.4, 0.0, -1.4))
+    >>> floor_ghosts([a, b])
+    [False, True]
+    """
+    ghost = [False] * len(found)
+    for i, b in enumerate(found):
+        if sensor_height_m is not None and b.position_m is not None and b.position_m[2] < -sensor_height_m:
+            ghost[i] = True
+            continue
+        for a in found:
+            if a is b or a.snr_db <= b.snr_db or b.elevation_deg >= a.elevation_deg - 3.0:
+                continue
+            if abs((b.azimuth_deg - a.azimuth_deg + 180) % 360 - 180) > azimuth_tol_deg:
+                continue
+            ra, ea, eb = a.range_m, np.deg2rad(a.elevation_deg), np.deg2rad(b.elevation_deg)
+            d, z_a = ra * np.cos(ea), ra * np.sin(ea)  # A's horizontal distance and height
+            z_img = d * np.tan(eb)  # the image lies on B's line of sight, above A's foot point
+            h = -(z_a + z_img) / 2
+            if not 0.05 < h < 10.0 or z_img >= min(z_a, -h):
+                continue
+            if abs((ra + np.hypot(d, z_img)) / 2 - b.range_m) <= range_tol_m:
+                ghost[i] = True
+                break
+    return ghost
 
 
 def _suppress_duplicates(found: list[Landmark], *, range_m: float = LABEL_RANGE_M,
