@@ -1,13 +1,18 @@
 """How the detector does on landmarks where a robot meets them: found / wrong class / missed and false
 detections per measurement, per viewing condition (issue 12's table).
 
-    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--out benchmarks/results/conditions.json]
+    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine]
+                                    [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
-``SceneConfig`` changed; the same seeds for every condition. "found" = the right class within the
-labelling tolerance (0.10 m and 5 deg) of the truth; "wrong class" = a detection there with another
-class; "missed" = no detection there. False detections are those elsewhere, per measurement.
-Every landmark scene is counted (a dish the front end never proposed is "missed").
+``SceneConfig`` changed; the same seeds for every condition. Every landmark of every scene is
+counted (a robot scene has up to four): "found" = a detection of the right class within the
+labelling tolerance (0.10 m and 5 deg) of it; "wrong class" = a detection there with another
+class; "missed" = no detection there (a dish the front end never proposed is missed too). False
+detections are those near no landmark: per landmark scene, and per empty scene (``--empty``
+of them per condition, the sensor anywhere in the same rooms). Detections flagged as floor
+ghosts are dropped by the detector, as a robot gets them. ``--plot`` draws "found" against the
+landmarks' bearing, elevation and range.
 """
 
 from __future__ import annotations
@@ -23,57 +28,132 @@ from _results import write_results
 from echomark import Detector, __version__
 from echomark.dsp.grids import same_place
 from echomark.simulate import SceneConfig, random_scene, render
+from echomark.simulate.scene import ROBOT_SCENE, truth_landmarks
 
+_BIG_ROOMS = dict(room_x_m=(7.0, 11.0), room_y_m=(6.0, 9.0))
 CONDITIONS = {
     "paper geometry": {},
     "bearing +/-45 deg": dict(bearing_deg=(-45.0, 45.0)),
     "elevation +/-12 deg": dict(elevation_deg=(-12.0, 12.0)),
-    "range 3.0-4.5 m": dict(range_m=(3.0, 4.5), room_x_m=(7.0, 11.0), room_y_m=(6.0, 9.0)),
+    "range 3.0-4.5 m": dict(range_m=(3.0, 4.5), **_BIG_ROOMS),
     "all of these, 0-38 degC, 10-95 % RH": dict(bearing_deg=(-45.0, 45.0), elevation_deg=(-12.0, 12.0),
-                                                range_m=(0.5, 4.5), room_x_m=(7.0, 11.0), room_y_m=(6.0, 9.0),
-                                                temperature_c=(0.0, 38.0), humidity_pct=(10.0, 95.0)),
+                                                range_m=(0.5, 4.5), temperature_c=(0.0, 38.0),
+                                                humidity_pct=(10.0, 95.0), **_BIG_ROOMS),
+    # the issue's target: bearing +/-60, elevation +/-30, 0.5-5 m, 0-40 degC (rooms tall enough for it)
+    "target: +/-60 az, +/-30 el, 0.5-5 m, 0-40 degC": dict(bearing_deg=(-60.0, 60.0), elevation_deg=(-30.0, 30.0),
+                                                            range_m=(0.5, 5.0), temperature_c=(0.0, 40.0),
+                                                            room_z_m=(3.0, 4.5), **_BIG_ROOMS),
+    "robot scenes (1-4 dishes, poles, walls, floor)": dict(ROBOT_SCENE),
 }
 
 
-def run_condition(det: Detector, config: SceneConfig, seeds) -> dict:
-    found = wrong = missed = false = n = 0
+def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> dict:
+    found = wrong = missed = false = false_empty = 0
+    per_landmark = []
     for seed in seeds:
         scene = random_scene(int(seed), config=config)
-        truth = scene.truth
-        landmarks = det.detect(render(scene))
-        at = [lm for lm in landmarks if same_place(lm, truth)]
-        n += 1
-        if not at:
-            missed += 1
-        elif at[0].class_name == truth["class_name"]:
-            found += 1
-        else:
-            wrong += 1
-        false += len(landmarks) - (1 if at else 0)
-    return dict(scenes=n, found=found / n, wrong_class=wrong / n, missed=missed / n, false_per_measurement=false / n)
+        truths = truth_landmarks(scene.truth)
+        detections = det.detect(render(scene))
+        used = set()
+        for t in truths:
+            at = [i for i, lm in enumerate(detections) if i not in used and same_place(lm, t)]
+            outcome = "missed"
+            if at:
+                right = [i for i in at if detections[i].class_name == t["class_name"]]
+                used.add(right[0] if right else at[0])
+                outcome = "found" if right else "wrong"
+            found += outcome == "found"
+            wrong += outcome == "wrong"
+            missed += outcome == "missed"
+            per_landmark.append(dict(seed=int(seed), outcome=outcome, class_name=t["class_name"],
+                                     range_m=t["range_m"], azimuth_deg=t["azimuth_deg"],
+                                     elevation_deg=t["elevation_deg"]))
+        # a second detection of a landmark already found is a duplicate, not a new landmark: it
+        # is counted false only when it is near no landmark
+        false += sum(1 for i, lm in enumerate(detections)
+                     if i not in used and not any(same_place(lm, t) for t in truths))
+    for seed in empty_seeds:
+        false_empty += len(det.detect(render(random_scene(int(seed), empty=True, config=config))))
+    n = max(len(per_landmark), 1)
+    return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
+                missed=missed / n, false_per_measurement=false / max(len(seeds), 1),
+                empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
+                per_landmark=per_landmark)
+
+
+def plot_found(rows: dict, path: str) -> None:
+    """Found (right class) against bearing, elevation and range, per condition with >= 40 landmarks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
+    for name, r in rows.items():
+        marks = r["per_landmark"]
+        if len(marks) < 40:
+            continue
+        for ax, key, edges in zip(axes, ("azimuth_deg", "elevation_deg", "range_m"),
+                                  (np.arange(-70, 71, 20), np.arange(-40, 41, 10), np.arange(0.5, 5.01, 0.75))):
+            v = np.array([m[key] for m in marks])
+            ok = np.array([m["outcome"] == "found" for m in marks])
+            centre, frac = [], []
+            for a, b in zip(edges[:-1], edges[1:]):
+                sel = (v >= a) & (v < b)
+                if sel.sum() >= 5:
+                    centre.append((a + b) / 2)
+                    frac.append(100 * ok[sel].mean())
+            ax.plot(centre, frac, "o-", label=name)
+            ax.set_xlabel({"azimuth_deg": "bearing (deg)", "elevation_deg": "elevation (deg)", "range_m": "range (m)"}[key])
+    axes[0].set_ylabel("found with the right class (%)")
+    axes[0].set_ylim(0, 102)
+    axes[-1].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=48, help="landmark scenes per condition")
+    ap.add_argument("--empty", type=int, default=None, help="empty scenes per condition (default: scenes / 4)")
     ap.add_argument("--seed", type=int, default=7000, help="first scene seed (fresh: not a training seed)")
     ap.add_argument("--model", default=None, help="model folder (default: the bundled models)")
+    ap.add_argument("--grid", default=None, help="front-end grid (default: the one the model was trained with)")
+    ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
+    ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
+    ap.add_argument("--plot", default=None, help="draw found vs bearing, elevation and range to this PNG")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "conditions.json"))
     args = ap.parse_args(argv)
-    det = Detector(args.model)
+    kw = {}
+    if args.grid:
+        kw["grid"] = args.grid
+    if args.refine:
+        from echomark.dsp.refine import RefineConfig
+
+        kw["refine"] = RefineConfig()
+    det = Detector(args.model, **kw)
     seeds = np.arange(args.seed, args.seed + args.scenes)
+    n_empty = args.scenes // 4 if args.empty is None else args.empty
+    empty_seeds = np.arange(args.seed + 100000, args.seed + 100000 + n_empty)
+    chosen = {k: v for k, v in CONDITIONS.items() if not args.only or any(k.startswith(o) for o in args.only)}
     rows, t0 = {}, time.perf_counter()
-    for name, overrides in CONDITIONS.items():
-        rows[name] = run_condition(det, dataclasses.replace(SceneConfig(), **overrides), seeds)
-    print(f"echomark {__version__}, {args.scenes} landmark scenes per condition (seeds {seeds[0]}-{seeds[-1]}), "
-          f"{time.perf_counter() - t0:.0f} s")
-    print(f"{'condition':<40}{'found':>8}{'wrong':>8}{'missed':>8}{'false/meas.':>13}")
+    for name, overrides in chosen.items():
+        rows[name] = run_condition(det, dataclasses.replace(SceneConfig(), **overrides), seeds, empty_seeds)
+    print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
+          f"{', refined' if args.refine else ''}; {args.scenes} landmark + {n_empty} empty scenes per condition "
+          f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
+    print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'false/meas.':>12}{'false/empty':>12}")
     for name, r in rows.items():
-        print(f"{name:<40}{100 * r['found']:>7.0f}%{100 * r['wrong_class']:>7.0f}%{100 * r['missed']:>7.0f}%"
-              f"{r['false_per_measurement']:>13.2f}")
-    write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled", seeds=[int(seeds[0]),
-                                 int(seeds[-1])], conditions={k: dict(v, overrides={a: list(b) for a, b in CONDITIONS[k].items()})
-                                                              for k, v in rows.items()}))
+        print(f"{name:<50}{r['landmarks']:>10}{100 * r['found']:>6.0f}%{100 * r['wrong_class']:>6.0f}%"
+              f"{100 * r['missed']:>6.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}")
+    if args.plot:
+        plot_found(rows, args.plot)
+    write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled", front_end=
+                                 {k: str(v) for k, v in det._front_end_kwargs.items()}, seeds=[int(seeds[0]), int(seeds[-1])],
+                                 conditions={k: dict(v, overrides={a: (list(b) if isinstance(b, tuple) else b)
+                                                                   for a, b in CONDITIONS[k].items()})
+                                             for k, v in rows.items()}))
     return 0
 
 

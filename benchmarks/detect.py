@@ -16,7 +16,12 @@ the default so that the machine's noise hits them alike:
 * ``drifting air``: the default detector, the recording's temperature 0.1 degC higher at every
   call (a robot with a live thermometer): every call needs a new beamformer plan for its speed
   of sound. The goal is at most twice the steady default.
-* ``--compare-model DIR``: another classifier (e.g. the wider network), same everything else.
+* ``--compare-model DIR``: another classifier (e.g. the wider network), same everything else;
+* ``2D refined``: the 2D fan with each echo's direction refined (``refine=RefineConfig()``);
+* ``3D sector``: the real-time 3D front end, a +/-70 x +/-40 deg sector 4 deg apart with every
+  echo's direction refined on a 1-deg local grid (issue 12: at most 30 ms);
+* ``3D 2.5deg``: the same sector 2.5 deg apart, unrefined (the brute-force way to the same spacing);
+* ``3D 1500``: the 1500-direction hemisphere the ``robot`` dataset is built with.
 
 The goal is a median total <= 15 ms for the 2D grid on two cores, i.e. at least twice the rate
 at which the sensor can deliver default 36.4 ms measurements. The machine is noisy: every figure
@@ -44,6 +49,8 @@ from echomark.sensor.recording import Recording
 from echomark.simulate.scene import random_scene, render
 
 STAGES = ["read", "decode", "front_end", "cochleograms", "cnn", "total"]
+#: the real-time 3D grid: +/-70 deg azimuth, +/-40 deg elevation, 4 deg apart (refined to 1 deg)
+SECTOR_GRID = "sector:70:40:4"
 
 
 def make_bins(folder: Path, n: int) -> list:
@@ -80,6 +87,13 @@ def _variants(args) -> dict:
          "drifting air": (Detector(args.model), "multistage", 0.1)}
     if args.compare_model:
         v["compare model"] = (Detector(args.compare_model), "multistage", 0.0)
+    if not args.no_3d:
+        from echomark.dsp.refine import RefineConfig
+
+        v["2D refined"] = (Detector(args.model, refine=RefineConfig()), "multistage", 0.0)
+        v["3D sector"] = (Detector(args.model, grid=SECTOR_GRID, refine=RefineConfig()), "multistage", 0.0)
+        v["3D 2.5deg"] = (Detector(args.model, grid="sector:70:40:2.5"), "multistage", 0.0)
+        v["3D 1500"] = (Detector(args.model, grid="3d:1500"), "multistage", 0.0)
     return v
 
 
@@ -90,6 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--compare-model", default=None, help="a second model folder, timed as a variant")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "detect.json"))
+    ap.add_argument("--no-3d", action="store_true", help="skip the refined and 3D variants")
     args = ap.parse_args(argv)
     variants = _variants(args)
     with tempfile.TemporaryDirectory() as tmp:
@@ -115,13 +130,13 @@ def main(argv=None) -> int:
                         cand.append(t["n_candidates"])
     rows = {name: {k: 1e3 * float(np.median(v)) for k, v in stages.items()} for name, stages in per.items()}
     api_ms = 1e3 * float(np.median(api))
-    print(f"echomark {__version__} detector, 2D grid (181 directions), {args.scenes} simulated scenes, "
+    print(f"echomark {__version__} detector, default 2D grid (181 directions), {args.scenes} simulated scenes, "
           f"median of {len(api)} runs per variant, {os.cpu_count()} cores, {np.median(cand):.0f} candidates")
-    print(f"{'stage (ms)':<14}" + "".join(f"{name:>15}" for name in rows))
+    print(f"{'stage (ms)':<14}" + "".join(f"{name:>14}" for name in rows))
     for k in STAGES:
-        print(f"{k:<14}" + "".join(f"{rows[name][k]:>15.2f}" for name in rows))
+        print(f"{k:<14}" + "".join(f"{rows[name][k]:>14.2f}" for name in rows))
     base = rows["default"]["total"]
-    print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>15.2f}" for name in rows))
+    print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>14.2f}" for name in rows))
     print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
     print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "

@@ -25,12 +25,14 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     res = json.loads(out.read_text())
     assert set(res["conditions"]) == set(_script("conditions").CONDITIONS)
     for row in res["conditions"].values():
-        assert row["scenes"] == 1 and abs(row["found"] + row["wrong_class"] + row["missed"] - 1) < 1e-12
+        assert row["scenes"] == 1 and row["landmarks"] >= 1
+        assert abs(row["found"] + row["wrong_class"] + row["missed"] - 1) < 1e-12
 
 
 def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
     out = tmp_path / "d.json"
     assert _script("detect").main(["--repeats", "1", "--scenes", "1", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
-    assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air"} <= set(res["stages_ms"])
+    assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air", "2D refined", "3D sector", "3D 2.5deg",
+            "3D 1500"} <= set(res["stages_ms"])
     assert res["ratio_to_default"]["default"] == 1.0

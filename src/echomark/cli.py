@@ -122,8 +122,11 @@ def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None 
     p.add_argument("--call-file", help="a measured call (.npy, .npz or .wav) instead of a sweep")
     p.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C),
                    help="air temperature in degC, which sets the speed of sound (unset: the file's, else 20)")
-    p.add_argument("--grid", type=_grid, default=grid_default, help="directions: 2d:N azimuth fan or 3d:N hemisphere"
-                   + ("" if grid_default else " (unset: 2d:181)"))
+    p.add_argument("--grid", type=_grid, default=grid_default,
+                   help="directions: 2d:N azimuth fan, 3d:N hemisphere or sector:AZ:EL:STEP"
+                   + ("" if grid_default else " (unset: the model's training grid)"))
+    p.add_argument("--refine", action="store_true",
+                   help="refine every echo's direction on a 1-deg local grid (windowed steered power)")
     p.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
                    help="ranges imaged, in metres")
     p.add_argument("--exclude-bad-channels", action="store_true",
@@ -159,6 +162,10 @@ def _front_end_options(args) -> dict:
     kw = dict(range_min_m=lo, range_max_m=hi, exclude_bad_channels=args.exclude_bad_channels)
     if args.grid:
         kw["grid"] = args.grid
+    if args.refine:
+        from .dsp.refine import RefineConfig
+
+        kw["refine"] = RefineConfig()
     return kw
 
 
@@ -419,13 +426,14 @@ def _detector(args, front_end_options: dict | None = None):
     from .detect import Detector
 
     return Detector(args.model, orient_model=getattr(args, "orient_model", None),
-                    min_confidence=args.min_confidence, **(front_end_options or {}))
+                    min_confidence=args.min_confidence, ghosts="keep" if getattr(args, "keep_ghosts", False) else "drop",
+                    sensor_height_m=getattr(args, "sensor_height_m", None), **(front_end_options or {}))
 
 
 def _landmark_line(lm, unsigned: bool = False) -> str:
     o = "   -" if lm.orientation_deg is None else (f"|{lm.orientation_deg:4.1f}|" if unsigned else
                                                   f"{lm.orientation_deg:+5.1f}")
-    flag = "  (low confidence)" if lm.low_confidence else ""
+    flag = ("  (low confidence)" if lm.low_confidence else "") + ("  (floor ghost)" if lm.ghost else "")
     return (f"{lm.class_name:>5} {lm.radius_mm:5.0f} mm  range {lm.range_m:5.2f} m  azimuth {lm.azimuth_deg:+6.1f} deg  "
             f"elevation {lm.elevation_deg:+5.1f} deg  orientation {o} deg  confidence {100 * lm.confidence:5.1f} %  "
             f"SNR {lm.snr_db:4.1f} dB{flag}")
@@ -569,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
                         formatter_class=_Help)
     b.add_argument("--config", required=True,
                    help="a preset (paper: the paper's composition; small: CI-sized; ood: the out-of-distribution "
-                        "test set) or a JSON file with the same keys (see echomark/dataset/presets)")
+                        "test set; robot: landmarks as a robot meets them, 3D) or a JSON file with the same keys (see echomark/dataset/presets)")
     b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
     b.add_argument("--workers", type=_number(1, 256, whole=True), default=1, help="local worker processes")
     b.add_argument("--scheduler", type=_scheduler, help="Dask scheduler address, or local:K for a local cluster of K "
@@ -635,6 +643,10 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
     dt.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
     _add_sensor_options(dt, grid_default=None)
+    dt.add_argument("--keep-ghosts", action="store_true",
+                    help="keep detections that are a landmark's image in the floor, marked (unset: dropped)")
+    dt.add_argument("--sensor-height-m", type=_number(0.01, 20.0),
+                    help="the array centre's height above the floor: anything below the floor is a ghost")
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
 

@@ -493,9 +493,12 @@ class FrontEnd:
     @cached_property
     def point_spread_model(self) -> PointSpread:
         """The side-lobe test's point-spread model (same band, envelope and low-pass as the energyscape)."""
-        return PointSpread(self.geometry, self.call, fs_hz=self.fs_hz, band_hz=self.band_hz,
-                           envelope_q=self.envelope_q, envelope_fs_hz=self.envelope_fs_hz,
-                           envelope_cutoff_hz=self.envelope_cutoff_hz, peak_range_m=self.peaks.peak_range_m)
+        psf = PointSpread(self.geometry, self.call, fs_hz=self.fs_hz, band_hz=self.band_hz,
+                          envelope_q=self.envelope_q, envelope_fs_hz=self.envelope_fs_hz,
+                          envelope_cutoff_hz=self.envelope_cutoff_hz, peak_range_m=self.peaks.peak_range_m)
+        if self.directions.kind == "3d":
+            psf.use_plane_table_for(self.directions.unit)
+        return psf
 
     def point_spread(self, source_unit, target_units, *, speed_of_sound_m_s: float | None = None,
                      weights=None) -> np.ndarray:

@@ -11,7 +11,10 @@ The point spread of a plane wave depends on the pair of directions only through 
 relative advances ``p_m . (u_target - u_source) / c``. For a planar array in the y-z plane and
 directions at zero elevation (the 2D fan) that is ``y_m (sin az_t - sin az_s) / c``: one number.
 :class:`PointSpread` tabulates it once as a function of ``(sin az_t - sin az_s) * c_ref / c`` so
-that the same table serves every speed of sound (every air temperature).
+that the same table serves every speed of sound (every air temperature). For 3D grids the
+relative advances are ``(y_m d_y + z_m d_z) / c`` with ``d = u_target - u_source``: a function of
+two numbers, tabulated on a plane (:meth:`PointSpread.plane_table`, 0.01 apart, read bilinearly;
+the point spread is even in ``d``, so half the plane is stored).
 
 >>> import numpy as np
 >>> from echomark.dsp.sidelobes import PointSpread
@@ -46,6 +49,9 @@ TABLE_SPAN = 2.4
 #: table step, in the same units: some 200 points across the main lobe's half-power width, so
 #: linear interpolation stays within 0.1 % of the direct computation (tested)
 TABLE_STEP = 1e-3
+#: the 3D (plane) table's step: ~20 points across the main lobe's half-power width
+PLANE_TABLE_STEP = 0.01
+_PLANE_TABLES: dict = {}
 
 
 @dataclass(frozen=True)
@@ -155,6 +161,60 @@ class PointSpread:
         level = np.concatenate([self.of_advances(a) for a in np.array_split(adv, 4)])
         return s, level
 
+    def plane_table(self, span_y: float, span_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(dy, dz, level)``: the point spread of a planar array against ``d * c_ref / c`` for
+        ``0 <= dy <= span_y`` and ``|dz| <= span_z`` (the other half by symmetry), computed once
+        per array, call and spans (shared by every front end of the process; ~1 s)."""
+        step = PLANE_TABLE_STEP
+        span_y, span_z = (float(np.ceil(v / 0.1) * 0.1) for v in (span_y, span_z))
+        key = (self._key, span_y, span_z)
+        if key not in _PLANE_TABLES:
+            dy = np.arange(0.0, span_y + step / 2, step)
+            dz = np.arange(-span_z, span_z + step / 2, step)
+            gy, gz = np.meshgrid(dy, dz, indexing="ij")
+            adv = (np.outer(gy.ravel(), self._positions[:, 1]) + np.outer(gz.ravel(), self._positions[:, 2])) \
+                / REFERENCE_SPEED_M_S
+            level = np.concatenate([self.of_advances(a) for a in np.array_split(adv, max(1, adv.shape[0] // 2000))])
+            if len(_PLANE_TABLES) >= 4:
+                _PLANE_TABLES.pop(next(iter(_PLANE_TABLES)))
+            _PLANE_TABLES[key] = (dy, dz, level.reshape(gy.shape).astype(np.float32))
+        return _PLANE_TABLES[key]
+
+    def plane_lookup(self, d_yz: np.ndarray, speed_of_sound_m_s: float) -> np.ndarray | None:
+        """Point-spread levels for direction differences ``d_yz`` (n, 2) from :meth:`plane_table`
+        (bilinear), or None when some lie beyond the spans the table was built for."""
+        d = np.asarray(d_yz, np.float64) * (REFERENCE_SPEED_M_S / float(speed_of_sound_m_s))
+        d = np.where(d[:, :1] < 0, -d, d)  # even: PSF(-d) = PSF(d)
+        span_y, span_z = self._plane_spans
+        if d.size and (d[:, 0].max() > span_y or np.abs(d[:, 1]).max() > span_z):
+            return None
+        dy, dz, level = self.plane_table(span_y, span_z)
+        fy = d[:, 0] / PLANE_TABLE_STEP
+        fz = (d[:, 1] + dz[-1]) / PLANE_TABLE_STEP
+        iy = np.clip(np.floor(fy).astype(np.int64), 0, dy.size - 2)
+        iz = np.clip(np.floor(fz).astype(np.int64), 0, dz.size - 2)
+        wy, wz = fy - iy, fz - iz
+        return ((1 - wy) * (1 - wz) * level[iy, iz] + wy * (1 - wz) * level[iy + 1, iz]
+                + (1 - wy) * wz * level[iy, iz + 1] + wy * wz * level[iy + 1, iz + 1])
+
+    def use_plane_table_for(self, units: np.ndarray) -> None:
+        """Size the plane table for a grid's directions (any pair of them, air down to -30 degC)."""
+        u = np.asarray(units)
+        margin = REFERENCE_SPEED_M_S / 313.0  # c at -30 degC
+        self._plane_spans = (min(2.4, (u[:, 1].max() - u[:, 1].min()) * margin + 0.02),
+                             min(2.4, (u[:, 2].max() - u[:, 2].min()) * margin + 0.02))
+
+    _plane_spans = (2.4, 2.4)
+
+    @cached_property
+    def _key(self) -> tuple:
+        import hashlib
+
+        h = hashlib.sha1(np.ascontiguousarray(self._positions).tobytes())
+        h.update(np.ascontiguousarray(self._band[:, 0]).tobytes())
+        return (h.hexdigest(), self.fs_hz, self.envelope_q, self.envelope_fs_hz, self.envelope_cutoff_hz,
+                self._das.n_fft, self._das.bins.start, self._das.bins.stop, self._half_window)
+
 
 def reject_sidelobes(range_m: np.ndarray, strength: np.ndarray, units: np.ndarray, psf: PointSpread, *,
                      speed_of_sound_m_s: float, peak_range_m: float, margin_db: float, weights=None,
@@ -178,12 +238,17 @@ def reject_sidelobes(range_m: np.ndarray, strength: np.ndarray, units: np.ndarra
     margin = 10 ** (margin_db / 20)
     predicted = np.zeros(n)
     tabulated = use_table and weights is None and psf.planar and np.max(np.abs(units[:, 2])) <= 1e-12
-    batch = tabulated or near_pairs.sum() <= 128  # all point spreads at once
+    ii, jj = np.nonzero(near_pairs)
+    plane = None
+    if use_table and weights is None and psf.planar and not tabulated and ii.size:
+        plane = psf.plane_lookup(np.stack([units[jj, 1] - units[ii, 1], units[jj, 2] - units[ii, 2]], axis=1), c)
+    batch = tabulated or plane is not None or near_pairs.sum() <= 128  # all point spreads at once
     if batch:
-        ii, jj = np.nonzero(near_pairs)
         spread = np.zeros((n, n))
         if ii.size and tabulated:
             spread[ii, jj] = np.interp((units[jj, 1] - units[ii, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
+        elif plane is not None:
+            spread[ii, jj] = plane
         elif ii.size:
             spread[ii, jj] = psf.of_advances(adv[jj] - adv[ii], weights)
     for i in range(n):
