@@ -142,7 +142,8 @@ class Detector:
         floor is a ghost too.
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
-        with the grid and equaliser of the classifier's training data (its ``data_config``).
+        with the grid, equaliser and direction refinement of the classifier's training data (its
+        ``data_config``).
     **front_end_kwargs
         Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``); they
         override the training data's grid and equaliser.
@@ -196,6 +197,10 @@ class Detector:
             trained["grid"] = made["grid"]
         if made.get("equaliser") is True:
             trained["equaliser"] = Directivity()
+        if made.get("refine") is True:
+            from .dsp.refine import RefineConfig
+
+            trained["refine"] = RefineConfig()
         front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:

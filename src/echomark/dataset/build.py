@@ -37,6 +37,7 @@ from .._version import __version__, code_version
 from ..dsp.grids import same_place
 from ..errors import InputError
 from ..frontend import FrontEnd
+from ..dsp.refine import RefineConfig
 from ..sensor.directivity import Directivity
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
 from ..simulate.batch import _is_empty, scene_seed
@@ -64,6 +65,12 @@ class DatasetConfig:
     #: divide the sensor's directivity out of every steered echo (FrontEnd ``equaliser``); a model
     #: trained on such data is run the same way by the Detector
     equaliser: bool = False
+    #: leave out the candidates at a landmark's floor ghost (within ``GHOST_TOLERANCE``): they are
+    #: the dish heard by way of the floor, neither "empty" nor its direct echo (the detector flags
+    #: them by geometry, :func:`echomark.detect.floor_ghosts`)
+    drop_floor_ghosts: bool = False
+    #: refine every candidate's direction (FrontEnd ``refine=RefineConfig()``), as the detector then does
+    refine: bool = False
 
     def __post_init__(self):
         def whole(name, lo, hi):
@@ -99,8 +106,10 @@ class DatasetConfig:
         from ..dsp.grids import parse_grid
 
         parse_grid(self.grid)
-        if not isinstance(self.equaliser, bool):
-            raise InputError(f"equaliser must be true or false, got {self.equaliser!r}", "e.g. \"equaliser\": true")
+        for name in ("equaliser", "drop_floor_ghosts", "refine"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
+                                 f"e.g. \"{name}\": true")
         if not isinstance(self.scene, dict):
             raise InputError(f"scene must be an object of SceneConfig fields, got {self.scene!r}",
                              "e.g. \"scene\": {\"classes_mm\": [10, 15]}")
@@ -184,6 +193,18 @@ def match_landmarks(echoes, truth: dict, *, range_m: float, angle_deg: float) ->
     return which
 
 
+#: a candidate this close (range, angle) to where a landmark's floor image appears is its ghost
+GHOST_TOLERANCE = (0.15, 8.0)
+
+
+def at_floor_ghost(echo, truth: dict) -> bool:
+    """Whether an echo lies where one of the scene's landmarks shows its floor ghost."""
+    return any(same_place(echo, dict(range_m=t["ghost_range_m"], azimuth_deg=t["ghost_azimuth_deg"],
+                                      elevation_deg=t["ghost_elevation_deg"]),
+                          range_m=GHOST_TOLERANCE[0], angle_deg=GHOST_TOLERANCE[1])
+               for t in truth_landmarks(truth) if "ghost_range_m" in t)
+
+
 def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
     """Label per echo: the class index for the one candidate that is each landmark, else EMPTY."""
     classes = [t["class_index"] for t in truth_landmarks(truth)]
@@ -212,10 +233,11 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
     scfg = cfg.scene_config()
     # each scene in its own air, as the detector processes it
-    fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None)
+    fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None,
+                  refine=RefineConfig() if cfg.refine else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
-    missed, n_landmarks = [], 0
+    missed, n_landmarks, n_ghosts = [], 0, 0
     for i in indices:
         s = scene_seed(cfg.seed, i)
         scene = random_scene(s, empty=_is_empty(cfg.seed, i, cfg.empty_fraction), config=scfg)
@@ -226,6 +248,10 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
         labels = np.array([truths[j]["class_index"] if j >= 0 else EMPTY for j in which], np.int8)
         keep = list(np.flatnonzero(labels != EMPTY))
         empties = np.flatnonzero(labels == EMPTY)
+        if cfg.drop_floor_ghosts:
+            ghosts = [j for j in empties if at_floor_ghost(echoes[j], scene.truth)]
+            n_ghosts += len(ghosts)
+            empties = np.setdiff1d(empties, ghosts)
         rng = np.random.default_rng([cfg.seed, i, 3])
         keep += sorted(rng.permutation(empties)[: cfg.empty_per_scene].tolist())
         # echoes too close to the record's ends for a cochleogram window are dropped (counted)
@@ -257,6 +283,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
         arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
     arrays["missed_scenes"] = np.asarray(missed, np.int32)
     arrays["n_landmarks"] = np.asarray([n_landmarks], np.int64)
+    arrays["n_ghosts_dropped"] = np.asarray([n_ghosts], np.int64)
     arrays["code_version"] = np.array(code_version())  # per chunk: a resumed build may mix code versions
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
@@ -345,6 +372,7 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
     data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
     missed = data.pop("missed_scenes", np.zeros(0, np.int32))
     n_landmarks = int(data.pop("n_landmarks", np.zeros(1, np.int64)).sum())
+    n_ghosts = int(data.pop("n_ghosts_dropped", np.zeros(1, np.int64)).sum())
     assign = scene_splits(config, data["scene"], data["class_of_scene"])
     split = np.array([assign[int(s)] for s in data["scene"]], np.int8)
     tmp = out.with_name(out.name + ".partial")
@@ -359,6 +387,7 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         # (a scene appears once per landmark it missed)
         f.attrs["missed_landmark_scenes"] = json.dumps([int(v) for v in missed])
         f.attrs["n_landmarks"] = n_landmarks
+        f.attrs["n_floor_ghosts_dropped"] = n_ghosts
         f.attrs["n_landmark_scenes"] = int(sum(not _is_empty(config.seed, i, config.empty_fraction)
                                                for i in range(config.n_scenes)))
         f.create_dataset("cochleograms", data=data["cochleograms"].astype(np.float32), compression="gzip",

@@ -50,7 +50,8 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     y = d["label"].astype(int)
     rep = dict(run=str(run_dir), data=str(data_path), split=int(split), n=int(len(y)),
-               front_end_missed_scenes=len(d["missed_landmark_scenes"]), landmark_scenes=d["n_landmark_scenes"])
+               front_end_missed_scenes=len(d["missed_landmark_scenes"]), landmark_scenes=d["n_landmark_scenes"],
+               landmarks=d.get("n_landmarks", d["n_landmark_scenes"]))
     if "logits" in pred:
         offsets = model.offsets
         z = pred["logits"].astype(np.float64) + offsets  # the decision rule the detector uses
@@ -101,8 +102,9 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
 
 def _markdown(rep: dict) -> str:
     lines = [f"# Evaluation: {rep['run']} on {rep['data']} (split {rep['split']}, {rep['n']} cochleograms)", "",
-             f"- scenes (all splits) where the front end gave no candidate at the landmark: "
-             f"{rep['front_end_missed_scenes']} of {rep['landmark_scenes']}", ""]
+             f"- landmarks (all splits) at which the front end gave no candidate: "
+             f"{rep['front_end_missed_scenes']} of {rep.get('landmarks', rep['landmark_scenes'])} "
+             f"(in {rep['landmark_scenes']} landmark scenes)", ""]
     if "accuracy" in rep:
         lines += [f"- accuracy: {100 * rep['accuracy']:.1f} %",
                   f"- accuracy on empty: {100 * rep['empty_accuracy']:.1f} %" if rep["empty_accuracy"] is not None

@@ -477,6 +477,12 @@ def landmark_truth(scene: Scene, landmark: dict, mount: dict | None = None) -> d
     if "tilt_deg" in landmark or (mount or {}).get("kind", "tripod") != "tripod":
         out.update(tilt_deg=float(landmark.get("tilt_deg", 0.0)), mount=(mount or {}).get("kind", "tripod"),
                    position_sensor_m=local.tolist())
+    if scene.floor_multipath:  # where the dish's image in the floor appears (its ghost, see Scene)
+        image = np.asarray(landmark["position_m"], dtype=np.float64) * np.array([1.0, 1.0, -1.0])
+        ghost = R.T @ (image - np.asarray(scene.sensor_position_m))
+        out.update(ghost_range_m=float((rng + np.linalg.norm(ghost)) / 2),
+                   ghost_azimuth_deg=float(np.rad2deg(np.arctan2(ghost[1], ghost[0]))),
+                   ghost_elevation_deg=float(np.rad2deg(np.arcsin(ghost[2] / np.linalg.norm(ghost)))))
     return out
 
 
