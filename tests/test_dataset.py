@@ -147,3 +147,37 @@ def test_a_dask_cluster_builds_the_same_dataset(small, tmp_path, capsys):
     assert main(["dataset", "build", "--config", "small", "--out", str(tmp_path / "e.h5"), "--scheduler",
                  "tcp://198.51.100.7:8786"]) == 2  # not this machine's: refused unless asked
     assert "--allow-remote-scheduler" in capsys.readouterr().err
+
+
+def test_a_robot_dataset_labels_every_landmark_and_leaves_out_floor_ghosts(tmp_path):
+    """Robot scenes (several dishes, the floor's ghost) on a coarse 3D grid: every dish row sits at
+    one of its scene's landmarks, no row at a ghost, and the ghosts left out are counted."""
+    import h5py
+
+    from echomark.dataset.build import GHOST_TOLERANCE, at_floor_ghost
+    from echomark.dsp.grids import same_place
+    from echomark.simulate.scene import ROBOT_SCENE, SceneConfig, random_scene, truth_landmarks
+    from echomark.simulate.batch import _is_empty, scene_seed
+
+    scene = dict(ROBOT_SCENE, n_points=[0, 3], n_wall_points=[0, 5], n_legs=[0, 1], n_boxes=[0, 1])
+    cfg = DatasetConfig(n_scenes=8, seed=5, chunk=4, grid="sector:70:40:5", scene=scene, equaliser=True,
+                        drop_floor_ghosts=True, refine=True, empty_per_scene=50, splits=(0.5, 0.25, 0.25))
+    out = build_dataset(cfg, tmp_path / "robot.h5", progress=False)
+    d = load_dataset(out)
+    assert d["config"]["equaliser"] and d["config"]["refine"]
+    n_marks = 0
+    for i in np.unique(d["scene"]):
+        s = random_scene(scene_seed(cfg.seed, int(i)), empty=_is_empty(cfg.seed, int(i), cfg.empty_fraction),
+                         config=SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.items()}))
+        marks = truth_landmarks(s.truth)
+        n_marks += len(marks)
+        rows = np.flatnonzero(d["scene"] == i)
+        for r in rows:
+            e = dict(range_m=d["range_m"][r], azimuth_deg=d["azimuth_deg"][r], elevation_deg=d["elevation_deg"][r])
+            assert not at_floor_ghost(e, s.truth)
+            if d["label"][r] != 10:
+                assert any(same_place(e, t) and t["class_index"] == d["label"][r] for t in marks)
+    assert GHOST_TOLERANCE == (0.15, 8.0)
+    with h5py.File(out) as f:
+        assert f.attrs["n_floor_ghosts_dropped"] >= 1
+        assert f.attrs["n_landmarks"] >= n_marks  # the scenes without rows have landmarks too
