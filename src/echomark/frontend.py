@@ -481,14 +481,15 @@ class FrontEnd:
         az, el = angles_of(new)
         if self.directions.kind != "3d":
             el = np.array([e.elevation_deg for e in echoes])
-        out: list = []
-        for e, a, b in zip(echoes, az, el):  # strongest first: a weaker one refined onto it is the same echo
-            cand = with_(e, azimuth_deg=float(a), elevation_deg=float(b))
-            if not any(abs(k.range_m - cand.range_m) < self.peaks.peak_range_m and
-                       float(unit_vectors(k.azimuth_deg, k.elevation_deg) @ unit_vectors(a, b)) >
-                       np.cos(np.deg2rad(self.refine.step_deg)) for k in out):
-                out.append(cand)
-        return out
+        u = unit_vectors(az, el)
+        ranges = np.array([e.range_m for e in echoes])
+        close = (np.abs(ranges[:, None] - ranges[None, :]) < self.peaks.peak_range_m) & \
+            (u @ u.T > np.cos(np.deg2rad(self.refine.step_deg)))
+        kept: list[int] = []
+        for i in range(len(echoes)):  # strongest first: a weaker one refined onto a kept one is the same echo
+            if not close[i, kept].any():
+                kept.append(i)
+        return [with_(echoes[i], azimuth_deg=float(az[i]), elevation_deg=float(el[i])) for i in kept]
 
     @cached_property
     def point_spread_model(self) -> PointSpread:

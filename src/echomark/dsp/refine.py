@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy import fft as sfft
 
 from ..errors import InputError
 
@@ -152,7 +153,7 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     inside = (idx >= 0) & (idx < N)
     seg = np.where(inside, signals[np.arange(M)[None, :, None], np.clip(idx, 0, N - 1)], 0.0)
     seg = seg * np.hanning(W)[None, None, :]
-    spec = np.fft.rfft(seg, axis=-1)  # (C, M, W//2+1)
+    spec = sfft.rfft(seg, axis=-1, workers=-1)  # (C, M, W//2+1)
     df = fs_hz / W
     k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
     Y = np.ascontiguousarray(np.transpose(spec[:, :, k0:k1], (0, 2, 1)))  # (C, K, M)
