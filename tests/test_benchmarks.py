@@ -36,3 +36,12 @@ def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
     assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air", "2D refined", "3D sector", "3D 2.5deg",
             "3D 1500"} <= set(res["stages_ms"])
     assert res["ratio_to_default"]["default"] == 1.0
+
+
+def test_bearing_benchmark_runs_every_front_end(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    assert _script("bearing").main(["--cases", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["front_ends"]) == set(_script("bearing").FRONT_ENDS)
+    for row in res["front_ends"].values():
+        assert row["cases"] == 1 and row["isolated_rms_deg"] < 1.5
