@@ -21,7 +21,7 @@ LAYERS = {
     "echomark.frontend": 4, "echomark.simulate": 4,
     "echomark.inference": 5,
     "echomark.detect": 6, "echomark.dataset": 6, "echomark.plotting": 6,
-    "echomark.models": 7, "echomark.demo": 7,
+    "echomark.models": 7, "echomark.demo": 7, "echomark.localize": 7,
     "echomark.cli": 8, "echomark.__main__": 8, "echomark": 8,
 }
 

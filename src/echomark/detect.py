@@ -122,9 +122,9 @@ class Detector:
 
     Parameters
     ----------
-    model : path, optional
-        A run folder (``classify`` or ``multitask``) or a bundle folder with ``classify/`` and
-        ``orient/``; default the bundled models.
+    model : path or name, optional
+        A run folder (``classify`` or ``multitask``), a bundle folder with ``classify/`` and
+        ``orient/``, or a bundled set by name: ``"paper"`` (the default) or ``"robot"``.
     orient_model : path, optional
         A separate orientation run, used with a ``classify`` model.
     min_confidence : float, default 0.5
@@ -376,11 +376,19 @@ def load_models(model=None, orient_model=None, *, threads: int = ONNX_THREADS, p
                 ) -> tuple[OnnxModel, OnnxModel | None]:
     """The classifier and orientation models a detector runs: ``(classifier, orienter or None)``.
 
-    ``model`` is a run folder (``classify`` or ``multitask``) or a bundle folder holding
-    ``classify/`` (and ``orient/``); default the bundled models. ``orient_model`` is a separate
+    ``model`` is a run folder (``classify`` or ``multitask``), a bundle folder holding
+    ``classify/`` (and ``orient/``), or a bundled set by name (``"paper"``, the default, or
+    ``"robot"``; :data:`echomark.inference.BUNDLES`). ``orient_model`` is a separate
     orientation run. A multitask run orients with its own head unless ``orient_model`` is given.
     """
-    root = Path(model) if model is not None else bundled_model_dir()
+    from .inference import BUNDLES
+
+    if model is None:
+        root = bundled_model_dir()
+    elif isinstance(model, str) and model in BUNDLES and not Path(model).exists():
+        root = bundled_model_dir(model)  # a bundle by name ("paper", "robot"), unless such a folder is here
+    else:
+        root = Path(model)
     if not root.is_dir():
         raise InputError("model folder not found", "give a folder written by `echomark train`", str(root))
     load = lambda path: OnnxModel(path, threads=threads, parallel=parallel)  # noqa: E731

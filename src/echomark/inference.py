@@ -37,9 +37,16 @@ _POOL = (None, 0)  # (executor, its number of threads)
 _POOL_LOCK = threading.Lock()
 
 
-def bundled_model_dir() -> Path:
-    """The models shipped in the package (``classify/`` + ``orient/``)."""
-    return Path(__file__).parent / "models" / "bundled"
+#: the model bundles shipped in the package, by name: ``paper`` (trained on the ``paper`` dataset,
+#: the default) and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
+BUNDLES = {"paper": "bundled", "robot": "bundled_robot"}
+
+
+def bundled_model_dir(name: str = "paper") -> Path:
+    """A model bundle shipped in the package (``classify/`` + ``orient/``), by name (:data:`BUNDLES`)."""
+    if name not in BUNDLES:
+        raise InputError(f"no bundled models named {name!r}", f"use one of {', '.join(BUNDLES)}, or a folder")
+    return Path(__file__).parent / "models" / BUNDLES[name]
 
 
 def _pool(workers: int):

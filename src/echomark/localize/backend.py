@@ -1,0 +1,239 @@
+"""Back ends: a factor graph solved incrementally with GTSAM's iSAM2 (optional dependency,
+``pip install -e ".[localize]"``), and an EKF baseline; both with the same data association.
+
+The state is the robot's planar pose (x, y, yaw). Odometry increments are between-factors (an
+EKF prediction); each associated detection is a bearing-range factor to its mapped landmark
+with the detector's covariance and a Huber loss (an EKF update after a chi-square gate).
+
+Data association (:func:`associate`): each detection is compared with every mapped landmark the
+classifier could have mistaken it for (the confusion matrix, not the top class alone), by the
+Mahalanobis distance of its range and bearing from the prediction under the pose's covariance,
+and by its |turn| (either sign of the dish's turn, as one echo cannot tell it). A detection
+whose best two candidates are both plausible is left out rather than guessed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..schema import CLASS_NAMES
+from .map import LandmarkMap
+from .measurements import Detection, default_confusion, predict, turn_deg
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Gates, noise and robustness shared by the back ends."""
+
+    gate_chi2: float = 9.21  # 99 % for two degrees of freedom
+    min_class_probability: float = 0.02
+    ambiguity_margin: float = 4.0  # a second candidate within this cost of the best: ambiguous
+    turn_gate_deg: float = 30.0
+    odometry_scale_sigma: float = 0.06  # per metre driven (covers a 5 % scale error)
+    odometry_rotation_sigma: float = 0.12  # per radian turned (covers a 10 % rotation error)
+    odometry_floor: tuple = (0.003, 0.003, 0.002)  # m, m, rad per step
+    landmark_sigma_m: float = 0.01
+    huber_k: float = 1.345
+    measurement_inflation: float = 2.0  # the detector's sigmas times this (clutter, model error)
+
+
+def odometry_covariance(inc, cfg: LocalizerConfig) -> np.ndarray:
+    f, l, t = inc
+    step = float(np.hypot(f, l))
+    s = np.array([cfg.odometry_scale_sigma * step + cfg.odometry_floor[0],
+                  0.3 * cfg.odometry_scale_sigma * step + cfg.odometry_floor[1],
+                  cfg.odometry_rotation_sigma * abs(t) + 0.02 * step + cfg.odometry_floor[2]])
+    return np.diag(s**2)
+
+
+def compose(pose, inc) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.array([pose[0] + c * inc[0] - s * inc[1], pose[1] + s * inc[0] + c * inc[1], pose[2] + inc[2]])
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def measurement_jacobian(pose, position_m) -> np.ndarray:
+    dx, dy = position_m[0] - pose[0], position_m[1] - pose[1]
+    q = dx * dx + dy * dy
+    r = np.sqrt(q)
+    return np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
+
+
+def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
+              config: LocalizerConfig = LocalizerConfig()) -> list[tuple[int, int]]:
+    """``[(detection index, landmark index), ...]``: at most one detection per landmark."""
+    pairs = []
+    for d_i, det in enumerate(detections):
+        if det.class_name not in CLASS_NAMES:
+            continue
+        reported = CLASS_NAMES.index(det.class_name)
+        R = det.covariance * config.measurement_inflation**2
+        costs = []
+        for j, lm in enumerate(world.landmarks):
+            p_class = confusion[CLASS_NAMES.index(lm.class_name), reported]
+            if p_class < config.min_class_probability:
+                continue
+            r, b = predict(pose, lm.position_m)
+            if r < 0.2:
+                continue
+            nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+            H = measurement_jacobian(pose, lm.position_m)
+            S = H @ pose_cov @ H.T + R
+            d2 = float(nu @ np.linalg.solve(S, nu))
+            if d2 > config.gate_chi2:
+                continue
+            if det.turn_deg is not None and abs(det.turn_deg - turn_deg(pose, lm.position_m, lm.facing_deg)) > \
+                    config.turn_gate_deg:
+                continue
+            costs.append((d2 - 2 * np.log(p_class), j))
+        if not costs:
+            continue
+        costs.sort()
+        if len(costs) > 1 and costs[1][0] - costs[0][0] < config.ambiguity_margin:
+            continue  # two landmarks explain it about equally well: better no factor than a wrong one
+        pairs.append((costs[0][0], d_i, costs[0][1]))
+    used, out = set(), []
+    for _, d_i, j in sorted(pairs):
+        if j not in used:
+            used.add(j)
+            out.append((d_i, j))
+    return out
+
+
+class EkfLocalizer:
+    """Extended Kalman filter over (x, y, yaw) and the odometry's two biases, with the mapped
+    landmarks known.
+
+    Odometry errors are mostly systematic (a wheel radius off by a few per cent, a turn rate off
+    by ten): treated as white noise they would leave the filter sure of a pose that has drifted
+    out of every gate. So the state carries the distance scale ``s`` and the turn scale ``k``
+    (reported = true x (1 + bias)), with priors of ``odometry_scale_sigma`` and
+    ``odometry_rotation_sigma``, and the landmarks estimate them.
+    """
+
+    name = "ekf"
+
+    def __init__(self, world: LandmarkMap, start, start_cov, *, confusion=None, config: LocalizerConfig = LocalizerConfig()):
+        self.world, self.config = world, config
+        self.confusion = default_confusion() if confusion is None else np.asarray(confusion)
+        self.x = np.concatenate([np.asarray(start, np.float64), [0.0, 0.0]])
+        self.P = np.zeros((5, 5))
+        self.P[:3, :3] = np.asarray(start_cov, np.float64)
+        self.P[3, 3], self.P[4, 4] = config.odometry_scale_sigma**2, config.odometry_rotation_sigma**2
+
+    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        cfg = self.config
+        if increment is not None:
+            fm, lm_, tm = increment
+            s, k = self.x[3], self.x[4]
+            f, l, t = fm / (1 + s), lm_ / (1 + s), tm / (1 + k)
+            c, sn = np.cos(self.x[2]), np.sin(self.x[2])
+            F = np.eye(5)
+            F[0, 2], F[1, 2] = -sn * f - c * l, c * f - sn * l
+            # d(position)/ds through f and l; d(yaw)/dk through t
+            F[0, 3] = -(c * f - sn * l) / (1 + s)
+            F[1, 3] = -(sn * f + c * l) / (1 + s)
+            F[2, 4] = -t / (1 + k)
+            G = np.zeros((5, 3))
+            G[:3, :3] = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1.0]])
+            white = np.diag([0.02 * abs(f) + cfg.odometry_floor[0], 0.02 * abs(f) + cfg.odometry_floor[1],
+                             0.01 * abs(t) + 0.01 * abs(f) + cfg.odometry_floor[2]]) ** 2
+            self.x[:3] = compose(self.x[:3], (f, l, t))
+            self.P = F @ self.P @ F.T + G @ white @ G.T
+        pose, P3 = self.x[:3], self.P[:3, :3]
+        pairs = associate(pose, P3, detections, self.world, confusion=self.confusion, config=cfg)
+        for d_i, j in pairs:
+            det, lm = detections[d_i], self.world.landmarks[j]
+            r, b = predict(self.x[:3], lm.position_m)
+            nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+            H = np.zeros((2, 5))
+            H[:, :3] = measurement_jacobian(self.x[:3], lm.position_m)
+            S = H @ self.P @ H.T + det.covariance * cfg.measurement_inflation**2
+            K = self.P @ H.T @ np.linalg.inv(S)
+            self.x = self.x + K @ nu
+            self.P = (np.eye(5) - K @ H) @ self.P
+        return self.x[:3].copy(), pairs
+
+    @property
+    def biases(self) -> tuple[float, float]:
+        """The estimated odometry distance and turn scale errors."""
+        return float(self.x[3]), float(self.x[4])
+
+
+class GtsamLocalizer:
+    """iSAM2 over the pose graph: odometry between-factors, robust bearing-range factors to the
+    mapped landmarks (each a variable with a tight prior at its mapped position)."""
+
+    name = "gtsam"
+
+    def __init__(self, world: LandmarkMap, start, start_cov, *, confusion=None, config: LocalizerConfig = LocalizerConfig()):
+        try:
+            import gtsam
+        except ImportError:
+            raise InputError("the factor-graph back end needs GTSAM", "pip install -e \".[localize]\" (or gtsam), "
+                             "or use the EKF back end (--backend ekf)") from None
+        self.gtsam, self.world, self.config = gtsam, world, config
+        self.confusion = default_confusion() if confusion is None else np.asarray(confusion)
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        self.i = 0
+        self.pose = np.asarray(start, np.float64).copy()
+        self.cov = np.asarray(start_cov, np.float64).copy()
+        self._landmarks_in: set = set()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        X = gtsam.symbol("x", 0)
+        graph.add(gtsam.PriorFactorPose2(X, gtsam.Pose2(*self.pose), gtsam.noiseModel.Gaussian.Covariance(self.cov)))
+        values.insert(X, gtsam.Pose2(*self.pose))
+        self.isam.update(graph, values)
+
+    def _landmark(self, j, graph, values):
+        g = self.gtsam
+        L = g.symbol("l", j)
+        if j not in self._landmarks_in:
+            p = g.Point2(*self.world.landmarks[j].position_m[:2])
+            graph.add(g.PriorFactorPoint2(L, p, g.noiseModel.Isotropic.Sigma(2, self.config.landmark_sigma_m)))
+            values.insert(L, p)
+            self._landmarks_in.add(j)
+        return L
+
+    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        g, cfg = self.gtsam, self.config
+        if increment is not None:
+            prev, self.i = g.symbol("x", self.i), self.i + 1
+            X = g.symbol("x", self.i)
+            graph, values = g.NonlinearFactorGraph(), g.Values()
+            graph.add(g.BetweenFactorPose2(prev, X, g.Pose2(*increment),
+                                           g.noiseModel.Gaussian.Covariance(odometry_covariance(increment, cfg))))
+            guess = compose(self.pose, increment)
+            values.insert(X, g.Pose2(*guess))
+            self.isam.update(graph, values)
+            est = self.isam.calculateEstimatePose2(X)
+            self.pose = np.array([est.x(), est.y(), est.theta()])
+            self.cov = self.isam.marginalCovariance(X)
+        X = g.symbol("x", self.i)
+        pairs = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
+        if pairs:
+            graph, values = g.NonlinearFactorGraph(), g.Values()
+            for d_i, j in pairs:
+                det = detections[d_i]
+                L = self._landmark(j, graph, values)
+                cov_br = (det.covariance * cfg.measurement_inflation**2)[::-1, ::-1]  # (bearing, range) order
+                noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
+                                                   g.noiseModel.Gaussian.Covariance(cov_br))
+                graph.add(g.BearingRangeFactor2D(X, L, g.Rot2.fromAngle(det.bearing_rad), det.range_m, noise))
+            self.isam.update(graph, values)
+            est = self.isam.calculateEstimatePose2(X)
+            self.pose = np.array([est.x(), est.y(), est.theta()])
+            self.cov = self.isam.marginalCovariance(X)
+        return self.pose.copy(), pairs
+
+    def trajectory(self) -> np.ndarray:
+        """The smoothed estimate of every pose so far: (n, 3)."""
+        est = self.isam.calculateEstimate()
+        return np.array([[p.x(), p.y(), p.theta()] for p in
+                         (est.atPose2(self.gtsam.symbol("x", k)) for k in range(self.i + 1))])

@@ -1,0 +1,112 @@
+"""The landmark map: which dish stands where, facing which way (JSON in and out).
+
+A map is a list of landmarks in the world frame (metres, z up; yaw counter-clockwise from +x):
+
+.. code-block:: json
+
+    {"landmarks": [{"id": "L1", "class_name": "R30", "position_m": [2.0, 1.5, 0.8], "facing_deg": 180.0}]}
+
+``facing_deg`` is the yaw of the dish's axis (the direction its bowl opens toward).
+
+>>> m = LandmarkMap.from_dict({"landmarks": [{"id": "a", "class_name": "R30", "position_m": [1, 2, 0.5],
+...                                          "facing_deg": 90}]})
+>>> m.landmarks[0].position_m, len(m)
+((1.0, 2.0, 0.5), 1)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..schema import CLASS_NAMES, EMPTY
+
+
+@dataclass(frozen=True)
+class MapLandmark:
+    """One mapped dish: an id, its class (``R10`` .. ``R55``), its rim-plane centre and facing."""
+
+    id: str
+    class_name: str
+    position_m: tuple
+    facing_deg: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class LandmarkMap:
+    """The landmarks a robot localises against."""
+
+    landmarks: tuple
+
+    def __len__(self) -> int:
+        return len(self.landmarks)
+
+    @property
+    def positions_m(self) -> np.ndarray:
+        """(n, 3) world positions."""
+        return np.array([lm.position_m for lm in self.landmarks], dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def class_names(self) -> list[str]:
+        return [lm.class_name for lm in self.landmarks]
+
+    def to_dict(self) -> dict:
+        return {"landmarks": [lm.to_dict() for lm in self.landmarks]}
+
+    def to_json(self, path) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), indent=1))
+        return path
+
+    @classmethod
+    def from_dict(cls, raw, *, source: str | None = None) -> "LandmarkMap":
+        example = '{"landmarks": [{"id": "L1", "class_name": "R30", "position_m": [2, 1.5, 0.8], "facing_deg": 180}]}'
+        if not isinstance(raw, dict) or not isinstance(raw.get("landmarks"), list) or not raw["landmarks"]:
+            raise InputError("a map is an object with a non-empty list \"landmarks\"", f"e.g. {example}", source)
+        dishes = CLASS_NAMES[:EMPTY]
+        out, seen = [], set()
+        for k, item in enumerate(raw["landmarks"]):
+            where = f"landmark {k}"
+            if not isinstance(item, dict):
+                raise InputError(f"{where} is not an object", f"e.g. {example}", source)
+            unknown = set(item) - {"id", "class_name", "position_m", "facing_deg"}
+            if unknown:
+                raise InputError(f"{where} has unknown keys {sorted(unknown)}",
+                                 "the keys are id, class_name, position_m, facing_deg", source)
+            ident = str(item.get("id", k))
+            if ident in seen:
+                raise InputError(f"{where}: id {ident!r} is used twice", "give every landmark its own id", source)
+            seen.add(ident)
+            name = item.get("class_name")
+            if name not in dishes:
+                raise InputError(f"{where}: class {name!r} is not a dish class", f"use one of {', '.join(dishes)}", source)
+            pos = item.get("position_m")
+            if not (isinstance(pos, (list, tuple)) and len(pos) in (2, 3) and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pos)):
+                raise InputError(f"{where}: position_m must be [x, y] or [x, y, z] in metres, got {pos!r}",
+                                 "e.g. \"position_m\": [2.0, 1.5, 0.8]", source)
+            facing = item.get("facing_deg", 0.0)
+            if isinstance(facing, bool) or not isinstance(facing, (int, float)) or not math.isfinite(facing):
+                raise InputError(f"{where}: facing_deg must be a number, got {facing!r}", "e.g. \"facing_deg\": 90", source)
+            xyz = tuple(float(v) for v in pos) + ((0.0,) if len(pos) == 2 else ())
+            out.append(MapLandmark(ident, name, xyz, float(facing)))
+        return cls(tuple(out))
+
+    @classmethod
+    def from_json(cls, path) -> "LandmarkMap":
+        path = Path(path)
+        try:
+            raw = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)[:120]
+            raise InputError(f"cannot read the map ({why})", "give a JSON file like docs/localize.md shows",
+                             str(path)) from None
+        return cls.from_dict(raw, source=str(path))

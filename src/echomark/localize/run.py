@@ -1,0 +1,147 @@
+"""A localisation run: a path, a map, odometry, detections, a back end, and its errors.
+
+>>> r = run_localization(path="loop", length_m=20.0, seed=1, backend="ekf", progress=False)
+>>> r.summary["measurements"], r.summary["wrong_associations"], r.summary["ate_m"] < r.summary["odometry_ate_m"]
+(285, 0, True)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..schema import DISH_RADII_MM
+from .backend import EkfLocalizer, GtsamLocalizer, LocalizerConfig
+from .map import LandmarkMap, MapLandmark
+from .measurements import DetectorModel, default_confusion, predict, simulate_detections
+from .metrics import ate, rpe
+from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
+
+BACKENDS = ("gtsam", "ekf")
+
+
+def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1.5, height_m: float = 0.8) -> LandmarkMap:
+    """``n`` dishes beside the path, evenly along it, ``offset_m`` to alternate sides, each facing
+    the point of the path 3 m before it (so the robot sees it on the way in); classes assigned so that dishes near each other differ in radius by as much as the ten
+    classes allow (neighbouring radii are what the classifier confuses)."""
+    rng = np.random.default_rng(seed)
+    d = truth.distance_m
+    at = (np.arange(n) + 0.5) / n * d[-1]
+    marks = []
+    for k, s in enumerate(at):
+        i = int(np.searchsorted(d, s))
+        i = min(i, len(truth) - 1)
+        side = 1 if k % 2 == 0 else -1
+        nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
+        p = (truth.x[i] + offset_m * nx + rng.normal(0, 0.1), truth.y[i] + offset_m * ny + rng.normal(0, 0.1), height_m)
+        before = int(np.searchsorted(d, max(s - 3.0, 0.0)))
+        facing = float(np.rad2deg(np.arctan2(truth.y[before] - p[1], truth.x[before] - p[0])))
+        marks.append((p, facing))
+    # greedy: each next dish takes the class farthest (in radius) from the classes within 6 m of it
+    classes: list[int] = []
+    for k, (p, _) in enumerate(marks):
+        near = [classes[j] for j in range(k) if np.hypot(marks[j][0][0] - p[0], marks[j][0][1] - p[1]) < 6.0]
+        order = rng.permutation(len(DISH_RADII_MM))
+        classes.append(int(max(order, key=lambda c: min([abs(c - q) for q in near] or [99]))))
+    return LandmarkMap(tuple(MapLandmark(f"L{k + 1}", f"R{DISH_RADII_MM[c]:.0f}", tuple(float(v) for v in p), f)
+                             for k, ((p, f), c) in enumerate(zip(marks, classes))))
+
+
+@dataclass
+class LocalizationResult:
+    truth: Trajectory
+    odometry: Trajectory
+    estimate: np.ndarray  # (n, 3) filtered (EKF) or smoothed (iSAM2) poses
+    world: LandmarkMap
+    associations: list = field(default_factory=list)  # per measurement: [(detection, landmark), ...]
+    summary: dict = field(default_factory=dict)
+
+
+def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s: float = 0.5, rate_hz: float = 7.1,
+                     n_landmarks: int = 10, seed: int = 0, backend: str = "gtsam", detections=None,
+                     odometry: OdometryModel = OdometryModel(), detector_model: DetectorModel = DetectorModel(),
+                     config: LocalizerConfig = LocalizerConfig(), world: LandmarkMap | None = None,
+                     progress: bool = True) -> LocalizationResult:
+    """Drive ``path``, localise against the map, and score it.
+
+    ``detections``: per pose, a list of :class:`~echomark.localize.measurements.Detection` (e.g.
+    from rendered measurements and the detector); default drawn by :func:`simulate_detections`.
+    The start pose is known to 5 cm and 2 deg.
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"unknown back end {backend!r}", f"use one of {', '.join(BACKENDS)}")
+    truth = robot_path(path, length_m=length_m, speed_m_s=speed_m_s, rate_hz=rate_hz)
+    world = world or place_landmarks(truth, n_landmarks, seed=seed)
+    inc = odometry.increments(truth, seed=seed + 1)
+    start = (truth.x[0], truth.y[0], truth.yaw[0])
+    odo = dead_reckon(inc, start)
+    if detections is None:
+        detections = simulate_detections(truth, world, seed=seed + 2, model=detector_model)
+    if len(detections) != len(truth):
+        raise InputError(f"{len(detections)} measurements for {len(truth)} poses", "give one detection list per pose")
+    start_cov = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
+    cls = GtsamLocalizer if backend == "gtsam" else EkfLocalizer
+    loc = cls(world, start, start_cov, confusion=default_confusion(), config=config)
+    filtered, pairs_all = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(truth), unit="meas", desc=f"localize ({backend})")
+    t0 = time.perf_counter()
+    for i in range(len(truth)):
+        pose, pairs = loc.step(None if i == 0 else inc[i - 1], detections[i])
+        filtered.append(pose)
+        pairs_all.append(pairs)
+        if bar:
+            bar.update()
+    ms = 1e3 * (time.perf_counter() - t0) / len(truth)
+    if bar:
+        bar.close()
+    est = loc.trajectory() if hasattr(loc, "trajectory") else np.array(filtered)
+    wrong = 0
+    for i, pairs in enumerate(pairs_all):  # an association is wrong when another landmark is nearer
+        pose = (truth.x[i], truth.y[i], truth.yaw[i])
+        for d_i, j in pairs:
+            det = detections[i][d_i]
+            dist = [np.hypot(*(np.array([det.range_m * np.cos(det.bearing_rad + pose[2]),
+                                         det.range_m * np.sin(det.bearing_rad + pose[2])])
+                               + [pose[0], pose[1]] - np.asarray(lm.position_m[:2]))) for lm in world.landmarks]
+            wrong += int(np.argmin(dist) != j or dist[j] > 0.5)
+    summary = dict(path=path, backend=backend, seed=seed, path_m=float(truth.distance_m[-1]), measurements=len(truth),
+                   landmarks=len(world), detections=int(sum(len(d) for d in detections)),
+                   associations=int(sum(len(p) for p in pairs_all)), wrong_associations=wrong,
+                   ate_m=ate(est[:, :2], truth.xy), ate_aligned_m=ate(est[:, :2], truth.xy, align=True),
+                   odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
+                   rpe_m=rpe(est, np.stack([truth.x, truth.y, truth.yaw], 1)),
+                   filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms)
+    return LocalizationResult(truth, odo, est, world, pairs_all, summary)
+
+
+def plot_localization(result: LocalizationResult, path) -> None:
+    """Floor plan: landmarks, the true path, odometry and the estimate."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    t, o, e = result.truth, result.odometry, result.estimate
+    ax.plot(t.x, t.y, "k-", lw=1.5, label="truth")
+    ax.plot(o.x, o.y, "-", color="tab:orange", lw=1, label=f"odometry (ATE {result.summary['odometry_ate_m']:.2f} m)")
+    ax.plot(e[:, 0], e[:, 1], "-", color="tab:blue", lw=1, label=f"estimate (ATE {result.summary['ate_m']:.3f} m)")
+    for lm in result.world.landmarks:
+        ax.plot(lm.position_m[0], lm.position_m[1], "s", color="tab:green")
+        ax.annotate(lm.class_name, lm.position_m[:2], fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    s = result.summary
+    ax.set_title(f"{s['path']}, {s['path_m']:.0f} m, {s['measurements']} measurements, {s['backend']}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,85 @@
+"""Landmark localisation (issue 13, first part): map, paths, odometry, association, back ends,
+scored on paths with known answers (detections drawn from the map with the detector's errors)."""
+
+import numpy as np
+import pytest
+
+from echomark.errors import InputError
+from echomark.localize import (LandmarkMap, OdometryModel, align_rigid, ate, dead_reckon, robot_path, rpe,
+                               run_localization)
+
+
+def test_paths_have_the_length_speed_and_rate_asked_for():
+    for kind in ("figure8", "loop", "corridor"):
+        p = robot_path(kind, length_m=89.0, speed_m_s=0.5, rate_hz=7.1)
+        assert len(p) == int(89.0 / 0.5 * 7.1) + 1 == 1264
+        step = np.hypot(np.diff(p.x), np.diff(p.y))
+        off = ~np.isclose(step, 0.5 / 7.1, rtol=0.02)
+        assert off.sum() <= (1 if kind == "corridor" else 0)  # the corridor's U-turn step is shorter
+        assert abs(p.distance_m[-1] - 89.0) < 0.1
+    with pytest.raises(InputError, match="unknown path"):
+        robot_path("spiral")
+
+
+def test_odometry_errors_are_what_the_model_says():
+    truth = robot_path("loop", length_m=40.0)
+    exact = OdometryModel(scale_error=0.0, rotation_error=0.0, noise_m_per_sqrt_m=0.0, noise_rad_per_sqrt_m=0.0,
+                          slip_probability=0.0)
+    inc = exact.increments(truth, seed=0)
+    back = dead_reckon(inc, (truth.x[0], truth.y[0], truth.yaw[0]))
+    assert np.allclose(back.xy, truth.xy, atol=1e-9)
+    short = OdometryModel(scale_error=-0.05, rotation_error=0.0, noise_m_per_sqrt_m=0.0, noise_rad_per_sqrt_m=0.0,
+                          slip_probability=0.0).increments(truth, seed=0)
+    assert np.hypot(short[:, 0], short[:, 1]).sum() == pytest.approx(0.95 * truth.distance_m[-1], rel=1e-6)
+
+
+def test_ate_and_its_alignment():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(0, 3, (50, 2))
+    a = np.deg2rad(20)
+    moved = truth @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + [1.0, -2.0]
+    assert ate(moved, truth) > 1.0
+    assert ate(moved, truth, align=True) < 1e-9 and np.allclose(align_rigid(moved, truth), truth)
+    poses = np.concatenate([truth, np.zeros((50, 1))], 1)
+    assert rpe(poses, poses, delta=5) == 0.0
+
+
+def test_bad_maps_are_refused(tmp_path):
+    good = {"id": "a", "class_name": "R30", "position_m": [1, 2, 0.5], "facing_deg": 0}
+    for bad, match in (({"landmarks": []}, "non-empty"), ({"landmarks": [dict(good, class_name="R33")]}, "not a dish"),
+                       ({"landmarks": [good, good]}, "used twice"), ({"landmarks": [dict(good, position_m=[1])]}, "position_m"),
+                       ({"landmarks": [dict(good, colour="red")]}, "unknown keys")):
+        with pytest.raises(InputError, match=match):
+            LandmarkMap.from_dict(bad)
+    m = LandmarkMap.from_dict({"landmarks": [good]})
+    assert LandmarkMap.from_json(m.to_json(tmp_path / "map.json")) == m
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InputError, match="cannot read the map"):
+        LandmarkMap.from_json(tmp_path / "bad.json")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ekf_removes_a_biased_odometry_drift_on_the_figure_eight(seed):
+    """89 m figure-eight, 1264 measurements at 7.1 Hz, 10 landmarks, odometry 5 % short and turns
+    10 % too large: odometry alone drifts metres; with the landmarks the ATE is a few cm and no
+    association is wrong."""
+    r = run_localization(path="figure8", seed=seed, backend="ekf", progress=False).summary
+    assert r["measurements"] == 1264 and r["odometry_ate_m"] > 3.0
+    assert r["ate_m"] < 0.15 and r["wrong_associations"] == 0 and r["associations"] > 300
+
+
+def test_without_landmarks_the_estimate_is_the_odometry():
+    r = run_localization(path="loop", length_m=30.0, seed=3, backend="ekf", progress=False,
+                         detections=[[] for _ in range(len(robot_path("loop", length_m=30.0)))])
+    assert r.summary["associations"] == 0
+    assert r.summary["ate_m"] == pytest.approx(r.summary["odometry_ate_m"], rel=1e-9)
+
+
+def test_gtsam_smoother_on_unbiased_odometry():
+    """The iSAM2 back end with odometry whose errors are white, as its between-factors assume:
+    the smoothed ATE is about 2 cm. (With the biased odometry of the demo it loses the gates: the
+    factor graph does not yet carry the bias states the EKF has.)"""
+    pytest.importorskip("gtsam")
+    odo = OdometryModel(scale_error=0.0, rotation_error=0.0)
+    r = run_localization(path="loop", length_m=40.0, seed=4, backend="gtsam", progress=False, odometry=odo).summary
+    assert r["ate_m"] < 0.05 and r["wrong_associations"] == 0 and r["odometry_ate_m"] > 2 * r["ate_m"]
