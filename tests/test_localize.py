@@ -75,11 +75,24 @@ def test_without_landmarks_the_estimate_is_the_odometry():
     assert r.summary["ate_m"] == pytest.approx(r.summary["odometry_ate_m"], rel=1e-9)
 
 
-def test_gtsam_smoother_on_unbiased_odometry():
-    """The iSAM2 back end with odometry whose errors are white, as its between-factors assume:
-    the smoothed ATE is about 2 cm. (With the biased odometry of the demo it loses the gates: the
-    factor graph does not yet carry the bias states the EKF has.)"""
+@pytest.mark.parametrize("path", ["figure8", "corridor"])
+def test_gtsam_smoother_estimates_the_odometry_biases(path):
+    """iSAM2 with the odometry's scale errors as variables: on the demo's biased odometry the
+    smoothed ATE is about 2 cm, no association is wrong, and the biases come out near the
+    truth (-5 % distance, +10 % turns)."""
     pytest.importorskip("gtsam")
-    odo = OdometryModel(scale_error=0.0, rotation_error=0.0)
-    r = run_localization(path="loop", length_m=40.0, seed=4, backend="gtsam", progress=False, odometry=odo).summary
-    assert r["ate_m"] < 0.05 and r["wrong_associations"] == 0 and r["odometry_ate_m"] > 2 * r["ate_m"]
+    from echomark.localize import GtsamLocalizer, place_landmarks, simulate_detections
+    from echomark.localize.measurements import default_confusion
+
+    r = run_localization(path=path, seed=4, backend="gtsam", progress=False).summary
+    assert r["ate_m"] < 0.05 and r["wrong_associations"] == 0 and r["odometry_ate_m"] > 3.0
+    truth = robot_path("figure8", length_m=30.0)
+    world = place_landmarks(truth, 6, seed=1)
+    inc = OdometryModel().increments(truth, seed=2)
+    dets = simulate_detections(truth, world, seed=3)
+    loc = GtsamLocalizer(world, (truth.x[0], truth.y[0], truth.yaw[0]), np.diag([0.05**2, 0.05**2, 0.035**2]),
+                         confusion=default_confusion())
+    for i in range(len(truth)):
+        loc.step(None if i == 0 else inc[i - 1], dets[i])
+    scale, turn = loc.biases
+    assert abs(scale - (-0.05)) < 0.02 and abs(turn - 0.10) < 0.03

@@ -167,8 +167,16 @@ class EkfLocalizer:
 
 
 class GtsamLocalizer:
-    """iSAM2 over the pose graph: odometry between-factors, robust bearing-range factors to the
-    mapped landmarks (each a variable with a tight prior at its mapped position)."""
+    """iSAM2 over the pose graph: odometry factors, robust bearing-range factors to the mapped
+    landmarks (each a variable with a tight prior at its mapped position), and, as in the EKF,
+    the odometry's distance and turn scale errors as variables.
+
+    The biases are a chain of variables ``b_i`` (a random walk, nearly constant), and each
+    odometry factor between ``x_{i-1}`` and ``x_i`` corrects its increment by ``b_{i-1}``
+    (a Python ``CustomFactor``, with numerical Jacobians: no stock GTSAM factor scales an odometry
+    increment by an estimated factor). A chain rather than one shared bias variable keeps
+    iSAM2's updates local: every odometry factor would otherwise hang on one variable.
+    """
 
     name = "gtsam"
 
@@ -184,12 +192,44 @@ class GtsamLocalizer:
         self.i = 0
         self.pose = np.asarray(start, np.float64).copy()
         self.cov = np.asarray(start_cov, np.float64).copy()
+        self.bias = np.zeros(2)
         self._landmarks_in: set = set()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        X = gtsam.symbol("x", 0)
+        X, B = gtsam.symbol("x", 0), gtsam.symbol("b", 0)
         graph.add(gtsam.PriorFactorPose2(X, gtsam.Pose2(*self.pose), gtsam.noiseModel.Gaussian.Covariance(self.cov)))
+        graph.add(gtsam.PriorFactorVector(B, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([config.odometry_scale_sigma, config.odometry_rotation_sigma]))))
         values.insert(X, gtsam.Pose2(*self.pose))
+        values.insert(B, np.zeros(2))
         self.isam.update(graph, values)
+
+    def _odometry_factor(self, k0, k1, kb, increment, noise):
+        g = self.gtsam
+        f, l, t = (float(v) for v in increment)
+
+        def residual(p0, p1, b):
+            corrected = g.Pose2(f / (1 + b[0]), l / (1 + b[0]), t / (1 + b[1]))
+            return g.Pose2.Logmap(corrected.between(p0.between(p1)))
+
+        def error(this, values, H):
+            p0, p1, b = values.atPose2(k0), values.atPose2(k1), values.atVector(kb)
+            e = residual(p0, p1, b)
+            if H is not None:
+                eps = 1e-6
+                J0, J1, Jb = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 2))
+                for d in range(3):
+                    dv = np.zeros(3)
+                    dv[d] = eps
+                    J0[:, d] = (residual(p0.retract(dv), p1, b) - residual(p0.retract(-dv), p1, b)) / (2 * eps)
+                    J1[:, d] = (residual(p0, p1.retract(dv), b) - residual(p0, p1.retract(-dv), b)) / (2 * eps)
+                for d in range(2):
+                    db = np.zeros(2)
+                    db[d] = eps
+                    Jb[:, d] = (residual(p0, p1, b + db) - residual(p0, p1, b - db)) / (2 * eps)
+                H[0], H[1], H[2] = J0, J1, Jb
+            return e
+
+        return g.CustomFactor(noise, [k0, k1, kb], error)
 
     def _landmark(self, j, graph, values):
         g = self.gtsam
@@ -204,18 +244,23 @@ class GtsamLocalizer:
     def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[tuple[int, int]]]:
         g, cfg = self.gtsam, self.config
         if increment is not None:
-            prev, self.i = g.symbol("x", self.i), self.i + 1
-            X = g.symbol("x", self.i)
+            prev, prev_b, self.i = g.symbol("x", self.i), g.symbol("b", self.i), self.i + 1
+            X, B = g.symbol("x", self.i), g.symbol("b", self.i)
             graph, values = g.NonlinearFactorGraph(), g.Values()
-            graph.add(g.BetweenFactorPose2(prev, X, g.Pose2(*increment),
-                                           g.noiseModel.Gaussian.Covariance(odometry_covariance(increment, cfg))))
-            guess = compose(self.pose, increment)
+            f, l, t = increment
+            step = float(np.hypot(f, l))
+            # what is left once the biases are taken out: the random walk of the wheels
+            white = np.array([0.02 * step + cfg.odometry_floor[0], 0.02 * step + cfg.odometry_floor[1],
+                              0.01 * abs(t) + 0.01 * step + cfg.odometry_floor[2]])
+            graph.add(self._odometry_factor(prev, X, prev_b, increment, g.noiseModel.Diagonal.Sigmas(white)))
+            graph.add(g.BetweenFactorVector(prev_b, B, np.zeros(2), g.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4]))))
+            s, k = self.bias
+            guess = compose(self.pose, (f / (1 + s), l / (1 + s), t / (1 + k)))
             values.insert(X, g.Pose2(*guess))
+            values.insert(B, self.bias.copy())
             self.isam.update(graph, values)
-            est = self.isam.calculateEstimatePose2(X)
-            self.pose = np.array([est.x(), est.y(), est.theta()])
-            self.cov = self.isam.marginalCovariance(X)
-        X = g.symbol("x", self.i)
+            self._read(X, B)
+        X, B = g.symbol("x", self.i), g.symbol("b", self.i)
         pairs = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
         if pairs:
             graph, values = g.NonlinearFactorGraph(), g.Values()
@@ -227,13 +272,23 @@ class GtsamLocalizer:
                                                    g.noiseModel.Gaussian.Covariance(cov_br))
                 graph.add(g.BearingRangeFactor2D(X, L, g.Rot2.fromAngle(det.bearing_rad), det.range_m, noise))
             self.isam.update(graph, values)
-            est = self.isam.calculateEstimatePose2(X)
-            self.pose = np.array([est.x(), est.y(), est.theta()])
-            self.cov = self.isam.marginalCovariance(X)
+            self._read(X, B)
         return self.pose.copy(), pairs
+
+    def _read(self, X, B) -> None:
+        est = self.isam.calculateEstimatePose2(X)
+        self.pose = np.array([est.x(), est.y(), est.theta()])
+        self.cov = self.isam.marginalCovariance(X)
+        self.bias = np.asarray(self.isam.calculateEstimateVector(B), dtype=np.float64)
+
+    @property
+    def biases(self) -> tuple[float, float]:
+        """The estimated odometry distance and turn scale errors (latest)."""
+        return float(self.bias[0]), float(self.bias[1])
 
     def trajectory(self) -> np.ndarray:
         """The smoothed estimate of every pose so far: (n, 3)."""
         est = self.isam.calculateEstimate()
         return np.array([[p.x(), p.y(), p.theta()] for p in
                          (est.atPose2(self.gtsam.symbol("x", k)) for k in range(self.i + 1))])
+

@@ -32,9 +32,19 @@ def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1
     at = (np.arange(n) + 0.5) / n * d[-1]
     marks = []
     for k, s in enumerate(at):
-        i = int(np.searchsorted(d, s))
-        i = min(i, len(truth) - 1)
+        i = min(int(np.searchsorted(d, s)), len(truth) - 1)
         side = 1 if k % 2 == 0 else -1
+        for _ in range(len(truth)):  # where the path passes a spot twice, take the other side
+            nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
+            spot = (truth.x[i] + offset_m * nx, truth.y[i] + offset_m * ny)
+            if all(np.hypot(spot[0] - q[0][0], spot[1] - q[0][1]) > 2.0 for q in marks):
+                break
+            side = -side
+            nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
+            spot = (truth.x[i] + offset_m * nx, truth.y[i] + offset_m * ny)
+            if all(np.hypot(spot[0] - q[0][0], spot[1] - q[0][1]) > 2.0 for q in marks):
+                break
+            i = (i + 7) % len(truth)
         nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
         p = (truth.x[i] + offset_m * nx + rng.normal(0, 0.1), truth.y[i] + offset_m * ny + rng.normal(0, 0.1), height_m)
         before = int(np.searchsorted(d, max(s - 3.0, 0.0)))
