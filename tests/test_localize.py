@@ -96,3 +96,36 @@ def test_gtsam_smoother_estimates_the_odometry_biases(path):
         loc.step(None if i == 0 else inc[i - 1], dets[i])
     scale, turn = loc.biases
     assert abs(scale - (-0.05)) < 0.02 and abs(turn - 0.10) < 0.03
+
+
+def test_localize_command(tmp_path, capsys):
+    import json
+
+    from echomark.cli import main
+
+    assert main(["localize", "--demo", "--measurements", "simulated", "--length-m", "20", "--backend", "ekf",
+                 "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    for key in ("ate_m", "ate_aligned_m", "odometry_ate_m", "path_m", "measurements", "associations",
+                "wrong_associations", "ms_per_measurement"):
+        assert key in s
+    assert s["measurements"] == 285 and s["wrong_associations"] == 0 and s["ate_m"] < s["odometry_ate_m"]
+    assert main(["localize", "--measurements", "simulated"]) == 2
+    assert "add --demo" in capsys.readouterr().err
+
+
+def test_rendered_measurements_reach_the_back_end():
+    """A short rendered loop (16 m, 49 measurements, 3 dishes): the real simulator and detector
+    give detections that associate with the mapped dishes, none wrongly, and the landmarks cut
+    the odometry's drift."""
+    from echomark import Detector
+    from echomark.localize import place_landmarks
+    from echomark.localize.rendered import rendered_detections
+
+    truth = robot_path("loop", length_m=16.0, rate_hz=1.5)
+    world = place_landmarks(truth, 3, seed=0)
+    dets, ms = rendered_detections(truth, world, Detector(), seed=0, progress=False)
+    assert len(dets) == len(truth) == 49 and sum(len(d) for d in dets) >= 10 and ms > 0
+    r = run_localization(path="loop", length_m=16.0, rate_hz=1.5, seed=0, backend="ekf", detections=dets,
+                         world=world, progress=False).summary
+    assert r["associations"] >= 8 and r["wrong_associations"] == 0 and r["ate_m"] < 0.5 * r["odometry_ate_m"]

@@ -504,6 +504,42 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_localize(args) -> int:
+    from .localize import LandmarkMap, place_landmarks, plot_localization, robot_path, run_localization
+
+    plot = _png_path(args.plot) if args.plot else None
+    if not args.demo:
+        raise InputError("only the demo runs so far", "add --demo (recorded data, --recordings/--odometry, is next)")
+    truth = robot_path(args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz)
+    world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(truth, args.landmarks, seed=args.seed)
+    detections, detector_ms = None, 0.0
+    if args.measurements == "rendered":
+        from .localize.rendered import rendered_detections
+
+        detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
+                                                      progress=not args.json)
+    r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
+                         seed=args.seed, backend=args.backend, detections=detections, world=world, progress=not args.json)
+    s = dict(r.summary, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
+             backend_ms_per_measurement=r.summary["ms_per_measurement"])
+    s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
+    if plot is not None:
+        plot_localization(r, plot)
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print(f"{s['path']} {s['path_m']:.0f} m, {s['measurements']} measurements ({args.measurements}), "
+              f"{s['landmarks']} landmarks, back end {s['backend']}")
+        print(f"ATE {s['ate_m']:.3f} m ({s['ate_aligned_m']:.3f} aligned); odometry alone {s['odometry_ate_m']:.2f} m "
+              f"({s['odometry_ate_aligned_m']:.2f} aligned)")
+        print(f"{s['associations']} associations of {s['detections']} detections, {s['wrong_associations']} wrong; "
+              f"{s['ms_per_measurement']:.1f} ms per measurement (detector {detector_ms:.1f}, back end "
+              f"{s['backend_ms_per_measurement']:.1f})")
+        if plot is not None:
+            print(f"wrote {plot}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="echomark", description=__doc__, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -650,6 +686,25 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
 
+    lz = command("localize", "localise a robot against a map of dishes along a simulated path (odometry + "
+                             "detections + a GTSAM or EKF back end), with ATE and RPE", cmd_localize)
+    lz.add_argument("--demo", action="store_true", help="a simulated drive (the only mode so far)")
+    lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default="figure8", help="the path driven")
+    lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=89.0, help="path length")
+    lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")
+    lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=7.1, help="measurements per second")
+    lz.add_argument("--landmarks", type=_number(1, 200, whole=True), default=10, help="dishes placed along the path")
+    lz.add_argument("--map", help="a map JSON instead of the placed dishes (see docs/localize.md)")
+    lz.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=0, help="path, map, odometry and noise seed")
+    lz.add_argument("--backend", choices=["gtsam", "ekf"], default="gtsam", help="factor graph (needs gtsam) or EKF")
+    lz.add_argument("--measurements", choices=["rendered", "simulated"], default="rendered",
+                    help="rendered: every pose simulated and run through the detector; simulated: drawn from "
+                         "the map with the detector's error model (seconds instead of minutes)")
+    lz.add_argument("--model", help="detector models (unset: the bundled models)")
+    lz.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="detections below it are not used")
+    lz.add_argument("--json", action="store_true", help="one JSON object with the errors and counts")
+    lz.add_argument("--plot", help="figure (PNG): floor plan, landmarks, truth, odometry, estimate")
+
     dm = command("demo", "simulate a cluttered room with a random landmark, detect it, print truth beside "
                          "detection, save a figure", cmd_demo)
     dm.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), help="scene seed (unset: a random one, printed)")
@@ -664,7 +719,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: commands that run numba kernels (the first run in a fresh install compiles them)
-_COMPILING = {"echoes", "image", "cochleogram", "ts", "simulate", "dataset", "detect", "demo", "example"}
+_COMPILING = {"echoes", "image", "cochleogram", "ts", "simulate", "dataset", "detect", "demo", "example", "localize"}
 
 
 def _kernels_cached() -> bool:
