@@ -123,8 +123,10 @@ def test_a_scene_renders_with_its_own_sensor():
 
 
 def test_the_floor_ghost_is_recognised_as_one():
-    """The ghost of the dish over the floor (previous test) is flagged by its geometry alone; the
-    dish itself is not, and with the sensor's height known, anything under the floor is a ghost."""
+    """Both floor paths of the dish over the floor (previous test): the mirrored one is flagged by
+    its geometry alone, the one from the dish's own direction (same floor range) through it; the
+    dish itself is not. With the sensor's height known, anything under the floor is a ghost, the
+    second path is found without the first, and a wrong height does not fit."""
     from echomark.detect import Landmark, floor_ghosts, landmark_position
 
     res = FrontEnd(grid="3d:3000").process(render(_dish_over_floor(True), SensorModel(gain_mismatch_db=0.0,
@@ -134,9 +136,13 @@ def test_the_floor_ghost_is_recognised_as_one():
                                                                                e.elevation_deg, 50.0)[0]))
     direct = next(e for e in res.echoes if abs(e.range_m - np.hypot(2.0, 0.2)) < 0.1 and abs(e.azimuth_deg) < 3)
     ghost = next(e for e in res.echoes if abs(e.range_m - 2.35) < 0.1 and e.elevation_deg < -35)
-    others = [e for e in res.echoes[:10] if e not in (direct, ghost)]
-    flags = floor_ghosts([as_landmark(e) for e in [direct, ghost] + others])
-    assert flags[:2] == [False, True]
+    second = next(e for e in res.echoes if abs(e.range_m - 2.35) < 0.1 and abs(e.elevation_deg + 5.7) < 4)
+    others = [e for e in res.echoes[:10] if e not in (direct, ghost, second)]
+    flags = floor_ghosts([as_landmark(e) for e in [direct, ghost, second] + others])
+    assert flags[:3] == [False, True, True]
     assert floor_ghosts([as_landmark(ghost)]) == [False]  # alone it cannot be told by geometry
     assert floor_ghosts([as_landmark(ghost)], sensor_height_m=1.0) == [True]
     assert floor_ghosts([as_landmark(direct)], sensor_height_m=1.0) == [False]
+    assert floor_ghosts([as_landmark(direct), as_landmark(second)], sensor_height_m=1.0) == [False, True]
+    # a floor 2.5 m down: the echo at -1.6 m is above it, and it is not that floor's image either
+    assert floor_ghosts([as_landmark(direct), as_landmark(ghost)], sensor_height_m=2.5) == [False, False]

@@ -317,45 +317,76 @@ class Detector:
 
 
 def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None, azimuth_tol_deg: float = 4.0,
-                 range_tol_m: float = 0.10) -> list[bool]:
-    """Which detections are a landmark's image in the floor.
+                 elevation_tol_deg: float = 4.0, range_tol_m: float = 0.10, height_tol_m: float = 0.15) -> list[bool]:
+    """Which detections are a landmark heard by way of the floor.
 
-    An echo can reach the sensor by way of the floor (emitter -> dish -> floor -> microphones):
-    it arrives from the dish's mirror image under the floor, at the dish's azimuth, a lower
-    elevation, and half the sum of the two paths' lengths as its range. A detection B is such a
-    ghost of a stronger detection A when some floor height h below the sensor makes them agree:
-    h from B's elevation, A's image in the floor at -2h - z_A, and B's range within
-    ``range_tol_m`` of (r_A + |image|) / 2. The sensor is taken to be level (its pitch and roll
-    within a few degrees). With ``sensor_height_m`` (the floor's distance below the array
-    centre) any detection below the floor is a ghost too.
+    A dish's echo also reaches the sensor over the floor, by two paths of the same length:
+    emitter -> dish -> floor -> microphones arrives from the dish's mirror image under the floor
+    (the dish's azimuth, a lower elevation); emitter -> floor -> dish -> microphones arrives from
+    the dish itself. Both come at half the sum of the direct and the image's distance. So a
+    detection B weaker than a detection A is a ghost of A when
+
+    * it lies on A's azimuth below A, at the range A's floor image would give for the floor height
+      h that B's elevation implies (h free, or within ``height_tol_m`` of ``sensor_height_m``); or
+    * it lies in A's direction at that floor range (known from A's mirrored ghost, or from
+      ``sensor_height_m``).
+
+    The sensor is taken to be level (pitch and roll within a few degrees). With
+    ``sensor_height_m`` (the floor's distance below the array centre) any detection below the
+    floor is a ghost too.
 
     >>> a = Landmark("R50", 50.0, 2.0, 0.0, 0.0, None, 0.99, 60.0, False, position_m=(2.0, 0.0, 0.0))
     >>> z_img = -2 * 1.0  # a floor 1 m below: the image 2 m under the dish
-    >>> r_img = float(np.hypot(2.0, z_img))
-    >>> b = Landmark("R50", 50.0, (2.0 + r_img) / 2, 0.0, float(np.rad2deg(np.arctan2(z_img, 2.0))), None, 0.9,
+    >>> r_floor = (2.0 + float(np.hypot(2.0, z_img))) / 2
+    >>> b = Landmark("R50", 50.0, r_floor, 0.0, float(np.rad2deg(np.arctan2(z_img, 2.0))), None, 0.9,
     ...              40.0, False, position_m=(1.4, 0.0, -1.4))
-    >>> floor_ghosts([a, b])
-    [False, True]
+    >>> c = Landmark("R45", 45.0, r_floor, 0.5, 0.3, None, 0.8, 35.0, False, position_m=(2.4, 0.0, 0.0))
+    >>> floor_ghosts([a, b, c]), floor_ghosts([a, c]), floor_ghosts([a, c], sensor_height_m=1.0)
+    ([False, True, True], [False, False], [False, True])
     """
-    ghost = [False] * len(found)
+    n = len(found)
+    ghost = [False] * n
+    floor_range: list[float | None] = [None] * n
+
+    def geometry(a):
+        ra, ea = a.range_m, np.deg2rad(a.elevation_deg)
+        return ra, ra * np.cos(ea), ra * np.sin(ea)  # range, horizontal distance, height re the sensor
+
+    def same_azimuth(a, b):
+        return abs((b.azimuth_deg - a.azimuth_deg + 180) % 360 - 180) <= azimuth_tol_deg
+
     for i, b in enumerate(found):
         if sensor_height_m is not None and b.position_m is not None and b.position_m[2] < -sensor_height_m:
             ghost[i] = True
             continue
-        for a in found:
-            if a is b or a.snr_db <= b.snr_db or b.elevation_deg >= a.elevation_deg - 3.0:
+        for k, a in enumerate(found):
+            if k == i or a.snr_db <= b.snr_db or b.elevation_deg >= a.elevation_deg - 3.0 or not same_azimuth(a, b):
                 continue
-            if abs((b.azimuth_deg - a.azimuth_deg + 180) % 360 - 180) > azimuth_tol_deg:
-                continue
-            ra, ea, eb = a.range_m, np.deg2rad(a.elevation_deg), np.deg2rad(b.elevation_deg)
-            d, z_a = ra * np.cos(ea), ra * np.sin(ea)  # A's horizontal distance and height
-            z_img = d * np.tan(eb)  # the image lies on B's line of sight, above A's foot point
+            ra, d, z_a = geometry(a)
+            z_img = d * np.tan(np.deg2rad(b.elevation_deg))  # the image lies on B's line of sight
             h = -(z_a + z_img) / 2
             if not 0.05 < h < 10.0 or z_img >= min(z_a, -h):
                 continue
-            if abs((ra + np.hypot(d, z_img)) / 2 - b.range_m) <= range_tol_m:
+            if sensor_height_m is not None and abs(h - sensor_height_m) > height_tol_m:
+                continue
+            r_floor = (ra + np.hypot(d, z_img)) / 2
+            if abs(r_floor - b.range_m) <= range_tol_m:
                 ghost[i] = True
+                floor_range[k] = b.range_m
                 break
+    for k, a in enumerate(found):
+        if ghost[k]:
+            continue
+        r_floor = floor_range[k]
+        if r_floor is None and sensor_height_m is not None:
+            ra, d, z_a = geometry(a)
+            r_floor = (ra + np.hypot(d, 2 * sensor_height_m + z_a)) / 2
+        if r_floor is None:
+            continue
+        for i, b in enumerate(found):
+            if i != k and not ghost[i] and b.snr_db < a.snr_db and same_azimuth(a, b) and \
+                    abs(b.elevation_deg - a.elevation_deg) <= elevation_tol_deg and abs(b.range_m - r_floor) <= range_tol_m:
+                ghost[i] = True
     return ghost
 
 
@@ -387,6 +418,9 @@ def load_models(model=None, orient_model=None, *, threads: int = ONNX_THREADS, p
         root = bundled_model_dir()
     elif isinstance(model, str) and model in BUNDLES and not Path(model).exists():
         root = bundled_model_dir(model)  # a bundle by name ("paper", "robot"), unless such a folder is here
+        if not root.is_dir():
+            raise InputError(f"the {model!r} models are not installed in this copy of echomark",
+                             "build them with scripts/reproduce_robot.sh, or give a model folder", str(root))
     else:
         root = Path(model)
     if not root.is_dir():

@@ -39,7 +39,8 @@ class RefineConfig:
     step_deg : float, default 1.0
         The local grid's spacing.
     window_s : float, default 0.4e-3
-        The window around the echo's time of flight (0.4 ms: +/- 3.4 cm of range, the bowl's
+        The window around the echo's time of flight, rounded up to a power-of-two number of
+        samples (0.4 ms at 450 kHz: 256 samples, 0.57 ms, +/- 4.9 cm of range, the bowl's
         reverberation included).
     """
 

@@ -278,7 +278,10 @@ class GtsamLocalizer:
     def _read(self, X, B) -> None:
         est = self.isam.calculateEstimatePose2(X)
         self.pose = np.array([est.x(), est.y(), est.theta()])
-        self.cov = self.isam.marginalCovariance(X)
+        # GTSAM's Pose2 marginal is in the pose's own (body) frame; the gate works in the world's
+        c, s = np.cos(self.pose[2]), np.sin(self.pose[2])
+        to_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        self.cov = to_world @ self.isam.marginalCovariance(X) @ to_world.T
         self.bias = np.asarray(self.isam.calculateEstimateVector(B), dtype=np.float64)
 
     @property

@@ -47,7 +47,9 @@ def detections_from_landmarks(landmarks) -> list[Detection]:
         cov_xy = np.asarray(lm.covariance_m2, dtype=np.float64)[:2, :2]
         # (x, y) -> (r, b): J = [[x/r, y/r], [-y/r^2, x/r^2]]
         J = np.array([[x / r, y / r], [-y / r**2, x / r**2]])
-        out.append(Detection(r, b, J @ cov_xy @ J.T, lm.class_name, lm.confidence, lm.orientation_deg))
+        # |turn|: the association compares magnitudes (a signed model's sign is not trusted either)
+        turn = None if lm.orientation_deg is None else abs(float(lm.orientation_deg))
+        out.append(Detection(r, b, J @ cov_xy @ J.T, lm.class_name, lm.confidence, turn))
     return out
 
 

@@ -47,7 +47,7 @@ def _curve(kind: str, s: np.ndarray, size_m: float) -> np.ndarray:
     if kind == "loop":  # a rounded rectangle (superellipse), 2:1
         c, sn = np.cos(a), np.sin(a)
         return np.stack([size_m * np.sign(c) * np.abs(c) ** 0.5, 0.5 * size_m * np.sign(sn) * np.abs(sn) ** 0.5], axis=1)
-    if kind == "corridor":  # out along x and back, with a U-turn of 0.6 m radius at the far end
+    if kind == "corridor":  # out along x and straight back (the robot turns on the spot at the far end)
         out = np.minimum(2 * s, 2 - 2 * s)
         return np.stack([size_m * out, np.zeros_like(s)], axis=1)
     raise InputError(f"unknown path {kind!r}", f"use one of {', '.join(PATHS)}")

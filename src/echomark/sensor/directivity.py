@@ -28,19 +28,18 @@ from scipy.special import j1
 
 from ..errors import InputError
 
-_PISTON_X = np.linspace(0.0, 60.0, 24001)
-_PISTON_D = np.concatenate([[1.0], 2 * j1(_PISTON_X[1:]) / _PISTON_X[1:]])
-
-
 def piston_directivity(ka, sin_theta) -> np.ndarray:
-    """Baffled circular piston, 2 J1(ka sin t) / (ka sin t), tabulated finely (ka sin t <= 60).
+    """Baffled circular piston, 2 J1(ka sin t) / (ka sin t) (1 on the axis).
 
     ``ka`` and ``sin_theta`` broadcast against each other.
 
     >>> float(piston_directivity(np.array(3.8317), 1.0).round(4))  # the first null
     0.0
     """
-    return np.interp(np.asarray(ka) * np.asarray(sin_theta), _PISTON_X, _PISTON_D)
+    x = np.asarray(ka, dtype=np.float64) * np.asarray(sin_theta, dtype=np.float64)
+    small = np.abs(x) < 1e-6
+    safe = np.where(small, 1.0, x)
+    return np.where(small, 1.0 - x**2 / 8, 2 * j1(safe) / safe)
 
 
 @dataclass(frozen=True)
