@@ -19,6 +19,7 @@ no library steers a few hundred arbitrary directions of a 32-channel window this
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -110,10 +111,27 @@ def _tangent_basis(unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e_az, e_el
 
 
-def _vertex(lm, l0, lp) -> float:
-    """Offset (in steps) of the vertex of the parabola through three samples at -1, 0, +1."""
-    den = lm - 2 * l0 + lp
-    return float(np.clip(0.5 * (lm - lp) / den, -1.0, 1.0)) if den < 0 else 0.0
+@numba.njit(parallel=True, cache=True)
+def _windows(x, first, taper):  # pragma: no cover - compiled
+    # seg[c, m, n] = x[m, first[c, m] + n] * taper[n], zero outside the record
+    C, M = first.shape
+    W = taper.size
+    N = x.shape[1]
+    seg = np.zeros((C, M, W), np.float32)
+    for cm in numba.prange(C * M):
+        c = cm // M
+        m = cm - c * M
+        f = first[c, m]
+        for n in range(W):
+            k = f + n
+            if 0 <= k < N:
+                seg[c, m, n] = x[m, k] * taper[n]
+    return seg
+
+
+@lru_cache(maxsize=8)
+def _hann(n: int) -> np.ndarray:
+    return np.hanning(n).astype(np.float32)
 
 
 def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
@@ -149,11 +167,9 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     adv0 = units @ positions_m.T / speed_of_sound_m_s  # (C, M): the wave's earlier arrival at each mic
     shift = np.rint(adv0 * fs_hz).astype(np.int64)
     start = np.rint(times * fs_hz).astype(np.int64) - W // 2
-    # window m of echo c: x_m[start - shift + n], zero outside the record
-    idx = start[:, None, None] - shift[:, :, None] + np.arange(W)[None, None, :]  # (C, M, W)
-    inside = (idx >= 0) & (idx < N)
-    seg = np.where(inside, signals[np.arange(M)[None, :, None], np.clip(idx, 0, N - 1)], 0.0)
-    seg = seg * np.hanning(W)[None, None, :]
+    # window m of echo c: x_m[start - shift + n], zero outside the record (the record padded by
+    # W on both sides once, so that every index is valid)
+    seg = _windows(np.ascontiguousarray(signals, np.float32), start[:, None] - shift, _hann(W))
     spec = sfft.rfft(seg, axis=-1, workers=-1)  # (C, M, W//2+1)
     df = fs_hz / W
     k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
@@ -168,18 +184,30 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     resid = local @ positions_m.T / speed_of_sound_m_s - shift[:, None, :] / fs_hz  # (C, D, M)
     P = _local_power(np.ascontiguousarray(Y.real, np.float32), np.ascontiguousarray(Y.imag, np.float32),
                      float(k0 * df), float(df), np.ascontiguousarray(resid))
-    out = np.empty_like(units)
-    best_power = np.empty(C)
     shape = (n, n) if elevation else (n, 1)
-    for c in range(C):
-        grid = np.log(np.maximum(P[c].reshape(shape), 1e-300))
-        i, j = np.unravel_index(int(np.argmax(grid)), shape)
-        da = _vertex(grid[i - 1, j], grid[i, j], grid[i + 1, j]) if 0 < i < shape[0] - 1 else 0.0
-        db = _vertex(grid[i, j - 1], grid[i, j], grid[i, j + 1]) if elevation and 0 < j < shape[1] - 1 else 0.0
-        step = offs[1] - offs[0] if n > 1 else 0.0
-        ang_a = (offs[i] + da * step)
-        ang_b = (offs[j] + db * step) if elevation else 0.0
-        u = units[c] + ang_a * e_az[c] + ang_b * e_el[c]
-        out[c] = u / np.linalg.norm(u)
-        best_power[c] = P[c].reshape(shape)[i, j]
+    grid = np.log(np.maximum(P.reshape(C, *shape), 1e-300))
+    flat = grid.reshape(C, -1).argmax(axis=1)
+    i, j = np.unravel_index(flat, shape)
+    rows = np.arange(C)
+    step = offs[1] - offs[0] if n > 1 else 0.0
+
+    def vertex(lm, l0, lp, ok):
+        den = lm - 2 * l0 + lp
+        v = np.where(ok & (den < 0), 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0)
+        return np.clip(v, -1.0, 1.0)
+
+    ok_i = (i > 0) & (i < shape[0] - 1)
+    im, ip = np.clip(i - 1, 0, shape[0] - 1), np.clip(i + 1, 0, shape[0] - 1)
+    da = vertex(grid[rows, im, j], grid[rows, i, j], grid[rows, ip, j], ok_i)
+    if elevation:
+        ok_j = (j > 0) & (j < shape[1] - 1)
+        jm, jp = np.clip(j - 1, 0, shape[1] - 1), np.clip(j + 1, 0, shape[1] - 1)
+        db = vertex(grid[rows, i, jm], grid[rows, i, j], grid[rows, i, jp], ok_j)
+        ang_b = offs[j] + db * step
+    else:
+        ang_b = np.zeros(C)
+    ang_a = offs[i] + da * step
+    u = units + ang_a[:, None] * e_az + ang_b[:, None] * e_el
+    out = u / np.linalg.norm(u, axis=1, keepdims=True)
+    best_power = P.reshape(C, *shape)[rows, i, j]
     return out, best_power
