@@ -186,3 +186,31 @@ def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_error
     assert len(d2) >= 30
     assert abs(np.median(radial)) < 0.01  # the bowl offset removed: no range bias left (it was up to 5 cm)
     assert 0.3 < np.mean(d2) < 8 and np.mean(np.array(d2) < 7.81) >= 0.8
+
+
+def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
+    """Detector("robot"): the bundled robot models, with the sector grid, direction refinement
+    and equaliser of their training data; the paper models stay the default."""
+    from echomark import Detector
+    from echomark.dsp.refine import RefineConfig
+    from echomark.sensor.directivity import Directivity
+    from echomark.simulate import SceneConfig, random_scene, render
+    from echomark.simulate.scene import ROBOT_SCENE
+
+    robot = Detector("robot")
+    assert robot.classifier.config["data_config"]["grid"] == "sector:70:40:4"
+    rec = render(random_scene(101, config=SceneConfig(**ROBOT_SCENE)))
+    fe = robot.front_end_for(rec)
+    assert fe.directions.kind == "3d" and isinstance(fe.refine, RefineConfig) and isinstance(fe.equaliser, Directivity)
+    assert Detector().front_end_for(rec).directions.kind == "2d"
+    found = robot.detect(rec)
+    # the grid's +/-40 deg plus the refinement's 3 deg reach
+    assert all(-43 <= lm.elevation_deg <= 43 and not lm.ghost for lm in found)
+    # the scene's R50, 1.82 m away at 52 deg azimuth and -11 deg elevation, far off the axis
+    t = next(t for t in rec.provenance["truth"]["landmarks"] if t["class_name"] == "R50")
+    assert (round(t["range_m"], 2), round(t["azimuth_deg"]), round(t["elevation_deg"])) == (1.82, 52, -11)
+    assert any(lm.class_name == "R50" and not lm.low_confidence and abs(lm.range_m - t["range_m"]) < 0.1
+               and abs(lm.azimuth_deg - t["azimuth_deg"]) < 2 and abs(lm.elevation_deg - t["elevation_deg"]) < 2
+               for lm in found)
+    # an explicit option overrides the training data's
+    assert Detector("robot", grid="2d:181").front_end_for(rec).directions.kind == "2d"
