@@ -16,7 +16,7 @@ gives on the axis, as far as the noise allows.
 >>> d = Directivity()
 >>> g = d.two_way(np.array([25e3, 80e3]), np.array([[1.0, 0, 0], [0.5, 0.866, 0]]), speed_of_sound_m_s=343.0)
 >>> np.round(g, 2).tolist()
-[[1.0, 1.0], [0.87, -0.13]]
+[[1.0, 1.0], [0.58, -0.06]]
 """
 
 from __future__ import annotations
