@@ -129,3 +129,24 @@ def test_rendered_measurements_reach_the_back_end():
     r = run_localization(path="loop", length_m=16.0, rate_hz=1.5, seed=0, backend="ekf", detections=dets,
                          world=world, progress=False).summary
     assert r["associations"] >= 8 and r["wrong_associations"] == 0 and r["ate_m"] < 0.5 * r["odometry_ate_m"]
+
+
+def test_gtsam_reacquires_after_an_unobserved_turn_error():
+    """The corridor's turn on the spot comes out 18 deg too large before any turn has shown the
+    bias. With no dish seen for 12 m after it, the linearised gate misses the next one; the
+    re-acquisition (turn scales re-tried along the drive since the last fix) finds it."""
+    pytest.importorskip("gtsam")
+    from dataclasses import replace
+
+    from echomark.localize import LocalizerConfig, place_landmarks, simulate_detections
+
+    truth = robot_path("corridor")
+    world = place_landmarks(truth, 10, seed=2)
+    dets = simulate_detections(truth, world, seed=4)
+    turn = int(np.argmax(np.abs(np.diff(truth.yaw)))) + 1
+    dets = [[] if turn <= i < turn + 170 else d for i, d in enumerate(dets)]  # 12 m blind after the turn
+    kw = dict(path="corridor", seed=2, backend="gtsam", detections=dets, world=world, progress=False)
+    never = run_localization(**kw, config=replace(LocalizerConfig(), reacquire_yaw_sd_deg=180.0)).summary
+    r = run_localization(**kw).summary
+    assert never["ate_m"] > 1.0 and never["reacquired"] == 0
+    assert r["reacquired"] >= 1 and r["ate_m"] < 0.05 and r["wrong_associations"] == 0

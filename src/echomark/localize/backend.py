@@ -38,6 +38,15 @@ class LocalizerConfig:
     landmark_sigma_m: float = 0.01
     huber_k: float = 1.345
     measurement_inflation: float = 2.0  # the detector's sigmas times this (clutter, model error)
+    #: re-acquisition (GtsamLocalizer): tried when nothing associates and the yaw sd exceeds this
+    reacquire_yaw_sd_deg: float = 8.0
+    reacquire_iterations: int = 10
+
+
+def _replace_config(cfg: "LocalizerConfig", **kw) -> "LocalizerConfig":
+    from dataclasses import replace
+
+    return replace(cfg, **kw)
 
 
 def odometry_covariance(inc, cfg: LocalizerConfig) -> np.ndarray:
@@ -194,6 +203,9 @@ class GtsamLocalizer:
         self.cov = np.asarray(start_cov, np.float64).copy()
         self.bias = np.zeros(2)
         self._landmarks_in: set = set()
+        self._increments: list = []
+        self._fix = (0, self.pose.copy())  # the last pose a landmark fixed: (index, pose)
+        self.reacquired = 0
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         X, B = gtsam.symbol("x", 0), gtsam.symbol("b", 0)
         graph.add(gtsam.PriorFactorPose2(X, gtsam.Pose2(*self.pose), gtsam.noiseModel.Gaussian.Covariance(self.cov)))
@@ -254,6 +266,7 @@ class GtsamLocalizer:
                               0.01 * abs(t) + 0.01 * step + cfg.odometry_floor[2]])
             graph.add(self._odometry_factor(prev, X, prev_b, increment, g.noiseModel.Diagonal.Sigmas(white)))
             graph.add(g.BetweenFactorVector(prev_b, B, np.zeros(2), g.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4]))))
+            self._increments.append(np.asarray(increment, np.float64))
             s, k = self.bias
             guess = compose(self.pose, (f / (1 + s), l / (1 + s), t / (1 + k)))
             values.insert(X, g.Pose2(*guess))
@@ -262,6 +275,10 @@ class GtsamLocalizer:
             self._read(X, B)
         X, B = g.symbol("x", self.i), g.symbol("b", self.i)
         pairs = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
+        relocated = False
+        if not pairs and detections and np.sqrt(self.cov[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
+            pairs = self._reacquire(detections)
+            relocated = bool(pairs)
         if pairs:
             graph, values = g.NonlinearFactorGraph(), g.Values()
             for d_i, j in pairs:
@@ -272,8 +289,49 @@ class GtsamLocalizer:
                                                    g.noiseModel.Gaussian.Covariance(cov_br))
                 graph.add(g.BearingRangeFactor2D(X, L, g.Rot2.fromAngle(det.bearing_rad), det.range_m, noise))
             self.isam.update(graph, values)
+            for _ in range(cfg.reacquire_iterations if relocated else 0):
+                self.isam.update()  # the trajectory swings far: let Gauss-Newton relinearise and converge
             self._read(X, B)
+            self._fix = (self.i, self.pose.copy())
         return self.pose.copy(), pairs
+
+    def _reacquire(self, detections: list[Detection]) -> list[tuple[int, int]]:
+        """Association after a large unobserved turn error.
+
+        Since the last landmark fix the pose's uncertainty is dominated by one unknown, the turn
+        scale error (a 180 deg turn on the spot, 10 % off, is 18 deg), and the poses it makes
+        lie on a curve the linearised covariance cannot hold. So the drive since the fix is dead
+        reckoned again for turn scales across +/-3 sigma of their prior, and a detection is
+        associated when exactly one mapped landmark explains it for some turn scale.
+        """
+        cfg = self.config
+        start_i, start_pose = self._fix
+        incs = self._increments[start_i:self.i]
+        s_est = self.bias[0]
+        travelled = float(sum(np.hypot(f, l) for f, l, _ in incs))
+        pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
+        best: dict[tuple[int, int], float] = {}
+        for k in np.linspace(-3 * cfg.odometry_rotation_sigma, 3 * cfg.odometry_rotation_sigma, 49):
+            pose = start_pose.copy()
+            for f, l, t in incs:
+                pose = compose(pose, (f / (1 + s_est), l / (1 + s_est), t / (1 + k)))
+            cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
+            for d_i, j in associate(pose, cov, detections, self.world, confusion=self.confusion,
+                                    config=_replace_config(cfg, ambiguity_margin=0.0)):
+                det, lm = detections[d_i], self.world.landmarks[j]
+                r, b = predict(pose, lm.position_m)
+                nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+                H = measurement_jacobian(pose, lm.position_m)
+                d2 = float(nu @ np.linalg.solve(H @ cov @ H.T + det.covariance * cfg.measurement_inflation**2, nu))
+                best[(d_i, j)] = min(best.get((d_i, j), np.inf), d2)
+        out = []
+        for d_i in {d for d, _ in best}:
+            options = sorted((v, j) for (d, j), v in best.items() if d == d_i)
+            if len(options) == 1 or options[1][0] - options[0][0] > cfg.ambiguity_margin:
+                out.append((d_i, options[0][1]))
+        if out:
+            self.reacquired += 1
+        return out[:1]  # one landmark is enough to pull the trajectory back; the next step gates again
 
     def _read(self, X, B) -> None:
         est = self.isam.calculateEstimatePose2(X)

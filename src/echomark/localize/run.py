@@ -127,7 +127,8 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
                    ate_m=ate(est[:, :2], truth.xy), ate_aligned_m=ate(est[:, :2], truth.xy, align=True),
                    odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
                    rpe_m=rpe(est, np.stack([truth.x, truth.y, truth.yaw], 1)),
-                   filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms)
+                   filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms,
+                   reacquired=int(getattr(loc, "reacquired", 0)))
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
 
 
