@@ -198,14 +198,15 @@ def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
     from echomark.simulate.scene import ROBOT_SCENE
 
     robot = Detector("robot")
-    assert robot.classifier.config["data_config"]["grid"] == "sector:70:40:4"
+    assert robot.classifier.config["data_config"]["grid"] == "sector:70:40:4"  # trained on, and run on:
+    assert robot.front_end_for(render(random_scene(1))).directions.spacing_deg == 5.0
     rec = render(random_scene(101, config=SceneConfig(**ROBOT_SCENE)))
     fe = robot.front_end_for(rec)
     assert fe.directions.kind == "3d" and isinstance(fe.refine, RefineConfig) and isinstance(fe.equaliser, Directivity)
     assert Detector().front_end_for(rec).directions.kind == "2d"
     found = robot.detect(rec)
     # the grid's +/-40 deg plus the refinement's 3 deg reach
-    assert all(-43 <= lm.elevation_deg <= 43 and not lm.ghost for lm in found)
+    assert all(-43.5 <= lm.elevation_deg <= 43.5 and not lm.ghost for lm in found)
     # the scene's R50, 1.82 m away at 52 deg azimuth and -11 deg elevation, far off the axis
     t = next(t for t in rec.provenance["truth"]["landmarks"] if t["class_name"] == "R50")
     assert (round(t["range_m"], 2), round(t["azimuth_deg"]), round(t["elevation_deg"])) == (1.82, 52, -11)

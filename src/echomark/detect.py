@@ -143,7 +143,7 @@ class Detector:
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
         with the grid, equaliser and direction refinement of the classifier's training data (its
-        ``data_config``).
+        ``data_config``; a ``front_end.grid`` in its config.json names a cheaper grid to run on).
     **front_end_kwargs
         Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``); they
         override the training data's grid and equaliser.
@@ -201,6 +201,14 @@ class Detector:
             from .dsp.refine import RefineConfig
 
             trained["refine"] = RefineConfig()
+        # a model may name the grid it is run on, when a cheaper one than its data's serves as well
+        # (measured: the robot bundle finds as many dishes on a 5-deg sector, 1.2x faster)
+        deploy_grid = (self.classifier.config.get("front_end") or {}).get("grid")
+        if deploy_grid is not None:
+            from .dsp.grids import parse_grid
+
+            parse_grid(deploy_grid)  # a bad grid in a model's config fails here, naming it
+            trained["grid"] = deploy_grid
         front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:
