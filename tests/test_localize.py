@@ -150,3 +150,33 @@ def test_gtsam_reacquires_after_an_unobserved_turn_error():
     r = run_localization(**kw).summary
     assert never["ate_m"] > 1.0 and never["reacquired"] == 0
     assert r["reacquired"] >= 1 and r["ate_m"] < 0.05 and r["wrong_associations"] == 0
+
+
+@pytest.mark.parametrize("path,seed", [("figure8", 0), ("corridor", 2)])
+def test_the_kidnapped_robot_finds_itself(path, seed):
+    """Dropped 300-400 measurements into the path with no idea where: the hypotheses seeded on
+    the circles around the dishes its detections could be converge to the true pose within a few
+    centimetres once three dishes agree (13-20 m of driving); against another building's map it
+    never claims a pose (with two dishes enough, it did, 4 of 9 paths)."""
+    from echomark.localize import OdometryModel, place_landmarks, simulate_detections
+    from echomark.localize.relocalize import Relocalizer
+
+    truth = robot_path(path)
+    world = place_landmarks(truth, 10, seed=seed)
+    dets = simulate_detections(truth, world, seed=seed + 2)
+    inc = OdometryModel().increments(truth, seed=seed + 1)
+    start = 300 + 50 * seed
+
+    def drive(world_map):
+        rl = Relocalizer(world_map)
+        for i in range(start, len(truth)):
+            pose = rl.step(None if i == start else inc[i - 1], dets[i])
+            if pose is not None:
+                return i, pose
+        return None
+
+    i, pose = drive(world)
+    assert np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]) < 0.1
+    assert abs((pose[2] - truth.yaw[i] + np.pi) % (2 * np.pi) - np.pi) < np.deg2rad(2)
+    assert (i - start) * 0.5 / 7.1 < 21.0  # metres driven before it is sure
+    assert drive(place_landmarks(robot_path("loop"), 10, seed=5)) is None

@@ -12,9 +12,10 @@ from .map import LandmarkMap, MapLandmark
 from .measurements import Detection, DetectorModel, detections_from_landmarks, simulate_detections
 from .metrics import align_rigid, ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
+from .relocalize import Relocalizer
 from .run import place_landmarks, plot_localization, run_localization
 
 __all__ = ["Detection", "DetectorModel", "EkfLocalizer", "GtsamLocalizer", "LandmarkMap", "LocalizerConfig",
-           "MapLandmark", "OdometryModel", "Trajectory", "align_rigid", "associate", "ate", "dead_reckon",
+           "MapLandmark", "OdometryModel", "Relocalizer", "Trajectory", "align_rigid", "associate", "ate", "dead_reckon",
            "detections_from_landmarks", "place_landmarks", "plot_localization", "robot_path", "rpe",
            "run_localization", "simulate_detections"]

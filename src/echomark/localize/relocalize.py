@@ -1,0 +1,92 @@
+"""Global localisation (the kidnapped robot): the pose from detections and odometry alone.
+
+One detection of a mapped dish puts the robot on a circle around it (its range), facing so that
+the dish appears at its bearing. :class:`Relocalizer` seeds a bank of hypotheses on those circles
+(every mapped dish the detection's class could be, by the confusion matrix; 10 deg apart on the
+circle) from the first few measurements with a detection; each hypothesis is an
+:class:`~echomark.localize.backend.EkfLocalizer` (the odometry's biases included) that runs on
+every later measurement and counts the detections it associates. The robot is localised when
+the best hypothesis has associated ``min_hits`` detections of at least ``min_dishes`` different dishes,
+``min_explained`` of all the detections since it was seeded, and ``margin`` more than any rival
+more than a metre from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..schema import CLASS_NAMES
+from .backend import EkfLocalizer, LocalizerConfig, _wrap
+from .map import LandmarkMap
+from .measurements import Detection, default_confusion
+
+
+@dataclass
+class _Hypothesis:
+    ekf: EkfLocalizer
+    hits: int = 0
+    offered: int = 0  # detections seen since it was seeded
+    dishes: set = field(default_factory=set)
+
+
+@dataclass
+class Relocalizer:
+    """A bank of pose hypotheses seeded from detections; see the module docstring."""
+
+    world: LandmarkMap
+    min_hits: int = 4
+    #: distinct dishes the best hypothesis must have associated: with hundreds of hypotheses,
+    #: two dishes a wrong pose explains by chance happen (measured against other buildings' maps)
+    min_dishes: int = 3
+    margin: int = 2
+    #: the share of the detections since its seeding the best hypothesis must explain (false
+    #: detections and misclassified dishes are the rest)
+    min_explained: float = 0.6
+    seed_measurements: int = 3
+    circle_step_deg: float = 10.0
+    confusion: np.ndarray = field(default_factory=default_confusion)
+    config: LocalizerConfig = field(default_factory=LocalizerConfig)
+    hypotheses: list = field(default_factory=list)
+    seeded: int = 0
+    steps: int = 0
+
+    def _seed(self, dets: list[Detection]) -> None:
+        step = np.deg2rad(self.circle_step_deg)
+        # the circle's spacing as the start's uncertainty: half a step along it, 2 deg of yaw extra
+        for det in dets:
+            c = CLASS_NAMES.index(det.class_name)
+            for j, lm in enumerate(self.world.landmarks):
+                if self.confusion[CLASS_NAMES.index(lm.class_name), c] < self.config.min_class_probability:
+                    continue
+                along = det.range_m * step / 2
+                cov = np.diag([along**2 + 0.05**2, along**2 + 0.05**2, (step / 2) ** 2 + np.deg2rad(2.0) ** 2])
+                for phi in np.arange(0.0, 2 * np.pi, step):
+                    pos = np.asarray(lm.position_m[:2]) - det.range_m * np.array([np.cos(phi), np.sin(phi)])
+                    pose = np.array([pos[0], pos[1], _wrap(phi - det.bearing_rad)])
+                    h = _Hypothesis(EkfLocalizer(self.world, pose, cov, confusion=self.confusion, config=self.config))
+                    self.hypotheses.append(h)
+
+    def step(self, increment, dets: list[Detection]):
+        """Feed one measurement (odometry since the last one, detections); returns the pose once
+        it is unambiguous, else None."""
+        self.steps += 1
+        for h in self.hypotheses:
+            _, pairs = h.ekf.step(increment, dets)
+            h.hits += len(pairs)
+            h.offered += len(dets)
+            h.dishes.update(j for _, j in pairs)
+        if dets and self.seeded < self.seed_measurements:
+            self._seed(dets)
+            self.seeded += 1
+        if not self.hypotheses:
+            return None
+        ranked = sorted(self.hypotheses, key=lambda h: -h.hits)
+        best = ranked[0]
+        if best.hits < self.min_hits or len(best.dishes) < self.min_dishes or best.hits < self.min_explained * best.offered:
+            return None
+        rivals = [h for h in ranked[1:] if np.hypot(*(h.ekf.x[:2] - best.ekf.x[:2])) > 1.0]
+        if rivals and best.hits - rivals[0].hits < self.margin:
+            return None
+        return best.ekf.x[:3].copy()
