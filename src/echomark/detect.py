@@ -67,13 +67,11 @@ def landmark_position(range_m: float, azimuth_deg: float, elevation_deg: float, 
     >>> [round(float(v), 4) for v in p], round(float(np.sqrt(cov[0, 0])), 3)
     ([1.9635, 0.0, 0.0], 0.012)
     """
-    from .dsp.grids import unit_vectors
+    from .dsp.grids import tangent_basis, unit_vectors
 
-    az, el = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
     r = max(float(range_m) - ECHO_DEPTH_PER_RADIUS * radius_mm * 1e-3, 0.0)
     radial = unit_vectors(azimuth_deg, elevation_deg).reshape(3)
-    along_az = np.array([-np.sin(az), np.cos(az), 0.0])
-    along_el = np.array([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)])
+    along_az, along_el = (v[0] for v in tangent_basis(radial))
     sigma_el = AZIMUTH_SIGMA_DEG if elevation_measured else ELEVATION_SIGMA_2D_DEG
     basis = np.stack([radial, along_az, along_el], axis=1)
     spread = np.diag([RANGE_SIGMA_M**2, (r * np.deg2rad(AZIMUTH_SIGMA_DEG)) ** 2, (r * np.deg2rad(sigma_el)) ** 2])

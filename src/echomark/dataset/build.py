@@ -207,9 +207,12 @@ def at_floor_ghost(echo, truth: dict) -> bool:
 
 def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:
     """Label per echo: the class index for the one candidate that is each landmark, else EMPTY."""
-    classes = [t["class_index"] for t in truth_landmarks(truth)]
-    which = match_landmarks(echoes, truth, range_m=range_m, angle_deg=angle_deg)
-    return np.array([classes[j] if j >= 0 else EMPTY for j in which], np.int8)
+    return _labels(match_landmarks(echoes, truth, range_m=range_m, angle_deg=angle_deg), truth_landmarks(truth))
+
+
+def _labels(which: np.ndarray, truths: list[dict]) -> np.ndarray:
+    """Per echo, its landmark's class index (``which`` from :func:`match_landmarks`), else EMPTY."""
+    return np.array([truths[j]["class_index"] if j >= 0 else EMPTY for j in which], np.int8)
 
 
 def scene_splits(cfg: DatasetConfig, scenes: np.ndarray, classes: np.ndarray) -> dict:
@@ -245,7 +248,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
         echoes = res.echoes
         which = match_landmarks(echoes, scene.truth, range_m=cfg.label_range_m, angle_deg=cfg.label_angle_deg)
         truths = truth_landmarks(scene.truth)
-        labels = np.array([truths[j]["class_index"] if j >= 0 else EMPTY for j in which], np.int8)
+        labels = _labels(which, truths)
         keep = list(np.flatnonzero(labels != EMPTY))
         empties = np.flatnonzero(labels == EMPTY)
         if cfg.drop_floor_ghosts:

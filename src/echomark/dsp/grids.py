@@ -20,6 +20,17 @@ def unit_vectors(azimuth_deg, elevation_deg) -> np.ndarray:
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
+def tangent_basis(unit) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors along increasing azimuth and along increasing elevation at each direction
+    (n, 3) -> two (n, 3) arrays; with the direction itself, an orthonormal frame."""
+    unit = np.atleast_2d(np.asarray(unit, dtype=np.float64))
+    az = np.arctan2(unit[:, 1], unit[:, 0])
+    el = np.arcsin(np.clip(unit[:, 2], -1, 1))
+    e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+    e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
+    return e_az, e_el
+
+
 def separation_deg(azimuth_a_deg, elevation_a_deg, azimuth_b_deg, elevation_b_deg) -> float:
     """The angle (deg) between two directions."""
     c = unit_vectors(azimuth_a_deg, elevation_a_deg) @ unit_vectors(azimuth_b_deg, elevation_b_deg)

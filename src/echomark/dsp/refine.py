@@ -26,6 +26,7 @@ import numpy as np
 from scipy import fft as sfft
 
 from ..errors import InputError
+from .grids import tangent_basis
 
 
 @dataclass(frozen=True)
@@ -102,15 +103,6 @@ def _local_power(Yr, Yi, f0, df, resid):  # pragma: no cover - compiled
     return P
 
 
-def _tangent_basis(unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors along increasing azimuth and increasing elevation at each direction (n, 3)."""
-    az = np.arctan2(unit[:, 1], unit[:, 0])
-    el = np.arcsin(np.clip(unit[:, 2], -1, 1))
-    e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
-    e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
-    return e_az, e_el
-
-
 @numba.njit(parallel=True, cache=True)
 def _windows(x, first, taper):  # pragma: no cover - compiled
     # seg[c, m, n] = x[m, first[c, m] + n] * taper[n], zero outside the record
@@ -178,7 +170,7 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     n = offs.size
     a, b = (np.meshgrid(offs, offs, indexing="ij") if elevation else (offs[:, None], np.zeros((n, 1))))
     a, b = a.ravel(), b.ravel()
-    e_az, e_el = _tangent_basis(units)
+    e_az, e_el = tangent_basis(units)
     local = units[:, None, :] + a[None, :, None] * e_az[:, None, :] + b[None, :, None] * e_el[:, None, :]
     local /= np.linalg.norm(local, axis=-1, keepdims=True)  # (C, D, 3)
     resid = local @ positions_m.T / speed_of_sound_m_s - shift[:, None, :] / fs_hz  # (C, D, M)

@@ -14,14 +14,14 @@ whose best two candidates are both plausible is left out rather than guessed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .map import LandmarkMap
-from .measurements import Detection, default_confusion, predict, turn_deg
+from .measurements import Detection, default_confusion, predict, turn_deg, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -43,28 +43,18 @@ class LocalizerConfig:
     reacquire_iterations: int = 10
 
 
-def _replace_config(cfg: "LocalizerConfig", **kw) -> "LocalizerConfig":
-    from dataclasses import replace
-
-    return replace(cfg, **kw)
-
-
-def odometry_covariance(inc, cfg: LocalizerConfig) -> np.ndarray:
+def odometry_sigmas(inc, cfg: LocalizerConfig) -> np.ndarray:
+    """The odometry's random-walk sigmas (forward m, left m, turn rad) for one increment, once
+    its two biases are taken out (both back ends carry the biases as states)."""
     f, l, t = inc
     step = float(np.hypot(f, l))
-    s = np.array([cfg.odometry_scale_sigma * step + cfg.odometry_floor[0],
-                  0.3 * cfg.odometry_scale_sigma * step + cfg.odometry_floor[1],
-                  cfg.odometry_rotation_sigma * abs(t) + 0.02 * step + cfg.odometry_floor[2]])
-    return np.diag(s**2)
+    return np.array([0.02 * step + cfg.odometry_floor[0], 0.02 * step + cfg.odometry_floor[1],
+                     0.01 * abs(t) + 0.01 * step + cfg.odometry_floor[2]])
 
 
 def compose(pose, inc) -> np.ndarray:
     c, s = np.cos(pose[2]), np.sin(pose[2])
     return np.array([pose[0] + c * inc[0] - s * inc[1], pose[1] + s * inc[0] + c * inc[1], pose[2] + inc[2]])
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def measurement_jacobian(pose, position_m) -> np.ndarray:
@@ -91,7 +81,7 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             r, b = predict(pose, lm.position_m)
             if r < 0.2:
                 continue
-            nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+            nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
             H = measurement_jacobian(pose, lm.position_m)
             S = H @ pose_cov @ H.T + R
             d2 = float(nu @ np.linalg.solve(S, nu))
@@ -151,8 +141,7 @@ class EkfLocalizer:
             F[2, 4] = -t / (1 + k)
             G = np.zeros((5, 3))
             G[:3, :3] = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1.0]])
-            white = np.diag([0.02 * abs(f) + cfg.odometry_floor[0], 0.02 * abs(f) + cfg.odometry_floor[1],
-                             0.01 * abs(t) + 0.01 * abs(f) + cfg.odometry_floor[2]]) ** 2
+            white = np.diag(odometry_sigmas((f, l, t), cfg) ** 2)
             self.x[:3] = compose(self.x[:3], (f, l, t))
             self.P = F @ self.P @ F.T + G @ white @ G.T
         pose, P3 = self.x[:3], self.P[:3, :3]
@@ -160,7 +149,7 @@ class EkfLocalizer:
         for d_i, j in pairs:
             det, lm = detections[d_i], self.world.landmarks[j]
             r, b = predict(self.x[:3], lm.position_m)
-            nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+            nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
             H = np.zeros((2, 5))
             H[:, :3] = measurement_jacobian(self.x[:3], lm.position_m)
             S = H @ self.P @ H.T + det.covariance * cfg.measurement_inflation**2
@@ -260,11 +249,8 @@ class GtsamLocalizer:
             X, B = g.symbol("x", self.i), g.symbol("b", self.i)
             graph, values = g.NonlinearFactorGraph(), g.Values()
             f, l, t = increment
-            step = float(np.hypot(f, l))
-            # what is left once the biases are taken out: the random walk of the wheels
-            white = np.array([0.02 * step + cfg.odometry_floor[0], 0.02 * step + cfg.odometry_floor[1],
-                              0.01 * abs(t) + 0.01 * step + cfg.odometry_floor[2]])
-            graph.add(self._odometry_factor(prev, X, prev_b, increment, g.noiseModel.Diagonal.Sigmas(white)))
+            graph.add(self._odometry_factor(prev, X, prev_b, increment,
+                                            g.noiseModel.Diagonal.Sigmas(odometry_sigmas(increment, cfg))))
             graph.add(g.BetweenFactorVector(prev_b, B, np.zeros(2), g.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4]))))
             self._increments.append(np.asarray(increment, np.float64))
             s, k = self.bias
@@ -317,10 +303,10 @@ class GtsamLocalizer:
                 pose = compose(pose, (f / (1 + s_est), l / (1 + s_est), t / (1 + k)))
             cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
             for d_i, j in associate(pose, cov, detections, self.world, confusion=self.confusion,
-                                    config=_replace_config(cfg, ambiguity_margin=0.0)):
+                                    config=replace(cfg, ambiguity_margin=0.0)):
                 det, lm = detections[d_i], self.world.landmarks[j]
                 r, b = predict(pose, lm.position_m)
-                nu = np.array([det.range_m - r, _wrap(det.bearing_rad - b)])
+                nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
                 H = measurement_jacobian(pose, lm.position_m)
                 d2 = float(nu @ np.linalg.solve(H @ cov @ H.T + det.covariance * cfg.measurement_inflation**2, nu))
                 best[(d_i, j)] = min(best.get((d_i, j), np.inf), d2)

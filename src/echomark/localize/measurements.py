@@ -53,6 +53,11 @@ def detections_from_landmarks(landmarks) -> list[Detection]:
     return out
 
 
+def wrap_angle(a):
+    """Angles (rad) into [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 def predict(pose, position_m) -> tuple[float, float]:
     """Horizontal range and bearing of a world point from a pose (x, y, yaw)."""
     dx, dy = position_m[0] - pose[0], position_m[1] - pose[1]
@@ -62,8 +67,7 @@ def predict(pose, position_m) -> tuple[float, float]:
 def turn_deg(pose, position_m, facing_deg) -> float:
     """|turn| of a dish seen from a pose: the angle between its axis and the line to the sensor."""
     to_sensor = np.arctan2(pose[1] - position_m[1], pose[0] - position_m[0])
-    d = (np.deg2rad(facing_deg) - to_sensor + np.pi) % (2 * np.pi) - np.pi
-    return float(abs(np.rad2deg(d)))
+    return float(abs(np.rad2deg(wrap_angle(np.deg2rad(facing_deg) - to_sensor))))
 
 
 def default_confusion(p_correct: float = 0.9) -> np.ndarray:
@@ -104,7 +108,7 @@ def simulate_detections(truth: Trajectory, world: LandmarkMap, *, seed: int,
         seen = []
         for lm in world.landmarks:
             r, b = predict(pose, lm.position_m)
-            b = (b + np.pi) % (2 * np.pi) - np.pi
+            b = wrap_angle(b)
             turn = turn_deg(pose, lm.position_m, lm.facing_deg)
             if not (model.range_m[0] <= r <= model.range_m[1] and abs(np.rad2deg(b)) <= model.bearing_deg
                     and turn <= model.max_turn_deg) or rng.random() > model.p_detect:

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..schema import CLASS_NAMES
-from .backend import EkfLocalizer, LocalizerConfig, _wrap
+from .backend import EkfLocalizer, LocalizerConfig
 from .map import LandmarkMap
-from .measurements import Detection, default_confusion
+from .measurements import Detection, default_confusion, wrap_angle
 
 
 @dataclass
@@ -64,7 +64,7 @@ class Relocalizer:
                 cov = np.diag([along**2 + 0.05**2, along**2 + 0.05**2, (step / 2) ** 2 + np.deg2rad(2.0) ** 2])
                 for phi in np.arange(0.0, 2 * np.pi, step):
                     pos = np.asarray(lm.position_m[:2]) - det.range_m * np.array([np.cos(phi), np.sin(phi)])
-                    pose = np.array([pos[0], pos[1], _wrap(phi - det.bearing_rad)])
+                    pose = np.array([pos[0], pos[1], wrap_angle(phi - det.bearing_rad)])
                     h = _Hypothesis(EkfLocalizer(self.world, pose, cov, confusion=self.confusion, config=self.config))
                     self.hypotheses.append(h)
 

@@ -271,6 +271,13 @@ def _wall_hit(origin, direction, room) -> tuple[np.ndarray, int] | None:
     return origin + best[0] * direction, best[1]
 
 
+def _inward_normal(plane: int) -> np.ndarray:
+    """The unit normal of a room plane (:data:`ROOM_PLANE_AXES` order) pointing into the room."""
+    n = np.zeros(3)
+    n[ROOM_PLANE_AXES[plane]] = 1.0 if plane % 2 == 0 else -1.0
+    return n
+
+
 def _signed_turn_deg(axis, towards_sensor) -> float:
     """The dish's turn about the vertical away from facing the sensor (deg, counter-clockwise +)."""
     a = np.arctan2(axis[1], axis[0]) - np.arctan2(towards_sensor[1], towards_sensor[0])
@@ -331,10 +338,8 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
         if hit is None:
             return None
         point, plane = hit
-        inward = np.zeros(3)
-        inward[ROOM_PLANE_AXES[plane]] = 1.0 if plane % 2 == 0 else -1.0
         dish = Dish.paper(radius_mm)
-        lm = point + inward * (dish.depth_m + dish.plate_thickness_m)
+        lm = point + _inward_normal(plane) * (dish.depth_m + dish.plate_thickness_m)
         r_lm = np.linalg.norm(lm - s_pos)
         ok = config.range_m[0] <= r_lm <= config.range_m[1] and 0.3 < lm[2] < room[2] - 0.2
         return (lm, plane) if ok else None
@@ -344,8 +349,7 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
         to_sensor = s_pos - lm
         if kind == "wall":  # the plate flat on the wall: the rim plane a dish's depth and a plate in front
             ax = ROOM_PLANE_AXES[plane]
-            inward = np.zeros(3)
-            inward[ax] = 1.0 if plane % 2 == 0 else -1.0
+            inward = _inward_normal(plane)
             dish = Dish.paper(radius)
             lm = lm.copy()
             lm[ax] = (0.0 if plane % 2 == 0 else room[ax]) + inward[ax] * (dish.depth_m + dish.plate_thickness_m)
@@ -367,7 +371,6 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
     if not empty:
         pitch = ue(config.sensor_pitch_deg)
         kind = _mount_kind(extra, config)
-        k = None
         # the sensor faces the landmark; both inside the room with a margin
         for _ in range(200):
             r = u(config.range_m)
@@ -379,9 +382,8 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
             if placed is not None:
                 lm, plane = placed
                 if kind == "wall":  # a plate flat on the wall turns as the sensor sees it: keep it in range
-                    inward = np.zeros(3)
-                    inward[ROOM_PLANE_AXES[plane]] = 1.0 if plane % 2 == 0 else -1.0
-                    if not config.orientation_deg[0] <= _signed_turn_deg(inward, s_pos - lm) <= config.orientation_deg[1]:
+                    turn = _signed_turn_deg(_inward_normal(plane), s_pos - lm)
+                    if not config.orientation_deg[0] <= turn <= config.orientation_deg[1]:
                         continue
                 break
         else:
