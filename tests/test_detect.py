@@ -127,7 +127,7 @@ def test_cli_detect_json_on_a_vendor_bin_and_a_bad_file(tmp_path, scenes, capsys
     assert len(lines) == 2 and "error" in lines[1] and lines[1]["landmarks"] == []
     lms = lines[0]["landmarks"]
     keys = {"class_name", "radius_mm", "range_m", "azimuth_deg", "elevation_deg", "orientation_deg", "confidence",
-            "snr_db", "low_confidence", "position_m", "covariance_m2", "timestamp_s", "ghost"}
+            "snr_db", "low_confidence", "position_m", "covariance_m2", "timestamp_s", "ghost", "hypotheses"}
     assert all(set(lm) == keys for lm in lms)
     assert _match([Landmark(**lm) for lm in lms], scenes[0].truth)
     assert (tmp_path / "det_000.png").read_bytes()[:4] == b"\x89PNG"

@@ -21,8 +21,9 @@ LAYERS = {
     "echomark.frontend": 4, "echomark.simulate": 4,
     "echomark.inference": 5,
     "echomark.detect": 6, "echomark.dataset": 6, "echomark.plotting": 6,
-    "echomark.models": 7, "echomark.demo": 7, "echomark.localize": 7,
-    "echomark.cli": 8, "echomark.__main__": 8, "echomark": 8,
+    "echomark.models": 7, "echomark.demo": 7, "echomark.localize": 7, "echomark.ros2": 7,
+    "echomark.stream": 8,
+    "echomark.cli": 9, "echomark.__main__": 9, "echomark": 9,
 }
 
 
@@ -75,7 +76,7 @@ def test_no_module_imports_from_a_layer_above_its_own():
             targets = [f"{target}.{n}" for n in names] if target == "echomark" and names else [target]
             for t in targets:
                 pkg, layer = _layer(t)
-                same_layer_elsewhere = layer == own and pkg != own_pkg and own not in (1, 8)
+                same_layer_elsewhere = layer == own and pkg != own_pkg and own not in (1, 9)
                 if layer > own or same_layer_elsewhere:
                     bad.append(f"{path.relative_to(SRC.parent)}:{line}: {module} (layer {own}) imports {t} "
                                f"(layer {layer})")

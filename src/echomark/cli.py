@@ -439,15 +439,41 @@ def _landmark_line(lm, unsigned: bool = False) -> str:
             f"SNR {lm.snr_db:4.1f} dB{flag}")
 
 
+def _raise(exc):
+    raise exc
+
+
+def _recordings(files, args, geometry):
+    """``(name, load)`` for each recording: a file is one, an MCAP log with raw frames one per frame."""
+    from functools import partial
+
+    from .ros2 import recordings_from_mcap
+
+    for path in files:
+        if not str(path).lower().endswith(".mcap"):
+            yield str(path), partial(_load_one, path, args, geometry)
+            continue
+        frames = recordings_from_mcap(path, geometry=geometry, temperature_c=args.temperature_c)
+        while True:
+            try:
+                rec = next(frames)
+            except StopIteration:
+                break
+            except EchomarkError as exc:  # a damaged log: report it like a bad file, go on with the next
+                yield str(path), partial(_raise, exc)
+                break
+            yield rec.source, (lambda rec=rec: rec)
+
+
 def cmd_detect(args) -> int:
     plot = _png_path(args.plot) if args.plot else None
     det = _detector(args, _front_end_options(args))
     geometry = _geometry(args)
     unsigned = det.orientation_target == "unsigned"
     failed = 0
-    for k, path in enumerate(args.files):
+    for k, (path, load) in enumerate(_recordings(args.files, args, geometry)):
         try:
-            rec = _load_one(path, args, geometry)
+            rec = load()
             res, found, _ = det.analyse(rec)
         except Exception as exc:  # one bad file must not stop a batch; say which and why, go on
             failed += 1
@@ -470,7 +496,8 @@ def cmd_detect(args) -> int:
         if plot is not None:
             from .plotting import plot_detections
 
-            out = plot.with_name(f"{plot.stem}_{k:03d}{plot.suffix}") if len(args.files) > 1 else plot
+            several = len(args.files) > 1 or str(args.files[0]).lower().endswith(".mcap")
+            out = plot.with_name(f"{plot.stem}_{k:03d}{plot.suffix}") if several else plot
             coch = res.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                                    elevation_deg=found[0].elevation_deg) if found else None
             plot_detections(res, found, out, cochleogram=coch, title=f"{Path(path).name}: {len(found)} landmark(s)",
@@ -478,6 +505,80 @@ def cmd_detect(args) -> int:
             if not args.json:
                 print(f"  wrote {out}")
     return 2 if failed else 0
+
+
+def cmd_stream(args) -> int:
+    import signal
+
+    from .ros2 import McapLog
+    from .stream.live import LiveDetector
+    from .stream.sources import open_source
+
+    det = _detector(args, _front_end_options(args))
+    log = None
+    if args.mcap:
+        log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding)
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def terminate(signum, frame):  # a service manager's stop: end like Ctrl-C, closing the log
+        raise KeyboardInterrupt
+
+    if threading_is_main():
+        signal.signal(signal.SIGTERM, terminate)
+    try:
+        live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
+                            temperature_c=20.0 if args.temperature_c is None else args.temperature_c,
+                            geometry=_geometry(args), text_out=sys.stderr if not args.json else None)
+        if not args.json:
+            print(f"echomark: reading {args.source} (Ctrl-C to stop)", file=sys.stderr)
+        stats = live.run(open_source(args.source, baud=args.baud), frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
+                         reconnect=args.reconnect, max_frames=args.frames)
+    finally:
+        if log is not None:
+            log.close()
+        if threading_is_main():
+            signal.signal(signal.SIGTERM, previous)
+    s = live.summary
+    lat = s["latency"]
+    print(f"echomark: {s['received']} frames received, {s['processed']} processed, {s['dropped']} dropped (processing "
+          f"behind), {s['failed']} failed, {s['missing']} missing (index gaps), {s['framing']['skipped_bytes']} bytes "
+          f"skipped, {s['reconnects']} reconnections; latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; "
+          f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if args.mcap else ""), file=sys.stderr)
+    if stats.error is not None and stats.received == 0:
+        print(f"echomark: error: {args.source}: {stats.error}", file=sys.stderr)
+        return 2
+    return 130 if s["ended_because"] == "interrupted" else 0
+
+
+def threading_is_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def cmd_sensor_sim(args) -> int:
+    from .stream.sensor_sim import FaultPlan, FramePool, SensorSimulator, render_pool
+
+    if args.pool_file and Path(args.pool_file).exists():
+        pool = FramePool.load(args.pool_file)
+    else:
+        pool = render_pool(args.pool, seed=args.seed, scene=args.scene, progress=not args.quiet)
+        if args.pool_file:
+            pool.save(args.pool_file)
+    faults = FaultPlan(drop_bytes_every=args.drop_bytes_every, flip_every=args.flip_every, cut_every=args.cut_every,
+                       hangup_every=args.hangup_every, seed=args.seed)
+    sim = SensorSimulator(pool, host=args.host, port=args.port, rate_hz=args.rate_hz, frames=args.frames,
+                          faults=faults)
+    print(f"echomark: sensor simulator on {sim.address} ({len(pool)} pooled {pool.config.get('scene')} scenes, "
+          f"{args.rate_hz:g} Hz)", file=sys.stderr, flush=True)
+    try:
+        stats = sim.serve()
+    except KeyboardInterrupt:
+        sim.stop()
+        stats = sim.stats
+    print(f"echomark: sent {stats.frames_sent} frames to {stats.connections} connection(s) "
+          f"({json.dumps(stats.to_dict())})", file=sys.stderr)
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -674,7 +775,8 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--test-data", nargs="*", help="more datasets whose test split is scored (e.g. the OOD set)")
 
     dt = command("detect", "landmarks (class, size, range, bearing, orientation, confidence) in recordings", cmd_detect)
-    dt.add_argument("files", nargs="+", help="recordings: .bin (vendor PDM), .h5 (echomark), .npy/.npz")
+    dt.add_argument("files", nargs="+", help="recordings: .bin (vendor PDM), .h5 (echomark), .npy/.npz, or an .mcap "
+                    "log with raw frames (`echomark stream --raw`: every frame)")
     dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (unset: the bundled models)")
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
     dt.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
@@ -685,6 +787,58 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the array centre's height above the floor: anything below the floor is a ghost")
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
+
+    st = command("stream", "detect landmarks on a live sensor (TCP, serial, a file or stdin) in real time; JSON lines "
+                           "and an MCAP log of ROS 2 messages", cmd_stream)
+    st.add_argument("--source", required=True,
+                    help="tcp://HOST:PORT, serial:DEVICE (or a device path), a file of frames, or - for stdin")
+    st.add_argument("--json", action="store_true",
+                    help="one JSON line per frame received (processed, dropped or failed) and a summary")
+    st.add_argument("--mcap", help="write an MCAP log (vision_msgs/Detection3DArray, sensor_msgs/PointCloud2, ...)")
+    st.add_argument("--raw", action="store_true", help="log the raw frames too (echomark_msgs/PdmFrame), for replay")
+    st.add_argument("--image-every", type=_number(0, 10**6, whole=True), default=0,
+                    help="log the energyscape (marine_acoustic_msgs/ProjectedSonarImage) every N frames; 0: never")
+    st.add_argument("--image-encoding", choices=["float32", "uint8"], default="float32",
+                    help="the energyscape's pixels: the envelope as is, or dB above the noise floor")
+    st.add_argument("--frame-words", type=_number(32768, 32768 * 64, whole=True), default=163840,
+                    help="PDM words per frame, as the sensor is set (a multiple of 32768)")
+    st.add_argument("--frames", type=_number(1, 10**9, whole=True), help="stop after this many frames")
+    st.add_argument("--reconnect", action="store_true",
+                    help="when a TCP or serial source closes, reconnect with back-off (the gap is counted)")
+    st.add_argument("--drop", choices=["oldest", "none"],
+                    help="when processing falls behind: drop the oldest frame (unset: so for live sources), or "
+                         "wait (unset: so for files)")
+    st.add_argument("--queue-frames", type=_number(1, 64, whole=True), default=2, help="frames waiting at most")
+    st.add_argument("--baud", type=_number(1, 10**9, whole=True), default=12_000_000, help="serial baud rate")
+    st.add_argument("--model", help="a run folder, a bundle, or a bundled name (paper, robot)")
+    st.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5,
+                    help="below it a detection is marked low confidence")
+    st.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
+    st.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), help="air temperature in degC (unset: 20)")
+    st.add_argument("--grid", type=_grid, help="directions (unset: the model's training grid)")
+    st.add_argument("--refine", action="store_true", help="refine every echo's direction on a 1-deg local grid")
+    st.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
+                    help="ranges imaged, in metres")
+    st.add_argument("--exclude-bad-channels", action="store_true", help="leave dead and clipped channels out")
+    st.add_argument("--keep-ghosts", action="store_true", help="keep floor ghosts, marked")
+    st.add_argument("--sensor-height-m", type=_number(0.01, 20.0), help="the array centre's height above the floor")
+
+    ss = command("sensor-sim", "a simulated eRTIS on a TCP port: pre-rendered scenes sent as the sensor's serial "
+                               "frames at its rate", cmd_sensor_sim)
+    ss.add_argument("--port", type=_number(0, 65535, whole=True), required=True, help="TCP port (0: any free one)")
+    ss.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    ss.add_argument("--rate-hz", type=_number(0.0, 1000.0), default=27.5, help="frames per second (0: flat out)")
+    ss.add_argument("--frames", type=_number(1, 10**9, whole=True), help="stop after this many frames (unset: never)")
+    ss.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), default=0, help="seed of the scenes")
+    ss.add_argument("--pool", type=_number(1, 10000, whole=True), default=8, help="scenes rendered and replayed")
+    ss.add_argument("--scene", choices=["paper", "robot"], default="paper", help="the kind of scene")
+    ss.add_argument("--pool-file", help="an .npz of the rendered pool: read if it exists, else written")
+    ss.add_argument("--quiet", action="store_true", help="no progress bar")
+    for name, what in [("drop-bytes-every", "remove 16 bytes from every Nth frame"),
+                       ("flip-every", "invert 16 bytes of every Nth frame"),
+                       ("cut-every", "send only the first half of every Nth frame"),
+                       ("hangup-every", "close the connection after every N frames")]:
+        ss.add_argument(f"--{name}", type=_number(0, 10**9, whole=True), default=0, help=f"fault: {what} (0: never)")
 
     lz = command("localize", "localise a robot against a map of dishes along a simulated path (odometry + "
                              "detections + a GTSAM or EKF back end), with ATE and RPE", cmd_localize)
@@ -719,7 +873,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: commands that run numba kernels (the first run in a fresh install compiles them)
-_COMPILING = {"echoes", "image", "cochleogram", "ts", "simulate", "dataset", "detect", "demo", "example", "localize"}
+_COMPILING = {"echoes", "image", "cochleogram", "ts", "simulate", "dataset", "detect", "demo", "example", "localize",
+              "stream", "sensor-sim"}
 
 
 def _kernels_cached() -> bool:

@@ -48,6 +48,8 @@ __all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "floor_g
 #: classes): the offset grows from ~0 for R10 to 49 mm for R55 (least squares through the origin:
 #: 0.73); the residual range error after removing it is 12 mm rms.
 ECHO_DEPTH_PER_RADIUS = 0.73
+#: class hypotheses kept with each landmark (for consumers that weigh confusable classes)
+N_HYPOTHESES = 3
 #: The measurement's one-sigma errors, measured on the same dishes: range (after the bowl offset)
 #: 12 mm rms; azimuth 0.77 deg rms, which does not fall with SNR over 40-80 dB (clutter and the
 #: centroid dominate, not noise). The 2D fan does not measure elevation: a dish is found within
@@ -110,6 +112,9 @@ class Landmark:
     timestamp_s: float | None = None
     #: the echo is this landmark's image in the floor (see :func:`floor_ghosts`), not a landmark
     ghost: bool = False
+    #: the most probable classes and their calibrated probabilities, most probable first
+    #: (:data:`N_HYPOTHESES` of them; "empty" may be among them)
+    hypotheses: tuple = ()
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -286,7 +291,9 @@ class Detector:
                                   snr_db=float(e.snr_db), low_confidence=conf < self.min_confidence,
                                   position_m=tuple(float(v) for v in pos),
                                   covariance_m2=tuple(tuple(float(v) for v in row) for row in cov),
-                                  timestamp_s=rec.timestamp_s))
+                                  timestamp_s=rec.timestamp_s,
+                                  hypotheses=tuple((self.class_names[j], float(prob[i, j]))
+                                                   for j in np.argsort(-prob[i])[:N_HYPOTHESES])))
         found = _suppress_duplicates(found)
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m)
         found = [replace(lm, ghost=True) if g else lm for lm, g in zip(found, flags)]

@@ -1,0 +1,16 @@
+# marine_acoustic_msgs/msg/SonarImageData (marine_msgs 2.0): the pixels, range-major
+# (data[range_index * beam_count + beam_index]), in the element type dtype.
+bool is_bigendian
+uint32 DTYPE_UINT8=0
+uint32 DTYPE_INT8=1
+uint32 DTYPE_UINT16=2
+uint32 DTYPE_INT16=3
+uint32 DTYPE_UINT32=4
+uint32 DTYPE_INT32=5
+uint32 DTYPE_UINT64=6
+uint32 DTYPE_INT64=7
+uint32 DTYPE_FLOAT32=8
+uint32 DTYPE_FLOAT64=9
+uint32 dtype
+uint32 beam_count
+uint8[] data

@@ -1,0 +1,139 @@
+"""The live detector: frames from a source -> landmarks -> JSON lines and an MCAP log.
+
+>>> from echomark.stream.live import frame_record
+>>> frame_record(index=4, stamp_s=1.0, missing_before=0, latency_ms=12.5, landmarks=[], n_candidates=3)["type"]
+'frame'
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from ..errors import EchomarkError
+from ..sensor.pdm import PCM_FS_HZ, decode_pdm
+from ..sensor.pdm_file import DEFAULT_WORDS
+from ..sensor.recording import Recording
+from .runner import StreamStats, run_stream
+
+
+def frame_record(*, index, stamp_s, missing_before, latency_ms, landmarks, n_candidates) -> dict:
+    """The JSON line of a processed frame."""
+    return {"type": "frame", "index": int(index), "timestamp_s": stamp_s, "missing_before": int(missing_before),
+            "latency_ms": round(latency_ms, 3), "n_candidates": int(n_candidates),
+            "landmarks": [lm.to_dict() for lm in landmarks]}
+
+
+class LiveDetector:
+    """Handles a stream's events: decode, detect, write JSON lines and the MCAP log.
+
+    Parameters
+    ----------
+    detector : :class:`echomark.Detector`
+    json_out : text stream or None
+        One JSON object per line for every frame received (processed, dropped or failed), every
+        reconnection, and a final ``{"type": "summary", ...}``.
+    mcap : :class:`echomark.ros2.McapLog` or None
+    temperature_c : air temperature for the speed of sound
+    geometry : the array's layout (default eRTIS v3D1)
+    """
+
+    def __init__(self, detector, *, json_out=None, mcap=None, temperature_c: float = 20.0, geometry=None,
+                 text_out=None):
+        from ..sensor.geometry import ertis_v3d1
+
+        self.detector, self.json_out, self.mcap, self.text_out = detector, json_out, mcap, text_out
+        self.temperature_c = temperature_c
+        self.geometry = geometry or ertis_v3d1()
+        self.last_landmarks: list = []
+
+    def _emit(self, record: dict) -> None:
+        if self.json_out is not None:
+            self.json_out.write(json.dumps(record) + "\n")
+            self.json_out.flush()
+
+    def on_frame(self, arrival) -> None:
+        """Called by the reader as each frame arrives: the raw log (so that it holds every frame)."""
+        if self.mcap is not None and self.mcap.raw:
+            self.mcap.write_raw(arrival.words, index=arrival.index, stamp_s=arrival.stamp_s,
+                                temperature_c=self.temperature_c, n_channels=self.geometry.n_channels,
+                                layout=self.geometry.name)
+
+    def handle(self, kind: str, item) -> bool:
+        if kind == "dropped":
+            self._emit({"type": "dropped", "index": item.index, "timestamp_s": item.stamp_s,
+                        "missing_before": item.missing_before,
+                        "reason": "processing fell behind: the oldest unprocessed frame was dropped"})
+            return False
+        if kind == "reconnected":
+            self._emit({"type": "reconnected", "disconnected_s": round(item, 3)})
+            return False
+        try:
+            src = f"frame {item.index}"
+            rec = Recording(decode_pdm(item.words, n_channels=self.geometry.n_channels, source=src), PCM_FS_HZ,
+                            geometry=self.geometry, temperature_c=self.temperature_c, source=src,
+                            timestamp_s=item.stamp_s)
+            res, found, _ = self.detector.analyse(rec)
+            latency_ms = (time.monotonic() - item.arrived_s) * 1e3
+            if self.mcap is not None:
+                self.mcap.write_result(stamp_s=item.stamp_s, landmarks=found, result=res, index=item.index)
+        except Exception as exc:  # one bad frame must not end a live run: say which and why, go on
+            msg = str(exc) if isinstance(exc, EchomarkError) else f"{type(exc).__name__}: {exc}"
+            self._emit({"type": "error", "index": item.index, "timestamp_s": item.stamp_s, "error": msg})
+            if self.text_out is not None:
+                print(f"echomark: warning: frame {item.index}: {msg}", file=self.text_out)
+            return False
+        self.last_landmarks = found
+        self._emit(frame_record(index=item.index, stamp_s=item.stamp_s, missing_before=item.missing_before,
+                                latency_ms=latency_ms, landmarks=found, n_candidates=len(res.echoes)))
+        if self.text_out is not None and self.json_out is None:
+            names = ", ".join(f"{lm.class_name} {lm.range_m:.2f} m {lm.azimuth_deg:+.0f} deg" for lm in found
+                              if not lm.low_confidence) or "no landmark"
+            print(f"frame {item.index}: {names} ({latency_ms:.1f} ms)", file=self.text_out)
+        return True
+
+    def warm_up(self, frame_words: int = DEFAULT_WORDS) -> None:
+        """Process one frame of PDM noise, so that the first real frame does not pay for the
+        front end's plan and the kernels' first call (a few hundred ms)."""
+        import numpy as np
+
+        words = np.random.default_rng(0).integers(0, 2**32, frame_words, dtype=np.uint64).astype(np.uint32)
+        rec = Recording(decode_pdm(words, n_channels=self.geometry.n_channels), PCM_FS_HZ, geometry=self.geometry,
+                        temperature_c=self.temperature_c)
+        self.detector.analyse(rec)
+
+    def run(self, source, *, warm_up: bool = True, **kw) -> StreamStats:
+        """Run on ``source`` (see :func:`echomark.stream.runner.run_stream` for the options)."""
+        if warm_up:
+            self.warm_up(kw.get("frame_words", DEFAULT_WORDS))
+        stats = run_stream(source, self.handle, on_frame=self.on_frame, **kw)
+        summary = {"type": "summary", **stats.to_dict()}
+        if self.mcap is not None:
+            summary["mcap"] = {"path": str(self.mcap.path), "messages": dict(self.mcap.counts),
+                               "ms_per_frame": {k: round(v / max(stats.processed, 1) * 1e3, 3)
+                                                for k, v in self.mcap.seconds.items()}}
+        self.summary = summary
+        self._emit(summary)
+        return stats
+
+
+def stream(source, *, detector=None, frame_words: int = DEFAULT_WORDS, json_out=sys.stdout, mcap_path=None,
+           raw: bool = False, image_every: int = 0, image_encoding: str = "float32", **kw) -> dict:
+    """Detect landmarks on a live source until it ends; returns the run's summary (a dict).
+
+    A convenience over :class:`LiveDetector` for scripts: ``stream("tcp://127.0.0.1:5555",
+    mcap_path="out.mcap")``. The MCAP log is closed however the run ends.
+    """
+    from ..detect import Detector
+    from ..ros2 import McapLog
+
+    detector = detector or Detector()
+    log = McapLog(mcap_path, raw=raw, image_every=image_every, image_encoding=image_encoding) if mcap_path else None
+    try:
+        live = LiveDetector(detector, json_out=json_out, mcap=log)
+        live.run(source, frame_words=frame_words, **kw)
+    finally:
+        if log is not None:
+            log.close()
+    return live.summary

@@ -1,0 +1,279 @@
+"""Run the detector on a live stream of frames, in real time, counting everything that is lost.
+
+Two threads: a reader (source -> :class:`~echomark.stream.framing.FrameParser` -> a bounded
+queue) and the caller's thread, which decodes, detects and hands each result to the sinks.
+Reading never waits for processing: when the queue is full the oldest unprocessed frame is
+dropped and reported (``drop="oldest"``, the default for live sources); a file is read no faster
+than it is processed (``drop="none"``), since nothing is lost by waiting for it.
+
+Every frame the reader completes is accounted for exactly once: processed, dropped because
+processing fell behind, or failed (its error reported). Frames that never arrived whole are
+counted from the index gaps (:class:`~echomark.stream.framing.FramingStats`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import EchomarkError, InputError
+from ..sensor.pdm_file import DEFAULT_WORDS
+from .framing import FrameParser
+from .sources import Source, open_source
+
+#: back-off between reconnection attempts: doubles from the first to the last
+BACKOFF_S = (0.1, 5.0)
+DROP_POLICIES = ("oldest", "none")
+
+
+@dataclass(frozen=True)
+class FrameArrival:
+    """A frame as it arrived: host wall clock (seconds since 1970) and monotonic clock."""
+
+    index: int
+    stamp_s: float
+    arrived_s: float
+    words: np.ndarray
+    missing_before: int = 0
+
+
+class LatencyHistogram:
+    """Latencies in 0.1 ms bins up to 10 s (flat memory however long the run): count, median, percentiles."""
+
+    BIN_MS = 0.1
+
+    def __init__(self, max_ms: float = 10_000.0):
+        self.counts = np.zeros(int(max_ms / self.BIN_MS) + 1, np.int64)
+        self.n = 0
+        self.max_ms = 0.0
+
+    def add(self, ms: float) -> None:
+        self.counts[min(int(ms / self.BIN_MS), self.counts.size - 1)] += 1
+        self.n += 1
+        self.max_ms = max(self.max_ms, ms)
+
+    def percentile(self, q: float) -> float | None:
+        if not self.n:
+            return None
+        k = int(np.searchsorted(np.cumsum(self.counts), q / 100.0 * self.n, side="left"))
+        return (k + 0.5) * self.BIN_MS
+
+    def to_dict(self) -> dict:
+        pct = {f"p{q}_ms": (None if self.percentile(q) is None else round(self.percentile(q), 2)) for q in (50, 90, 99)}
+        return dict(count=self.n, median_ms=pct["p50_ms"], **pct, max_ms=round(self.max_ms, 2))
+
+
+@dataclass
+class StreamStats:
+    """Counts of one run. ``received`` = ``processed`` + ``dropped`` + ``failed`` (+ frames still
+    queued when the run was stopped, ``unprocessed``)."""
+
+    received: int = 0
+    processed: int = 0
+    dropped: int = 0
+    failed: int = 0
+    unprocessed: int = 0
+    reconnects: int = 0
+    disconnected_s: float = 0.0
+    framing: dict = field(default_factory=dict)
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
+    wall_s: float = 0.0
+    ended_because: str = ""
+    #: why the reader stopped early (the source could not be opened, or it failed), else None
+    error: Exception | None = None
+
+    def to_dict(self) -> dict:
+        return dict(received=self.received, processed=self.processed, dropped=self.dropped, failed=self.failed,
+                    unprocessed=self.unprocessed, missing=self.framing.get("missing_frames", 0),
+                    reconnects=self.reconnects, disconnected_s=round(self.disconnected_s, 3),
+                    framing=self.framing, latency=self.latency.to_dict(), wall_s=round(self.wall_s, 3),
+                    rate_hz=round(self.received / self.wall_s, 3) if self.wall_s > 0 else None,
+                    ended_because=self.ended_because)
+
+
+class FrameReader(threading.Thread):
+    """The reading side: a thread that fills a bounded queue with whole frames.
+
+    ``on_frame(arrival)`` (optional) is called on this thread for every frame as it arrives
+    (e.g. to log the raw words), before it is queued.
+    """
+
+    def __init__(self, source: Source, *, frame_words: int = DEFAULT_WORDS, queue_frames: int = 2,
+                 drop: str = "oldest", reconnect: bool = False, max_frames: int | None = None, on_frame=None):
+        super().__init__(name="echomark-reader", daemon=True)
+        if drop not in DROP_POLICIES:
+            raise InputError(f"drop policy {drop!r} is not one of {DROP_POLICIES}", "use --drop oldest or none")
+        if not isinstance(queue_frames, int) or queue_frames < 1:
+            raise InputError(f"queue length {queue_frames!r} is not a whole number >= 1", "give --queue-frames 2")
+        self.source, self.parser = source, FrameParser(frame_words=frame_words)
+        self.queue_frames, self.drop, self.reconnect, self.max_frames = queue_frames, drop, reconnect, max_frames
+        self.on_frame = on_frame
+        self._queue: deque[FrameArrival] = deque()
+        #: what the processing side must report, in order: ("dropped", arrival) / ("reconnected", seconds)
+        self._notices: deque = deque()
+        self._cond = threading.Condition()
+        self._halt = threading.Event()
+        self.received = self.dropped = self.reconnects = 0
+        self.disconnected_s = 0.0
+        self.error: Exception | None = None
+        self.ended_because = ""
+        self.done = False
+
+    # -- the reading thread ------------------------------------------------------------------
+    def run(self) -> None:
+        backoff, lost_at = BACKOFF_S[0], None
+        try:
+            while not self._halt.is_set():
+                try:
+                    self.source.open()
+                except (ConnectionError, EchomarkError) as exc:
+                    if not (self.reconnect and self.source.reconnectable) or isinstance(exc, EchomarkError):
+                        self.error, self.ended_because = exc, f"cannot open the source: {exc}"
+                        return
+                    self._halt.wait(backoff)
+                    backoff = min(2 * backoff, BACKOFF_S[1])
+                    continue
+                if lost_at is not None:
+                    gap = time.monotonic() - lost_at
+                    self.reconnects += 1
+                    self.disconnected_s += gap
+                    self._notice(("reconnected", gap))
+                why = self._read_until_closed()
+                backoff = BACKOFF_S[0]
+                self.source.close()
+                self.parser.reset()
+                if why == "stopped" or not (self.reconnect and self.source.reconnectable):
+                    self.ended_because = self.ended_because or why
+                    return
+                lost_at = time.monotonic()
+                self._halt.wait(backoff)
+            self.ended_because = self.ended_because or "stopped"
+        except Exception as exc:  # never let the reader die silently: the processing side reports it
+            self.error, self.ended_because = exc, f"reader failed: {type(exc).__name__}: {exc}"
+        finally:
+            self.parser.finish()
+            try:
+                self.source.close()
+            except Exception:  # closing a broken source must not hide why it broke
+                pass
+            with self._cond:
+                self.done = True
+                self._cond.notify_all()
+
+    def _read_until_closed(self) -> str:
+        while not self._halt.is_set():
+            try:
+                data = self.source.read()
+            except ConnectionError as exc:
+                return f"connection lost: {exc}"
+            if data is None:
+                continue
+            if not data:
+                return "the source closed"
+            stamp, arrived = time.time(), time.monotonic()
+            for f in self.parser.feed(data):
+                self._put(FrameArrival(f.index, stamp, arrived, f.words, f.missing_before))
+                if self.max_frames is not None and self.received >= self.max_frames:
+                    self.ended_because = f"{self.max_frames} frames received"
+                    self._halt.set()
+                    return "stopped"
+        return "stopped"
+
+    def _notice(self, item) -> None:
+        with self._cond:
+            self._notices.append(item)
+            self._cond.notify_all()
+
+    def _put(self, arrival: FrameArrival) -> None:
+        if self.on_frame is not None:
+            self.on_frame(arrival)
+        with self._cond:
+            if self.drop == "none":
+                while len(self._queue) >= self.queue_frames and not self._halt.is_set():
+                    self._cond.wait(0.1)
+            elif len(self._queue) >= self.queue_frames:
+                old = self._queue.popleft()
+                self.dropped += 1
+                self._notices.append(("dropped", FrameArrival(old.index, old.stamp_s, old.arrived_s,
+                                                              np.empty(0, np.uint32), old.missing_before)))
+            self._queue.append(arrival)
+            self.received += 1
+            self._cond.notify_all()
+
+    # -- the processing side -----------------------------------------------------------------
+    def events(self):
+        """What to handle next, in order, until the reader has ended and everything is handed out:
+        ``("frame", FrameArrival)``, ``("dropped", FrameArrival)`` (words empty) or ``("reconnected", seconds)``."""
+        while True:
+            with self._cond:
+                while not self._notices and not self._queue and not self.done:
+                    self._cond.wait(0.2)
+                if self._notices:
+                    item = self._notices.popleft()
+                elif self._queue:
+                    item = ("frame", self._queue.popleft())
+                    self._cond.notify_all()
+                else:
+                    return
+            yield item
+
+    def stop(self) -> None:
+        self._halt.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def pending(self) -> int:
+        with self._cond:
+            return len(self._queue)
+
+
+def default_drop_policy(source: Source) -> str:
+    """``"none"`` for a regular file (it waits), ``"oldest"`` for everything live."""
+    return "none" if source.kind == "file" and getattr(source, "path", None) is not None else "oldest"
+
+
+def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | None = None, queue_frames: int = 2,
+               reconnect: bool = False, max_frames: int | None = None, on_frame=None) -> StreamStats:
+    """Read frames from ``source`` and call ``handle(kind, item)`` for each event, on this thread.
+
+    ``kind`` is ``"frame"`` (item: a :class:`FrameArrival`), ``"dropped"`` or ``"reconnected"``
+    (see :meth:`FrameReader.events`). ``handle`` returns True when it processed the frame, False
+    when it failed (it must not raise for a bad frame). Returns the run's :class:`StreamStats`; a
+    ``KeyboardInterrupt`` (Ctrl-C) ends the run like the source ending (``ended_because ==
+    "interrupted"``), so that the caller can close its files.
+    """
+    src = open_source(source) if isinstance(source, str) else source
+    reader = FrameReader(src, frame_words=frame_words, queue_frames=queue_frames,
+                         drop=drop or default_drop_policy(src), reconnect=reconnect, max_frames=max_frames,
+                         on_frame=on_frame)
+    stats = StreamStats()
+    t0 = time.monotonic()
+    reader.start()
+    try:
+        for kind, item in reader.events():
+            if kind == "frame":
+                ok = handle(kind, item)
+                if ok:
+                    stats.processed += 1
+                    stats.latency.add((time.monotonic() - item.arrived_s) * 1e3)
+                else:
+                    stats.failed += 1
+            else:
+                handle(kind, item)
+    except KeyboardInterrupt:
+        reader.ended_because = "interrupted"
+    finally:
+        reader.stop()
+        reader.join(timeout=2.0)
+        stats.received, stats.dropped = reader.received, reader.dropped
+        stats.unprocessed = reader.pending()
+        stats.reconnects, stats.disconnected_s = reader.reconnects, reader.disconnected_s
+        stats.framing = reader.parser.stats.to_dict()
+        stats.wall_s = time.monotonic() - t0
+        stats.ended_because = reader.ended_because
+        stats.error = reader.error
+    return stats
