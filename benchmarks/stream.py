@@ -19,8 +19,11 @@ Variants:
 * ``3D robot @ R Hz``: the robot models on their 3D sector, at decreasing rates, to find the
   rate it sustains without drops.
 
-Baseline in the same run: the same detector on the same pooled measurements offline
-(``Detector.analyse`` in a loop, no stream): the latency's ratio to it is the streaming overhead.
+Baselines in the same run: the same work offline on the same pooled measurements (PDM decode +
+``Detector.analyse`` in a loop, no stream, no simulator), back to back and paced at the sensor's
+rate (sleeping between frames, as a live run does: the cores idle and cool between frames, which
+on the development VM costs 30-50 %). The latency's ratio to the paced baseline is the cost of
+streaming itself (the reading thread and the simulator share the two cores with the detector).
 """
 
 from __future__ import annotations
@@ -51,14 +54,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def offline_ms(det: Detector, pool: FramePool, repeats: int) -> float:
-    recs = [Recording(decode_pdm(w), PCM_FS_HZ) for w in pool.words]
-    det.analyse(recs[0])
-    times = []
+def offline_ms(det: Detector, pool: FramePool, repeats: int, *, rate_hz: float = 0.0) -> float:
+    """The same work without the stream: decode each pooled frame and detect, in a loop, back to
+    back (``rate_hz=0``) or one frame per sensor period, sleeping in between as a live run does."""
+    LiveDetector(det).warm_up()
+    times, next_t = [], time.perf_counter()
     for _ in range(repeats):
-        for rec in recs:
+        for words in pool.words:
+            while rate_hz and time.perf_counter() < next_t:
+                time.sleep(0.0005)
+            next_t = time.perf_counter() + (1.0 / rate_hz if rate_hz else 0.0)
             t0 = time.perf_counter()
-            det.analyse(rec)
+            det.analyse(Recording(decode_pdm(words), PCM_FS_HZ))
             times.append((time.perf_counter() - t0) * 1e3)
     return float(np.median(times))
 
@@ -134,8 +141,7 @@ def main(argv=None) -> int:
         if not args.no_3d:
             for r in [float(x) for x in args.rates_3d.split(",")]:
                 variants.append((f"3D robot @ {r:g} Hz", dict(model="robot"), dict(frames=args.frames_3d, rate_hz=r)))
-        detectors = {}
-        baseline = {}
+        detectors, baseline, paced = {}, {}, {}
         print(f"\n{'variant':26s} {'frames':>6s} {'processed':>9s} {'dropped':>7s} {'missing':>7s} {'lat p50':>8s} "
               f"{'p90':>7s} {'p99':>7s} {'ser. ms':>8s} {'image':>7s} {'raw':>6s}  read back")
         rows = {}
@@ -144,14 +150,24 @@ def main(argv=None) -> int:
             if key not in detectors:
                 detectors[key] = Detector(dkw["model"])
                 baseline[key] = offline_ms(detectors[key], pool, args.repeats)
+            paced_key = (key, vkw["rate_hz"])
+            if paced_key not in paced:
+                paced[paced_key] = offline_ms(detectors[key], pool, args.repeats, rate_hz=vkw["rate_hz"])
             rows[name] = run_variant(name, detectors[key], pool_file, workdir=workdir, **vkw)
             rows[name]["offline_detect_ms"] = baseline[key]
+            rows[name]["offline_paced_detect_ms"] = paced[paced_key]
             rows[name]["latency_ratio_to_offline"] = round(rows[name]["latency_ms"]["median_ms"] / baseline[key], 2)
-    print("\noffline baseline (Detector.analyse on the pooled frames, same run): "
-          + ", ".join(f"{k} {v:.1f} ms" for k, v in baseline.items()))
+            rows[name]["latency_ratio_to_paced"] = round(rows[name]["latency_ms"]["median_ms"] / paced[paced_key], 2)
+    print("\noffline baselines (decode + Detector.analyse on the pooled frames, same run): back to back "
+          + ", ".join(f"{k} {v:.1f} ms" for k, v in baseline.items()) + "; paced at the sensor's rate "
+          + ", ".join(f"{k} @ {r:g} Hz {v:.1f} ms" for (k, r), v in paced.items()))
+    for name, row in rows.items():
+        print(f"{name:26s} latency / back-to-back {row['latency_ratio_to_offline']:.2f}, / paced "
+              f"{row['latency_ratio_to_paced']:.2f}")
     sustained = [r for n, r in rows.items() if n.startswith("3D") and r["dropped"] == 0]
     results = dict(version=__version__, machine=platform.machine(), cpus=os.cpu_count(), python=platform.python_version(),
                    pool=args.pool, variants=rows, offline_detect_ms=baseline,
+                   offline_paced_detect_ms={f"{k} @ {r:g} Hz": v for (k, r), v in paced.items()},
                    three_d_sustained_hz=max((r["rate_hz"] for r in sustained), default=None))
     write_results(args.out, results)
     return 0

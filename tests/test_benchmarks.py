@@ -45,3 +45,15 @@ def test_bearing_benchmark_runs_every_front_end(tmp_path, capsys):
     assert set(res["front_ends"]) == set(_script("bearing").FRONT_ENDS)
     for row in res["front_ends"].values():
         assert row["cases"] == 1 and row["isolated_rms_deg"] < 1.5
+
+
+def test_stream_benchmark_runs_and_reads_everything_back(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    assert _script("stream").main(["--frames", "8", "--frames-3d", "3", "--pool", "1", "--rates-3d", "27.5",
+                                   "--repeats", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["variants"]) == {"2D", "2D + image + raw", "3D robot @ 27.5 Hz"}
+    for row in res["variants"].values():
+        assert row["all_read_back"] and row["frames"] == row["processed"] + row["dropped"] + row["failed"]
+        assert row["latency_ms"]["count"] == row["processed"] and row["processed"] >= 1
+    assert res["variants"]["2D"]["frames"] == 8

@@ -91,17 +91,26 @@ class LiveDetector:
             names = ", ".join(f"{lm.class_name} {lm.range_m:.2f} m {lm.azimuth_deg:+.0f} deg" for lm in found
                               if not lm.low_confidence) or "no landmark"
             print(f"frame {item.index}: {names} ({latency_ms:.1f} ms)", file=self.text_out)
-        return True
+        return float(latency_ms)
 
     def warm_up(self, frame_words: int = DEFAULT_WORDS) -> None:
-        """Process one frame of PDM noise, so that the first real frame does not pay for the
-        front end's plan and the kernels' first call (a few hundred ms)."""
+        """Process a few point-reflector recordings (and decode a frame of PDM words) before the
+        first frame, so that it does not pay for the front end's first full run, the kernels'
+        first calls and the networks' first batches (50-80 ms, enough to drop frames)."""
         import numpy as np
 
+        from ..simulate.points import PointReflector, point_reflector_recording
+
         words = np.random.default_rng(0).integers(0, 2**32, frame_words, dtype=np.uint64).astype(np.uint32)
-        rec = Recording(decode_pdm(words, n_channels=self.geometry.n_channels), PCM_FS_HZ, geometry=self.geometry,
-                        temperature_c=self.temperature_c)
-        self.detector.analyse(rec)
+        decode_pdm(words, n_channels=self.geometry.n_channels)
+        n_samples = frame_words // (DEFAULT_WORDS // 16384)
+        for k, n in enumerate((3, 12, 24)):  # candidate batches of several sizes
+            rng = np.random.default_rng(k)
+            pts = [PointReflector(float(rng.uniform(0.8, 4.5)), float(rng.uniform(-60, 60)), 0.0,
+                                  float(rng.uniform(0.005, 0.03))) for _ in range(n)]
+            rec = point_reflector_recording(pts, noise_rms=0.005, seed=k, n_samples=n_samples,
+                                            geometry=self.geometry, temperature_c=self.temperature_c)
+            self.detector.analyse(rec)
 
     def run(self, source, *, warm_up: bool = True, **kw) -> StreamStats:
         """Run on ``source`` (see :func:`echomark.stream.runner.run_stream` for the options)."""

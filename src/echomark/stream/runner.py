@@ -241,8 +241,9 @@ def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | 
     """Read frames from ``source`` and call ``handle(kind, item)`` for each event, on this thread.
 
     ``kind`` is ``"frame"`` (item: a :class:`FrameArrival`), ``"dropped"`` or ``"reconnected"``
-    (see :meth:`FrameReader.events`). ``handle`` returns True when it processed the frame, False
-    when it failed (it must not raise for a bad frame). Returns the run's :class:`StreamStats`; a
+    (see :meth:`FrameReader.events`). ``handle`` returns False when it failed on the frame (it
+    must not raise for a bad frame), else True or the frame's latency in ms (arrival to result,
+    when it does more after the result, such as logging; True: the latency is taken on its return). Returns the run's :class:`StreamStats`; a
     ``KeyboardInterrupt`` (Ctrl-C) ends the run like the source ending (``ended_because ==
     "interrupted"``), so that the caller can close its files.
     """
@@ -257,11 +258,12 @@ def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | 
         for kind, item in reader.events():
             if kind == "frame":
                 ok = handle(kind, item)
-                if ok:
-                    stats.processed += 1
-                    stats.latency.add((time.monotonic() - item.arrived_s) * 1e3)
-                else:
+                if ok is False:
                     stats.failed += 1
+                else:
+                    stats.processed += 1
+                    # a handler that logs after its result says when the result was ready
+                    stats.latency.add(ok if isinstance(ok, float) else (time.monotonic() - item.arrived_s) * 1e3)
             else:
                 handle(kind, item)
     except KeyboardInterrupt:
