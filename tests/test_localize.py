@@ -111,7 +111,7 @@ def test_localize_command(tmp_path, capsys):
         assert key in s
     assert s["measurements"] == 285 and s["wrong_associations"] == 0 and s["ate_m"] < s["odometry_ate_m"]
     assert main(["localize", "--measurements", "simulated"]) == 2
-    assert "add --demo" in capsys.readouterr().err
+    assert "either --demo or --recordings" in capsys.readouterr().err
 
 
 def test_rendered_measurements_reach_the_back_end():
@@ -180,3 +180,75 @@ def test_the_kidnapped_robot_finds_itself(path, seed):
     assert abs((pose[2] - truth.yaw[i] + np.pi) % (2 * np.pi) - np.pi) < np.deg2rad(2)
     assert (i - start) * 0.5 / 7.1 < 21.0  # metres driven before it is sure
     assert drive(place_landmarks(robot_path("loop"), 10, seed=5)) is None
+
+
+# -- recorded data (--recordings --odometry) ----------------------------------------------------
+
+def test_pose_csv_round_trips_and_bad_ones_say_what_is_wrong(tmp_path):
+    import io
+
+    from echomark.localize import read_trajectory_csv, write_trajectory_csv
+
+    t = np.array([10.0, 10.5, 11.0])
+    poses = np.array([[0.0, 0.0, 0.0], [0.5, 0.1, 0.2], [1.0, 0.3, -3.1]])
+    back = read_trajectory_csv(write_trajectory_csv(tmp_path / "p.csv", t, poses))
+    assert np.allclose(np.stack([back.x, back.y, back.yaw], 1), poses) and np.allclose(back.t_s, t)
+    for text, match in [("", "empty"), ("t,x,y\n0,0,0\n", "no column"), ("t,x,y,yaw\n0,0,0,0\n", "at least two"),
+                        ("t,x,y,yaw\n0,0,0,0\n0,1,0,0\n", "do not rise"), ("t,x,y,yaw\n0,0,0,0\n1,a,0,0\n", "line 3"),
+                        ("t,x,y,yaw\n0,0,0,0\n1,nan,0,0\n", "not finite")]:
+        with pytest.raises(InputError, match=match):
+            read_trajectory_csv(io.StringIO(text))
+
+
+def test_odometry_interpolated_at_the_measurements_gives_back_the_motion():
+    from echomark.localize.recorded import interpolate_poses, relative_increments
+
+    truth = robot_path("figure8", length_m=30.0, rate_hz=7.1)
+    odo = dead_reckon(OdometryModel().increments(truth, seed=3), (truth.x[0], truth.y[0], truth.yaw[0]))
+    odo = type(odo)(truth.t_s, odo.x, odo.y, odo.yaw)
+    at = interpolate_poses(odo, truth.t_s)  # on the odometry's own samples: the poses themselves
+    assert np.allclose(at[:, :2], odo.xy) and np.allclose(np.cos(at[:, 2] - odo.yaw), 1.0)
+    again = dead_reckon(relative_increments(at), at[0])
+    assert np.allclose(again.xy, odo.xy, atol=1e-9)
+    mid = interpolate_poses(odo, (truth.t_s[:-1] + truth.t_s[1:]) / 2)  # half way: between the neighbours
+    assert np.allclose(mid[:, :2], (odo.xy[:-1] + odo.xy[1:]) / 2)
+
+
+def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tmp_path, capsys):
+    import json
+
+    from echomark import cli
+    from echomark.localize import read_trajectory_csv
+
+    common = ["--path", "loop", "--length-m", "12", "--rate-hz", "1.5", "--landmarks", "3", "--json"]
+    assert cli.main(["localize", "--demo", *common, "--save-drive", str(tmp_path / "h5")]) == 0
+    demo = json.loads(capsys.readouterr().out)
+    d = tmp_path / "h5"
+    assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
+                     str(d / "odometry.csv"), "--truth", str(d / "truth.csv"), "--json", "--out", str(d / "est.csv"),
+                     "--plot", str(d / "est.png")]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    # the same measurements, odometry and map: the same answer as the demo that made them
+    assert rec["measurements"] == demo["measurements"] and rec["associations"] == demo["associations"] > 0
+    assert rec["ate_m"] == pytest.approx(demo["ate_m"], abs=1e-6) and rec["wrong_associations"] == 0
+    assert rec["ate_m"] < rec["odometry_ate_m"] / 5
+    est = read_trajectory_csv(d / "est.csv")
+    assert len(est) == rec["measurements"] and (d / "est.png").stat().st_size > 0
+
+    # the sensor's own format: raw PDM frames in an MCAP log (sigma-delta encoded, decoded again)
+    assert cli.main(["localize", "--demo", *common, "--save-drive", str(tmp_path / "mc"), "--drive-format", "mcap"]) == 0
+    capsys.readouterr()
+    m = tmp_path / "mc"
+    assert cli.main(["localize", "--recordings", str(m / "measurements.mcap"), "--map", str(m / "map.json"),
+                     "--odometry", str(m / "odometry.csv"), "--truth", str(m / "truth.csv"), "--json"]) == 0
+    mc = json.loads(capsys.readouterr().out)
+    assert mc["measurements"] == demo["measurements"] and mc["wrong_associations"] == 0
+    assert mc["associations"] > 0 and mc["ate_m"] < mc["odometry_ate_m"] / 3
+
+    # no truth: no ATE, and it says so; recordings without --odometry are refused
+    assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
+                     str(d / "odometry.csv")]) == 0
+    assert "no ground truth" in capsys.readouterr().out
+    assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json")]) == 2
+    assert "--odometry" in capsys.readouterr().err
+    assert cli.main(["localize", "--demo", "--recordings", str(d)]) == 2

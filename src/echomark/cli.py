@@ -605,39 +605,141 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_localize(args) -> int:
-    from .localize import LandmarkMap, place_landmarks, plot_localization, robot_path, run_localization
+#: the saved drives' clock: the demo's times from 0 s, shifted to a fixed date (2026-12-11 UTC)
+DRIVE_EPOCH_S = 1_797_000_000.0
 
-    plot = _png_path(args.plot) if args.plot else None
-    if not args.demo:
-        raise InputError("only the demo runs so far", "add --demo (recorded data, --recordings/--odometry, is next)")
-    truth = robot_path(args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz)
-    world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(truth, args.landmarks, seed=args.seed)
-    detections, detector_ms = None, 0.0
-    if args.measurements == "rendered":
-        from .localize.rendered import rendered_detections
 
-        detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
-                                                      progress=not args.json)
-    r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
-                         seed=args.seed, backend=args.backend, detections=detections, world=world, progress=not args.json)
-    s = dict(r.summary, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
-             backend_ms_per_measurement=r.summary["ms_per_measurement"])
-    s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
-    if plot is not None:
-        plot_localization(r, plot)
+def _save_drive(args, truth, world):
+    """What ``--save-drive DIR`` writes beside the measurements: the map, odometry and truth CSVs."""
+    from .localize import OdometryModel, dead_reckon, write_trajectory_csv
+
+    out = Path(args.save_drive)
+    out.mkdir(parents=True, exist_ok=True)
+    world.to_json(out / "map.json")
+    odo = dead_reckon(OdometryModel().increments(truth, seed=args.seed + 1), (truth.x[0], truth.y[0], truth.yaw[0]))
+    t = DRIVE_EPOCH_S + truth.t_s
+    write_trajectory_csv(out / "odometry.csv", t, np.stack([odo.x, odo.y, odo.yaw], 1))
+    write_trajectory_csv(out / "truth.csv", t, np.stack([truth.x, truth.y, truth.yaw], 1))
+    if args.drive_format == "mcap":
+        from .ros2 import McapLog
+        from .simulate.sigma_delta import pcm_to_pdm
+
+        log = McapLog(out / "measurements.mcap", raw=True)
+
+        def save(i, rec):
+            log.write_raw(pcm_to_pdm(np.clip(rec.signals, -0.7, 0.7)), index=i, stamp_s=DRIVE_EPOCH_S + rec.timestamp_s,
+                          temperature_c=rec.temperature_c)
+        return save, log.close
+    from .sensor.recording import save_recording
+
+    (out / "measurements").mkdir(exist_ok=True)
+
+    def save(i, rec):
+        save_recording(out / "measurements" / f"m{i:05d}.h5",
+                       dataclasses.replace(rec, timestamp_s=DRIVE_EPOCH_S + rec.timestamp_s))
+    return save, lambda: None
+
+
+def _drive_recordings(path, geometry, temperature_c):
+    """The recordings of ``--recordings``: an MCAP log with raw frames, or a folder of .h5 / .bin files."""
+    from .ros2 import recordings_from_mcap
+    from .sensor.recording import load_recording
+
+    path = Path(path)
+    if path.suffix.lower() == ".mcap":
+        yield from recordings_from_mcap(path, geometry=geometry, temperature_c=temperature_c)
+        return
+    if not path.is_dir():
+        raise InputError("not a folder of recordings or an .mcap log", "give the folder `--save-drive` wrote "
+                         "measurements into, or an MCAP log recorded with `echomark stream --raw`", str(path))
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".h5", ".bin", ".npz", ".npy"))
+    if not files:
+        raise InputError("no recordings (.h5, .bin, .npz, .npy) in the folder", "point --recordings at them", str(path))
+    for f in files:
+        yield load_recording(f, geometry=geometry, temperature_c=temperature_c)
+
+
+def _parse_pose(text: str):
+    try:
+        x, y, yaw = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not X:Y:YAW_DEG (metres, metres, degrees)") from None
+    if not all(np.isfinite((x, y, yaw))):
+        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+    return (x, y, float(np.deg2rad(yaw)))
+
+
+def _print_localization(s, args, plot, detector_ms):
     if args.json:
         print(json.dumps(s))
-    else:
-        print(f"{s['path']} {s['path_m']:.0f} m, {s['measurements']} measurements ({args.measurements}), "
-              f"{s['landmarks']} landmarks, back end {s['backend']}")
+        return
+    print(f"{s['path']} {s['path_m']:.0f} m, {s['measurements']} measurements ({s['measurements_from']}), "
+          f"{s['landmarks']} landmarks, back end {s['backend']}")
+    if s["ate_m"] is not None:
         print(f"ATE {s['ate_m']:.3f} m ({s['ate_aligned_m']:.3f} aligned); odometry alone {s['odometry_ate_m']:.2f} m "
               f"({s['odometry_ate_aligned_m']:.2f} aligned)")
-        print(f"{s['associations']} associations of {s['detections']} detections, {s['wrong_associations']} wrong; "
-              f"{s['ms_per_measurement']:.1f} ms per measurement (detector {detector_ms:.1f}, back end "
-              f"{s['backend_ms_per_measurement']:.1f})")
-        if plot is not None:
-            print(f"wrote {plot}")
+    else:
+        print("no ground truth (--truth): no ATE")
+    wrong = "?" if s["wrong_associations"] is None else s["wrong_associations"]
+    print(f"{s['associations']} associations of {s['detections']} detections, {wrong} wrong; "
+          f"{s['ms_per_measurement']:.1f} ms per measurement (detector {detector_ms:.1f}, back end "
+          f"{s['backend_ms_per_measurement']:.1f})")
+    if plot is not None:
+        print(f"wrote {plot}")
+    if args.out:
+        print(f"wrote {args.out}")
+
+
+def cmd_localize(args) -> int:
+    from .localize import (LandmarkMap, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
+                           robot_path, run_localization, write_trajectory_csv)
+
+    plot = _png_path(args.plot) if args.plot else None
+    if args.demo == bool(args.recordings):
+        raise InputError("give either --demo or --recordings (with --map and --odometry)",
+                         "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
+                         "localises a recorded one")
+    if args.recordings:
+        if not (args.map and args.odometry):
+            raise InputError("--recordings needs --map MAP.json and --odometry ODOMETRY.csv",
+                             "see docs/localize.md (recorded data)")
+        world = LandmarkMap.from_json(args.map)
+        odometry = read_trajectory_csv(args.odometry)
+        truth = read_trajectory_csv(args.truth) if args.truth else None
+        det = _detector(args)
+        r = localize_recorded(world, _drive_recordings(args.recordings, _geometry(args), args.temperature_c), odometry,
+                              det, start=args.start, truth=truth, backend=args.backend, progress=not args.json)
+        detector_ms = r.summary["detector_ms_per_measurement"]
+        s = dict(r.summary, measurements_from=str(args.recordings), backend_ms_per_measurement=r.summary["ms_per_measurement"])
+        s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
+        t_out = r.t_s
+    else:
+        truth = robot_path(args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz)
+        world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(truth, args.landmarks, seed=args.seed)
+        detections, detector_ms = None, 0.0
+        if args.save_drive and args.measurements != "rendered":
+            raise InputError("--save-drive saves rendered measurements", "drop --measurements simulated")
+        if args.measurements == "rendered":
+            from .localize.rendered import rendered_detections
+
+            save, finish = _save_drive(args, truth, world) if args.save_drive else (None, lambda: None)
+            try:
+                detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
+                                                              progress=not args.json, on_recording=save)
+            finally:
+                finish()
+        r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
+                             seed=args.seed, backend=args.backend, detections=detections, world=world,
+                             progress=not args.json)
+        s = dict(r.summary, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
+                 backend_ms_per_measurement=r.summary["ms_per_measurement"])
+        s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
+        t_out = DRIVE_EPOCH_S + truth.t_s
+    if args.out:
+        write_trajectory_csv(args.out, t_out, r.estimate)
+    if plot is not None:
+        plot_localization(r, plot)
+    _print_localization(s, args, plot, detector_ms)
     return 0
 
 
@@ -842,7 +944,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     lz = command("localize", "localise a robot against a map of dishes along a simulated path (odometry + "
                              "detections + a GTSAM or EKF back end), with ATE and RPE", cmd_localize)
-    lz.add_argument("--demo", action="store_true", help="a simulated drive (the only mode so far)")
+    lz.add_argument("--demo", action="store_true", help="a simulated drive")
+    lz.add_argument("--recordings", help="recorded data instead: a folder of timestamped .h5 measurements or an "
+                    "MCAP log with raw frames (needs --map and --odometry)")
+    lz.add_argument("--odometry", help="odometry CSV: timestamp_s,x_m,y_m,yaw_rad (docs/localize.md)")
+    lz.add_argument("--truth", help="ground-truth CSV (map frame, same columns) to score a recorded run")
+    lz.add_argument("--start", type=_parse_pose, metavar="X:Y:YAW_DEG",
+                    help="the first measurement's pose in the map (unset: the odometry frame is the map frame)")
+    lz.add_argument("--layout", default=None, help="microphone layout of the recordings (unset: ertis-v3d1)")
+    lz.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C),
+                    help="air temperature of the recordings (unset: each file's, else 20)")
+    lz.add_argument("--save-drive", metavar="DIR", help="with --demo: save the rendered measurements, map.json, "
+                    "odometry.csv and truth.csv, to localise them again as recorded data")
+    lz.add_argument("--drive-format", choices=["h5", "mcap"], default="h5",
+                    help="--save-drive's measurements: .h5 files, or one MCAP log of raw PDM frames")
+    lz.add_argument("--out", help="write the estimated trajectory as CSV (timestamp_s,x_m,y_m,yaw_rad)")
     lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default="figure8", help="the path driven")
     lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=89.0, help="path length")
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")

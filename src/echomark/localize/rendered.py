@@ -92,8 +92,11 @@ def scene_at(building: Scene, pose, *, sensor_height_m: float, seed: int) -> Sce
 
 
 def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int, sensor_height_m: float = 0.5,
-                        progress: bool = True) -> tuple[list[list[Detection]], float]:
-    """Detections per pose from rendered measurements, and the detector's median ms per measurement."""
+                        progress: bool = True, on_recording=None) -> tuple[list[list[Detection]], float]:
+    """Detections per pose from rendered measurements, and the detector's median ms per measurement.
+
+    ``on_recording(i, recording)``, if given, receives each rendered measurement (e.g. to save
+    the drive as recorded data)."""
     import time
 
     from ..simulate.scene import render
@@ -109,6 +112,8 @@ def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed
         scene = scene_at(building, (truth.x[i], truth.y[i], truth.yaw[i]), sensor_height_m=sensor_height_m,
                          seed=seed * 100003 + i)
         rec = dataclasses.replace(render(scene), timestamp_s=float(truth.t_s[i]))
+        if on_recording is not None:
+            on_recording(i, rec)
         t0 = time.perf_counter()
         found = detector.detect(rec)
         times.append(time.perf_counter() - t0)

@@ -70,6 +70,50 @@ class LocalizationResult:
     summary: dict = field(default_factory=dict)
 
 
+def localize_sequence(world: LandmarkMap, start, start_cov, increments, detections, *, backend: str = "gtsam",
+                      config: LocalizerConfig = LocalizerConfig(), progress: bool = True):
+    """Run a back end over measurements: ``increments`` (n - 1, 3) of odometry between them and
+    ``detections`` (n lists). Returns (estimate (n, 3), filtered poses, associations per
+    measurement, back-end ms per measurement, the localiser)."""
+    if backend not in BACKENDS:
+        raise InputError(f"unknown back end {backend!r}", f"use one of {', '.join(BACKENDS)}")
+    cls = GtsamLocalizer if backend == "gtsam" else EkfLocalizer
+    loc = cls(world, start, start_cov, confusion=default_confusion(), config=config)
+    filtered, pairs_all = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(detections), unit="meas", desc=f"localize ({backend})")
+    t0 = time.perf_counter()
+    for i in range(len(detections)):
+        pose, pairs = loc.step(None if i == 0 else increments[i - 1], detections[i])
+        filtered.append(pose)
+        pairs_all.append(pairs)
+        if bar:
+            bar.update()
+    ms = 1e3 * (time.perf_counter() - t0) / max(len(detections), 1)
+    if bar:
+        bar.close()
+    est = loc.trajectory() if hasattr(loc, "trajectory") else np.array(filtered)
+    return np.asarray(est), filtered, pairs_all, ms, loc
+
+
+def wrong_associations(pairs_all, detections, truth_poses, world: LandmarkMap, *, tolerance_m: float = 0.5) -> int:
+    """Associations whose detection, placed from the true pose, lies nearer another mapped dish
+    (or farther than ``tolerance_m`` from its own)."""
+    wrong = 0
+    for i, pairs in enumerate(pairs_all):
+        pose = truth_poses[i]
+        for d_i, j in pairs:
+            det = detections[i][d_i]
+            seen = np.array([pose[0] + det.range_m * np.cos(det.bearing_rad + pose[2]),
+                             pose[1] + det.range_m * np.sin(det.bearing_rad + pose[2])])
+            dist = [np.hypot(*(seen - np.asarray(lm.position_m[:2]))) for lm in world.landmarks]
+            wrong += int(np.argmin(dist) != j or dist[j] > tolerance_m)
+    return wrong
+
+
 def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s: float = 0.5, rate_hz: float = 7.1,
                      n_landmarks: int = 10, seed: int = 0, backend: str = "gtsam", detections=None,
                      odometry: OdometryModel = OdometryModel(), detector_model: DetectorModel = DetectorModel(),
@@ -93,40 +137,16 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
     if len(detections) != len(truth):
         raise InputError(f"{len(detections)} measurements for {len(truth)} poses", "give one detection list per pose")
     start_cov = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
-    cls = GtsamLocalizer if backend == "gtsam" else EkfLocalizer
-    loc = cls(world, start, start_cov, confusion=default_confusion(), config=config)
-    filtered, pairs_all = [], []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(truth), unit="meas", desc=f"localize ({backend})")
-    t0 = time.perf_counter()
-    for i in range(len(truth)):
-        pose, pairs = loc.step(None if i == 0 else inc[i - 1], detections[i])
-        filtered.append(pose)
-        pairs_all.append(pairs)
-        if bar:
-            bar.update()
-    ms = 1e3 * (time.perf_counter() - t0) / len(truth)
-    if bar:
-        bar.close()
-    est = loc.trajectory() if hasattr(loc, "trajectory") else np.array(filtered)
-    wrong = 0
-    for i, pairs in enumerate(pairs_all):  # an association is wrong when another landmark is nearer
-        pose = (truth.x[i], truth.y[i], truth.yaw[i])
-        for d_i, j in pairs:
-            det = detections[i][d_i]
-            dist = [np.hypot(*(np.array([det.range_m * np.cos(det.bearing_rad + pose[2]),
-                                         det.range_m * np.sin(det.bearing_rad + pose[2])])
-                               + [pose[0], pose[1]] - np.asarray(lm.position_m[:2]))) for lm in world.landmarks]
-            wrong += int(np.argmin(dist) != j or dist[j] > 0.5)
+    est, filtered, pairs_all, ms, loc = localize_sequence(world, start, start_cov, inc, detections, backend=backend,
+                                                          config=config, progress=progress)
+    truth_poses = np.stack([truth.x, truth.y, truth.yaw], 1)
     summary = dict(path=path, backend=backend, seed=seed, path_m=float(truth.distance_m[-1]), measurements=len(truth),
                    landmarks=len(world), detections=int(sum(len(d) for d in detections)),
-                   associations=int(sum(len(p) for p in pairs_all)), wrong_associations=wrong,
+                   associations=int(sum(len(p) for p in pairs_all)),
+                   wrong_associations=wrong_associations(pairs_all, detections, truth_poses, world),
                    ate_m=ate(est[:, :2], truth.xy), ate_aligned_m=ate(est[:, :2], truth.xy, align=True),
                    odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
-                   rpe_m=rpe(est, np.stack([truth.x, truth.y, truth.yaw], 1)),
+                   rpe_m=rpe(est, truth_poses),
                    filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms,
                    reacquired=int(getattr(loc, "reacquired", 0)))
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
@@ -140,17 +160,21 @@ def plot_localization(result: LocalizationResult, path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 6))
-    t, o, e = result.truth, result.odometry, result.estimate
-    ax.plot(t.x, t.y, "k-", lw=1.5, label="truth")
-    ax.plot(o.x, o.y, "-", color="tab:orange", lw=1, label=f"odometry (ATE {result.summary['odometry_ate_m']:.2f} m)")
-    ax.plot(e[:, 0], e[:, 1], "-", color="tab:blue", lw=1, label=f"estimate (ATE {result.summary['ate_m']:.3f} m)")
+    t, o, e, s = result.truth, result.odometry, result.estimate, result.summary
+
+    def ate_label(key, fmt):
+        return "" if s.get(key) is None else f" (ATE {s[key]:{fmt}} m)"
+
+    if t is not None:
+        ax.plot(t.x, t.y, "k-", lw=1.5, label="truth")
+    ax.plot(o.x, o.y, "-", color="tab:orange", lw=1, label="odometry" + ate_label("odometry_ate_m", ".2f"))
+    ax.plot(e[:, 0], e[:, 1], "-", color="tab:blue", lw=1, label="estimate" + ate_label("ate_m", ".3f"))
     for lm in result.world.landmarks:
         ax.plot(lm.position_m[0], lm.position_m[1], "s", color="tab:green")
         ax.annotate(lm.class_name, lm.position_m[:2], fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    s = result.summary
     ax.set_title(f"{s['path']}, {s['path_m']:.0f} m, {s['measurements']} measurements, {s['backend']}")
     ax.legend(fontsize=8)
     fig.tight_layout()

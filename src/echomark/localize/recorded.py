@@ -1,0 +1,191 @@
+"""Localisation on recorded data: timestamped measurements, a wheel-odometry log and a map.
+
+Odometry (and an optional ground truth) is a CSV with a header and one pose per row:
+
+=================  =======================================================================
+column             meaning
+=================  =======================================================================
+``timestamp_s``    seconds (since 1970, as the recordings' timestamps; any clock both share)
+``x_m``, ``y_m``   position in the odometry frame (truth: in the map frame), metres
+``yaw_rad``        heading, radians, counter-clockwise from x
+=================  =======================================================================
+
+(``timestamp``, ``x``, ``y``, ``yaw`` are accepted too.) Odometry may run at any rate: it is
+interpolated at each measurement's timestamp (linearly; the yaw unwrapped). Measurements outside
+the odometry's time span are left out and counted. The odometry is trusted only for the motion
+between measurements; its frame need not be the map's: ``start`` places the first measurement in
+the map (default: the odometry frame is the map frame).
+
+>>> import io
+>>> traj = read_trajectory_csv(io.StringIO("timestamp,x,y,yaw\\n0,0,0,0\\n1,1,0,0\\n2,1,1,1.5708\\n"))
+>>> interpolate_poses(traj, [0.5, 1.5]).round(3).tolist()
+[[0.5, 0.0, 0.0], [1.0, 0.5, 0.785]]
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .backend import LocalizerConfig
+from .map import LandmarkMap
+from .measurements import detections_from_landmarks, wrap_angle
+from .metrics import ate, rpe
+from .paths import Trajectory
+from .run import LocalizationResult, localize_sequence, wrong_associations
+
+COLUMNS = ("timestamp_s", "x_m", "y_m", "yaw_rad")
+ALIASES = {"timestamp": "timestamp_s", "time": "timestamp_s", "t": "timestamp_s", "x": "x_m", "y": "y_m",
+           "yaw": "yaw_rad"}
+MAX_ROWS = 10_000_000
+
+
+def read_trajectory_csv(path_or_file) -> Trajectory:
+    """Read a pose CSV (see the module docstring), validated: finite values, rising timestamps."""
+    src = str(path_or_file) if isinstance(path_or_file, (str, Path)) else "odometry CSV"
+    try:
+        text = Path(path_or_file).read_text() if isinstance(path_or_file, (str, Path)) else path_or_file.read()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", "give a CSV with columns timestamp_s,x_m,y_m,yaw_rad", src) from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        head = [ALIASES.get(h.strip().lower(), h.strip().lower()) for h in next(reader)]
+    except StopIteration:
+        raise InputError("the CSV is empty", "write a header timestamp_s,x_m,y_m,yaw_rad and one pose per row",
+                         src) from None
+    missing = [c for c in COLUMNS if c not in head]
+    if missing:
+        raise InputError(f"the CSV has no column(s) {missing} (header: {head})",
+                         "name the columns timestamp_s,x_m,y_m,yaw_rad", src)
+    cols = [head.index(c) for c in COLUMNS]
+    rows = []
+    for k, row in enumerate(reader, start=2):
+        if not row or all(not v.strip() for v in row):
+            continue
+        try:
+            vals = [float(row[i]) for i in cols]
+        except (ValueError, IndexError):
+            raise InputError(f"line {k}: {row!r} is not four numbers", "one pose per row: timestamp_s,x_m,y_m,yaw_rad",
+                             src) from None
+        if not all(np.isfinite(vals)):
+            raise InputError(f"line {k}: a value is not finite ({row!r})", "repair or drop that row", src)
+        rows.append(vals)
+        if len(rows) > MAX_ROWS:
+            raise InputError(f"more than {MAX_ROWS} rows", "split the log", src)
+    if len(rows) < 2:
+        raise InputError(f"{len(rows)} pose(s): at least two are needed", "log the odometry over the whole drive", src)
+    a = np.array(rows)
+    bad = np.flatnonzero(np.diff(a[:, 0]) <= 0)
+    if bad.size:
+        raise InputError(f"timestamps do not rise at line {bad[0] + 3} ({a[bad[0], 0]} then {a[bad[0] + 1, 0]})",
+                         "sort the rows by time and drop repeated timestamps", src)
+    return Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
+
+
+def write_trajectory_csv(path, t_s, poses) -> Path:
+    """Write poses (n, 3) at times ``t_s`` as a pose CSV."""
+    path = Path(path)
+    poses = np.asarray(poses, float)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        for t, (x, y, yaw) in zip(t_s, poses):
+            w.writerow([f"{t:.6f}", f"{x:.6f}", f"{y:.6f}", f"{yaw:.6f}"])
+    return path
+
+
+def interpolate_poses(traj: Trajectory, t_s) -> np.ndarray:
+    """Poses (n, 3) at times ``t_s`` (within the trajectory's span), yaw unwrapped then wrapped."""
+    t_s = np.asarray(t_s, float)
+    yaw = np.unwrap(traj.yaw)
+    out = np.stack([np.interp(t_s, traj.t_s, traj.x), np.interp(t_s, traj.t_s, traj.y),
+                    np.interp(t_s, traj.t_s, yaw)], axis=1)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def relative_increments(poses) -> np.ndarray:
+    """Robot-frame motion (forward m, left m, turn rad) between consecutive poses (n, 3)."""
+    p = np.asarray(poses, float)
+    d = np.diff(p[:, :2], axis=0)
+    c, s = np.cos(p[:-1, 2]), np.sin(p[:-1, 2])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(np.diff(p[:, 2]))], axis=1)
+
+
+def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, detector, *, start=None,
+                      start_sigma=(0.05, 0.05, np.deg2rad(2.0)), truth: Trajectory | None = None,
+                      backend: str = "gtsam", config: LocalizerConfig = LocalizerConfig(),
+                      progress: bool = True) -> LocalizationResult:
+    """Detect landmarks in each recording, match it to the odometry by timestamp, and localise.
+
+    ``recordings``: an iterable of :class:`~echomark.sensor.recording.Recording` with
+    ``timestamp_s`` (in time order). ``start``: the first measurement's pose in the map
+    (x, y, yaw rad; default: the odometry's pose then). ``truth`` (map frame), if given, scores the
+    run (ATE, RPE, wrong associations); otherwise those are None.
+    """
+    import time
+
+    times, dets, skipped, det_ms = [], [], 0, []
+    t_lo, t_hi = float(odometry.t_s[0]), float(odometry.t_s[-1])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(unit="meas", desc="detect")
+    for rec in recordings:
+        if rec.timestamp_s is None:
+            raise InputError("the recording has no timestamp, so it cannot be matched to the odometry",
+                             "record with echomark (HDF5 or an MCAP log keep it), or give each file's time",
+                             rec.source)
+        if times and rec.timestamp_s <= times[-1]:
+            raise InputError(f"recordings out of time order ({rec.timestamp_s} after {times[-1]})",
+                             "give the recordings in the order they were made", rec.source)
+        if not t_lo <= rec.timestamp_s <= t_hi:
+            skipped += 1
+            continue
+        t0 = time.perf_counter()
+        found = detector.detect(rec)
+        det_ms.append(1e3 * (time.perf_counter() - t0))
+        times.append(float(rec.timestamp_s))
+        dets.append(detections_from_landmarks([lm for lm in found if not lm.low_confidence]))
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    if len(times) < 2:
+        raise InputError(f"{len(times)} recording(s) fall within the odometry's time span "
+                         f"({t_lo:.3f}..{t_hi:.3f} s; {skipped} outside)",
+                         "check that recordings and odometry share a clock (seconds since 1970)")
+    odo_poses = interpolate_poses(odometry, times)
+    inc = relative_increments(odo_poses)
+    start = odo_poses[0] if start is None else np.asarray(start, float)
+    start_cov = np.diag(np.square(start_sigma))
+    est, filtered, pairs_all, ms, loc = localize_sequence(world, start, start_cov, inc, dets, backend=backend,
+                                                          config=config, progress=progress)
+    # the odometry placed at the start, for the figure and for its ATE
+    c, s = np.cos(start[2] - odo_poses[0, 2]), np.sin(start[2] - odo_poses[0, 2])
+    rel = odo_poses[:, :2] - odo_poses[0, :2]
+    odo_xy = start[:2] + rel @ np.array([[c, s], [-s, c]])
+    odo = Trajectory(np.array(times), odo_xy[:, 0], odo_xy[:, 1], wrap_angle(odo_poses[:, 2] - odo_poses[0, 2] + start[2]))
+    summary = dict(path="recorded", backend=backend, seed=None, measurements=len(times), outside_odometry=skipped,
+                   path_m=float(odo.distance_m[-1]), landmarks=len(world), detections=int(sum(len(d) for d in dets)),
+                   associations=int(sum(len(p) for p in pairs_all)), wrong_associations=None, ate_m=None,
+                   ate_aligned_m=None, odometry_ate_m=None, odometry_ate_aligned_m=None, rpe_m=None,
+                   ms_per_measurement=ms, detector_ms_per_measurement=float(np.median(det_ms)),
+                   reacquired=int(getattr(loc, "reacquired", 0)))
+    truth_at = None
+    if truth is not None:
+        truth_poses = interpolate_poses(truth, times)
+        truth_at = Trajectory(np.array(times), truth_poses[:, 0], truth_poses[:, 1], truth_poses[:, 2])
+        summary.update(path_m=float(truth_at.distance_m[-1]),
+                       wrong_associations=wrong_associations(pairs_all, dets, truth_poses, world),
+                       ate_m=ate(est[:, :2], truth_at.xy), ate_aligned_m=ate(est[:, :2], truth_at.xy, align=True),
+                       odometry_ate_m=ate(odo.xy, truth_at.xy), odometry_ate_aligned_m=ate(odo.xy, truth_at.xy, align=True),
+                       rpe_m=rpe(est, truth_poses))
+    result = LocalizationResult(truth_at, odo, est, world, pairs_all, summary)
+    result.t_s = np.array(times)
+    return result
