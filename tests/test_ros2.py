@@ -141,3 +141,47 @@ def test_every_shipped_definition_parses_and_names_its_dependencies():
         assert "MSG: std_msgs/Header" in text
     assert "MSG: geometry_msgs/PoseWithCovariance" in m.message_definition(m.DETECTIONS_TYPE)
     assert "MSG: marine_acoustic_msgs/SonarImageData" in m.message_definition(m.ENERGYSCAPE_TYPE)
+
+
+# -- the ROS 2 node's conversion, on stand-ins for rclpy's generated classes ------------------
+
+_ROSIDL = {"float64": "double", "float32": "float", "bool": "boolean", "byte": "octet", "char": "uint8"}
+
+
+def _standin(typename: str):
+    """A class that looks like rclpy's generated message class (fields and rosidl type strings)."""
+    from rosbags.typesys.store import Nodetype
+
+    def spell(desc):
+        kind, arg = desc
+        if kind == Nodetype.BASE:
+            return _ROSIDL.get(arg[0], arg[0])
+        if kind == Nodetype.NAME:
+            return arg.replace("/msg/", "/")
+        inner, n = arg
+        return f"{spell(inner)}[{n}]" if kind == Nodetype.ARRAY else f"sequence<{spell(inner)}>"
+
+    fields = {name: spell(desc) for name, desc in m.typestore().fielddefs[typename][1]}
+    return type(typename.rsplit("/", 1)[-1], (), {"get_fields_and_field_types": lambda self: dict(fields)})
+
+
+def _resolve(pkg, name):
+    return _standin(f"{pkg}/msg/{name}")
+
+
+def test_node_fills_rclpy_style_messages_from_the_dicts(analysed):
+    from echomark.stream.ros2_node import to_ros
+
+    res, found = analysed
+    msg = to_ros(m.DETECTIONS_TYPE, m.detections_message(found, stamp_s=12.5, frame_index=3), resolve=_resolve)
+    d = msg.detections[0]
+    assert msg.header.stamp.sec == 12 and msg.header.stamp.nanosec == 500_000_000 and msg.header.frame_id == "ertis"
+    assert d.results[0].hypothesis.class_id == "R50" and d.id == "3/0"
+    assert d.results[0].pose.pose.position.x == pytest.approx(found[0].position_m[0])
+    assert len(d.results[0].pose.covariance) == 36
+    cloud = to_ros(m.ECHOES_TYPE, m.echoes_message(res.echoes, stamp_s=1.0), resolve=_resolve)
+    assert cloud.data.dtype == np.uint8 and cloud.data.size == cloud.row_step == cloud.point_step * len(res.echoes)
+    tf = to_ros(m.TF_TYPE, m.static_transform_message(1.0), resolve=_resolve)
+    assert tf.transforms[0].child_frame_id == "ertis_sonar"
+    with pytest.raises(InputError, match="no field"):
+        to_ros(m.TF_TYPE, {"transforms": [], "extra": 1}, resolve=_resolve)

@@ -35,15 +35,19 @@ class LiveDetector:
         One JSON object per line for every frame received (processed, dropped or failed), every
         reconnection, and a final ``{"type": "summary", ...}``.
     mcap : :class:`echomark.ros2.McapLog` or None
+    on_result : callable(arrival, front_end_result, landmarks), optional
+        Called for every processed frame after the log (e.g. to publish on ROS 2, see
+        :mod:`echomark.ros2.node`).
     temperature_c : air temperature for the speed of sound
     geometry : the array's layout (default eRTIS v3D1)
     """
 
     def __init__(self, detector, *, json_out=None, mcap=None, temperature_c: float = 20.0, geometry=None,
-                 text_out=None):
+                 text_out=None, on_result=None):
         from ..sensor.geometry import ertis_v3d1
 
         self.detector, self.json_out, self.mcap, self.text_out = detector, json_out, mcap, text_out
+        self.on_result = on_result
         self.temperature_c = temperature_c
         self.geometry = geometry or ertis_v3d1()
         self.last_landmarks: list = []
@@ -78,6 +82,8 @@ class LiveDetector:
             latency_ms = (time.monotonic() - item.arrived_s) * 1e3
             if self.mcap is not None:
                 self.mcap.write_result(stamp_s=item.stamp_s, landmarks=found, result=res, index=item.index)
+            if self.on_result is not None:
+                self.on_result(item, res, found)
         except Exception as exc:  # one bad frame must not end a live run: say which and why, go on
             msg = str(exc) if isinstance(exc, EchomarkError) else f"{type(exc).__name__}: {exc}"
             self._emit({"type": "error", "index": item.index, "timestamp_s": item.stamp_s, "error": msg})
