@@ -388,3 +388,22 @@ def test_stream_cli_refuses_bad_options(capsys):
     assert cli.main(["stream", "--source", "tcp://127.0.0.1:9"]) == 2
     assert "cannot open the source" in capsys.readouterr().err
     assert cli.main(["detect", "/no/such/log.mcap"]) == 2
+
+
+def test_stream_cli_live_view_to_a_rerun_file(small_pool, pool, tmp_path, capsys):
+    pytest.importorskip("rerun")  # the [view] extra (in the test extra, so this runs in CI)
+    sim = SensorSimulator(pool, rate_hz=0, frames=4)
+    sim.start()
+    out = tmp_path / "view.rrd"
+    assert cli.main(["stream", "--source", sim.address, "--drop", "none", "--view-save", str(out),
+                     "--view-image-every", "2"]) == 0
+    assert "4 frames received, 4 processed" in capsys.readouterr().err
+    assert out.stat().st_size > 100_000  # two energyscape images (214 kB each before compression) and the points
+
+
+def test_view_needs_a_destination():
+    pytest.importorskip("rerun")
+    from echomark.stream.view import RerunView
+
+    with pytest.raises(InputError, match="somewhere to go"):
+        RerunView(spawn=False)

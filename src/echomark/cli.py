@@ -515,7 +515,11 @@ def cmd_stream(args) -> int:
     from .stream.sources import open_source
 
     det = _detector(args, _front_end_options(args))
-    log = None
+    log = view = None
+    if args.view or args.view_save:
+        from .stream.view import RerunView
+
+        view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every)
     if args.mcap:
         log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding)
     previous = signal.getsignal(signal.SIGTERM)
@@ -528,7 +532,8 @@ def cmd_stream(args) -> int:
     try:
         live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
                             temperature_c=20.0 if args.temperature_c is None else args.temperature_c,
-                            geometry=_geometry(args), text_out=sys.stderr if not args.json else None)
+                            geometry=_geometry(args), text_out=sys.stderr if not args.json else None,
+                            on_result=view)
         if not args.json:
             print(f"echomark: reading {args.source} (Ctrl-C to stop)", file=sys.stderr)
         stats = live.run(open_source(args.source, baud=args.baud), frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
@@ -536,6 +541,8 @@ def cmd_stream(args) -> int:
     finally:
         if log is not None:
             log.close()
+        if view is not None:
+            view.close()
         if threading_is_main():
             signal.signal(signal.SIGTERM, previous)
     s = live.summary
@@ -902,6 +909,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="log the energyscape (marine_acoustic_msgs/ProjectedSonarImage) every N frames; 0: never")
     st.add_argument("--image-encoding", choices=["float32", "uint8"], default="float32",
                     help="the energyscape's pixels: the envelope as is, or dB above the noise floor")
+    st.add_argument("--view", action="store_true", help="a live view in the rerun viewer (the [view] extra)")
+    st.add_argument("--view-save", metavar="FILE.rrd", help="write the live view to a rerun file instead (or too)")
+    st.add_argument("--view-image-every", type=_number(0, 10**6, whole=True), default=1,
+                    help="the view's energyscape every N frames; 0: never")
     st.add_argument("--frame-words", type=_number(32768, 32768 * 64, whole=True), default=163840,
                     help="PDM words per frame, as the sensor is set (a multiple of 32768)")
     st.add_argument("--frames", type=_number(1, 10**9, whole=True), help="stop after this many frames")

@@ -1,0 +1,89 @@
+"""A live view of a stream in the rerun viewer (``echomark stream --view``; the ``view`` extra).
+
+Per processed frame, on the timelines ``frame`` (the sensor's index) and ``time`` (arrival):
+
+- ``energyscape``: the energyscape in dB above the noise floor (0-60 dB as 0-255; rows = range
+  bins from near to far, columns = steering directions), every ``image_every`` frames;
+- ``ertis/echoes``: the echo candidates as points in the sensor frame (x forward, y left, z up);
+- ``ertis/landmarks``: the landmarks, labelled with class and confidence (green; grey when low
+  confidence);
+- ``latency_ms``, ``candidates``: scalars.
+
+``rerun-sdk`` (about 200 MB with pyarrow) is an optional extra: ``pip install "echomark[view]"``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import InputError
+from ..ros2.messages import UINT8_RANGE_DB
+
+
+def _rerun():
+    try:
+        import rerun as rr
+    except ImportError:
+        raise InputError("the live view needs rerun-sdk", 'pip install "echomark[view]" (or drop --view)') from None
+    return rr
+
+
+class RerunView:
+    """An ``on_result`` hook of :class:`~echomark.stream.live.LiveDetector` that logs to rerun.
+
+    Parameters
+    ----------
+    spawn : start a local viewer (needs a display)
+    save_path : also (or instead) write the recording to an ``.rrd`` file, for ``rerun FILE.rrd``
+    image_every : log the energyscape every this many frames (0: never)
+    """
+
+    def __init__(self, *, spawn: bool = True, save_path=None, image_every: int = 1):
+        if not spawn and save_path is None:
+            raise InputError("a view needs somewhere to go", "spawn a viewer (--view) or save to a file (--view-save)")
+        if not isinstance(image_every, int) or image_every < 0:
+            raise InputError(f"image_every must be a whole number >= 0, got {image_every!r}", "e.g. 1 or 10")
+        rr = self.rr = _rerun()
+        self.recording = rr.RecordingStream("echomark")
+        if spawn:
+            self.recording.spawn()
+        if save_path is not None:
+            self.recording.save(str(save_path))
+        self.image_every = image_every
+        self.frames = 0
+        rr.log("ertis", rr.ViewCoordinates.FLU, static=True, recording=self.recording)  # x forward, y left, z up
+
+    def __call__(self, arrival, res, found) -> None:
+        rr, rec = self.rr, self.recording
+        rr.set_time("frame", sequence=int(arrival.index), recording=rec)
+        rr.set_time("time", timestamp=float(arrival.stamp_s), recording=rec)
+        if self.image_every and self.frames % self.image_every == 0:
+            floor = max(float(res.noise_floor), 1e-30)
+            db = 10.0 * np.log10(np.maximum(res.energyscape.T, 1e-30) / floor)
+            rr.log("energyscape", rr.Image(np.clip(db * (255.0 / UINT8_RANGE_DB), 0, 255).astype(np.uint8)),
+                   recording=rec)
+        if res.echoes:
+            from ..dsp.grids import unit_vectors
+
+            r = np.array([e.range_m for e in res.echoes])
+            pts = unit_vectors(np.array([e.azimuth_deg for e in res.echoes]),
+                               np.array([e.elevation_deg for e in res.echoes])) * r[:, None]
+            rr.log("ertis/echoes", rr.Points3D(pts, radii=0.015, colors=[160, 160, 160]), recording=rec)
+        else:
+            rr.log("ertis/echoes", rr.Clear(recursive=False), recording=rec)
+        if found:
+            rr.log("ertis/landmarks", rr.Points3D(
+                np.array([lm.position_m for lm in found]), radii=0.05,
+                colors=[[150, 150, 150] if lm.low_confidence else [40, 200, 60] for lm in found],
+                labels=[f"{lm.class_name} {100 * lm.confidence:.0f}%" for lm in found]), recording=rec)
+        else:
+            rr.log("ertis/landmarks", rr.Clear(recursive=False), recording=rec)
+        rr.log("latency_ms", rr.Scalars((time.monotonic() - arrival.arrived_s) * 1e3), recording=rec)
+        rr.log("candidates", rr.Scalars(float(len(res.echoes))), recording=rec)
+        self.frames += 1
+
+    def close(self) -> None:
+        self.recording.flush()
+        self.recording.disconnect()
