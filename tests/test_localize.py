@@ -252,3 +252,72 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json")]) == 2
     assert "--odometry" in capsys.readouterr().err
     assert cli.main(["localize", "--demo", "--recordings", str(d)]) == 2
+
+
+# -- landmark placement from a floor plan --------------------------------------------------------
+
+def _brute_force_best(positions, conf, together_m):
+    import itertools
+
+    from echomark.localize.placement import _pairs, _score
+
+    sym = conf + conf.T
+    pairs = _pairs(positions, together_m)
+    return min(_score(np.array(c), pairs, sym) for c in itertools.product(range(10), repeat=len(positions)))
+
+
+def test_placement_keeps_dishes_seen_together_apart_and_reports_the_confusion():
+    from echomark.localize.measurements import default_confusion
+    from echomark.localize.placement import _pairs, _score, assign_classes
+
+    conf = default_confusion()
+    rng = np.random.default_rng(4)
+    pos = rng.uniform(0, 20, (30, 2))  # a hall with 30 mounts
+    p = assign_classes(pos, conf, together_m=6.0, seed=1)
+    d = np.hypot(*(pos[:, None] - pos[None]).transpose(2, 0, 1))
+    close = [(a, b) for a in range(30) for b in range(a + 1, 30) if d[a, b] < 6.0]
+    assert p.pairs_seen_together == len(close) > 30
+    # no two dishes of one class stand together (the class could not tell them apart) ...
+    assert all(p.classes[a] != p.classes[b] for a, b in close)
+    # ... and far fewer confusable neighbours than classes drawn at random
+    pairs, sym = _pairs(pos, 6.0), conf + conf.T
+    random = np.median([_score(rng.integers(0, 10, 30), pairs, sym) for _ in range(50)])
+    assert p.expected_confusion < 0.1 * random
+    assert sum(p.per_landmark) == pytest.approx(p.expected_confusion)  # each pair, both ways
+    # eleven mounts all seen together: one class must repeat (ten classes), and only one does
+    ring = np.stack([np.cos(np.arange(11) / 11 * 2 * np.pi), np.sin(np.arange(11) / 11 * 2 * np.pi)], 1)
+    q = assign_classes(ring, conf, together_m=6.0, seed=0)
+    assert len(set(q.classes)) == 10 and q.expected_confusion > 2 * conf[0, 0]
+
+
+def test_placement_is_optimal_on_small_plans_with_a_real_confusion_matrix():
+    from echomark.localize.placement import assign_classes
+
+    rng = np.random.default_rng(0)
+    conf = rng.dirichlet(np.ones(10) * 0.3, size=10) * 0.3 + np.eye(10) * 0.7  # errors anywhere, not only neighbours
+    pos = np.array([[0, 0], [1, 0], [0, 1], [1, 1], [5, 5]], float)
+    p = assign_classes(pos, conf, together_m=2.0, seed=0)
+    assert p.expected_confusion == pytest.approx(_brute_force_best(pos[:4], conf, 2.0))
+
+
+def test_place_command_writes_a_map_from_a_plan_and_a_report(tmp_path, capsys):
+    import json
+
+    from echomark import cli
+    from echomark.localize import LandmarkMap
+
+    plan = {"landmarks": [{"id": f"M{k}", "position_m": [2.0 * k, 0.0, 0.8], "facing_deg": 90} for k in range(8)]}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    cm = np.eye(11) * 90 + np.eye(11, k=1) * 10  # the classifier takes each class for the next one 10 % of the time
+    (tmp_path / "report.json").write_text(json.dumps({"confusion": cm.tolist()}))
+    assert cli.main(["place", "--plan", str(tmp_path / "plan.json"), "--out", str(tmp_path / "map.json"),
+                     "--confusion", str(tmp_path / "report.json"), "--together-m", "3", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    world = LandmarkMap.from_json(tmp_path / "map.json")
+    assert [lm.id for lm in world.landmarks] == [f"M{k}" for k in range(8)] and r["expected_confusion"] == 0.0
+    radii = [int(lm.class_name[1:]) for lm in world.landmarks]
+    assert all(abs(a - b) != 5 for a, b in zip(radii, radii[1:]))  # neighbours on the plan, not in radius
+    (tmp_path / "bad.json").write_text(json.dumps({"confusion": [[1, 2]]}))
+    assert cli.main(["place", "--plan", str(tmp_path / "plan.json"), "--out", str(tmp_path / "m2.json"),
+                     "--confusion", str(tmp_path / "bad.json")]) == 2
+    assert "11 x 11" in capsys.readouterr().err

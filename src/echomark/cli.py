@@ -750,6 +750,27 @@ def cmd_localize(args) -> int:
     return 0
 
 
+def cmd_place(args) -> int:
+    from .localize.placement import confusion_from_report, place, read_floor_plan
+
+    plan = read_floor_plan(args.plan)
+    conf = confusion_from_report(args.confusion) if args.confusion else None
+    world, p = place(plan, conf, together_m=args.together_m, seed=args.seed)
+    out = _writable(args.out)
+    world.to_json(out)
+    report = dict(p.to_dict(), map=str(out), landmarks=len(world),
+                  confusion_from=str(args.confusion) if args.confusion else "default (90 % right, neighbours 5 mm apart)")
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for lm, q in zip(world.landmarks, p.per_landmark):
+            print(f"{lm.id:>8} {lm.class_name:>4}  at ({lm.position_m[0]:6.2f}, {lm.position_m[1]:6.2f}) m  "
+                  f"P(taken for a dish seen with it) {100 * q:5.2f} %")
+        print(f"{p.pairs_seen_together} pairs within {args.together_m:g} m; expected confusion {p.expected_confusion:.4f} "
+              f"(the most exposed dish {100 * report['max_per_landmark']:.2f} %); wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="echomark", description=__doc__, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -896,6 +917,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the array centre's height above the floor: anything below the floor is a ghost")
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
+
+    pl = command("place", "assign dish classes to a floor plan's mounts so that dishes seen together are not "
+                          "confused (the classifier's confusion matrix)", cmd_place)
+    pl.add_argument("--plan", required=True, help="floor plan JSON: landmarks with id, position_m, facing_deg")
+    pl.add_argument("--out", required=True, help="the map JSON to write (classes assigned)")
+    pl.add_argument("--confusion", help="an `echomark evaluate` report.json (unset: 90 %% right, the rest to the "
+                    "neighbouring radii)")
+    pl.add_argument("--together-m", type=_number(0.01, 1000.0), default=6.0,
+                    help="mounts closer than this are seen together")
+    pl.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=0, help="seed of the search")
+    pl.add_argument("--json", action="store_true", help="one JSON object: classes, per-dish and expected confusion")
 
     st = command("stream", "detect landmarks on a live sensor (TCP, serial, a file or stdin) in real time; JSON lines "
                            "and an MCAP log of ROS 2 messages", cmd_stream)

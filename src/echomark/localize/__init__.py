@@ -13,10 +13,11 @@ from .measurements import Detection, DetectorModel, detections_from_landmarks, s
 from .metrics import align_rigid, ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 from .relocalize import Relocalizer
+from .placement import Placement, assign_classes, place, read_floor_plan
 from .recorded import localize_recorded, read_trajectory_csv, write_trajectory_csv
 from .run import place_landmarks, plot_localization, run_localization
 
-__all__ = ["Detection", "DetectorModel", "EkfLocalizer", "GtsamLocalizer", "LandmarkMap", "LocalizerConfig",
+__all__ = ["Placement", "assign_classes", "place", "read_floor_plan", "Detection", "DetectorModel", "EkfLocalizer", "GtsamLocalizer", "LandmarkMap", "LocalizerConfig",
            "MapLandmark", "OdometryModel", "Relocalizer", "Trajectory", "align_rigid", "associate", "ate", "dead_reckon",
            "detections_from_landmarks", "localize_recorded", "place_landmarks", "plot_localization",
            "read_trajectory_csv", "robot_path", "rpe", "run_localization", "simulate_detections",
