@@ -407,3 +407,17 @@ def test_view_needs_a_destination():
 
     with pytest.raises(InputError, match="somewhere to go"):
         RerunView(spawn=False)
+
+
+def test_sensor_sim_along_a_robot_path_serves_the_drive(tmp_path):
+    from echomark.stream.sensor_sim import render_path_pool
+
+    pool = render_path_pool(3, path="loop", seed=1, length_m=16.0)
+    poses = np.array([t["pose"] for t in pool.truths])
+    step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    assert np.allclose(step, 0.5 / 27.5, rtol=0.05)  # one sensor period of driving at 0.5 m/s apart
+    assert len(pool.config["map"]["landmarks"]) == 10 and all(len(t["landmarks"]) == 10 for t in pool.truths)
+    pool.save(tmp_path / "path.npz")
+    assert FramePool.load(tmp_path / "path.npz").config["path"] == "loop"
+    with pytest.raises(InputError, match="figure8, loop or corridor"):
+        render_path_pool(2, path="spiral")

@@ -569,14 +569,21 @@ def cmd_sensor_sim(args) -> int:
     if args.pool_file and Path(args.pool_file).exists():
         pool = FramePool.load(args.pool_file)
     else:
-        pool = render_pool(args.pool, seed=args.seed, scene=args.scene, progress=not args.quiet)
+        if args.path:
+            from .stream.sensor_sim import render_path_pool
+
+            pool = render_path_pool(args.pool, path=args.path, seed=args.seed, rate_hz=args.rate_hz,
+                                    progress=not args.quiet)
+        else:
+            pool = render_pool(args.pool, seed=args.seed, scene=args.scene, progress=not args.quiet)
         if args.pool_file:
             pool.save(args.pool_file)
     faults = FaultPlan(drop_bytes_every=args.drop_bytes_every, flip_every=args.flip_every, cut_every=args.cut_every,
                        hangup_every=args.hangup_every, seed=args.seed)
     sim = SensorSimulator(pool, host=args.host, port=args.port, rate_hz=args.rate_hz, frames=args.frames,
                           faults=faults)
-    print(f"echomark: sensor simulator on {sim.address} ({len(pool)} pooled {pool.config.get('scene')} scenes, "
+    kind = f"poses along the {pool.config['path']}" if pool.config.get("path") else f"{pool.config.get('scene')} scenes"
+    print(f"echomark: sensor simulator on {sim.address} ({len(pool)} pooled {kind}, "
           f"{args.rate_hz:g} Hz)", file=sys.stderr, flush=True)
     try:
         stats = sim.serve()
@@ -977,6 +984,8 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), default=0, help="seed of the scenes")
     ss.add_argument("--pool", type=_number(1, 10000, whole=True), default=8, help="scenes rendered and replayed")
     ss.add_argument("--scene", choices=["paper", "robot"], default="paper", help="the kind of scene")
+    ss.add_argument("--path", choices=["figure8", "loop", "corridor"],
+                    help="measurements along a robot's drive (the localize demo's hall) instead of random scenes")
     ss.add_argument("--pool-file", help="an .npz of the rendered pool: read if it exists, else written")
     ss.add_argument("--quiet", action="store_true", help="no progress bar")
     for name, what in [("drop-bytes-every", "remove 16 bytes from every Nth frame"),

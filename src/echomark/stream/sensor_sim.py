@@ -125,6 +125,44 @@ def render_pool(n_frames: int = 8, *, seed: int = 0, scene: str = "paper", empty
                      dict(seed=int(seed), scene=scene, empty_fraction=float(empty_fraction), n_frames=int(n_frames)))
 
 
+PATH_KINDS = ("figure8", "loop", "corridor")
+
+
+def render_path_pool(n_frames: int = 64, *, path: str = "figure8", seed: int = 0, rate_hz: float = SENSOR_RATE_HZ,
+                     length_m: float = 89.0, speed_m_s: float = 0.5, n_landmarks: int = 10,
+                     progress: bool = False) -> FramePool:
+    """The first ``n_frames`` measurements of a drive (``echomark localize --demo``'s hall, dishes
+    on poles, clutter), one per sensor period at ``rate_hz``; each truth holds the pose (world
+    frame, x, y, yaw rad) and every mapped dish as seen from it (range, azimuth, elevation)."""
+    from ..localize import place_landmarks, robot_path
+    from ..localize.rendered import building_scene, scene_at
+    from ..simulate.scene import render, truth_landmarks
+    from ..simulate.sigma_delta import pcm_to_pdm
+
+    if path not in PATH_KINDS:
+        raise InputError(f"path {path!r} is not one of {PATH_KINDS}", "use --path figure8, loop or corridor")
+    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= 10_000:
+        raise InputError(f"pool size {n_frames!r} is not a whole number within 1..10000", "e.g. --pool 64")
+    truth = robot_path(path, length_m=length_m, speed_m_s=speed_m_s, rate_hz=rate_hz or SENSOR_RATE_HZ)
+    world = place_landmarks(truth, n_landmarks, seed=seed)
+    building = building_scene(truth, world, seed=seed)
+    n = min(int(n_frames), len(truth))
+    it = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"rendering {n} poses along the {path}", unit="frame")
+    words, truths = [], []
+    for i in it:
+        pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))
+        sc = scene_at(building, pose, sensor_height_m=0.5, seed=seed * 100003 + i)
+        words.append(pcm_to_pdm(np.clip(render(sc).signals, -0.7, 0.7)))
+        truths.append(dict(pose=list(pose), t_s=float(truth.t_s[i]), landmarks=truth_landmarks(sc.truth)))
+    return FramePool(np.stack(words).astype(np.uint32), json.loads(json.dumps(truths, default=float)),
+                     dict(seed=int(seed), path=path, rate_hz=float(rate_hz), length_m=float(length_m),
+                          speed_m_s=float(speed_m_s), n_frames=n, map=world.to_dict()))
+
+
 @dataclass
 class SimStats:
     frames_sent: int = 0
