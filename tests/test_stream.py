@@ -421,3 +421,35 @@ def test_sensor_sim_along_a_robot_path_serves_the_drive(tmp_path):
     assert FramePool.load(tmp_path / "path.npz").config["path"] == "loop"
     with pytest.raises(InputError, match="figure8, loop or corridor"):
         render_path_pool(2, path="spiral")
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_or_sigterm_closes_the_log_cleanly(small_pool, tmp_path, sig):
+    import signal
+    import subprocess
+
+    from echomark.ros2 import read_raw_frames
+
+    sim = SensorSimulator(small_pool, rate_hz=20.0)  # until stopped
+    sim.start()
+    log = tmp_path / "run.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "echomark", "stream", "--source", sim.address, "--frame-words",
+                             str(SMALL), "--mcap", str(log), "--raw", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        while len(lines) < 5:  # a few frames processed
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+            lines.append(json.loads(line))
+        proc.send_signal(getattr(signal, sig))
+        out, err = proc.communicate(timeout=30)
+    finally:
+        sim.stop()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    summary = json.loads(out.splitlines()[-1])
+    assert summary["type"] == "summary" and summary["ended_because"] == "interrupted"
+    frames = list(read_raw_frames(log))  # the log was finished: its summary is there, every frame reads back
+    assert len(frames) == summary["received"] >= 5

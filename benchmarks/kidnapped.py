@@ -1,0 +1,127 @@
+"""The kidnapped robot on rendered measurements: global localisation with the real detector.
+
+    python benchmarks/kidnapped.py [--paths figure8,loop,corridor] [--seeds 0] [--starts 6] [--cache DIR]
+                                   [--out benchmarks/results/kidnapped.json]
+
+For each path and seed, every pose of the 89 m drive is rendered and read by the bundled
+detector (as ``echomark localize --demo`` does; cached in ``--cache``, ~5 min a drive on two
+cores), then the robot is dropped at ``--starts`` points along it with no idea where it is
+(``Relocalizer``). Per start: whether it claimed a pose, the pose's error, the measurements, and
+the measurements with detections of >= 2 dishes, before the claim. The same drives run against
+another building's map must never claim a pose. The issue's target: within 0.3 m after at most
+10 measurements that see >= 2 landmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from _results import write_results
+
+from echomark import Detector, __version__
+from echomark.localize import OdometryModel, place_landmarks, robot_path
+from echomark.localize.measurements import Detection
+from echomark.localize.relocalize import Relocalizer
+from echomark.localize.rendered import rendered_detections
+from echomark.schema import CLASS_NAMES
+
+
+def _save(path: Path, dets) -> None:
+    rows = [(i, d.range_m, d.bearing_rad, *np.asarray(d.covariance).ravel(), CLASS_NAMES.index(d.class_name),
+             d.confidence, np.nan if d.turn_deg is None else d.turn_deg) for i, ds in enumerate(dets) for d in ds]
+    np.savez(path, rows=np.array(rows, float).reshape(-1, 10), n=len(dets))
+
+
+def _load(path: Path):
+    with np.load(path, allow_pickle=False) as z:
+        rows, n = z["rows"], int(z["n"])
+    dets = [[] for _ in range(n)]
+    for r in rows:
+        dets[int(r[0])].append(Detection(float(r[1]), float(r[2]), r[3:7].reshape(2, 2), CLASS_NAMES[int(r[7])],
+                                         float(r[8]), None if np.isnan(r[9]) else float(r[9])))
+    return dets
+
+
+def drive_detections(path: str, seed: int, cache: Path | None, detector):
+    truth = robot_path(path)
+    world = place_landmarks(truth, 10, seed=seed)
+    f = None if cache is None else cache / f"{path}-{seed}.npz"
+    if f is not None and f.exists():
+        return truth, world, _load(f)
+    t0 = time.perf_counter()
+    dets, _ = rendered_detections(truth, world, detector, seed=seed, progress=False)
+    print(f"  rendered {path} seed {seed}: {len(truth)} poses in {time.perf_counter() - t0:.0f} s", flush=True)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        _save(f, dets)
+    return truth, world, dets
+
+
+def kidnap(truth, world, dets, inc, start):
+    rl = Relocalizer(world)
+    seen2 = 0
+    for i in range(start, len(truth)):
+        seen2 += len({d.class_name for d in dets[i]}) >= 2
+        pose = rl.step(None if i == start else inc[i - 1], dets[i])
+        if pose is not None:
+            err = float(np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]))
+            yaw = float(np.rad2deg(abs((pose[2] - truth.yaw[i] + np.pi) % (2 * np.pi) - np.pi)))
+            return dict(claimed=True, error_m=err, yaw_error_deg=yaw, measurements=i - start + 1,
+                        measurements_seeing_2=seen2, metres=float(truth.distance_m[i] - truth.distance_m[start]))
+    return dict(claimed=False, measurements=len(truth) - start, measurements_seeing_2=seen2)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--paths", default="figure8,loop,corridor")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--starts", type=int, default=6, help="kidnappings per drive, spread along it")
+    ap.add_argument("--cache", default=None, help="folder for the rendered drives' detections")
+    ap.add_argument("--length-m", type=float, default=89.0)
+    ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
+    args = ap.parse_args(argv)
+    det = Detector()
+    cache = Path(args.cache) if args.cache else None
+    rows = []
+    print(f"{'path':9s} {'seed':>4s} {'start':>5s} {'claimed':>7s} {'error m':>8s} {'meas.':>6s} {'>=2 dishes':>10s} "
+          f"{'metres':>7s}")
+    drives = {}
+    for path in args.paths.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            truth, world, dets = drive_detections(path, seed, cache, det)
+            drives[(path, seed)] = (truth, dets)
+            inc = OdometryModel().increments(truth, seed=seed + 1)
+            for k in range(args.starts):
+                start = int((k + 0.25) / args.starts * len(truth) * 0.8)
+                r = dict(path=path, seed=seed, start=start, **kidnap(truth, world, dets, inc, start))
+                rows.append(r)
+                print(f"{path:9s} {seed:4d} {start:5d} {'yes' if r['claimed'] else 'no':>7s} "
+                      f"{r.get('error_m', float('nan')):8.3f} {r['measurements']:6d} {r['measurements_seeing_2']:10d} "
+                      f"{r.get('metres', float('nan')):7.1f}", flush=True)
+    # against another building's map: never a claim
+    false_claims = 0
+    other = place_landmarks(robot_path("loop"), 10, seed=5)
+    for (path, seed), (truth, dets) in drives.items():
+        inc = OdometryModel().increments(truth, seed=seed + 1)
+        for k in range(args.starts):
+            start = int((k + 0.25) / args.starts * len(truth) * 0.8)
+            false_claims += kidnap(truth, other, dets, inc, start)["claimed"]
+    claimed = [r for r in rows if r["claimed"]]
+    within = [r for r in claimed if r["error_m"] <= 0.3]
+    target = [r for r in within if r["measurements_seeing_2"] <= 10]
+    summary = dict(kidnappings=len(rows), claimed=len(claimed), within_0_3_m=len(within),
+                   within_0_3_m_after_at_most_10_seeing_2=len(target), false_claims_other_map=false_claims,
+                   median_error_m=float(np.median([r["error_m"] for r in claimed])) if claimed else None,
+                   median_measurements_seeing_2=float(np.median([r["measurements_seeing_2"] for r in claimed]))
+                   if claimed else None)
+    print(f"\n{summary}")
+    write_results(args.out, dict(version=__version__, rows=rows, summary=summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
