@@ -24,7 +24,7 @@ from _results import write_results
 
 from echomark import Detector, __version__
 from echomark.localize import OdometryModel, place_landmarks, robot_path
-from echomark.localize.measurements import Detection
+from echomark.localize.measurements import Detection, default_confusion
 from echomark.localize.relocalize import Relocalizer
 from echomark.localize.rendered import rendered_detections
 from echomark.schema import CLASS_NAMES
@@ -46,10 +46,10 @@ def _load(path: Path):
     return dets
 
 
-def drive_detections(path: str, seed: int, cache: Path | None, detector):
-    truth = robot_path(path)
+def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0):
+    truth = robot_path(path, length_m=length_m)
     world = place_landmarks(truth, 10, seed=seed)
-    f = None if cache is None else cache / f"{path}-{seed}.npz"
+    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m.npz"
     if f is not None and f.exists():
         return truth, world, _load(f)
     t0 = time.perf_counter()
@@ -61,8 +61,11 @@ def drive_detections(path: str, seed: int, cache: Path | None, detector):
     return truth, world, dets
 
 
-def kidnap(truth, world, dets, inc, start):
-    rl = Relocalizer(world)
+def kidnap(truth, world, dets, inc, start, class_mix: float = 0.0):
+    # class_mix: the confusion assumed, blended toward uniform (the rendered detector's real
+    # confusion is far broader than the default model's neighbours-only one)
+    conf = (1 - class_mix) * default_confusion() + class_mix * np.full((10, 10), 0.1)
+    rl = Relocalizer(world, confusion=conf)
     seen2 = 0
     for i in range(start, len(truth)):
         seen2 += len({d.class_name for d in dets[i]}) >= 2
@@ -82,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", type=int, default=6, help="kidnappings per drive, spread along it")
     ap.add_argument("--cache", default=None, help="folder for the rendered drives' detections")
     ap.add_argument("--length-m", type=float, default=89.0)
+    ap.add_argument("--class-mix", type=float, default=0.0,
+                    help="blend the assumed confusion toward uniform (0: the default model; 0.5: half uniform)")
     ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
     args = ap.parse_args(argv)
     det = Detector()
@@ -92,24 +97,24 @@ def main(argv=None) -> int:
     drives = {}
     for path in args.paths.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            truth, world, dets = drive_detections(path, seed, cache, det)
+            truth, world, dets = drive_detections(path, seed, cache, det, args.length_m)
             drives[(path, seed)] = (truth, dets)
             inc = OdometryModel().increments(truth, seed=seed + 1)
             for k in range(args.starts):
                 start = int((k + 0.25) / args.starts * len(truth) * 0.8)
-                r = dict(path=path, seed=seed, start=start, **kidnap(truth, world, dets, inc, start))
+                r = dict(path=path, seed=seed, start=start, **kidnap(truth, world, dets, inc, start, args.class_mix))
                 rows.append(r)
                 print(f"{path:9s} {seed:4d} {start:5d} {'yes' if r['claimed'] else 'no':>7s} "
                       f"{r.get('error_m', float('nan')):8.3f} {r['measurements']:6d} {r['measurements_seeing_2']:10d} "
                       f"{r.get('metres', float('nan')):7.1f}", flush=True)
     # against another building's map: never a claim
     false_claims = 0
-    other = place_landmarks(robot_path("loop"), 10, seed=5)
+    other = place_landmarks(robot_path("loop", length_m=args.length_m), 10, seed=5)
     for (path, seed), (truth, dets) in drives.items():
         inc = OdometryModel().increments(truth, seed=seed + 1)
         for k in range(args.starts):
             start = int((k + 0.25) / args.starts * len(truth) * 0.8)
-            false_claims += kidnap(truth, other, dets, inc, start)["claimed"]
+            false_claims += kidnap(truth, other, dets, inc, start, args.class_mix)["claimed"]
     claimed = [r for r in rows if r["claimed"]]
     within = [r for r in claimed if r["error_m"] <= 0.3]
     target = [r for r in within if r["measurements_seeing_2"] <= 10]
@@ -119,7 +124,7 @@ def main(argv=None) -> int:
                    median_measurements_seeing_2=float(np.median([r["measurements_seeing_2"] for r in claimed]))
                    if claimed else None)
     print(f"\n{summary}")
-    write_results(args.out, dict(version=__version__, rows=rows, summary=summary))
+    write_results(args.out, dict(version=__version__, class_mix=args.class_mix, rows=rows, summary=summary))
     return 0
 
 

@@ -57,3 +57,10 @@ def test_stream_benchmark_runs_and_reads_everything_back(tmp_path, capsys):
         assert row["all_read_back"] and row["frames"] == row["processed"] + row["dropped"] + row["failed"]
         assert row["latency_ms"]["count"] == row["processed"] and row["processed"] >= 1
     assert res["variants"]["2D"]["frames"] == 8
+
+
+def test_kidnapped_benchmark_runs(tmp_path, capsys):
+    out = tmp_path / "k.json"
+    assert _script("kidnapped").main(["--paths", "loop", "--starts", "1", "--length-m", "8", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["summary"]["kidnappings"] == 1 and len(res["rows"]) == 1
