@@ -46,10 +46,10 @@ def _load(path: Path):
     return dets
 
 
-def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0):
+def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0, model: str = "paper"):
     truth = robot_path(path, length_m=length_m)
     world = place_landmarks(truth, 10, seed=seed)
-    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m.npz"
+    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}.npz"
     if f is not None and f.exists():
         return truth, world, _load(f)
     t0 = time.perf_counter()
@@ -87,9 +87,10 @@ def main(argv=None) -> int:
     ap.add_argument("--length-m", type=float, default=89.0)
     ap.add_argument("--class-mix", type=float, default=0.0,
                     help="blend the assumed confusion toward uniform (0: the default model; 0.5: half uniform)")
+    ap.add_argument("--model", default=None, help="detector models (unset: the default bundle; e.g. robot)")
     ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
     args = ap.parse_args(argv)
-    det = Detector()
+    det = Detector(args.model)
     cache = Path(args.cache) if args.cache else None
     rows = []
     print(f"{'path':9s} {'seed':>4s} {'start':>5s} {'claimed':>7s} {'error m':>8s} {'meas.':>6s} {'>=2 dishes':>10s} "
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     drives = {}
     for path in args.paths.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            truth, world, dets = drive_detections(path, seed, cache, det, args.length_m)
+            truth, world, dets = drive_detections(path, seed, cache, det, args.length_m, args.model or "paper")
             drives[(path, seed)] = (truth, dets)
             inc = OdometryModel().increments(truth, seed=seed + 1)
             for k in range(args.starts):
@@ -124,7 +125,8 @@ def main(argv=None) -> int:
                    median_measurements_seeing_2=float(np.median([r["measurements_seeing_2"] for r in claimed]))
                    if claimed else None)
     print(f"\n{summary}")
-    write_results(args.out, dict(version=__version__, class_mix=args.class_mix, rows=rows, summary=summary))
+    write_results(args.out, dict(version=__version__, model=args.model or "paper", class_mix=args.class_mix, rows=rows,
+                                 summary=summary))
     return 0
 
 

@@ -73,9 +73,10 @@ def test_flipped_byte_in_header_or_footer_loses_the_frame_in_the_index_or_words_
     out = parser.feed(b"".join(frames))
     if lost:  # header (bytes 0-3) or footer (the last 4)
         assert [f.index for f in out] == [0, 2, 3] and parser.stats.missing_frames == 1
-    elif where < 8:  # the index: received, its index damaged, nothing counted missing
+    elif where < 8:  # the index: received, its index damaged, nothing counted missing, the next frame says so
         assert len(out) == 4 and out[1].index != 1
         assert parser.stats.missing_frames == 0 and parser.stats.damaged_indices == 1
+        assert [f.previous_index_damaged for f in out] == [False, False, True, False]
     else:  # inside the words: received with the damage (a frame has no checksum)
         assert [f.index for f in out] == [0, 1, 2, 3]
         assert out[1].words.tobytes() == bytes(frames[1][8:-4])

@@ -61,11 +61,14 @@ class FramingStats:
 
 @dataclass(frozen=True)
 class Frame:
-    """One frame: its index, its words (``uint32``), the frames missing just before it."""
+    """One frame: its index, its words (``uint32``), the frames missing just before it, and whether
+    the frame before it turned out to have a damaged index (its index and gap were wrong; the
+    counts have been corrected)."""
 
     index: int
     words: np.ndarray
     missing_before: int = 0
+    previous_index_damaged: bool = False
 
 
 def check_frame_words(frame_words) -> int:
@@ -168,7 +171,9 @@ class FrameParser:
             index = int.from_bytes(buf[pos + 4:pos + 8], "little")
             words = np.frombuffer(buf, "<u4", count=self.frame_words, offset=pos + 8).copy()  # one copy
             self._skipping = False
-            out.append(Frame(index, words, self._account(index)))
+            damaged_before = self.stats.damaged_indices
+            missing = self._account(index)
+            out.append(Frame(index, words, missing, self.stats.damaged_indices != damaged_before))
             self.stats.frames += 1
             pos += fb
         del buf[:pos]

@@ -18,11 +18,12 @@ from ..sensor.recording import Recording
 from .runner import StreamStats, run_stream
 
 
-def frame_record(*, index, stamp_s, missing_before, latency_ms, landmarks, n_candidates) -> dict:
+def frame_record(*, index, stamp_s, missing_before, latency_ms, landmarks, n_candidates,
+                 previous_index_damaged: bool = False) -> dict:
     """The JSON line of a processed frame."""
     return {"type": "frame", "index": int(index), "timestamp_s": stamp_s, "missing_before": int(missing_before),
-            "latency_ms": round(latency_ms, 3), "n_candidates": int(n_candidates),
-            "landmarks": [lm.to_dict() for lm in landmarks]}
+            "previous_index_damaged": bool(previous_index_damaged), "latency_ms": round(latency_ms, 3),
+            "n_candidates": int(n_candidates), "landmarks": [lm.to_dict() for lm in landmarks]}
 
 
 class LiveDetector:
@@ -92,7 +93,8 @@ class LiveDetector:
             return False
         self.last_landmarks = found
         self._emit(frame_record(index=item.index, stamp_s=item.stamp_s, missing_before=item.missing_before,
-                                latency_ms=latency_ms, landmarks=found, n_candidates=len(res.echoes)))
+                                latency_ms=latency_ms, landmarks=found, n_candidates=len(res.echoes),
+                                previous_index_damaged=item.previous_index_damaged))
         if self.text_out is not None and self.json_out is None:
             names = ", ".join(f"{lm.class_name} {lm.range_m:.2f} m {lm.azimuth_deg:+.0f} deg" for lm in found
                               if not lm.low_confidence) or "no landmark"

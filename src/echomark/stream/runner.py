@@ -39,6 +39,7 @@ class FrameArrival:
     arrived_s: float
     words: np.ndarray
     missing_before: int = 0
+    previous_index_damaged: bool = False
 
 
 class LatencyHistogram:
@@ -176,7 +177,7 @@ class FrameReader(threading.Thread):
                 return "the source closed"
             stamp, arrived = time.time(), time.monotonic()
             for f in self.parser.feed(data):
-                self._put(FrameArrival(f.index, stamp, arrived, f.words, f.missing_before))
+                self._put(FrameArrival(f.index, stamp, arrived, f.words, f.missing_before, f.previous_index_damaged))
                 if self.max_frames is not None and self.received >= self.max_frames:
                     self.ended_because = f"{self.max_frames} frames received"
                     self._halt.set()
@@ -199,7 +200,8 @@ class FrameReader(threading.Thread):
                 old = self._queue.popleft()
                 self.dropped += 1
                 self._notices.append(("dropped", FrameArrival(old.index, old.stamp_s, old.arrived_s,
-                                                              np.empty(0, np.uint32), old.missing_before)))
+                                                              np.empty(0, np.uint32), old.missing_before,
+                                                              old.previous_index_damaged)))
             self._queue.append(arrival)
             self.received += 1
             self._cond.notify_all()
