@@ -454,3 +454,14 @@ def test_ctrl_c_or_sigterm_closes_the_log_cleanly(small_pool, tmp_path, sig):
     assert summary["type"] == "summary" and summary["ended_because"] == "interrupted"
     frames = list(read_raw_frames(log))  # the log was finished: its summary is there, every frame reads back
     assert len(frames) == summary["received"] >= 5
+
+
+def test_drop_policy_waits_for_files_and_drops_for_live_sources(tmp_path):
+    from echomark.stream.runner import default_drop_policy
+
+    (tmp_path / "f.bin").write_bytes(_frame(0))
+    os.mkfifo(tmp_path / "fifo")
+    assert default_drop_policy(open_source(str(tmp_path / "f.bin"))) == "none"
+    assert default_drop_policy(open_source(str(tmp_path / "fifo"))) == "oldest"
+    assert default_drop_policy(open_source("-")) == "oldest"
+    assert default_drop_policy(open_source("tcp://127.0.0.1:5000")) == "oldest"

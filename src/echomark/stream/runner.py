@@ -234,8 +234,9 @@ class FrameReader(threading.Thread):
 
 
 def default_drop_policy(source: Source) -> str:
-    """``"none"`` for a regular file (it waits), ``"oldest"`` for everything live."""
-    return "none" if source.kind == "file" and getattr(source, "path", None) is not None else "oldest"
+    """``"none"`` for a regular file (it waits), ``"oldest"`` for everything live (sockets, serial
+    ports, standard input, FIFOs)."""
+    return "none" if source.kind == "file" and not getattr(source, "live", True) else "oldest"
 
 
 def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | None = None, queue_frames: int = 2,

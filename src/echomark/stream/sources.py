@@ -124,9 +124,11 @@ class SerialSource(Source):
 class FileSource(Source):
     kind = "file"
 
-    def __init__(self, spec: str, path: Path | None):
+    def __init__(self, spec: str, path: Path | None, *, live: bool = False):
         super().__init__(spec)
         self.path = path
+        #: standard input and FIFOs are fed by a live sender; a regular file is not
+        self.live = live or path is None
         self._fh = None
 
     def open(self) -> None:
@@ -182,4 +184,4 @@ def open_source(spec: str, *, baud: int = 12_000_000) -> Source:
     if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
         raise InputError("not a file, a FIFO or a character device", "give a file of frames, or a serial device",
                          spec)
-    return FileSource(spec, path)
+    return FileSource(spec, path, live=stat.S_ISFIFO(mode))
