@@ -156,22 +156,38 @@ def detections_message(landmarks, *, stamp_s: float, frame_id: str = SENSOR_FRAM
     return {"header": head, "detections": detections}
 
 
+def echo_positions(echoes) -> np.ndarray:
+    """The echo candidates' positions (n, 3) in metres, sensor frame."""
+    from ..dsp.grids import unit_vectors
+
+    if not len(echoes):
+        return np.zeros((0, 3))
+    r = np.array([e.range_m for e in echoes])
+    return unit_vectors(np.array([e.azimuth_deg for e in echoes]), np.array([e.elevation_deg for e in echoes])) * r[:, None]
+
+
+def energyscape_uint8(result, *, smoothed: bool = False) -> np.ndarray:
+    """The energyscape as an image (ranges, directions) of dB above the noise floor, 0 to
+    :data:`UINT8_RANGE_DB` dB onto 0..255."""
+    image = result.smoothed if smoothed else result.energyscape
+    floor = max(float(result.noise_floor), 1e-30)
+    db = 10.0 * np.log10(np.maximum(np.ascontiguousarray(image.T), 1e-30) / floor)
+    return np.clip(np.round(db * (255.0 / UINT8_RANGE_DB)), 0, 255).astype(np.uint8)
+
+
 def echoes_message(echoes, *, stamp_s: float, frame_id: str = SENSOR_FRAME) -> dict:
     """``sensor_msgs/msg/PointCloud2`` of the echo candidates: one point per echo.
 
     Fields (float32): x, y, z (the echo's position in metres), range_m, azimuth_deg,
     elevation_deg, snr_db and strength (the smoothed envelope at the peak).
     """
-    from ..dsp.grids import unit_vectors
-
     n = len(echoes)
     pts = np.zeros((n, len(ECHO_FIELDS)), "<f4")
     if n:
-        r = np.array([e.range_m for e in echoes])
-        az = np.array([e.azimuth_deg for e in echoes])
-        el = np.array([e.elevation_deg for e in echoes])
-        pts[:, :3] = unit_vectors(az, el) * r[:, None]
-        pts[:, 3], pts[:, 4], pts[:, 5] = r, az, el
+        pts[:, :3] = echo_positions(echoes)
+        pts[:, 3] = [e.range_m for e in echoes]
+        pts[:, 4] = [e.azimuth_deg for e in echoes]
+        pts[:, 5] = [e.elevation_deg for e in echoes]
         pts[:, 6] = [e.snr_db for e in echoes]
         pts[:, 7] = [e.strength for e in echoes]
     step = 4 * len(ECHO_FIELDS)
@@ -193,14 +209,11 @@ def energyscape_message(result, *, stamp_s: float, encoding: str = "float32", sm
     if encoding not in IMAGE_DTYPES:
         raise InputError(f"image encoding {encoding!r} is not one of {sorted(IMAGE_DTYPES)}",
                          "use --image-encoding float32 or uint8")
-    image = result.smoothed if smoothed else result.energyscape
-    img = np.ascontiguousarray(image.T)  # (ranges, beams): range-major, beams fastest
-    if encoding == "float32":
-        data = img.astype("<f4").tobytes()
+    if encoding == "float32":  # (ranges, beams): range-major, beams fastest
+        image = result.smoothed if smoothed else result.energyscape
+        data = np.ascontiguousarray(image.T).astype("<f4").tobytes()
     else:
-        floor = max(float(result.noise_floor), 1e-30)
-        db = 10.0 * np.log10(np.maximum(img, 1e-30) / floor)
-        data = np.clip(np.round(db * (255.0 / UINT8_RANGE_DB)), 0, 255).astype(np.uint8).tobytes()
+        data = energyscape_uint8(result, smoothed=smoothed).tobytes()
     call = result.frontend.call
     u = result.directions.unit  # ertis (forward, left, up) -> ertis_sonar (up, right, forward)
     beams = [{"x": float(a), "y": float(-b), "z": float(c)} for c, b, a in u]

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from ..ros2.messages import UINT8_RANGE_DB
+from ..ros2.messages import echo_positions, energyscape_uint8
 
 
 def _rerun():
@@ -60,17 +60,10 @@ class RerunView:
         rr.set_time("frame", sequence=int(arrival.index), recording=rec)
         rr.set_time("time", timestamp=float(arrival.stamp_s), recording=rec)
         if self.image_every and self.frames % self.image_every == 0:
-            floor = max(float(res.noise_floor), 1e-30)
-            db = 10.0 * np.log10(np.maximum(res.energyscape.T, 1e-30) / floor)
-            rr.log("energyscape", rr.Image(np.clip(db * (255.0 / UINT8_RANGE_DB), 0, 255).astype(np.uint8)),
-                   recording=rec)
+            rr.log("energyscape", rr.Image(energyscape_uint8(res)), recording=rec)
         if res.echoes:
-            from ..dsp.grids import unit_vectors
-
-            r = np.array([e.range_m for e in res.echoes])
-            pts = unit_vectors(np.array([e.azimuth_deg for e in res.echoes]),
-                               np.array([e.elevation_deg for e in res.echoes])) * r[:, None]
-            rr.log("ertis/echoes", rr.Points3D(pts, radii=0.015, colors=[160, 160, 160]), recording=rec)
+            rr.log("ertis/echoes", rr.Points3D(echo_positions(res.echoes), radii=0.015, colors=[160, 160, 160]),
+                   recording=rec)
         else:
             rr.log("ertis/echoes", rr.Clear(recursive=False), recording=rec)
         if found:
