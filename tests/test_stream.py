@@ -158,7 +158,7 @@ def test_serial_source_reads_frames_through_pyserial():
     src.open()
     try:
         # a loop-back port: what is written is read (its buffer is small: write from another thread)
-        threading.Thread(target=src._port.write, args=(_frame(0) + _frame(1),), daemon=True).start()
+        threading.Thread(target=src._handle.write, args=(_frame(0) + _frame(1),), daemon=True).start()
         parser, out, t0 = FrameParser(frame_words=SMALL), [], time.monotonic()
         while len(out) < 2 and time.monotonic() - t0 < 5:
             data = src.read()

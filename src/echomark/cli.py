@@ -527,7 +527,7 @@ def cmd_stream(args) -> int:
     def terminate(signum, frame):  # a service manager's stop: end like Ctrl-C, closing the log
         raise KeyboardInterrupt
 
-    if threading_is_main():
+    if _on_main_thread():
         signal.signal(signal.SIGTERM, terminate)
     try:
         live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
@@ -543,7 +543,7 @@ def cmd_stream(args) -> int:
             log.close()
         if view is not None:
             view.close()
-        if threading_is_main():
+        if _on_main_thread():
             signal.signal(signal.SIGTERM, previous)
     s = live.summary
     lat = s["latency"]
@@ -557,7 +557,7 @@ def cmd_stream(args) -> int:
     return 130 if s["ended_because"] == "interrupted" else 0
 
 
-def threading_is_main() -> bool:
+def _on_main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
@@ -636,12 +636,12 @@ def _save_drive(args, truth, world):
     write_trajectory_csv(out / "truth.csv", t, np.stack([truth.x, truth.y, truth.yaw], 1))
     if args.drive_format == "mcap":
         from .ros2 import McapLog
-        from .simulate.sigma_delta import pcm_to_pdm
+        from .simulate.sigma_delta import clipped_pcm_to_pdm
 
         log = McapLog(out / "measurements.mcap", raw=True)
 
         def save(i, rec):
-            log.write_raw(pcm_to_pdm(np.clip(rec.signals, -0.7, 0.7)), index=i, stamp_s=DRIVE_EPOCH_S + rec.timestamp_s,
+            log.write_raw(clipped_pcm_to_pdm(rec.signals)[0], index=i, stamp_s=DRIVE_EPOCH_S + rec.timestamp_s,
                           temperature_c=rec.temperature_c)
         return save, log.close
     from .sensor.recording import save_recording

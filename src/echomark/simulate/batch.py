@@ -43,7 +43,7 @@ def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: 
                  config: SceneConfig = SceneConfig()) -> dict:
     """Render and write scene ``index``; returns its manifest entry."""
     from ..sensor.pdm_file import write_pdm_file
-    from .sigma_delta import pcm_to_pdm
+    from .sigma_delta import clipped_pcm_to_pdm
     from ..sensor.recording import save_recording
 
     out = Path(out_dir)
@@ -57,15 +57,14 @@ def simulate_one(out_dir: str, index: int, seed: int, fmt: str, empty_fraction: 
     if fmt == "h5":
         save_recording(path, rec)
     else:
-        x = rec.signals
-        if np.abs(x).max() > 0.7:  # the 1-bit modulator's stable range
-            x = np.clip(x, -0.7, 0.7)
+        words, clipped = clipped_pcm_to_pdm(rec.signals)
+        if clipped:
             rec.provenance["pdm_clipped"] = True
         side = path.with_suffix(".json")
         tmp = side.with_name(side.name + ".partial")
         tmp.write_text(json.dumps(rec.provenance))
         os.replace(tmp, side)
-        write_pdm_file(path, pcm_to_pdm(x))
+        write_pdm_file(path, words)
     return entry
 
 

@@ -64,6 +64,18 @@ def sigma_delta_modulate(x) -> np.ndarray:
     return _sdm2(np.ascontiguousarray(x), 2.0 * np.cos(2 * np.pi * SDM_ZERO_HZ / PDM_FS_HZ))
 
 
+#: the 1-bit modulator's stable range (full scale): louder peaks are clipped before encoding
+MODULATOR_LIMIT = 0.7
+
+
+def clipped_pcm_to_pdm(pcm) -> tuple[np.ndarray, bool]:
+    """:func:`pcm_to_pdm` of PCM at 450 kHz clipped to +/-:data:`MODULATOR_LIMIT` first (a
+    simulated direct burst can exceed it); returns ``(words, whether anything was clipped)``."""
+    x = np.asarray(pcm)
+    clipped = bool(np.abs(x).max(initial=0.0) > MODULATOR_LIMIT)
+    return pcm_to_pdm(np.clip(x, -MODULATOR_LIMIT, MODULATOR_LIMIT) if clipped else x), clipped
+
+
 def pcm_to_pdm(pcm, *, fs_hz: float = PCM_FS_HZ) -> np.ndarray:
     """PCM at 450 kHz (C, N) -> PDM words: interpolate by 10, then sigma-delta modulate.
 

@@ -12,7 +12,7 @@ import sys
 import time
 
 from ..errors import EchomarkError
-from ..sensor.pdm import PCM_FS_HZ, decode_pdm
+from ..sensor.pdm import DECIMATION, PCM_FS_HZ, decode_pdm
 from ..sensor.pdm_file import DEFAULT_WORDS
 from ..sensor.recording import Recording
 from .runner import StreamStats, run_stream
@@ -51,7 +51,6 @@ class LiveDetector:
         self.on_result = on_result
         self.temperature_c = temperature_c
         self.geometry = geometry or ertis_v3d1()
-        self.last_landmarks: list = []
 
     def _emit(self, record: dict) -> None:
         if self.json_out is not None:
@@ -91,7 +90,6 @@ class LiveDetector:
             if self.text_out is not None:
                 print(f"echomark: warning: frame {item.index}: {msg}", file=self.text_out)
             return False
-        self.last_landmarks = found
         self._emit(frame_record(index=item.index, stamp_s=item.stamp_s, missing_before=item.missing_before,
                                 latency_ms=latency_ms, landmarks=found, n_candidates=len(res.echoes),
                                 previous_index_damaged=item.previous_index_damaged))
@@ -111,7 +109,7 @@ class LiveDetector:
 
         words = np.random.default_rng(0).integers(0, 2**32, frame_words, dtype=np.uint64).astype(np.uint32)
         decode_pdm(words, n_channels=self.geometry.n_channels)
-        n_samples = frame_words // (DEFAULT_WORDS // 16384)
+        n_samples = frame_words // DECIMATION
         for k, n in enumerate((3, 12, 24)):  # candidate batches of several sizes
             rng = np.random.default_rng(k)
             pts = [PointReflector(float(rng.uniform(0.8, 4.5)), float(rng.uniform(-60, 60)), 0.0,
@@ -135,12 +133,13 @@ class LiveDetector:
         return stats
 
 
-def stream(source, *, detector=None, frame_words: int = DEFAULT_WORDS, json_out=sys.stdout, mcap_path=None,
+def stream(source, *, detector=None, frame_words: int = DEFAULT_WORDS, json_out=None, mcap_path=None,
            raw: bool = False, image_every: int = 0, image_encoding: str = "float32", **kw) -> dict:
     """Detect landmarks on a live source until it ends; returns the run's summary (a dict).
 
     A convenience over :class:`LiveDetector` for scripts: ``stream("tcp://127.0.0.1:5555",
-    mcap_path="out.mcap")``. The MCAP log is closed however the run ends.
+    mcap_path="out.mcap")``. JSON lines go to ``json_out`` (default: standard output at the
+    call). The MCAP log is closed however the run ends.
     """
     from ..detect import Detector
     from ..ros2 import McapLog
@@ -148,7 +147,7 @@ def stream(source, *, detector=None, frame_words: int = DEFAULT_WORDS, json_out=
     detector = detector or Detector()
     log = McapLog(mcap_path, raw=raw, image_every=image_every, image_encoding=image_encoding) if mcap_path else None
     try:
-        live = LiveDetector(detector, json_out=json_out, mcap=log)
+        live = LiveDetector(detector, json_out=sys.stdout if json_out is None else json_out, mcap=log)
         live.run(source, frame_words=frame_words, **kw)
     finally:
         if log is not None:

@@ -95,17 +95,21 @@ class FramePool:
                              "(it is written on the first run)", str(path)) from None
 
 
+def _check_pool_size(n_frames) -> None:
+    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= 10_000:
+        raise InputError(f"pool size {n_frames!r} is not a whole number within 1..10000", "e.g. --pool 8")
+
+
 def render_pool(n_frames: int = 8, *, seed: int = 0, scene: str = "paper", empty_fraction: float = 0.25,
                 progress: bool = False) -> FramePool:
     """Render ``n_frames`` random scenes (each with its own sensor) and encode them as PDM words."""
     from ..simulate.batch import scene_seed
     from ..simulate.scene import ROBOT_SCENE, SceneConfig, random_scene, render
-    from ..simulate.sigma_delta import pcm_to_pdm
+    from ..simulate.sigma_delta import clipped_pcm_to_pdm
 
     if scene not in SCENE_KINDS:
         raise InputError(f"scene kind {scene!r} is not one of {SCENE_KINDS}", "use --scene paper or robot")
-    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= 10_000:
-        raise InputError(f"pool size {n_frames!r} is not a whole number within 1..10000", "e.g. --pool 8")
+    _check_pool_size(n_frames)
     config = SceneConfig(**ROBOT_SCENE) if scene == "robot" else SceneConfig()
     rng = np.random.default_rng([int(seed), 0x5E5])
     words, truths = [], []
@@ -116,9 +120,7 @@ def render_pool(n_frames: int = 8, *, seed: int = 0, scene: str = "paper", empty
         it = tqdm(it, desc="rendering the frame pool", unit="frame")
     for k in it:
         sc = random_scene(scene_seed(seed, k), empty=bool(rng.random() < empty_fraction), config=config)
-        rec = render(sc)
-        x = np.clip(rec.signals, -0.7, 0.7)  # the 1-bit modulator's stable range
-        words.append(pcm_to_pdm(x))
+        words.append(clipped_pcm_to_pdm(render(sc).signals)[0])
         truths.append(sc.truth)
     return FramePool(np.stack(words).astype(np.uint32),
                      json.loads(json.dumps(truths, default=float)),
@@ -137,12 +139,11 @@ def render_path_pool(n_frames: int = 64, *, path: str = "figure8", seed: int = 0
     from ..localize import place_landmarks, robot_path
     from ..localize.rendered import building_scene, scene_at
     from ..simulate.scene import render, truth_landmarks
-    from ..simulate.sigma_delta import pcm_to_pdm
+    from ..simulate.sigma_delta import clipped_pcm_to_pdm
 
     if path not in PATH_KINDS:
         raise InputError(f"path {path!r} is not one of {PATH_KINDS}", "use --path figure8, loop or corridor")
-    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= 10_000:
-        raise InputError(f"pool size {n_frames!r} is not a whole number within 1..10000", "e.g. --pool 64")
+    _check_pool_size(n_frames)
     truth = robot_path(path, length_m=length_m, speed_m_s=speed_m_s, rate_hz=rate_hz or SENSOR_RATE_HZ)
     world = place_landmarks(truth, n_landmarks, seed=seed)
     building = building_scene(truth, world, seed=seed)
@@ -156,7 +157,7 @@ def render_path_pool(n_frames: int = 64, *, path: str = "figure8", seed: int = 0
     for i in it:
         pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))
         sc = scene_at(building, pose, sensor_height_m=0.5, seed=seed * 100003 + i)
-        words.append(pcm_to_pdm(np.clip(render(sc).signals, -0.7, 0.7)))
+        words.append(clipped_pcm_to_pdm(render(sc).signals)[0])
         truths.append(dict(pose=list(pose), t_s=float(truth.t_s[i]), landmarks=truth_landmarks(sc.truth)))
     return FramePool(np.stack(words).astype(np.uint32), json.loads(json.dumps(truths, default=float)),
                      dict(seed=int(seed), path=path, rate_hz=float(rate_hz), length_m=float(length_m),

@@ -37,6 +37,7 @@ class Source:
 
     def __init__(self, spec: str):
         self.spec = spec
+        self._handle = None  # the open socket, port or file
 
     def open(self) -> None:  # pragma: no cover - every source overrides it
         raise NotImplementedError
@@ -45,7 +46,9 @@ class Source:
         raise NotImplementedError
 
     def close(self) -> None:
-        pass
+        handle, self._handle = self._handle, None
+        if handle is not None:
+            handle.close()
 
     def __repr__(self):
         return f"{type(self).__name__}({self.spec!r})"
@@ -58,30 +61,22 @@ class TcpSource(Source):
     def __init__(self, spec: str, host: str, port: int, *, connect_timeout_s: float = 5.0):
         super().__init__(spec)
         self.host, self.port, self.connect_timeout_s = host, port, connect_timeout_s
-        self._sock = None
 
     def open(self) -> None:
         try:
-            self._sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+            self._handle = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
         except OSError as exc:
             raise ConnectionError(f"cannot connect to {self.spec}: {exc.strerror or exc}") from None
-        self._sock.settimeout(POLL_S)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self._handle.settimeout(POLL_S)
+        self._handle.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
 
     def read(self) -> bytes | None:
         try:
-            return self._sock.recv(CHUNK_BYTES)
+            return self._handle.recv(CHUNK_BYTES)
         except socket.timeout:
             return None
         except OSError as exc:  # reset by the peer: the connection has ended
             raise ConnectionError(f"{self.spec}: {exc.strerror or exc}") from None
-
-    def close(self) -> None:
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            finally:
-                self._sock = None
 
 
 class SerialSource(Source):
@@ -91,7 +86,6 @@ class SerialSource(Source):
     def __init__(self, spec: str, url: str, *, baud: int = 12_000_000):
         super().__init__(spec)
         self.url, self.baud = url, baud
-        self._port = None
 
     def open(self) -> None:
         try:
@@ -99,26 +93,18 @@ class SerialSource(Source):
         except ImportError:  # pragma: no cover - a core dependency
             raise InputError("reading a serial port needs pyserial", "pip install pyserial", self.spec) from None
         try:
-            self._port = serial.serial_for_url(self.url, baudrate=self.baud, timeout=POLL_S)
+            self._handle = serial.serial_for_url(self.url, baudrate=self.baud, timeout=POLL_S)
         except (serial.SerialException, ValueError) as exc:
             raise ConnectionError(f"cannot open {self.url}: {exc}") from None
 
     def read(self) -> bytes | None:
         import serial
 
-        try:
-            waiting = max(self._port.in_waiting, 1) if hasattr(self._port, "in_waiting") else 1
-            data = self._port.read(min(max(waiting, 4096), CHUNK_BYTES))
+        try:  # what has arrived (at least a byte, waiting up to POLL_S for it): never a frame's tail late
+            data = self._handle.read(max(1, min(self._handle.in_waiting, CHUNK_BYTES)))
         except (serial.SerialException, OSError) as exc:
             raise ConnectionError(f"{self.url}: {exc}") from None
         return data or None
-
-    def close(self) -> None:
-        if self._port is not None:
-            try:
-                self._port.close()
-            finally:
-                self._port = None
 
 
 class FileSource(Source):
@@ -129,27 +115,20 @@ class FileSource(Source):
         self.path = path
         #: standard input and FIFOs are fed by a live sender; a regular file is not
         self.live = live or path is None
-        self._fh = None
 
     def open(self) -> None:
-        if self.path is None:
-            self._fh = sys.stdin.buffer
+        if self.path is None:  # standard input: not ours to open or close
             return
         try:
-            self._fh = open(self.path, "rb", buffering=0)
+            self._handle = open(self.path, "rb", buffering=0)
         except OSError as exc:
             raise InputError(f"cannot read: {exc.strerror}", "check the path and its permissions", str(self.path)) \
                 from None
 
     def read(self) -> bytes:
         if self.path is None:  # stdin: whatever is there, without waiting for a whole chunk
-            return os.read(self._fh.fileno(), CHUNK_BYTES)
-        return self._fh.read(CHUNK_BYTES)
-
-    def close(self) -> None:
-        if self._fh is not None and self.path is not None:
-            self._fh.close()
-        self._fh = None
+            return os.read(sys.stdin.buffer.fileno(), CHUNK_BYTES)
+        return self._handle.read(CHUNK_BYTES)
 
 
 def open_source(spec: str, *, baud: int = 12_000_000) -> Source:
