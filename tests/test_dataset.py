@@ -174,7 +174,8 @@ def test_a_robot_dataset_labels_every_landmark_and_leaves_out_floor_ghosts(tmp_p
         rows = np.flatnonzero(d["scene"] == i)
         for r in rows:
             e = dict(range_m=d["range_m"][r], azimuth_deg=d["azimuth_deg"][r], elevation_deg=d["elevation_deg"][r])
-            assert not at_floor_ghost(e, s.truth)
+            # a dish row may lie near its own late echo from the dish's direction; no empty row is a ghost
+            assert d["label"][r] != 10 or not at_floor_ghost(e, s.truth)
             if d["label"][r] != 10:
                 assert any(same_place(e, t) and t["class_index"] == d["label"][r] for t in marks)
     assert GHOST_TOLERANCE == (0.15, 8.0)

@@ -112,6 +112,25 @@ def test_the_floor_makes_a_ghost_at_the_mirrored_elevation():
     assert found[True][0].snr_db > 20
 
 
+def test_the_floor_image_echoes_by_itself_at_its_own_distance():
+    """Two bounces (emitter -> floor -> dish -> floor -> microphones): the image's monostatic echo,
+    from the image (-42 deg) at its distance hypot(2, 1.8) = 2.69 m (plus the bowl's offset, as
+    the direct echo's). Weaker than the one-bounce echo from the image by a second reflection, by
+    the emitter's beam 42 deg down instead of 6 deg, and by the dish seen 42 deg off its axis
+    instead of 24 deg: 10-20 dB, not 0 (a missing path) and not 30 (a wrong factor)."""
+    quiet = SensorModel(gain_mismatch_db=0.0, delay_mismatch_s=0.0)
+    bowl = 2.062 - np.hypot(2.0, 0.2)  # the direct echo's offset, measured without the floor
+    res = FrontEnd(grid="3d:3000").process(render(_dish_over_floor(True), quiet))
+    near = lambda r, el: [e for e in res.echoes if abs(e.range_m - r) < 0.03 and abs(e.elevation_deg - el) < 3  # noqa: E731
+                          and abs(e.azimuth_deg) < 3]
+    image = near(np.hypot(2.0, 1.8) + bowl, -42.0)
+    one_bounce = near((np.hypot(2.0, 0.2) + np.hypot(2.0, 1.8)) / 2 + bowl, -42.0)
+    assert image and one_bounce
+    assert 10.0 < one_bounce[0].snr_db - image[0].snr_db < 20.0
+    quiet_res = FrontEnd(grid="3d:3000").process(render(_dish_over_floor(False), quiet))
+    assert not [e for e in quiet_res.echoes if abs(e.range_m - image[0].range_m) < 0.05 and e.elevation_deg < -30]
+
+
 def test_a_scene_renders_with_its_own_sensor():
     s = random_scene(7, config=ROBOT)
     model = s.sensor_model()
@@ -138,8 +157,11 @@ def test_the_floor_ghost_is_recognised_as_one():
     ghost = next(e for e in res.echoes if abs(e.range_m - 2.35) < 0.1 and e.elevation_deg < -35)
     second = next(e for e in res.echoes if abs(e.range_m - 2.35) < 0.1 and abs(e.elevation_deg + 5.7) < 4)
     others = [e for e in res.echoes[:10] if e not in (direct, ghost, second)]
-    flags = floor_ghosts([as_landmark(e) for e in [direct, ghost, second] + others])
-    assert flags[:3] == [False, True, True]
+    image = next(e for e in res.echoes if abs(e.range_m - 2.74) < 0.05 and e.elevation_deg < -35)
+    others = [e for e in others if e is not image]
+    flags = floor_ghosts([as_landmark(e) for e in [direct, ghost, second, image] + others])
+    assert flags[:4] == [False, True, True, True]
+    assert floor_ghosts([as_landmark(direct), as_landmark(image)]) == [False, True]  # by geometry alone
     assert floor_ghosts([as_landmark(ghost)]) == [False]  # alone it cannot be told by geometry
     assert floor_ghosts([as_landmark(ghost)], sensor_height_m=1.0) == [True]
     assert floor_ghosts([as_landmark(direct)], sensor_height_m=1.0) == [False]

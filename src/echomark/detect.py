@@ -336,11 +336,13 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
     A dish's echo also reaches the sensor over the floor, by two paths of the same length:
     emitter -> dish -> floor -> microphones arrives from the dish's mirror image under the floor
     (the dish's azimuth, a lower elevation); emitter -> floor -> dish -> microphones arrives from
-    the dish itself. Both come at half the sum of the direct and the image's distance. So a
-    detection B weaker than a detection A is a ghost of A when
+    the dish itself. Both come at half the sum of the direct and the image's distance. The image's
+    own echo (a bounce on both legs) comes from the image at the image's distance. So a detection B
+    weaker than a detection A is a ghost of A when
 
-    * it lies on A's azimuth below A, at the range A's floor image would give for the floor height
-      h that B's elevation implies (h free, or within ``height_tol_m`` of ``sensor_height_m``); or
+    * it lies on A's azimuth below A, at either range A's floor image would give for the floor
+      height h that B's elevation implies (h free, or within ``height_tol_m`` of
+      ``sensor_height_m``); or
     * it lies in A's direction at that floor range (known from A's mirrored ghost, or from
       ``sensor_height_m``).
 
@@ -382,10 +384,12 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
                 continue
             if sensor_height_m is not None and abs(h - sensor_height_m) > height_tol_m:
                 continue
-            r_floor = (ra + np.hypot(d, z_img)) / 2
-            if abs(r_floor - b.range_m) <= range_tol_m:
+            r_image = np.hypot(d, z_img)
+            r_floor = (ra + r_image) / 2
+            if min(abs(r_floor - b.range_m), abs(r_image - b.range_m)) <= range_tol_m:
                 ghost[i] = True
-                floor_range[k] = b.range_m
+                if abs(r_floor - b.range_m) <= range_tol_m:
+                    floor_range[k] = b.range_m
                 break
     for k, a in enumerate(found):
         if ghost[k]:

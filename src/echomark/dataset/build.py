@@ -197,12 +197,26 @@ def match_landmarks(echoes, truth: dict, *, range_m: float, angle_deg: float) ->
 GHOST_TOLERANCE = (0.15, 8.0)
 
 
+def floor_ghost_places(t: dict) -> list[dict]:
+    """Where one landmark's truth (:func:`~echomark.simulate.scene.landmark_truth`) puts its echoes
+    by way of the floor: one bounce from the image and from the dish itself (same range), two
+    bounces from the image (older truths lack that one)."""
+    if "ghost_range_m" not in t:
+        return []
+    image = dict(azimuth_deg=t["ghost_azimuth_deg"], elevation_deg=t["ghost_elevation_deg"])
+    out = [dict(range_m=t["ghost_range_m"], **image),
+           dict(range_m=t["ghost_range_m"], azimuth_deg=t["azimuth_deg"], elevation_deg=t["elevation_deg"])]
+    if "image_range_m" in t:
+        out.append(dict(range_m=t["image_range_m"], **image))
+    return out
+
+
 def at_floor_ghost(echo, truth: dict) -> bool:
-    """Whether an echo lies where one of the scene's landmarks shows its floor ghost."""
-    return any(same_place(echo, dict(range_m=t["ghost_range_m"], azimuth_deg=t["ghost_azimuth_deg"],
-                                      elevation_deg=t["ghost_elevation_deg"]),
-                          range_m=GHOST_TOLERANCE[0], angle_deg=GHOST_TOLERANCE[1])
-               for t in truth_landmarks(truth) if "ghost_range_m" in t)
+    """Whether an echo lies where one of the scene's landmarks is heard by way of the floor
+    (:func:`floor_ghost_places`): such an echo is the dish, at the wrong place, so it is neither a
+    landmark row nor an empty one."""
+    return any(same_place(echo, place, range_m=GHOST_TOLERANCE[0], angle_deg=GHOST_TOLERANCE[1])
+               for t in truth_landmarks(truth) for place in floor_ghost_places(t))
 
 
 def label_echoes(echoes, truth: dict, *, range_m: float, angle_deg: float) -> np.ndarray:

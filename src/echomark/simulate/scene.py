@@ -115,8 +115,8 @@ class Scene:
     #: the second to fourth landmark of a robot scene, each with its own "mount"
     more_landmarks: list = field(default_factory=list)
     sensor_roll_deg: float = 0.0
-    #: the landmarks' echoes also by way of the floor (emitter -> dish -> floor -> microphones and
-    #: back): the ghost at a mirrored elevation a robot must not map
+    #: the landmarks' echoes also by way of the floor (one bounce on either leg, and both): the
+    #: ghosts at a mirrored elevation a robot must not map, and a late echo from the dish itself
     floor_multipath: bool = False
     #: this scene's sensor: SensorModel fields that differ from the defaults (see :meth:`sensor_model`)
     sensor: dict = field(default_factory=dict)
@@ -482,9 +482,11 @@ def landmark_truth(scene: Scene, landmark: dict, mount: dict | None = None) -> d
     if scene.floor_multipath:  # where the dish's image in the floor appears (its ghost, see Scene)
         image = np.asarray(landmark["position_m"], dtype=np.float64) * np.array([1.0, 1.0, -1.0])
         ghost = R.T @ (image - np.asarray(scene.sensor_position_m))
+        # one bounce: (direct + image distance) / 2, from the image and from the dish; two: the image's
         out.update(ghost_range_m=float((rng + np.linalg.norm(ghost)) / 2),
                    ghost_azimuth_deg=float(np.rad2deg(np.arctan2(ghost[1], ghost[0]))),
-                   ghost_elevation_deg=float(np.rad2deg(np.arcsin(ghost[2] / np.linalg.norm(ghost)))))
+                   ghost_elevation_deg=float(np.rad2deg(np.arcsin(ghost[2] / np.linalg.norm(ghost)))),
+                   image_range_m=float(np.linalg.norm(ghost)))
     return out
 
 
@@ -686,18 +688,26 @@ class SceneRenderer:
             self.add_point(P, lambda P: table(self.freqs, self.axis_angle(P, axis)))
 
     def add_landmark_via_floor(self, lm: dict) -> None:
-        """The dish's echo by way of the floor (z = 0, the scene's wall reflection coefficient):
-        emitter -> dish -> floor -> microphones, which arrives from below, and emitter -> floor ->
-        dish -> microphones, which arrives from the dish. Each is a bistatic echo; the dish's
-        monostatic table is read at the bisector of its incoming and outgoing directions (the
-        bistatic-equivalence approximation of physical optics)."""
+        """The dish's echoes by way of the floor (z = 0, the scene's wall reflection coefficient
+        per bounce), the image-source solution for a dish over a reflecting plane:
+
+        * emitter -> dish -> floor -> microphones: arrives from the dish's image under the floor;
+        * emitter -> floor -> dish -> microphones: arrives from the dish itself, as late as the first;
+        * emitter -> floor -> dish -> floor -> microphones: the image's own monostatic echo, from
+          the image, at the image's distance (two bounces).
+
+        The two one-bounce echoes are bistatic; the dish's monostatic table is read at the bisector
+        of their incoming and outgoing directions (the bistatic-equivalence approximation of
+        physical optics)."""
         table = dish_table(Dish.paper(lm["radius_mm"]))
         scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
         axis, P = np.asarray(lm["axis"]), np.asarray(lm["position_m"])
         mirror = np.array([1.0, 1.0, -1.0])
         centre = self.sensor_m
-        for src, rcv_mics, rcv_centre, arrival in ((self.emitter, self.mics * mirror, centre * mirror, P * mirror - centre),
-                                                   (self.emitter * mirror, self.mics, centre, P - centre)):
+        image_emitter, image_mics, image_centre = self.emitter * mirror, self.mics * mirror, centre * mirror
+        for src, rcv_mics, rcv_centre, bounces in ((self.emitter, image_mics, image_centre, 1),
+                                                   (image_emitter, self.mics, centre, 1),
+                                                   (image_emitter, image_mics, image_centre, 2)):
             d_in = np.linalg.norm(P - src)
             d_m = np.linalg.norm(rcv_mics - P, axis=1)
             if (d_in + d_m.min()) / self.c > self.t_max:
@@ -705,9 +715,11 @@ class SceneRenderer:
             v = (src - P) / d_in + (rcv_centre - P) / np.linalg.norm(rcv_centre - P)
             aspect = float(np.rad2deg(np.arccos(np.clip(v / np.linalg.norm(v) @ axis, -1, 1))))
             f = scale * table(self.freqs * scale, aspect, range_m=float(np.linalg.norm(P - centre)))
-            # the emitter's beam toward the first leg: the dish, or (second path) the floor point on the way
-            first_leg = P - src if src is self.emitter else (P * mirror - self.emitter)
-            F = (self.scene.wall_reflection * f * self.emitter_directivity(first_leg)
+            # the beams seen from the real array: the emitter toward the first leg (the dish, or
+            # the floor point on the way, i.e. the dish's image), the microphones toward the last
+            first_leg = P - self.emitter if src is self.emitter else P * mirror - self.emitter
+            arrival = P * mirror - centre if rcv_centre is image_centre else P - centre
+            F = (self.scene.wall_reflection ** bounces * f * self.emitter_directivity(first_leg)
                  * self.mic_directivity(arrival) * np.exp(-self.alpha_np * (d_in + d_m.mean())))
             self.paths.add(F, 1.0 / (d_in * d_m), (d_in + d_m) / self.c)
 
