@@ -223,3 +223,63 @@ def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(data, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, err_msg=k)
     losses = lambda run: [r.split(",")[1:3] for r in (tmp_path / run / "log.csv").read_text().splitlines()[1:]]  # noqa: E731
     assert losses("whole") == losses("cut")  # the same training and validation losses, epoch by epoch
+
+
+def test_a_context_model_takes_each_echos_direction_range_and_snr(data, tmp_path, capsys):
+    """``--context``: the network's second input is wired through training, ONNX, evaluation,
+    calibration and the detector, and it is used (other directions give other logits)."""
+    import onnxruntime as ort
+
+    from echomark.detect import Detector
+    from echomark.errors import InputError
+    from echomark.features import CONTEXT_FEATURES, context_of_rows
+    from echomark.simulate import random_scene, render
+
+    runs = {}
+    for task in ("classify", "orient"):
+        runs[task] = tmp_path / task
+        assert main(["train", "--data", str(data), "--task", task, "--out", str(runs[task]), "--epochs", "3",
+                     "--batch-size", "16", "--channels", "4,8,8", "--hidden", "16", "--context", "--quiet"]) == 0
+    model, cfg = load_model(runs["classify"])
+    assert cfg["context"] == list(CONTEXT_FEATURES) and model.n_context == len(CONTEXT_FEATURES)
+    te = load_dataset(data, split=2)
+    x, c = te["cochleograms"][:6], context_of_rows(te)[:6]
+    assert c.shape == (6, 4) and np.allclose(c[:, 2], te["range_m"][:6] / 5.0)
+    with torch.no_grad():
+        logits = model(torch.from_numpy(x), torch.from_numpy(c)).numpy()
+        turned = c.copy()
+        turned[:, 0] = np.sin(np.deg2rad(50.0))  # the same echoes from 50 deg azimuth
+        other = model(torch.from_numpy(x), torch.from_numpy(turned)).numpy()
+    assert np.abs(logits - other).max() > 1e-3
+    sess = ort.InferenceSession(str(runs["classify"] / "model.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["cochleogram", "context"]
+    assert np.allclose(sess.run(None, {"cochleogram": x, "context": c})[0], logits, atol=1e-4)
+    onnx = OnnxModel(runs["classify"])
+    assert onnx.context == CONTEXT_FEATURES
+    assert np.allclose(onnx.predict_rows(te)["logits"][:6], logits, atol=1e-4)
+    with pytest.raises(InputError, match="context"):
+        onnx.run(x)  # a context model without its context
+    with pytest.raises(InputError, match="shape"):
+        onnx.run(x, c[:5])
+    rep_dir = tmp_path / "rep"
+    assert main(["evaluate", "--data", str(data), "--model", str(runs["classify"]), "--out", str(rep_dir)]) == 0
+    rep = json.loads((rep_dir / "report.json").read_text())
+    pred = (onnx.predict_rows(te)["logits"] + onnx.offsets).argmax(1)
+    assert rep["accuracy"] == pytest.approx(np.mean(pred == te["label"]), abs=1e-12)
+    assert main(["calibrate", "--data", str(data), "--model", str(runs["classify"])]) == 0
+    det = Detector(runs["classify"], orient_model=runs["orient"], min_confidence=0.0)
+    scene = random_scene(4)
+    res, found, extra = det.analyse(render(scene))
+    assert len(extra["echoes"]) > 5 and extra["probabilities"].shape == (len(extra["echoes"]), N_CLASSES)
+    assert all(lm.orientation_deg is not None for lm in found)
+    # a config that claims a context its ONNX graph does not take is refused
+    cfg_path = runs["orient"] / "config.json"
+    bad = json.loads(cfg_path.read_text())
+    bad["context"] = None
+    cfg_path.write_text(json.dumps(bad))
+    with pytest.raises(InputError, match="inputs"):
+        OnnxModel(runs["orient"])
+    bad["context"] = ["sin_azimuth"]
+    cfg_path.write_text(json.dumps(bad))
+    with pytest.raises(InputError, match="context features"):
+        OnnxModel(runs["orient"])

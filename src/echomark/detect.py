@@ -28,6 +28,7 @@ import numpy as np
 
 from ._threads import tune_openmp_spin
 from .errors import InputError
+from .features.context import context_of_echoes
 from .frontend import FrontEnd, FrontEndResult
 from .inference import ONNX_THREADS, OnnxModel, bundled_model_dir
 from .schema import EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M, N_CLASSES, radius_mm, same_rate
@@ -267,14 +268,16 @@ class Detector:
             return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
-        out = self.classifier.run(x)
+        ctx = context_of_echoes(echoes) if self.classifier.context or (self.orienter and self.orienter.context) else None
+        out = self.classifier.run(x, None if self.classifier.context is None else ctx)
         prob = self.classifier.probabilities(out["logits"])
         cls = prob.argmax(axis=1)
         hits = np.flatnonzero(cls != EMPTY)
         orient = None
         if hits.size:
             if self.orienter is not None:
-                orient = self.orienter.run(x[hits])["orientation"] * self.orienter.orientation_scale_deg
+                orient = self.orienter.run(x[hits], None if self.orienter.context is None else ctx[hits]
+                                           )["orientation"] * self.orienter.orientation_scale_deg
             elif "orientation" in out:
                 orient = out["orientation"][hits] * self.classifier.orientation_scale_deg
         lap("cnn")

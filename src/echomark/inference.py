@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .features.context import CONTEXT_FEATURES
 from .schema import CLASS_NAMES, ORIENTATION_SCALE_DEG, TASKS, check_class_names
 
 #: ONNX Runtime intra-op threads per session
@@ -125,6 +126,9 @@ class OnnxModel:
     orientation_target : "signed" or "unsigned" (models with an orientation output), else None
     fs_hz : float
         The sample rate of the cochleograms the model was trained on.
+    context : tuple of str, or None
+        The context features the model takes beside each cochleogram
+        (:data:`echomark.features.context.CONTEXT_FEATURES`), None for a cochleogram-only model.
     """
 
     def __init__(self, run_dir, *, threads: int = ONNX_THREADS, parallel: int = 1):
@@ -173,6 +177,11 @@ class OnnxModel:
             raise InputError(f"fs_hz {fs!r} in config.json is not a sample rate in Hz",
                              "restore the value written by `echomark train` (450000)", src)
         self.fs_hz = float(fs)
+        ctx = cfg.get("context")
+        if ctx is not None and (not isinstance(ctx, list) or tuple(ctx) != CONTEXT_FEATURES):
+            raise InputError(f"context {ctx!r} in config.json is not this version's context features",
+                             f"use a model trained with {list(CONTEXT_FEATURES)}, or retrain it with this version", src)
+        self.context = None if ctx is None else CONTEXT_FEATURES
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
@@ -184,41 +193,69 @@ class OnnxModel:
             raise InputError(f"model.onnx cannot be loaded ({str(exc).splitlines()[0][:200]})",
                              "re-export it with `echomark train` (it resumes and exports)", str(onnx_path)) from None
         self.outputs = [o.name for o in self.session.get_outputs()]
+        inputs = [i.name for i in self.session.get_inputs()]
+        if inputs != (["cochleogram", "context"] if self.context else ["cochleogram"]):
+            raise InputError(f"model.onnx takes inputs {inputs}, its config.json says context = {ctx!r}",
+                             "the config.json and model.onnx are from different runs", str(run))
         expected = {"classify": {"logits"}, "orient": {"orientation"}, "multitask": {"logits", "orientation"}}[self.task]
         if set(self.outputs) != expected:
             raise InputError(f"model.onnx has outputs {self.outputs}, a {self.task} model has {sorted(expected)}",
                              "the config.json and model.onnx are from different runs", str(run))
         self.parallel = max(1, int(parallel))
 
-    def run(self, cochleograms: np.ndarray) -> dict:
-        """The raw outputs (``logits`` (N, K), ``orientation`` (N,) in units of the scale) of one batch."""
+    def _feeds(self, cochleograms, context) -> dict:
         x = np.ascontiguousarray(cochleograms, dtype=np.float32)
         if x.ndim != 3 or x.shape[1:] != (40, 106):
             raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}",
                              "make them with FrontEndResult.cochleograms")
-        parts = min(self.parallel, len(x) // MIN_SPLIT)
+        if self.context is None:
+            return {"cochleogram": x}
+        if context is None:
+            raise InputError("this model takes each echo's context (direction, range, SNR) too",
+                             "pass context=echomark.features.context_of_echoes(echoes)", str(self.path))
+        c = np.ascontiguousarray(context, dtype=np.float32)
+        if c.shape != (len(x), len(self.context)):
+            raise InputError(f"context must have shape ({len(x)}, {len(self.context)}), got {c.shape}",
+                             "one row of echomark.features.echo_context per cochleogram", str(self.path))
+        return {"cochleogram": x, "context": c}
+
+    def run(self, cochleograms: np.ndarray, context: np.ndarray | None = None) -> dict:
+        """The raw outputs (``logits`` (N, K), ``orientation`` (N,) in units of the scale) of one
+        batch; ``context`` (N, len(:attr:`context`)) for a context model."""
+        feeds = self._feeds(cochleograms, context)
+        n = len(feeds["cochleogram"])
+        parts = min(self.parallel, n // MIN_SPLIT)
         if parts < 2:
-            return dict(zip(self.outputs, self.session.run(None, {"cochleogram": x})))
-        chunks = np.array_split(x, parts)
+            return dict(zip(self.outputs, self.session.run(None, feeds)))
+        cuts = np.array_split(np.arange(n), parts)
+        chunks = [{k: v[c[0]:c[-1] + 1] for k, v in feeds.items()} for c in cuts]
         pool = _pool(parts - 1)
-        futures = [pool.submit(self.session.run, None, {"cochleogram": c}) for c in chunks[1:]]
-        results = [self.session.run(None, {"cochleogram": chunks[0]})] + [f.result() for f in futures]
+        futures = [pool.submit(self.session.run, None, c) for c in chunks[1:]]
+        results = [self.session.run(None, chunks[0])] + [f.result() for f in futures]
         return {name: np.concatenate([r[k] for r in results]) for k, name in enumerate(self.outputs)}
 
     __call__ = run
 
-    def predict(self, cochleograms: np.ndarray, *, batch: int = 512) -> dict:
+    def predict(self, cochleograms: np.ndarray, *, context: np.ndarray | None = None, batch: int = 512) -> dict:
         """Outputs of any number of cochleograms, in batches: ``logits`` (N, K) and/or
         ``orientation_deg`` (N,) (the regression times the orientation scale)."""
         x = np.ascontiguousarray(cochleograms, dtype=np.float32)
         outs: dict[str, list] = {n: [] for n in self.outputs}
         for b in range(0, max(len(x), 1), batch):
-            for n, v in self.run(x[b:b + batch]).items():
+            for n, v in self.run(x[b:b + batch], None if context is None else context[b:b + batch]).items():
                 outs[n].append(v)
         res = {n: np.concatenate(v) for n, v in outs.items()}
         if "orientation" in res:
             res["orientation_deg"] = res.pop("orientation").astype(np.float64) * self.orientation_scale_deg
         return res
+
+    def predict_rows(self, data: dict, *, batch: int = 512) -> dict:
+        """:meth:`predict` over a dataset's rows (:func:`echomark.dataset.load_dataset`): their
+        cochleograms, and for a context model their context from the rows' range, direction and SNR."""
+        from .features.context import context_of_rows
+
+        return self.predict(data["cochleograms"], context=None if self.context is None else context_of_rows(data),
+                            batch=batch)
 
     def probabilities(self, logits: np.ndarray, *, calibrated: bool = True) -> np.ndarray:
         """Class probabilities under the run's decision rule (offsets), temperature-scaled unless

@@ -143,7 +143,7 @@ def recalibrate(run_dir, data_path, *, prior_correction: str = "auto", split: in
     if list(d["class_names"]) != list(model.class_names):
         raise InputError(f"the dataset's classes {d['class_names']} are not the model's {list(model.class_names)}",
                          "calibrate on a dataset built with the model's classes", str(data_path))
-    z = model.predict(d["cochleograms"])["logits"].astype(np.float64)
+    z = model.predict_rows(d)["logits"].astype(np.float64)
     weights = cfg.get("class_weights")
     if weights is None:
         if prior_correction == "on":

@@ -2,6 +2,8 @@
 
 Input: cochleograms (B, 40, 106) in [0, 1]. ``task``: ``classify`` (11 logits: ten dishes and
 "empty"), ``orient`` (1 value: orientation / 60 deg) or ``multitask`` (one trunk, both heads).
+With ``context=N`` the network takes each echo's context too (B, N) (direction, range, SNR:
+:mod:`echomark.features.context`), through a small layer joined to the flattened trunk.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from ..schema import N_CLASSES, ORIENTATION_SCALE_DEG  # noqa: F401 (the scale d
 
 
 class LandmarkCNN(nn.Module):
-    def __init__(self, task: str = "classify", *, channels=(16, 32, 64), hidden: int = 128, dropout: float = 0.3):
+    def __init__(self, task: str = "classify", *, channels=(16, 32, 64), hidden: int = 128, dropout: float = 0.3,
+                 context: int = 0, context_hidden: int = 32):
         super().__init__()
         if task not in ("classify", "orient", "multitask"):
             raise InputError(f"task must be classify, orient or multitask, got {task!r}", "e.g. task=\"classify\"")
@@ -25,12 +28,22 @@ class LandmarkCNN(nn.Module):
             c_in = c
         self.trunk = nn.Sequential(*layers, nn.Flatten())
         n_flat = channels[-1] * (40 // 8) * (106 // 8)
+        self.n_context = int(context)
+        self.context_net = None
+        if self.n_context:
+            self.context_net = nn.Sequential(nn.Linear(self.n_context, context_hidden), nn.ReLU(inplace=True))
+            n_flat += context_hidden
         self.fc = nn.Sequential(nn.Linear(n_flat, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.class_head = nn.Linear(hidden, N_CLASSES) if task != "orient" else None
         self.orient_head = nn.Linear(hidden, 1) if task != "classify" else None
 
-    def forward(self, x: torch.Tensor):
-        h = self.fc(self.trunk(x.unsqueeze(1)))
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None):
+        h = self.trunk(x.unsqueeze(1))
+        if self.context_net is not None:
+            if context is None:
+                raise InputError("this network takes each echo's context too", "pass context=(B, n_context)")
+            h = torch.cat([h, self.context_net(context)], dim=1)
+        h = self.fc(h)
         if self.task == "classify":
             return self.class_head(h)
         if self.task == "orient":

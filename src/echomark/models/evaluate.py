@@ -20,10 +20,10 @@ from ..schema import EMPTY, ORIENTATION_SCALE_DEG
 from .calibrate import calibrated_probabilities, reliability
 
 
-def predict_onnx(run_dir, cochleograms: np.ndarray, *, batch: int = 512) -> dict:
-    """Run ``run_dir/model.onnx`` on cochleograms (N, 40, 106): dict with ``logits`` and/or
-    ``orientation_deg`` (see :meth:`echomark.inference.OnnxModel.predict`)."""
-    return OnnxModel(run_dir).predict(cochleograms, batch=batch)
+def predict_onnx(run_dir, cochleograms: np.ndarray, *, context: np.ndarray | None = None, batch: int = 512) -> dict:
+    """Run ``run_dir/model.onnx`` on cochleograms (N, 40, 106) (and their context, for a context
+    model): dict with ``logits`` and/or ``orientation_deg`` (see :meth:`echomark.inference.OnnxModel.predict`)."""
+    return OnnxModel(run_dir).predict(cochleograms, context=context, batch=batch)
 
 
 def _binned_accuracy(values, correct, edges):
@@ -45,7 +45,7 @@ def evaluate(run_dir, data_path, out_dir, *, split: int = 2) -> dict:
     if model.class_names is not None and list(names) != list(model.class_names):
         raise InputError(f"the dataset's classes {names} are not the model's {list(model.class_names)}",
                          "evaluate on a dataset built with the model's classes", str(data_path))
-    pred = model.predict(d["cochleograms"])
+    pred = model.predict_rows(d)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     y = d["label"].astype(int)

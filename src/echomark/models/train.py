@@ -27,6 +27,7 @@ from .._runs import atomic_path, atomic_write_text
 from .._version import __version__, code_version
 from ..dataset import load_dataset
 from ..errors import InputError
+from ..features.context import CONTEXT_FEATURES, N_CONTEXT, context_of_rows
 from ..schema import EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
 from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
@@ -66,6 +67,9 @@ class TrainConfig:
     ``channels``, ``hidden``: the widths of the three convolutional layers and of the hidden fully
     connected layer (the paper gives the layer structure, not the widths; inference cost grows
     with the square of the widths).
+    ``context``: the network also takes each echo's direction, range and SNR
+    (:mod:`echomark.features.context`), so that it need not learn the sensor's directivity from
+    the spectrum; ``config.json`` lists the features under ``context``.
     ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
     best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
     """
@@ -83,6 +87,7 @@ class TrainConfig:
     hidden: int = 128
     prior_correction: str = "auto"
     orientation_weight: float = 1.0
+    context: bool = False
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -103,6 +108,8 @@ class TrainConfig:
         if self.prior_correction not in PRIOR_CORRECTION:
             raise InputError(f"prior_correction must be one of {', '.join(PRIOR_CORRECTION)}, got {self.prior_correction!r}",
                              "e.g. --prior-correction auto")
+        if not isinstance(self.context, bool):
+            raise InputError(f"context must be true or false, got {self.context!r}", "e.g. --context")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}", "e.g. --precision auto")
         t = self.time_limit_s
@@ -121,8 +128,10 @@ class TrainConfig:
         return self.orientation
 
 
-def _arrays(data: dict, task: str, orientation: str = "signed"):
+def _arrays(data: dict, task: str, orientation: str = "signed", context: bool = False):
+    """Cochleograms, labels, orientation targets (/ 60 deg) and contexts (None without) of one split."""
     x = data["cochleograms"].astype(np.float32)
+    c = context_of_rows(data) if context else None
     y = data["label"].astype(np.int64)
     o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / ORIENTATION_SCALE_DEG, nan=0.0)
     if orientation == "unsigned":
@@ -130,7 +139,8 @@ def _arrays(data: dict, task: str, orientation: str = "signed"):
     if task == "orient":
         keep = y != EMPTY
         x, y, o = x[keep], y[keep], o[keep]
-    return x, y, o
+        c = None if c is None else c[keep]
+    return x, y, o, c
 
 
 def class_weights(labels: np.ndarray) -> np.ndarray:
@@ -220,8 +230,8 @@ class _Training:
         self.cfg, self.data_path, self.progress = cfg, data_path, progress
         self.use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported())
         tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
-        self.xt, self.yt, self.ot = _arrays(tr, cfg.task, cfg.orientation)
-        self.xv, self.yv, self.ov = _arrays(va, cfg.task, cfg.orientation)
+        self.xt, self.yt, self.ot, self.ct = _arrays(tr, cfg.task, cfg.orientation, cfg.context)
+        self.xv, self.yv, self.ov, self.cv = _arrays(va, cfg.task, cfg.orientation, cfg.context)
         if len(self.yt) == 0 or len(self.yv) == 0:
             raise InputError("the dataset has an empty train or validation split for this task",
                              "build a larger dataset (more scenes)", str(data_path))
@@ -234,7 +244,8 @@ class _Training:
         torch.manual_seed(cfg.seed)  # the initial weights
         self.weights = class_weights(self.yt)
         # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
-        self.model = LandmarkCNN(cfg.task, channels=cfg.channels, hidden=cfg.hidden).to(memory_format=torch.channels_last)
+        self.model = LandmarkCNN(cfg.task, channels=cfg.channels, hidden=cfg.hidden,
+                                 context=N_CONTEXT if cfg.context else 0).to(memory_format=torch.channels_last)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(self.weights, dtype=torch.float32))
         self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
@@ -242,7 +253,8 @@ class _Training:
                            precision="bf16" if self.use_bf16 else "fp32", torch_version=torch.__version__,
                            code_version=code_version(), data_code_version=tr.get("code_version"),
                            orientation_scale_deg=ORIENTATION_SCALE_DEG, orientation_target=cfg.orientation,
-                           fs_hz=450e3, channels=list(cfg.channels))
+                           fs_hz=450e3, channels=list(cfg.channels),
+                           context=list(CONTEXT_FEATURES) if cfg.context else None)
         self.config.pop("orientation")
         self.start, self.best, self.best_epoch = 0, np.inf, -1
         self.last = self.out / "last.safetensors"
@@ -257,7 +269,7 @@ class _Training:
                 prev = json.loads(f.metadata()["meta"])
             # the run's identity: another value of any of these is another run, not a resume
             for key in ("task", "channels", "hidden", "orientation_target", "data_config", "lr", "batch_size", "seed",
-                        "precision", "orientation_weight"):
+                        "precision", "orientation_weight", "context"):
                 if key in prev and prev[key] != self.config[key]:
                     shown = lambda v: json.dumps(v)[:80]  # noqa: E731
                     raise InputError(f"the folder holds a run with {key} = {shown(prev[key])}, not "
@@ -285,19 +297,23 @@ class _Training:
         reg = torch.mean((orient[lm] - o[lm]) ** 2) if lm.any() else torch.zeros(())
         return self.ce(logits, y) + self.cfg.orientation_weight * reg
 
-    def _outputs(self, x: np.ndarray):
+    def _forward(self, x: np.ndarray, c: np.ndarray | None):
+        torch = self.torch
+        return self.model(torch.from_numpy(x)) if c is None else self.model(torch.from_numpy(x), torch.from_numpy(c))
+
+    def _outputs(self, x: np.ndarray, c: np.ndarray | None):
         """The model's outputs over x in batches (one pass over 10k cochleograms would need GBs)."""
         torch, task = self.torch, self.cfg.task
         self.model.eval()
         with torch.no_grad():
             with self._autocast():
-                parts = [self.model(torch.from_numpy(x[b:b + 1024])) for b in range(0, len(x), 1024)]
+                parts = [self._forward(x[b:b + 1024], None if c is None else c[b:b + 1024]) for b in range(0, len(x), 1024)]
             parts = [p.float() if task != "multitask" else tuple(q.float() for q in p) for p in parts]
             return torch.cat(parts) if task != "multitask" else tuple(torch.cat(p) for p in zip(*parts))
 
     def _validate(self):
         torch, task = self.torch, self.cfg.task
-        outs = self._outputs(self.xv)
+        outs = self._outputs(self.xv, self.cv)
         yy, oo = torch.from_numpy(self.yv), torch.from_numpy(self.ov)
         with torch.no_grad():
             loss = float(self._loss(outs, yy, oo))
@@ -325,7 +341,7 @@ class _Training:
                 continue
             self.opt.zero_grad()
             with self._autocast():
-                outs = self.model(torch.from_numpy(self.xt[idx]))
+                outs = self._forward(self.xt[idx], None if self.ct is None else self.ct[idx])
             outs = outs.float() if cfg.task != "multitask" else tuple(o.float() for o in outs)
             loss = self._loss(outs, torch.from_numpy(self.yt[idx]), torch.from_numpy(self.ot[idx]))
             if not torch.isfinite(loss):
@@ -391,7 +407,7 @@ class _Training:
 
     def _decision_rule(self) -> dict:
         """Decision offsets and temperature on the validation split (see :mod:`echomark.models.calibrate`)."""
-        outs = self._outputs(self.xv)
+        outs = self._outputs(self.xv, self.cv)
         logits = (outs if self.cfg.task == "classify" else outs[0]).numpy().astype(np.float64)
         offsets, decision = choose_offsets(logits, self.yv, self.weights, self.cfg.prior_correction)
         return dict(decision=decision, logit_offsets=offsets.tolist(),
@@ -399,7 +415,8 @@ class _Training:
 
 
 def export_onnx(model, path) -> None:
-    """ONNX (opset 17) with a dynamic batch axis; outputs ``logits`` and/or ``orientation`` (x 60 deg)."""
+    """ONNX (opset 17) with a dynamic batch axis; inputs ``cochleogram`` (and ``context`` for a
+    context model); outputs ``logits`` and/or ``orientation`` (x 60 deg)."""
     torch = _torch()
     model.eval()
     names = {"classify": ["logits"], "orient": ["orientation"], "multitask": ["logits", "orientation"]}[model.task]
@@ -408,8 +425,11 @@ def export_onnx(model, path) -> None:
     # nothing the user can act on, so it is silenced here.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(model, (torch.zeros(1, 40, 106),), str(path), input_names=["cochleogram"],
-                          output_names=names, dynamic_axes={"cochleogram": {0: "batch"}, **{n: {0: "batch"} for n in names}},
+        inputs, in_names = (torch.zeros(1, 40, 106),), ["cochleogram"]
+        if model.n_context:
+            inputs, in_names = inputs + (torch.zeros(1, model.n_context),), in_names + ["context"]
+        torch.onnx.export(model, inputs, str(path), input_names=in_names, output_names=names,
+                          dynamic_axes={**{n: {0: "batch"} for n in in_names}, **{n: {0: "batch"} for n in names}},
                           opset_version=17, dynamo=False)
 
 
@@ -419,7 +439,8 @@ def load_model(run_dir):
 
     run = Path(run_dir)
     cfg = json.loads((run / "config.json").read_text())
-    model = LandmarkCNN(cfg["task"], channels=tuple(cfg.get("channels", (16, 32, 64))), hidden=int(cfg.get("hidden", 128)))
+    model = LandmarkCNN(cfg["task"], channels=tuple(cfg.get("channels", (16, 32, 64))), hidden=int(cfg.get("hidden", 128)),
+                        context=len(cfg.get("context") or ()))
     _load_state(run / "model.safetensors", model)
     model.eval()
     return model, cfg
