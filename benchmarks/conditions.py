@@ -57,17 +57,24 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
         used = set()
         for t in truths:
             at = [i for i, lm in enumerate(detections) if i not in used and same_place(lm, t)]
-            outcome = "missed"
+            outcome, errors = "missed", {}
             if at:
                 right = [i for i in at if detections[i].class_name == t["class_name"]]
-                used.add(right[0] if right else at[0])
+                k = right[0] if right else at[0]
+                used.add(k)
                 outcome = "found" if right else "wrong"
+                lm = detections[k]
+                # the reported rim-plane position against the dish's, along range and the two angles
+                errors = dict(range_error_m=float(np.linalg.norm(lm.position_m)) - t["range_m"],
+                              azimuth_error_deg=float((lm.azimuth_deg - t["azimuth_deg"] + 180) % 360 - 180),
+                              elevation_error_deg=lm.elevation_deg - t["elevation_deg"], snr_db=lm.snr_db,
+                              confidence=lm.confidence)
             found += outcome == "found"
             wrong += outcome == "wrong"
             missed += outcome == "missed"
             per_landmark.append(dict(seed=int(seed), outcome=outcome, class_name=t["class_name"],
                                      range_m=t["range_m"], azimuth_deg=t["azimuth_deg"],
-                                     elevation_deg=t["elevation_deg"]))
+                                     elevation_deg=t["elevation_deg"], **errors))
         # a second detection of a landmark already found is a duplicate, not a new landmark: it
         # is counted false only when it is near no landmark
         false += sum(1 for i, lm in enumerate(detections)
@@ -76,9 +83,21 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
         false_empty += len(det.detect(render(random_scene(int(seed), empty=True, config=config))))
     n = max(len(per_landmark), 1)
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
-                missed=missed / n, false_per_measurement=false / max(len(seeds), 1),
+                missed=missed / n, false_per_measurement=false / max(len(seeds), 1), errors=error_summary(per_landmark),
                 empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
                 per_landmark=per_landmark)
+
+
+def error_summary(per_landmark: list) -> dict:
+    """Robust one-sigma (1.4826 x the median absolute deviation) and rms of the found landmarks'
+    range, azimuth and elevation errors: what a landmark's covariance should say."""
+    found = [p for p in per_landmark if p["outcome"] == "found"]
+    out = dict(n=len(found))
+    for key in ("range_error_m", "azimuth_error_deg", "elevation_error_deg"):
+        v = np.array([p[key] for p in found])
+        out[key] = dict(median=float(np.median(v)), robust_sigma=float(1.4826 * np.median(np.abs(v - np.median(v)))),
+                        rms=float(np.sqrt(np.mean(v**2)))) if v.size else None
+    return out
 
 
 def plot_found(rows: dict, path: str) -> None:
@@ -143,10 +162,14 @@ def main(argv=None) -> int:
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
           f"{', refined' if args.refine else ''}; {args.scenes} landmark + {n_empty} empty scenes per condition "
           f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
-    print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'false/meas.':>12}{'false/empty':>12}")
+    print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'false/meas.':>12}{'false/empty':>12}"
+          f"{'range sd':>10}{'az sd':>7}{'el sd':>7}")
     for name, r in rows.items():
+        e = r["errors"]
+        sd = (f"{1e3 * e['range_error_m']['robust_sigma']:>8.0f}mm{e['azimuth_error_deg']['robust_sigma']:>6.2f}d"
+              f"{e['elevation_error_deg']['robust_sigma']:>6.2f}d") if e["n"] else ""
         print(f"{name:<50}{r['landmarks']:>10}{100 * r['found']:>6.0f}%{100 * r['wrong_class']:>6.0f}%"
-              f"{100 * r['missed']:>6.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}")
+              f"{100 * r['missed']:>6.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}{sd}")
     if args.plot:
         plot_found(rows, args.plot)
     write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled", front_end=

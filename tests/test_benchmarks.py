@@ -2,6 +2,8 @@
 
 import importlib.util
 import json
+
+import pytest
 import sys
 from pathlib import Path
 
@@ -27,6 +29,11 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     for row in res["conditions"].values():
         assert row["scenes"] == 1 and row["landmarks"] >= 1
         assert abs(row["found"] + row["wrong_class"] + row["missed"] - 1) < 1e-12
+        found = [p for p in row["per_landmark"] if p["outcome"] == "found"]
+        assert row["errors"]["n"] == len(found)
+        if found:  # one found landmark: its error is the median, its rms the magnitude
+            assert row["errors"]["range_error_m"]["rms"] == pytest.approx(abs(found[0]["range_error_m"]))
+            assert abs(found[0]["range_error_m"]) < 0.10 and abs(found[0]["azimuth_error_deg"]) < 5
 
 
 def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
