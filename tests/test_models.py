@@ -225,6 +225,27 @@ def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(data, tmp_path):
     assert losses("whole") == losses("cut")  # the same training and validation losses, epoch by epoch
 
 
+def test_a_cosine_schedule_resumes_on_its_curve_and_keeps_its_length(data, tmp_path, capsys):
+    """A cosine run cut short by its time limit and resumed trains as an uninterrupted one (the
+    rate is a function of the step); resuming it with another --epochs would change the curve, so
+    it is refused."""
+    from safetensors.numpy import load_file
+
+    opts = ["--data", str(data), "--task", "classify", "--channels", "4,8,8", "--hidden", "16", "--batch-size", "16",
+            "--precision", "fp32", "--lr-schedule", "cosine", "--epochs", "3", "--quiet"]
+    assert main(["train", *opts, "--out", str(tmp_path / "whole")]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--time-limit-min", "0.0001"]) == 0  # one epoch
+    assert len((tmp_path / "cut" / "log.csv").read_text().splitlines()) == 2
+    assert main(["train", *opts, "--out", str(tmp_path / "cut")]) == 0
+    a, b = load_file(str(tmp_path / "whole" / "last.safetensors")), load_file(str(tmp_path / "cut" / "last.safetensors"))
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, err_msg=k)
+    assert json.loads((tmp_path / "whole" / "config.json").read_text())["lr_schedule"] == "cosine"
+    capsys.readouterr()
+    assert main(["train", *opts[:-3], "--epochs", "5", "--quiet", "--out", str(tmp_path / "cut")]) == 2
+    assert "epochs" in capsys.readouterr().err
+
+
 def test_a_context_model_takes_each_echos_direction_range_and_snr(data, tmp_path, capsys):
     """``--context``: the network's second input is wired through training, ONNX, evaluation,
     calibration and the detector, and it is used (other directions give other logits)."""

@@ -47,6 +47,25 @@ def _whole(name: str, value, lo: int) -> int:
     return int(value)
 
 
+#: learning-rate schedules (see :class:`TrainConfig`)
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def scheduled_lr(lr: float, schedule: str, step: int, steps_per_epoch: int, epochs: int) -> float:
+    """The learning rate at optimizer step ``step`` (from 0) of a run of ``epochs`` epochs.
+
+    >>> [round(scheduled_lr(1e-3, "cosine", s, 10, 4), 6) for s in (0, 9, 10, 25, 39)]
+    [0.0001, 0.001, 0.001, 0.0005, 3e-06]
+    """
+    if schedule == "constant":
+        return lr
+    warm = max(steps_per_epoch, 1)
+    if step < warm:
+        return lr * (step + 1) / warm
+    total = max(steps_per_epoch * epochs - warm, 1)
+    return lr * 0.5 * (1 + math.cos(math.pi * min((step - warm) / total, 1.0)))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """What to train and how (validated once; stored in the run's ``config.json``).
@@ -70,6 +89,11 @@ class TrainConfig:
     ``context``: the network also takes each echo's direction, range and SNR
     (:mod:`echomark.features.context`), so that it need not learn the sensor's directivity from
     the spectrum; ``config.json`` lists the features under ``context``.
+    ``lr_schedule``: ``"constant"`` keeps ``lr``; ``"cosine"`` warms up linearly over the first
+    epoch and then decays along a half cosine to zero at ``epochs`` (a function of the step alone, so
+    a resumed run follows it exactly). Constant Adam at 1e-3 on the class-weighted robot data can
+    stall near chance for many epochs depending on the seed; the warm-up avoids that, and the decay
+    ends training at a minimum instead of on a noisy step.
     ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
     best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
     """
@@ -88,6 +112,7 @@ class TrainConfig:
     prior_correction: str = "auto"
     orientation_weight: float = 1.0
     context: bool = False
+    lr_schedule: str = "constant"
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -108,6 +133,9 @@ class TrainConfig:
         if self.prior_correction not in PRIOR_CORRECTION:
             raise InputError(f"prior_correction must be one of {', '.join(PRIOR_CORRECTION)}, got {self.prior_correction!r}",
                              "e.g. --prior-correction auto")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InputError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}",
+                             "e.g. --lr-schedule cosine")
         if not isinstance(self.context, bool):
             raise InputError(f"context must be true or false, got {self.context!r}", "e.g. --context")
         if self.precision not in ("auto", "fp32", "bf16"):
@@ -269,7 +297,8 @@ class _Training:
                 prev = json.loads(f.metadata()["meta"])
             # the run's identity: another value of any of these is another run, not a resume
             for key in ("task", "channels", "hidden", "orientation_target", "data_config", "lr", "batch_size", "seed",
-                        "precision", "orientation_weight", "context"):
+                        "precision", "orientation_weight", "context", "lr_schedule") + \
+                    (("epochs",) if self.cfg.lr_schedule != "constant" else ()):  # the schedule's length
                 if key in prev and prev[key] != self.config[key]:
                     shown = lambda v: json.dumps(v)[:80]  # noqa: E731
                     raise InputError(f"the folder holds a run with {key} = {shown(prev[key])}, not "
@@ -335,10 +364,13 @@ class _Training:
         order = np.random.default_rng([cfg.seed, epoch]).permutation(len(self.yt))
         torch.manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, 1]).generate_state(1)[0]))
         total = 0.0
-        for b in range(0, len(order), cfg.batch_size):
+        steps = -(-len(order) // cfg.batch_size)
+        for k, b in enumerate(range(0, len(order), cfg.batch_size)):
             idx = order[b:b + cfg.batch_size]
             if len(idx) < 2:
                 continue
+            for group in self.opt.param_groups:
+                group["lr"] = scheduled_lr(cfg.lr, cfg.lr_schedule, epoch * steps + k, steps, cfg.epochs)
             self.opt.zero_grad()
             with self._autocast():
                 outs = self._forward(self.xt[idx], None if self.ct is None else self.ct[idx])
