@@ -234,8 +234,11 @@ def test_a_cosine_schedule_resumes_on_its_curve_and_keeps_its_length(data, tmp_p
     opts = ["--data", str(data), "--task", "classify", "--channels", "4,8,8", "--hidden", "16", "--batch-size", "16",
             "--precision", "fp32", "--lr-schedule", "cosine", "--epochs", "3", "--quiet"]
     assert main(["train", *opts, "--out", str(tmp_path / "whole")]) == 0
-    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--time-limit-min", "0.0001"]) == 0  # one epoch
-    assert len((tmp_path / "cut" / "log.csv").read_text().splitlines()) == 2
+    from echomark.models.train import train
+
+    r = train(data, "classify", tmp_path / "cut", channels=(4, 8, 8), hidden=16, batch_size=16, precision="fp32",
+              lr_schedule="cosine", epochs=3, time_limit_s=1e-9, progress=False)  # stops after its first epoch
+    assert r["stopped_by"] == "time_limit" and r["epochs_run"] == 1
     assert main(["train", *opts, "--out", str(tmp_path / "cut")]) == 0
     a, b = load_file(str(tmp_path / "whole" / "last.safetensors")), load_file(str(tmp_path / "cut" / "last.safetensors"))
     for k in a:
