@@ -1,5 +1,7 @@
 """How the detector does on landmarks where a robot meets them: found / wrong class / missed and false
-detections per measurement, per viewing condition (issue 12's table).
+detections per measurement, per viewing condition (issue 12's table), and how many of the
+landmarks the front end never proposed as an echo candidate ("not proposed": missed before any
+classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
@@ -53,7 +55,7 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
     for seed in seeds:
         scene = random_scene(int(seed), config=config)
         truths = truth_landmarks(scene.truth)
-        detections = det.detect(render(scene))
+        _, detections, extra = det.analyse(render(scene))
         used = set()
         for t in truths:
             at = [i for i, lm in enumerate(detections) if i not in used and same_place(lm, t)]
@@ -72,7 +74,9 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
             found += outcome == "found"
             wrong += outcome == "wrong"
             missed += outcome == "missed"
-            per_landmark.append(dict(seed=int(seed), outcome=outcome, class_name=t["class_name"],
+            # whether the front end proposed a candidate there at all (else no classifier could find it)
+            proposed = any(same_place(e, t) for e in extra["echoes"])
+            per_landmark.append(dict(seed=int(seed), outcome=outcome, proposed=proposed, class_name=t["class_name"],
                                      range_m=t["range_m"], azimuth_deg=t["azimuth_deg"],
                                      elevation_deg=t["elevation_deg"], **errors))
         # a second detection of a landmark already found is a duplicate, not a new landmark: it
@@ -82,8 +86,9 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
     for seed in empty_seeds:
         false_empty += len(det.detect(render(random_scene(int(seed), empty=True, config=config))))
     n = max(len(per_landmark), 1)
+    unproposed = sum(1 for p in per_landmark if not p["proposed"])
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
-                missed=missed / n, false_per_measurement=false / max(len(seeds), 1), errors=error_summary(per_landmark),
+                missed=missed / n, not_proposed=unproposed / n, false_per_measurement=false / max(len(seeds), 1), errors=error_summary(per_landmark),
                 empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
                 per_landmark=per_landmark)
 
@@ -162,14 +167,14 @@ def main(argv=None) -> int:
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
           f"{', refined' if args.refine else ''}; {args.scenes} landmark + {n_empty} empty scenes per condition "
           f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
-    print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'false/meas.':>12}{'false/empty':>12}"
+    print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'unprop.':>8}{'false/meas.':>12}{'false/empty':>12}"
           f"{'range sd':>10}{'az sd':>7}{'el sd':>7}")
     for name, r in rows.items():
         e = r["errors"]
         sd = (f"{1e3 * e['range_error_m']['robust_sigma']:>8.0f}mm{e['azimuth_error_deg']['robust_sigma']:>6.2f}d"
               f"{e['elevation_error_deg']['robust_sigma']:>6.2f}d") if e["n"] else ""
         print(f"{name:<50}{r['landmarks']:>10}{100 * r['found']:>6.0f}%{100 * r['wrong_class']:>6.0f}%"
-              f"{100 * r['missed']:>6.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}{sd}")
+              f"{100 * r['missed']:>6.0f}%{100 * r['not_proposed']:>7.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}{sd}")
     if args.plot:
         plot_found(rows, args.plot)
     write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled", front_end=

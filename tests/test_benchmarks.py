@@ -29,6 +29,8 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     for row in res["conditions"].values():
         assert row["scenes"] == 1 and row["landmarks"] >= 1
         assert abs(row["found"] + row["wrong_class"] + row["missed"] - 1) < 1e-12
+        assert 0 <= row["not_proposed"] <= row["missed"]  # a landmark with no candidate is missed
+        assert all(p["proposed"] for p in row["per_landmark"] if p["outcome"] != "missed")
         found = [p for p in row["per_landmark"] if p["outcome"] == "found"]
         assert row["errors"]["n"] == len(found)
         if found:  # one found landmark: its error is the median, its rms the magnitude
