@@ -21,6 +21,6 @@ for run in classify orient; do
 done
 python scripts/bundle_models.py "$RUNS" robot sector:70:40:5
 # the issue-12 table: old (paper) and new (robot) models on fresh scenes
-python benchmarks/conditions.py --scenes 48 --out benchmarks/results/conditions-paper.json
-python benchmarks/conditions.py --scenes 48 --model robot --plot docs/figures/found-robot.png \
+python benchmarks/conditions.py --scenes 200 --out benchmarks/results/conditions-paper.json
+python benchmarks/conditions.py --scenes 200 --model robot --plot docs/figures/found-robot.png \
   --out benchmarks/results/conditions-robot.json
