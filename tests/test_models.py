@@ -296,6 +296,10 @@ def test_a_context_model_takes_each_echos_direction_range_and_snr(data, tmp_path
     res, found, extra = det.analyse(render(scene))
     assert len(extra["echoes"]) > 5 and extra["probabilities"].shape == (len(extra["echoes"]), N_CLASSES)
     assert all(lm.orientation_deg is not None for lm in found)
+    from echomark.inference import bundled_model_dir
+
+    with pytest.raises(InputError, match="no context"):  # a context is not dropped silently either
+        OnnxModel(bundled_model_dir("paper") / "classify").run(x, c)
     # a config that claims a context its ONNX graph does not take is refused
     cfg_path = runs["orient"] / "config.json"
     bad = json.loads(cfg_path.read_text())

@@ -209,6 +209,9 @@ class OnnxModel:
             raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}",
                              "make them with FrontEndResult.cochleograms")
         if self.context is None:
+            if context is not None:
+                raise InputError("this model takes cochleograms alone, no context",
+                                 "leave context out (or use a model trained with --context)", str(self.path))
             return {"cochleogram": x}
         if context is None:
             raise InputError("this model takes each echo's context (direction, range, SNR) too",
