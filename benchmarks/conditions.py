@@ -88,7 +88,8 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
     n = max(len(per_landmark), 1)
     unproposed = sum(1 for p in per_landmark if not p["proposed"])
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
-                missed=missed / n, not_proposed=unproposed / n, false_per_measurement=false / max(len(seeds), 1), errors=error_summary(per_landmark),
+                missed=missed / n, not_proposed=unproposed / n, false_per_measurement=false / max(len(seeds), 1),
+                errors=error_summary(per_landmark),
                 empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
                 per_landmark=per_landmark)
 

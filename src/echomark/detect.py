@@ -268,16 +268,17 @@ class Detector:
             return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
-        ctx = context_of_echoes(echoes) if self.classifier.context or (self.orienter and self.orienter.context) else None
-        out = self.classifier.run(x, None if self.classifier.context is None else ctx)
+        wants = [m for m in (self.classifier, self.orienter) if m is not None and m.context]
+        ctx = context_of_echoes(echoes) if wants else None
+        out = self.classifier.run(x, ctx if self.classifier.context else None)
         prob = self.classifier.probabilities(out["logits"])
         cls = prob.argmax(axis=1)
         hits = np.flatnonzero(cls != EMPTY)
         orient = None
         if hits.size:
             if self.orienter is not None:
-                orient = self.orienter.run(x[hits], None if self.orienter.context is None else ctx[hits]
-                                           )["orientation"] * self.orienter.orientation_scale_deg
+                orient = self.orienter.run(x[hits], ctx[hits] if self.orienter.context else None)["orientation"]
+                orient = orient * self.orienter.orientation_scale_deg
             elif "orientation" in out:
                 orient = out["orientation"][hits] * self.classifier.orientation_scale_deg
         lap("cnn")
@@ -389,9 +390,10 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
                 continue
             r_image = np.hypot(d, z_img)
             r_floor = (ra + r_image) / 2
-            if min(abs(r_floor - b.range_m), abs(r_image - b.range_m)) <= range_tol_m:
+            one_bounce = abs(r_floor - b.range_m) <= range_tol_m
+            if one_bounce or abs(r_image - b.range_m) <= range_tol_m:
                 ghost[i] = True
-                if abs(r_floor - b.range_m) <= range_tol_m:
+                if one_bounce:  # the one-bounce range also places the echo from A's own direction
                     floor_range[k] = b.range_m
                 break
     for k, a in enumerate(found):

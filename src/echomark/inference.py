@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .features.context import CONTEXT_FEATURES
+from .features.context import CONTEXT_FEATURES, context_of_rows
 from .schema import CLASS_NAMES, ORIENTATION_SCALE_DEG, TASKS, check_class_names
 
 #: ONNX Runtime intra-op threads per session
@@ -255,8 +255,6 @@ class OnnxModel:
     def predict_rows(self, data: dict, *, batch: int = 512) -> dict:
         """:meth:`predict` over a dataset's rows (:func:`echomark.dataset.load_dataset`): their
         cochleograms, and for a context model their context from the rows' range, direction and SNR."""
-        from .features.context import context_of_rows
-
         return self.predict(data["cochleograms"], context=None if self.context is None else context_of_rows(data),
                             batch=batch)
 

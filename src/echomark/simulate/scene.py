@@ -645,14 +645,24 @@ class SceneRenderer:
         s = self._sin_off_axis(direction)
         return np.zeros_like(self._ka) if s is None else piston_directivity(self.k * self.sensor.mic_port_radius_m, s)
 
-    def bisector(self, P) -> np.ndarray:
-        """Unit bisector at P of the directions to the emitter and to the array centre."""
-        v = (self.emitter - P) / np.linalg.norm(self.emitter - P) + (self.sensor_m - P) / np.linalg.norm(self.sensor_m - P)
+    def bisector(self, P, source=None, receiver=None) -> np.ndarray:
+        """Unit bisector at P of the directions to ``source`` and to ``receiver`` (default the
+        emitter and the array centre: the monostatic echo)."""
+        src = self.emitter if source is None else source
+        rcv = self.sensor_m if receiver is None else receiver
+        v = (src - P) / np.linalg.norm(src - P) + (rcv - P) / np.linalg.norm(rcv - P)
         return v / np.linalg.norm(v)
 
-    def axis_angle(self, P, axis) -> float:
+    def axis_angle(self, P, axis, source=None, receiver=None) -> float:
         """Degrees between a scatterer's axis at P and the bisector (its tables' aspect angle)."""
-        return float(np.rad2deg(np.arccos(np.clip(self.bisector(P) @ axis, -1, 1))))
+        return float(np.rad2deg(np.arccos(np.clip(self.bisector(P, source, receiver) @ axis, -1, 1))))
+
+    def dish_response(self, lm: dict, aspect_deg: float) -> np.ndarray:
+        """The dish's backscatter (K,) at an aspect angle: its class table, scaled for the print
+        tolerance (PO is similar under scaling)."""
+        scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
+        return scale * dish_table(Dish.paper(lm["radius_mm"]))(
+            self.freqs * scale, aspect_deg, range_m=float(np.linalg.norm(np.asarray(lm["position_m"]) - self.sensor_m)))
 
     # -- scatterers -----------------------------------------------------------------------------
     def add_point(self, P, backscatter) -> None:
@@ -666,14 +676,9 @@ class SceneRenderer:
         self.paths.add(F, 1.0 / (d_e * d_m), (d_e + d_m) / self.c)
 
     def add_landmark(self, lm: dict) -> None:
-        """The dish: its class table, scaled for the print tolerance (PO is similar under scaling)."""
-        table = dish_table(Dish.paper(lm["radius_mm"]))
-        scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
+        """The dish (:meth:`dish_response` at the monostatic aspect)."""
         axis = np.asarray(lm["axis"])
-        freqs = self.freqs
-        self.add_point(np.asarray(lm["position_m"]),
-                       lambda P: scale * table(freqs * scale, self.axis_angle(P, axis),
-                                               range_m=float(np.linalg.norm(P - self.sensor_m))))
+        self.add_point(np.asarray(lm["position_m"]), lambda P: self.dish_response(lm, self.axis_angle(P, axis)))
 
     def add_cylinder(self, centre, axis, radius, length, segment_m: float = 0.05) -> None:
         """A cylinder as short open segments from a cached table (a long cylinder's echo is near-field)."""
@@ -699,8 +704,6 @@ class SceneRenderer:
         The two one-bounce echoes are bistatic; the dish's monostatic table is read at the bisector
         of their incoming and outgoing directions (the bistatic-equivalence approximation of
         physical optics)."""
-        table = dish_table(Dish.paper(lm["radius_mm"]))
-        scale = 1 + lm["tolerance_mm"] / lm["radius_mm"]
         axis, P = np.asarray(lm["axis"]), np.asarray(lm["position_m"])
         mirror = np.array([1.0, 1.0, -1.0])
         centre = self.sensor_m
@@ -712,9 +715,7 @@ class SceneRenderer:
             d_m = np.linalg.norm(rcv_mics - P, axis=1)
             if (d_in + d_m.min()) / self.c > self.t_max:
                 continue
-            v = (src - P) / d_in + (rcv_centre - P) / np.linalg.norm(rcv_centre - P)
-            aspect = float(np.rad2deg(np.arccos(np.clip(v / np.linalg.norm(v) @ axis, -1, 1))))
-            f = scale * table(self.freqs * scale, aspect, range_m=float(np.linalg.norm(P - centre)))
+            f = self.dish_response(lm, self.axis_angle(P, axis, src, rcv_centre))
             # the beams seen from the real array: the emitter toward the first leg (the dish, or
             # the floor point on the way, i.e. the dish's image), the microphones toward the last
             first_leg = P - self.emitter if src is self.emitter else P * mirror - self.emitter
