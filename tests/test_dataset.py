@@ -182,3 +182,56 @@ def test_a_robot_dataset_labels_every_landmark_and_leaves_out_floor_ghosts(tmp_p
     with h5py.File(out) as f:
         assert f.attrs["n_floor_ghosts_dropped"] >= 1
         assert f.attrs["n_landmarks"] >= n_marks  # the scenes without rows have landmarks too
+
+
+def test_a_merge_keeps_every_row_its_split_and_its_scene(small, tmp_path, capsys):
+    """Two builds with the same front end merge into one: rows in order, splits kept, the second
+    source's scenes offset past the first's (no scene in two splits), every source recorded;
+    another front end, a repeated source or an existing output are refused."""
+    import h5py
+
+    from echomark.cli import main
+    from echomark.dataset import merge_datasets
+
+    cfg, a = small
+    b = build_dataset(DatasetConfig(**{**json.loads(json.dumps(cfg.__dict__, default=list)), "n_scenes": 12, "seed": 8,
+                                       "splits": (0.5, 0.25, 0.25)}), tmp_path / "b.h5", progress=False)
+    da, db = load_dataset(a), load_dataset(b)
+    assert main(["dataset", "merge", "--out", str(tmp_path / "m.h5"), str(a), str(b)]) == 0
+    assert f"small.h5 {len(da['label'])}, b.h5 {len(db['label'])}" in capsys.readouterr().out
+    m = load_dataset(tmp_path / "m.h5")
+    n = len(da["label"])
+    assert len(m["label"]) == n + len(db["label"])
+    for k in ("label", "split", "range_m", "azimuth_deg", "elevation_deg", "snr_db"):
+        np.testing.assert_array_equal(m[k], np.concatenate([da[k], db[k]]), err_msg=k)
+    np.testing.assert_array_equal(m["orientation_deg"][n:], db["orientation_deg"])
+    np.testing.assert_array_equal(m["cochleograms"][n:], db["cochleograms"])
+    np.testing.assert_array_equal(m["scene"][:n], da["scene"])
+    np.testing.assert_array_equal(m["scene"][n:], db["scene"] + cfg.n_scenes)  # offset by the first's 40 scenes
+    assert not set(m["scene"][:n]) & set(m["scene"][n:])
+    for s in np.unique(m["scene"]):
+        assert len(set(m["split"][m["scene"] == s])) == 1
+    src = m["config"]["sources"]
+    assert [(s["file"], s["rows"], s["scene_offset"]) for s in src] == [("small.h5", n, 0), ("b.h5", len(db["label"]), 40)]
+    assert m["config"]["grid"] == "2d:181" and m["config"]["n_scenes"] == 52 and src[1]["config"]["seed"] == 8
+    assert m["n_landmarks"] == da["n_landmarks"] + db["n_landmarks"]
+    assert sorted(m["missed_landmark_scenes"]) == sorted(da["missed_landmark_scenes"] +
+                                                         [s + 40 for s in db["missed_landmark_scenes"]])
+    # a merge of a merge offsets past all of its scenes
+    merge_datasets([tmp_path / "m.h5", b], tmp_path / "mm.h5")
+    assert load_dataset(tmp_path / "mm.h5")["scene"].max() == db["scene"].max() + 52
+    c = build_dataset(DatasetConfig(**{**json.loads(json.dumps(cfg.__dict__, default=list)), "n_scenes": 4,
+                                       "grid": "2d:91", "splits": (1.0, 0.0, 0.0)}), tmp_path / "c.h5", progress=False)
+    with pytest.raises(InputError, match="grid='2d:91' vs '2d:181'"):
+        merge_datasets([a, c], tmp_path / "x.h5")
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.partial").exists()
+    with pytest.raises(InputError, match="named twice"):
+        merge_datasets([a, a], tmp_path / "x.h5")
+    with pytest.raises(InputError, match="output exists"):
+        merge_datasets([a, b], tmp_path / "m.h5")
+    with pytest.raises(InputError, match="two or more"):
+        merge_datasets([a], tmp_path / "x.h5")
+    with h5py.File(tmp_path / "junk.h5", "w") as f:
+        f["x"] = 1
+    assert main(["dataset", "merge", "--out", str(tmp_path / "x.h5"), str(a), str(tmp_path / "junk.h5")]) == 2
+    assert "not an echomark dataset" in capsys.readouterr().err

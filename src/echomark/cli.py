@@ -354,6 +354,20 @@ def cmd_dataset_build(args) -> int:
     return 0
 
 
+def cmd_dataset_merge(args) -> int:
+    from .dataset import load_dataset, merge_datasets
+    from .schema import EMPTY
+
+    _writable(args.out)
+    out = merge_datasets(args.sources, args.out)
+    d = load_dataset(out)
+    n_lm = int((d["label"] != EMPTY).sum())
+    parts = ", ".join(f"{s['file']} {s['rows']}" for s in d["config"]["sources"])
+    print(f"wrote {out}: {len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty) "
+          f"from {parts}; splits train/val/test = {[int((d['split'] == k).sum()) for k in range(3)]}")
+    return 0
+
+
 def _int_triple(text: str) -> tuple:
     try:
         vals = tuple(int(v) for v in text.split(","))
@@ -860,6 +874,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use a --scheduler on another machine (Dask runs pickled code: only one you control)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_dataset_build)
+    mg = dsub.add_parser("merge", help="one dataset from several built with the same front end (rows keep their "
+                                       "split; scene numbers offset; the sources recorded)", formatter_class=_Help)
+    mg.add_argument("--out", required=True, help="the merged .h5 (must not exist)")
+    mg.add_argument("sources", nargs="+", help="two or more datasets from `echomark dataset build` (or merges)")
+    mg.set_defaults(func=cmd_dataset_merge)
 
     tr = command("train", "train the paper's CNN on a dataset (needs the [train] extra: torch)", cmd_train)
     tr.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")
