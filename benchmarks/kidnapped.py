@@ -4,8 +4,8 @@
                                    [--out benchmarks/results/kidnapped.json]
 
 For each path and seed, every pose of the 89 m drive is rendered and read by the bundled
-detector (as ``echomark localize --demo`` does; cached in ``--cache``, ~5 min a drive on two
-cores), then the robot is dropped at ``--starts`` points along it with no idea where it is
+detector (as ``echomark localize --demo`` does; cached in ``--cache`` by path, seed, length,
+model and sensor height, ~2-5 min a drive on two cores: clear it after changing the detector), then the robot is dropped at ``--starts`` points along it with no idea where it is
 (``Relocalizer``). Per start: whether it claimed a pose, the pose's error, the measurements, and
 the measurements with detections of >= 2 dishes, before the claim. The same drives run against
 another building's map must never claim a pose. The issue's target: within 0.3 m after at most
@@ -25,6 +25,7 @@ from _results import write_results
 from echomark import Detector, __version__
 from echomark.localize import OdometryModel, place_landmarks, robot_path
 from echomark.localize.measurements import Detection, default_confusion
+from echomark.localize.paths import DEMO_SENSOR_HEIGHT_M
 from echomark.localize.relocalize import Relocalizer
 from echomark.localize.rendered import rendered_detections
 from echomark.schema import CLASS_NAMES
@@ -49,7 +50,7 @@ def _load(path: Path):
 def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0, model: str = "paper"):
     truth = robot_path(path, length_m=length_m)
     world = place_landmarks(truth, 10, seed=seed)
-    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}.npz"
+    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}-h{DEMO_SENSOR_HEIGHT_M:g}.npz"
     if f is not None and f.exists():
         return truth, world, _load(f)
     t0 = time.perf_counter()
@@ -90,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="detector models (unset: the default bundle; e.g. robot)")
     ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
     args = ap.parse_args(argv)
-    det = Detector(args.model)
+    det = Detector(args.model, sensor_height_m=DEMO_SENSOR_HEIGHT_M)  # the robot knows its sensor's height
     cache = Path(args.cache) if args.cache else None
     rows = []
     print(f"{'path':9s} {'seed':>4s} {'start':>5s} {'claimed':>7s} {'error m':>8s} {'meas.':>6s} {'>=2 dishes':>10s} "

@@ -19,6 +19,7 @@ import numpy as np
 from ._version import __version__
 from .errors import EchomarkError, InputError
 from .schema import FS_RANGE_HZ
+from .localize.paths import DEMO_SENSOR_HEIGHT_M
 from .sensor.call import AIR_TEMPERATURE_C, CALL_MS_RANGE
 
 
@@ -751,8 +752,13 @@ def cmd_localize(args) -> int:
             from .localize.rendered import rendered_detections
 
             save, finish = _save_drive(args, truth, world) if args.save_drive else (None, lambda: None)
+            if args.sensor_height_m is not None and args.sensor_height_m != DEMO_SENSOR_HEIGHT_M:
+                raise InputError(f"the demo's sensor is {DEMO_SENSOR_HEIGHT_M:g} m up, not {args.sensor_height_m:g}",
+                                 "drop --sensor-height-m with --demo (it is for recorded data)")
+            args.sensor_height_m = DEMO_SENSOR_HEIGHT_M  # the robot knows how high its sensor sits
             try:
                 detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
+                                                              sensor_height_m=DEMO_SENSOR_HEIGHT_M,
                                                               progress=not args.json, on_recording=save)
             finally:
                 finish()
@@ -1029,6 +1035,10 @@ def build_parser() -> argparse.ArgumentParser:
     lz.add_argument("--layout", default=None, help="microphone layout of the recordings (unset: ertis-v3d1)")
     lz.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C),
                     help="air temperature of the recordings (unset: each file's, else 20)")
+    lz.add_argument("--sensor-height-m", type=_number(0.01, 20.0),
+                    help="the array centre's height above the floor in the recordings: the detector then drops the "
+                         "dishes' floor echoes by geometry (with --demo: the rendered height, "
+                         f"{DEMO_SENSOR_HEIGHT_M:g} m)")
     lz.add_argument("--save-drive", metavar="DIR", help="with --demo: save the rendered measurements, map.json, "
                     "odometry.csv and truth.csv, to localise them again as recorded data")
     lz.add_argument("--drive-format", choices=["h5", "mcap"], default="h5",

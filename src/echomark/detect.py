@@ -334,7 +334,7 @@ class Detector:
 
 
 def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None, azimuth_tol_deg: float = 4.0,
-                 elevation_tol_deg: float = 4.0, range_tol_m: float = 0.10, height_tol_m: float = 0.15) -> list[bool]:
+                 elevation_tol_deg: float = 7.0, range_tol_m: float = 0.10, height_tol_m: float = 0.15) -> list[bool]:
     """Which detections are a landmark heard by way of the floor.
 
     A dish's echo also reaches the sensor over the floor, by two paths of the same length:
@@ -349,6 +349,12 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
       ``sensor_height_m``); or
     * it lies in A's direction at that floor range (known from A's mirrored ghost, or from
       ``sensor_height_m``).
+
+    The echo from A's own direction is matched to A's elevation within ``elevation_tol_deg``,
+    wider than the azimuth's: A's own floor paths arrive within the envelope's range resolution
+    and pull A's measured elevation toward the floor (in the rendered hall of
+    ``echomark localize --demo``, a sensor 0.5 m up, three such echoes in 100 poses lay 4.4-6.1
+    deg above A; 4 deg missed them).
 
     The sensor is taken to be level (pitch and roll within a few degrees). With
     ``sensor_height_m`` (the floor's distance below the array centre) any detection below the

@@ -14,6 +14,9 @@ import numpy as np
 
 from ..errors import InputError
 
+#: how high the simulated robot carries its sensor (the array centre above the floor), metres
+DEMO_SENSOR_HEIGHT_M = 0.5
+
 PATHS = ("figure8", "loop", "corridor")
 
 

@@ -18,7 +18,7 @@ from ..simulate.landmarks import Dish
 from ..simulate.scene import LEG_RADII_M, Scene, scene_truth
 from .map import LandmarkMap
 from .measurements import Detection, detections_from_landmarks
-from .paths import Trajectory
+from .paths import DEMO_SENSOR_HEIGHT_M, Trajectory
 
 
 def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m: float = 3.0,
@@ -91,7 +91,8 @@ def scene_at(building: Scene, pose, *, sensor_height_m: float, seed: int) -> Sce
     return s
 
 
-def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int, sensor_height_m: float = 0.5,
+def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int,
+                        sensor_height_m: float = DEMO_SENSOR_HEIGHT_M,
                         progress: bool = True, on_recording=None) -> tuple[list[list[Detection]], float]:
     """Detections per pose from rendered measurements, and the detector's median ms per measurement.
 
