@@ -224,9 +224,10 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     assert cli.main(["localize", "--demo", *common, "--save-drive", str(tmp_path / "h5")]) == 0
     demo = json.loads(capsys.readouterr().out)
     d = tmp_path / "h5"
+    # the robot's sensor height (0.5 m in the demo) lets the detector drop the dishes' floor echoes
     assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
                      str(d / "odometry.csv"), "--truth", str(d / "truth.csv"), "--json", "--out", str(d / "est.csv"),
-                     "--plot", str(d / "est.png")]) == 0
+                     "--plot", str(d / "est.png"), "--sensor-height-m", "0.5"]) == 0
     rec = json.loads(capsys.readouterr().out)
     # the same measurements, odometry and map: the same answer as the demo that made them
     assert rec["measurements"] == demo["measurements"] and rec["associations"] == demo["associations"] > 0
@@ -240,7 +241,8 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     capsys.readouterr()
     m = tmp_path / "mc"
     assert cli.main(["localize", "--recordings", str(m / "measurements.mcap"), "--map", str(m / "map.json"),
-                     "--odometry", str(m / "odometry.csv"), "--truth", str(m / "truth.csv"), "--json"]) == 0
+                     "--odometry", str(m / "odometry.csv"), "--truth", str(m / "truth.csv"), "--json",
+                     "--sensor-height-m", "0.5"]) == 0
     mc = json.loads(capsys.readouterr().out)
     assert mc["measurements"] == demo["measurements"] and mc["wrong_associations"] == 0
     assert mc["associations"] > 0 and mc["ate_m"] < mc["odometry_ate_m"] / 3
@@ -252,6 +254,9 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json")]) == 2
     assert "--odometry" in capsys.readouterr().err
     assert cli.main(["localize", "--demo", "--recordings", str(d)]) == 2
+    # the demo renders its sensor 0.5 m up: another height is refused, not ignored
+    assert cli.main(["localize", "--demo", *common, "--sensor-height-m", "1.0"]) == 2
+    assert "0.5 m up" in capsys.readouterr().err
 
 
 # -- landmark placement from a floor plan --------------------------------------------------------

@@ -168,3 +168,36 @@ def test_the_floor_ghost_is_recognised_as_one():
     assert floor_ghosts([as_landmark(direct), as_landmark(second)], sensor_height_m=1.0) == [False, True]
     # a floor 2.5 m down: the echo at -1.6 m is above it, and it is not that floor's image either
     assert floor_ghosts([as_landmark(direct), as_landmark(ghost)], sensor_height_m=2.5) == [False, False]
+
+
+def test_the_dish_s_floor_echo_from_its_own_direction_is_dropped_in_the_rendered_hall():
+    """Seen in the kidnapped-robot runs: in the localisation demo's hall (sensor 0.5 m up) an R30
+    2.18 m away was reported twice, the second 0.19 m behind and 5 deg above the first (its
+    floor echo from its own direction, the direct echo's elevation pulled down by its floor
+    paths). With the sensor height known it is flagged a ghost and dropped; 4 deg of elevation
+    tolerance (before) missed it."""
+    from echomark import Detector
+    from echomark.detect import floor_ghosts
+    from echomark.localize import place_landmarks, robot_path
+    from echomark.localize.rendered import building_scene, scene_at
+
+    truth = robot_path("figure8", length_m=89.0)
+    building = building_scene(truth, place_landmarks(truth, 10, seed=0), seed=0)
+    i = 42
+    scene = scene_at(building, (truth.x[i], truth.y[i], truth.yaw[i]), sensor_height_m=0.5, seed=i)
+    dish = next(t for t in scene.truth["landmarks"] if t["range_m"] < 3)
+    assert dish["class_name"] == "R30" and dish["range_m"] == pytest.approx(2.18, abs=0.01)
+    rec = render(scene)
+    kept = Detector("robot", sensor_height_m=0.5, ghosts="keep").detect(rec)
+    at_dish = sorted((lm for lm in kept if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4), key=lambda lm: lm.range_m)
+    assert len(at_dish) == 3
+    direct, late, image = at_dish
+    assert abs(direct.range_m - dish["range_m"]) < 0.05 and 0.1 < late.range_m - direct.range_m < 0.25
+    assert 4.0 < late.elevation_deg - direct.elevation_deg < 7.0
+    assert image.elevation_deg < -25 and abs(image.range_m - dish["image_range_m"]) < 0.05  # the two-bounce echo
+    assert [lm.ghost for lm in at_dish] == [False, True, True]
+    assert floor_ghosts([direct, late], sensor_height_m=0.5, elevation_tol_deg=4.0) == [False, False]
+    # without the sensor's height: the image gives the floor, and so the late echo's range
+    assert floor_ghosts([direct, late, image]) == [False, True, True]
+    dropped = Detector("robot", sensor_height_m=0.5).detect(rec)
+    assert [lm.range_m for lm in dropped if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4] == [direct.range_m]

@@ -399,8 +399,9 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
             one_bounce = abs(r_floor - b.range_m) <= range_tol_m
             if one_bounce or abs(r_image - b.range_m) <= range_tol_m:
                 ghost[i] = True
-                if one_bounce:  # the one-bounce range also places the echo from A's own direction
-                    floor_range[k] = b.range_m
+                # either echo places the one from A's own direction: at B's range, or half-way
+                # between A and the image B is
+                floor_range[k] = b.range_m if one_bounce else r_floor
                 break
     for k, a in enumerate(found):
         if ghost[k]:
