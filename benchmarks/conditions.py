@@ -3,7 +3,7 @@ detections per measurement, per viewing condition (issue 12's table), and how ma
 landmarks the front end never proposed as an echo candidate ("not proposed": missed before any
 classifier sees them).
 
-    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine]
+    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
@@ -146,6 +146,7 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="model folder (default: the bundled models)")
     ap.add_argument("--grid", default=None, help="front-end grid (default: the one the model was trained with)")
     ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
+    ap.add_argument("--clean", action="store_true", help="also look for echoes hidden by stronger ones (CleanConfig())")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
     ap.add_argument("--plot", default=None, help="draw found vs bearing, elevation and range to this PNG")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "conditions.json"))
@@ -157,6 +158,10 @@ def main(argv=None) -> int:
         from echomark.dsp.refine import RefineConfig
 
         kw["refine"] = RefineConfig()
+    if args.clean:
+        from echomark.dsp.clean import CleanConfig
+
+        kw["clean"] = CleanConfig()
     det = Detector(args.model, **kw)
     seeds = np.arange(args.seed, args.seed + args.scenes)
     n_empty = args.scenes // 4 if args.empty is None else args.empty

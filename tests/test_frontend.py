@@ -331,3 +331,33 @@ def test_refinement_separates_two_echoes_at_one_range():
     for fe, tol in ((FrontEnd(), 1.0), (FrontEnd(refine=RefineConfig()), 0.35)):
         az = sorted(e.azimuth_deg for e in fe.process(rec).echoes[:2])
         assert abs(az[0] - 0.0) < tol and abs(az[1] - 15.0) < tol
+
+
+@pytest.mark.parametrize("grid", ["2d:181", "sector:70:40:5"])
+def test_clean_finds_an_echo_hidden_by_a_stronger_one_at_its_range(grid):
+    """A point echo 15 dB below another, 8 deg from it and 3 cm behind, is no peak of the
+    energyscape (it sits on the strong one's main lobe); once the strong one's point spread is
+    subtracted it is, at its place. A lone echo gains nothing from CLEAN."""
+    from echomark.dsp.clean import CleanConfig
+    from echomark.dsp.refine import RefineConfig
+
+    strong, weak = PointReflector(2.0, 0.0, 0.0, 1.0), PointReflector(2.03, 8.0, 0.0, 10 ** (-15 / 20))
+    rec = point_reflector_recording([strong, weak], noise_rms=0.01, seed=4)
+    plain = FrontEnd(grid=grid, refine=RefineConfig()).process(rec)
+    cleaned = FrontEnd(grid=grid, refine=RefineConfig(), clean=CleanConfig()).process(rec)
+    assert len(plain.echoes) == 1 and len(cleaned.echoes) == 2
+    _match(cleaned.echoes, [strong, weak], tol_r=0.02, tol_deg=3.0)  # the refinement leans 2.6 deg toward the strong one in 2D
+    assert cleaned.echoes[0] == plain.echoes[0]  # the strong echo is untouched, and first
+    lone = point_reflector_recording([PointReflector(2.0, 20.0, 0.0, 0.5)], noise_rms=0.01, seed=4)
+    assert len(FrontEnd(grid=grid, refine=RefineConfig(), clean=CleanConfig()).process(lone).echoes) == 1
+
+
+def test_clean_config_is_validated():
+    from echomark.dsp.clean import CleanConfig
+
+    for bad in (dict(n_echoes=0), dict(n_echoes=2.5), dict(window_m=-1.0), dict(margin_db=float("nan")),
+                dict(extra_threshold_db=True)):
+        with pytest.raises(InputError, match="CleanConfig"):
+            CleanConfig(**bad)
+    with pytest.raises(InputError, match="clean must be a CleanConfig"):
+        FrontEnd(clean=True)

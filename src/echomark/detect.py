@@ -146,8 +146,9 @@ class Detector:
         floor is a ghost too.
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
-        with the grid, equaliser and direction refinement of the classifier's training data (its
-        ``data_config``; a ``front_end.grid`` in its config.json names a cheaper grid to run on).
+        with the grid, equaliser, direction refinement and CLEAN of the classifier's training data
+        (its ``data_config``; in its config.json a ``front_end.grid`` names a cheaper grid to run
+        on, a ``front_end.clean`` turns the search for hidden echoes on or off).
     **front_end_kwargs
         Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``); they
         override the training data's grid and equaliser.
@@ -205,14 +206,27 @@ class Detector:
             from .dsp.refine import RefineConfig
 
             trained["refine"] = RefineConfig()
+        if made.get("clean") is True:
+            from .dsp.clean import CleanConfig
+
+            trained["clean"] = CleanConfig()
         # a model may name the grid it is run on, when a cheaper one than its data's serves as well
         # (measured: the robot bundle finds as many dishes on a 5-deg sector, 1.2x faster)
-        deploy_grid = (self.classifier.config.get("front_end") or {}).get("grid")
+        deploy = self.classifier.config.get("front_end") or {}
+        deploy_grid = deploy.get("grid")
         if deploy_grid is not None:
             from .dsp.grids import parse_grid
 
             parse_grid(deploy_grid)  # a bad grid in a model's config fails here, naming it
             trained["grid"] = deploy_grid
+        # ... and whether it looks for echoes hidden by stronger ones (echomark.dsp.clean)
+        if "clean" in deploy:
+            if not isinstance(deploy["clean"], bool):
+                raise InputError(f"the model's front_end.clean must be true or false, got {deploy['clean']!r}",
+                                 "fix config.json", str(self.classifier.path))
+            from .dsp.clean import CleanConfig
+
+            trained["clean"] = CleanConfig() if deploy["clean"] else None
         front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:

@@ -21,13 +21,14 @@ from scipy import fft as sfft
 
 from ._timing import stage_timer
 from .dsp.beamform import DelayAndSum
+from .dsp.clean import CleanConfig, hidden_candidates, subtract_point_spreads
 from .dsp.envelope import EnvelopeConfig, envelope_at
 from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
                         peak_candidates, smooth_energyscape)
 from .dsp.refine import RefineConfig, refine_directions
-from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
+from .dsp.sidelobes import REFERENCE_SPEED_M_S, PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import FS_RANGE_HZ, same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
@@ -244,6 +245,10 @@ class FrontEnd:
         steered echo before its cochleogram, so that an echo off the axis is classified by the
         spectrum it would have on the axis (:mod:`echomark.sensor.directivity`). The energyscape
         and the echo candidates are not changed. ``None`` leaves the echoes as they are heard.
+    clean : CleanConfig or None, default None
+        Also look for echoes hidden by stronger ones at their range: subtract the strongest
+        candidates' point spreads from the energyscape and add the residual's clear peaks
+        (:mod:`echomark.dsp.clean`). ``None``: only the energyscape's own peaks.
     **options
         Any field of the configs by its flat name (:data:`FLAT_OPTIONS`, e.g. ``threshold_db=15``
         or ``sidelobe_rule="level"``), which overrides the config object's value.
@@ -255,7 +260,8 @@ class FrontEnd:
                  envelope: EnvelopeConfig = EnvelopeConfig(), smoothing: SmoothingConfig = SmoothingConfig(),
                  peaks: PeakConfig = PeakConfig(), sidelobes: SidelobeConfig = SidelobeConfig(),
                  exclude_bad_channels: bool = False, cochleogram_config: CochleogramConfig = CochleogramConfig(),
-                 refine: RefineConfig | None = None, equaliser: Directivity | None = None, **options):
+                 refine: RefineConfig | None = None, equaliser: Directivity | None = None,
+                 clean: CleanConfig | None = None, **options):
         unknown = sorted(set(options) - set(FLAT_OPTIONS))
         if unknown:
             raise InputError(f"unknown front-end option(s) {unknown}",
@@ -309,6 +315,10 @@ class FrontEnd:
             raise InputError(f"refine must be a RefineConfig or None, got {type(refine).__name__}",
                              "e.g. refine=RefineConfig() (1 deg steps within 3 deg)")
         self.refine = refine
+        if clean is not None and not isinstance(clean, CleanConfig):
+            raise InputError(f"clean must be a CleanConfig or None, got {type(clean).__name__}",
+                             "e.g. clean=CleanConfig() (echoes hidden by stronger ones, echomark.dsp.clean)")
+        self.clean = clean
         self._plans: dict[tuple[int, float], _Plan] = {}
 
     @classmethod
@@ -450,6 +460,8 @@ class FrontEnd:
             cand = tuple(a[keep][: peaks.max_echoes] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
                                  peak_range_m=peaks.peak_range_m, noise_floor=noise)
+        if self.clean is not None and echoes:
+            echoes = self._with_hidden(echoes, smoothed, plan, cand, noise)
         if self.refine is not None and echoes:
             echoes = self._refined(echoes, band, plan)
         lap("peaks")
@@ -466,6 +478,36 @@ class FrontEnd:
         full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex64)
         full[:, plan.das.bins] = (xr + 1j * xi).T
         return sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[:, : plan.n_used]
+
+    def _with_hidden(self, echoes: list, smoothed: np.ndarray, plan: _Plan, cand: tuple, noise: float) -> list:
+        """``echoes`` and those the strongest of them hid (:mod:`echomark.dsp.clean`), strongest
+        first, at most ``max_echoes``."""
+        from .dsp.peaks import _range_halfwidth
+
+        peaks, units, c = self.peaks, self.directions.unit, plan.speed_of_sound_m_s
+        psf = self.point_spread_model
+        planar_fan = psf.planar and self.directions.kind != "3d" and np.max(np.abs(units[:, 2])) <= 1e-12
+
+        def spread_of(d: int) -> np.ndarray:
+            if planar_fan:
+                return np.interp((units[:, 1] - units[d, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
+            if psf.planar:
+                level = psf.plane_lookup(np.stack([units[:, 1] - units[d, 1], units[:, 2] - units[d, 2]], axis=1), c)
+                if level is not None:
+                    return level
+            return psf.between(units[d], units, speed_of_sound_m_s=c)
+
+        residual, parts = subtract_point_spreads(smoothed, plan.range_m, cand[0], cand[1], spread_of, config=self.clean)
+        found = peak_candidates(residual, plan.range_m, self.directions, neighbours=self._neighbours, noise_floor=noise,
+                                threshold_db=peaks.threshold_db + self.clean.extra_threshold_db,
+                                dynamic_range_db=peaks.dynamic_range_db, peak_radius_deg=peaks.peak_radius_deg,
+                                peak_range_m=peaks.peak_range_m, sidelobe_db=None, max_echoes=peaks.max_echoes)
+        hd, hr, hv = hidden_candidates(residual, parts, cand[0], cand[1], found, unit=units,
+                                       range_halfwidth=_range_halfwidth(plan.range_m, peaks.peak_range_m),
+                                       peak_radius_deg=peaks.peak_radius_deg, config=self.clean)
+        hidden = centroid_echoes(residual, plan.range_m, self.directions, hd, hr, hv, neighbours=self._neighbours,
+                                 peak_range_m=peaks.peak_range_m, noise_floor=noise)
+        return sorted(echoes + hidden, key=lambda e: -e.strength)[: peaks.max_echoes]
 
     def _refined(self, echoes: list, band: tuple, plan: _Plan) -> list:
         from dataclasses import replace as with_

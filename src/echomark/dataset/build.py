@@ -37,6 +37,7 @@ from .._version import __version__, code_version
 from ..dsp.grids import same_place
 from ..errors import InputError
 from ..frontend import FrontEnd
+from ..dsp.clean import CleanConfig
 from ..dsp.refine import RefineConfig
 from ..sensor.directivity import Directivity
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
@@ -71,6 +72,8 @@ class DatasetConfig:
     drop_floor_ghosts: bool = False
     #: refine every candidate's direction (FrontEnd ``refine=RefineConfig()``), as the detector then does
     refine: bool = False
+    #: also propose the echoes hidden by stronger ones (FrontEnd ``clean=CleanConfig()``), as the detector then does
+    clean: bool = False
 
     def __post_init__(self):
         def whole(name, lo, hi):
@@ -106,7 +109,7 @@ class DatasetConfig:
         from ..dsp.grids import parse_grid
 
         parse_grid(self.grid)
-        for name in ("equaliser", "drop_floor_ghosts", "refine"):
+        for name in ("equaliser", "drop_floor_ghosts", "refine", "clean"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
                                  f"e.g. \"{name}\": true")
@@ -251,7 +254,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     scfg = cfg.scene_config()
     # each scene in its own air, as the detector processes it
     fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None,
-                  refine=RefineConfig() if cfg.refine else None)
+                  refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
     missed, n_landmarks, n_ghosts = [], 0, 0

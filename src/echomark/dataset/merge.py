@@ -6,7 +6,7 @@ and the merged file records every source, so a model trained on it names what it
 
 Rules:
 
-- The front end must be the same in every source (``grid``, ``equaliser``, ``refine``) and so
+- The front end must be the same in every source (``grid``, ``equaliser``, ``refine``, ``clean``) and so
   must the labelling rule (``label_range_m``, ``label_angle_deg``, ``drop_floor_ghosts``) and the
   class names: a network trained on a mixture of front ends would be run on only one of them.
 - Rows keep their split (every source is split by scene already). Scene numbers are offset by
@@ -29,7 +29,13 @@ from .._version import __version__
 from ..errors import InputError
 
 #: config keys that must agree between merged sources (the front end and the labelling rule)
-SHARED_KEYS = ("grid", "equaliser", "refine", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
+SHARED_KEYS = ("grid", "equaliser", "refine", "clean", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
+#: switches a dataset built before they existed did not record: off
+_OFF_UNLESS_SET = ("equaliser", "refine", "clean", "drop_floor_ghosts")
+
+
+def _shared(cfg: dict, key: str):
+    return cfg.get(key, False) if key in _OFF_UNLESS_SET else cfg.get(key)
 _ROW_KEYS = ("label", "orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "scene", "split",
              "temperature_c", "humidity_pct")
 _BLOCK = 4096  # rows copied at a time: a merge of GB-sized sets stays in a few hundred MB
@@ -96,9 +102,9 @@ def merge_datasets(paths, out) -> Path:
             if cn != names[0]:
                 raise InputError(f"its classes {cn} differ from {paths[0].name}'s {names[0]}",
                                  "merge datasets with the same classes", str(p))
-            differ = [k for k in SHARED_KEYS if cfg.get(k) != configs[0].get(k)]
+            differ = [k for k in SHARED_KEYS if _shared(cfg, k) != _shared(configs[0], k)]
             if differ:
-                got = ", ".join(f"{k}={cfg.get(k)!r} vs {configs[0].get(k)!r}" for k in differ)
+                got = ", ".join(f"{k}={_shared(cfg, k)!r} vs {_shared(configs[0], k)!r}" for k in differ)
                 raise InputError(f"its front end or labelling differs from {paths[0].name}'s ({got})",
                                  "rebuild it with the same grid, equaliser, refine and labelling keys", str(p))
         for p, f in zip(paths, files):
@@ -113,7 +119,7 @@ def merge_datasets(paths, out) -> Path:
             sources.append(dict(file=p.name, config=cfg, rows=int(n), scene_offset=offset, n_scenes=span,
                                 code_version=str(f.attrs.get("code_version", ""))))
             offset += span
-        merged_cfg = {k: configs[0].get(k) for k in SHARED_KEYS}
+        merged_cfg = {k: _shared(configs[0], k) for k in SHARED_KEYS}
         merged_cfg.update(n_scenes=offset, sources=sources)
         tmp = out.with_name(out.name + ".partial")
         try:
