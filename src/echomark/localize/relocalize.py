@@ -7,8 +7,9 @@ circle) from the first few measurements with a detection; each hypothesis is an
 :class:`~echomark.localize.backend.EkfLocalizer` (the odometry's biases included) that runs on
 every later measurement and counts the detections it associates. The robot is localised when
 the best hypothesis has associated ``min_hits`` detections of at least ``min_dishes`` different dishes,
-``min_explained`` of all the detections since it was seeded, and ``margin`` more than any rival
-more than a metre from it.
+``min_explained`` of all the detections since it was seeded, ``min_exact_share`` of its
+associations with the reported class itself (not a confusable neighbour), and ``margin`` more
+than any rival more than a metre from it.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ class _Hypothesis:
     hits: int = 0
     offered: int = 0  # detections seen since it was seeded
     dishes: set = field(default_factory=set)
+    exact: int = 0  # associations whose reported class is the mapped dish's own
 
 
 @dataclass
@@ -44,6 +46,11 @@ class Relocalizer:
     #: the share of the detections since its seeding the best hypothesis must explain (false
     #: detections and misclassified dishes are the rest)
     min_explained: float = 0.6
+    #: the share of the best hypothesis's associations whose reported class is the mapped dish's
+    #: own: a right pose sees mostly the right classes, a wrong one (or a wrong map) explains
+    #: detections by the neighbours' confusion (measured, rendered drives with the robot models:
+    #: 75-100 % for right claims, 27 % for the one claim against another building's map)
+    min_exact_share: float = 0.5
     seed_measurements: int = 3
     circle_step_deg: float = 10.0
     confusion: np.ndarray = field(default_factory=default_confusion)
@@ -77,6 +84,7 @@ class Relocalizer:
             h.hits += len(pairs)
             h.offered += len(dets)
             h.dishes.update(j for _, j in pairs)
+            h.exact += sum(dets[d].class_name == self.world.landmarks[j].class_name for d, j in pairs)
         if dets and self.seeded < self.seed_measurements:
             self._seed(dets)
             self.seeded += 1
@@ -84,7 +92,8 @@ class Relocalizer:
             return None
         ranked = sorted(self.hypotheses, key=lambda h: -h.hits)
         best = ranked[0]
-        if best.hits < self.min_hits or len(best.dishes) < self.min_dishes or best.hits < self.min_explained * best.offered:
+        if best.hits < self.min_hits or len(best.dishes) < self.min_dishes or best.hits < self.min_explained * best.offered \
+                or best.exact < self.min_exact_share * best.hits:
             return None
         rivals = [h for h in ranked[1:] if np.hypot(*(h.ekf.x[:2] - best.ekf.x[:2])) > 1.0]
         if rivals and best.hits - rivals[0].hits < self.margin:
