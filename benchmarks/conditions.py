@@ -4,6 +4,7 @@ landmarks the front end never proposed as an echo candidate ("not proposed": mis
 classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
+                                    [--sensor-height]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
@@ -49,11 +50,13 @@ CONDITIONS = {
 }
 
 
-def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> dict:
+def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, tell_height: bool = False) -> dict:
     found = wrong = missed = false = false_empty = 0
     per_landmark = []
     for seed in seeds:
         scene = random_scene(int(seed), config=config)
+        if tell_height:  # a robot knows how high its sensor sits: the floor ghosts' geometry then fits
+            det.sensor_height_m = float(scene.sensor_position_m[2])
         truths = truth_landmarks(scene.truth)
         _, detections, extra = det.analyse(render(scene))
         used = set()
@@ -84,7 +87,10 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=()) -> 
         false += sum(1 for i, lm in enumerate(detections)
                      if i not in used and not any(same_place(lm, t) for t in truths))
     for seed in empty_seeds:
-        false_empty += len(det.detect(render(random_scene(int(seed), empty=True, config=config))))
+        scene = random_scene(int(seed), empty=True, config=config)
+        if tell_height:
+            det.sensor_height_m = float(scene.sensor_position_m[2])
+        false_empty += len(det.detect(render(scene)))
     n = max(len(per_landmark), 1)
     unproposed = sum(1 for p in per_landmark if not p["proposed"])
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
@@ -147,6 +153,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", default=None, help="front-end grid (default: the one the model was trained with)")
     ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
     ap.add_argument("--clean", action="store_true", help="also look for echoes hidden by stronger ones (CleanConfig())")
+    ap.add_argument("--sensor-height", action="store_true",
+                    help="tell the detector each scene's sensor height (a robot knows it): floor ghosts by geometry")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
     ap.add_argument("--plot", default=None, help="draw found vs bearing, elevation and range to this PNG")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "conditions.json"))
@@ -169,9 +177,10 @@ def main(argv=None) -> int:
     chosen = {k: v for k, v in CONDITIONS.items() if not args.only or any(k.startswith(o) for o in args.only)}
     rows, t0 = {}, time.perf_counter()
     for name, overrides in chosen.items():
-        rows[name] = run_condition(det, dataclasses.replace(SceneConfig(), **overrides), seeds, empty_seeds)
+        rows[name] = run_condition(det, dataclasses.replace(SceneConfig(), **overrides), seeds, empty_seeds,
+                                   tell_height=args.sensor_height)
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
-          f"{', refined' if args.refine else ''}; {args.scenes} landmark + {n_empty} empty scenes per condition "
+          f"{', refined' if args.refine else ''}{', sensor height told' if args.sensor_height else ''}; {args.scenes} landmark + {n_empty} empty scenes per condition "
           f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
     print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'unprop.':>8}{'false/meas.':>12}{'false/empty':>12}"
           f"{'range sd':>10}{'az sd':>7}{'el sd':>7}")
@@ -183,7 +192,8 @@ def main(argv=None) -> int:
               f"{100 * r['missed']:>6.0f}%{100 * r['not_proposed']:>7.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}{sd}")
     if args.plot:
         plot_found(rows, args.plot)
-    write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled", front_end=
+    write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled",
+                                 sensor_height_told=args.sensor_height, front_end=
                                  {k: str(v) for k, v in det._front_end_kwargs.items()}, seeds=[int(seeds[0]), int(seeds[-1])],
                                  conditions={k: dict(v, overrides={a: (list(b) if isinstance(b, tuple) else b)
                                                                    for a, b in CONDITIONS[k].items()})

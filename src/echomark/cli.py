@@ -871,7 +871,8 @@ def build_parser() -> argparse.ArgumentParser:
                         formatter_class=_Help)
     b.add_argument("--config", required=True,
                    help="a preset (paper: the paper's composition; small: CI-sized; ood: the out-of-distribution "
-                        "test set; robot: landmarks as a robot meets them, 3D) or a JSON file with the same keys (see echomark/dataset/presets)")
+                        "test set; robot: landmarks as a robot meets them, 3D; paper3d: the paper's set-up through the robot front "
+                        "end) or a JSON file with the same keys (see echomark/dataset/presets)")
     b.add_argument("--out", required=True, help="output .h5 (an interrupted build resumes)")
     b.add_argument("--workers", type=_number(1, 256, whole=True), default=1, help="local worker processes")
     b.add_argument("--scheduler", type=_scheduler, help="Dask scheduler address, or local:K for a local cluster of K "

@@ -45,8 +45,10 @@ from ..simulate.batch import _is_empty, scene_seed
 from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
 #: (larger, deader rooms, 3.0-3.6 m, off-axis bearings, hot humid air, more clutter: all outside ``paper``)
-#: and ``robot``: landmarks as a robot meets them (issue 12: ``echomark.simulate.scene.ROBOT_SCENE``), 3D
-PRESETS = ("paper", "small", "ood", "robot")
+#: and ``robot``: landmarks as a robot meets them (issue 12: ``echomark.simulate.scene.ROBOT_SCENE``), 3D;
+#: ``paper3d``: the paper's set-up (4,000 scenes) through the robot front end, merged into the robot
+#: models' training data (``echomark dataset merge``) so that they see dishes head-on at the sensor's height
+PRESETS = ("paper", "small", "ood", "robot", "paper3d")
 
 
 @dataclass(frozen=True)
@@ -338,6 +340,8 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
             raise InputError("the output exists and is not an echomark dataset", "give another --out, or delete it",
                              str(out)) from None
         wanted = json.loads(json.dumps(cfg_dict, default=list))  # as the file stores it
+        # switches added since (clean, ...) were off in a file that does not name them
+        made = {**{k: False for k in ("equaliser", "drop_floor_ghosts", "refine", "clean")}, **made}
         if made != wanted:
             diff = sorted(k for k in set(made) | set(wanted) if made.get(k) != wanted.get(k))
             raise InputError(f"the output holds a dataset built with another config (differs in {diff})",
