@@ -488,14 +488,16 @@ class FrontEnd:
         psf = self.point_spread_model
         planar_fan = psf.planar and self.directions.kind != "3d" and np.max(np.abs(units[:, 2])) <= 1e-12
 
-        def spread_of(d: int) -> np.ndarray:
+        def spread_of(ds: np.ndarray) -> np.ndarray:  # (K,) direction indices -> (K, D) point spreads
             if planar_fan:
-                return np.interp((units[:, 1] - units[d, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
+                return np.interp((units[None, :, 1] - units[ds, None, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
             if psf.planar:
-                level = psf.plane_lookup(np.stack([units[:, 1] - units[d, 1], units[:, 2] - units[d, 2]], axis=1), c)
+                dy = (units[None, :, 1] - units[ds, None, 1]).ravel()
+                dz = (units[None, :, 2] - units[ds, None, 2]).ravel()
+                level = psf.plane_lookup(np.stack([dy, dz], axis=1), c)
                 if level is not None:
-                    return level
-            return psf.between(units[d], units, speed_of_sound_m_s=c)
+                    return level.reshape(len(ds), len(units))
+            return np.stack([psf.between(units[d], units, speed_of_sound_m_s=c) for d in ds])
 
         residual, parts = subtract_point_spreads(smoothed, plan.range_m, cand[0], cand[1], spread_of, config=self.clean)
         found = peak_candidates(residual, plan.range_m, self.directions, neighbours=self._neighbours, noise_floor=noise,

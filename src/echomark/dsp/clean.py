@@ -76,8 +76,8 @@ def subtract_point_spreads(image: np.ndarray, range_m: np.ndarray, cand_d, cand_
     image : (D, R) energyscape (smoothed envelope amplitude)
     range_m : (R,) range of each column
     cand_d, cand_r : grid indices of the candidates, strongest first
-    spread_of : callable ``d -> (D,)``, the point spread of an echo from direction index ``d``
-        at every grid direction (1 at ``d`` itself)
+    spread_of : callable ``d (K,) -> (K, D)``, the point spreads of echoes from direction indices
+        ``d`` at every grid direction (1 at ``d`` itself)
     config : CleanConfig
 
     Returns
@@ -90,10 +90,13 @@ def subtract_point_spreads(image: np.ndarray, range_m: np.ndarray, cand_d, cand_
     step = float(range_m[1] - range_m[0]) if range_m.size > 1 else 1.0
     half = max(1, int(round(config.window_m / step)))
     parts = []
-    for d, r in zip(np.asarray(cand_d)[: config.n_echoes], np.asarray(cand_r)[: config.n_echoes]):
+    ds, rs = np.asarray(cand_d, np.int64)[: config.n_echoes], np.asarray(cand_r, np.int64)[: config.n_echoes]
+    if ds.size == 0:
+        return np.zeros_like(residual), parts
+    spreads = np.asarray(spread_of(ds), np.float32)
+    for d, r, spread in zip(ds, rs, spreads):
         lo, hi = max(0, int(r) - half), min(residual.shape[1], int(r) + half + 1)
         profile = np.maximum(residual[int(d), lo:hi], 0.0)  # its range profile: what earlier ones left of it
-        spread = np.asarray(spread_of(int(d)), np.float32)
         block = residual[:, lo:hi]
         block -= spread[:, None] * profile[None, :]
         np.maximum(block, 0.0, out=block)
@@ -114,13 +117,17 @@ def predicted_at(parts: list, d, r) -> np.ndarray:
 
 def hidden_candidates(residual: np.ndarray, parts: list, cand_d, cand_r, found, *, unit: np.ndarray,
                       range_halfwidth: int, peak_radius_deg: float, config: CleanConfig = CleanConfig()):
-    """Of the residual's peaks ``found`` (``(d, r, value)`` arrays, strongest first), those that
-    stand ``config.margin_db`` above what the subtracted echoes had put there and are not at a
-    candidate already."""
+    """Of the residual's peaks ``found`` (``(d, r, value)`` arrays, strongest first), those inside
+    a subtracted range window (elsewhere the energyscape's peaks are the candidates already, or
+    side lobes the side-lobe test dropped) that stand ``config.margin_db`` above what the
+    subtracted echoes had put there and are not at a candidate already."""
     d_new, r_new, v_new = (np.asarray(a) for a in found)
     if d_new.size == 0:
         return d_new, r_new, v_new
-    ok = residual[d_new, r_new] > predicted_at(parts, d_new, r_new) * 10 ** (config.margin_db / 20)
+    inside = np.zeros(r_new.shape, bool)
+    for lo, _, profile in parts:
+        inside |= (r_new >= lo) & (r_new < lo + profile.size)
+    ok = inside & (residual[d_new, r_new] > predicted_at(parts, d_new, r_new) * 10 ** (config.margin_db / 20))
     cand_d, cand_r = np.asarray(cand_d, np.int64), np.asarray(cand_r, np.int64)
     if cand_d.size:
         near_range = np.abs(r_new[:, None] - cand_r[None, :]) <= range_halfwidth
