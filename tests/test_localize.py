@@ -157,7 +157,8 @@ def test_the_kidnapped_robot_finds_itself(path, seed):
     """Dropped 300-400 measurements into the path with no idea where: the hypotheses seeded on
     the circles around the dishes its detections could be converge to the true pose within a few
     centimetres once three dishes agree (13-20 m of driving); against another building's map it
-    never claims a pose (with two dishes enough, it did, 4 of 9 paths)."""
+    never claims a pose (with two dishes enough, it did, 4 of 9 paths), nor against a map whose
+    dishes are all the neighbour radius of the true ones."""
     from echomark.localize import OdometryModel, place_landmarks, simulate_detections
     from echomark.localize.relocalize import Relocalizer
 
@@ -167,8 +168,8 @@ def test_the_kidnapped_robot_finds_itself(path, seed):
     inc = OdometryModel().increments(truth, seed=seed + 1)
     start = 300 + 50 * seed
 
-    def drive(world_map):
-        rl = Relocalizer(world_map)
+    def drive(world_map, **kw):
+        rl = Relocalizer(world_map, **kw)
         for i in range(start, len(truth)):
             pose = rl.step(None if i == start else inc[i - 1], dets[i])
             if pose is not None:
@@ -180,6 +181,20 @@ def test_the_kidnapped_robot_finds_itself(path, seed):
     assert abs((pose[2] - truth.yaw[i] + np.pi) % (2 * np.pi) - np.pi) < np.deg2rad(2)
     assert (i - start) * 0.5 / 7.1 < 21.0  # metres driven before it is sure
     assert drive(place_landmarks(robot_path("loop"), 10, seed=5)) is None
+    # every mapped dish turned into its neighbour radius: the detections still fit the geometry
+    # through the confusion matrix, but a pose no detection's own class supports is not claimed
+    from dataclasses import replace
+
+    from echomark.schema import CLASS_NAMES
+
+    def neighbour(name):
+        k = CLASS_NAMES.index(name)
+        return CLASS_NAMES[k + 1 if k < 9 else k - 1]
+
+    shifted = LandmarkMap([replace(lm, class_name=neighbour(lm.class_name)) for lm in world.landmarks])
+    assert drive(shifted) is None
+    wrong = drive(shifted, min_exact_share=0.0)  # without the rule it is claimed, at the right place
+    assert wrong is not None and np.hypot(wrong[1][0] - truth.x[wrong[0]], wrong[1][1] - truth.y[wrong[0]]) < 0.3
 
 
 # -- recorded data (--recordings --odometry) ----------------------------------------------------
