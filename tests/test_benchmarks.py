@@ -85,13 +85,16 @@ def test_localize_benchmark_runs_both_back_ends(tmp_path, capsys):
 
 def test_unproposed_benchmark_names_what_hides_a_dish(tmp_path, capsys):
     """Robot scene 7003: an R10 0.76 m away, 37 deg up, on a tripod whose legs reach the sensor's
-    height (0.21 m): their echoes, 10-20 deg away and 7-18 cm nearer, hide it; alone it is proposed."""
+    height (0.21 m): without CLEAN their echoes, 10-20 deg away and 7-18 cm nearer, hide it, and
+    alone it is proposed; the robot bundle's front end (with CLEAN) proposes it."""
     out = tmp_path / "u.json"
-    assert _script("unproposed").main(["--scenes", "1", "--seed", "7003", "--out", str(out)]) == 0
+    assert _script("unproposed").main(["--scenes", "1", "--seed", "7003", "--no-clean", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
-    assert res["landmarks"] == 1 and res["unproposed"] == 1
+    assert res["landmarks"] == 1 and res["unproposed"] == 1 and res["clean"] is False
     row = res["rows"][0]
     assert row["class_name"] == "R10" and row["mount"] == "tripod"
     assert "own mount" in row["freed_by"] and "all of these" in row["freed_by"]
     assert "room reflections" not in row["freed_by"] and "clutter" not in row["freed_by"]
     assert "1 of 1 landmarks never proposed" in capsys.readouterr().out
+    assert _script("unproposed").main(["--scenes", "1", "--seed", "7003", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["unproposed"] == 0
