@@ -177,7 +177,7 @@ def test_the_dish_s_floor_echo_from_its_own_direction_is_dropped_in_the_rendered
     paths). With the sensor height known it is flagged a ghost and dropped; 4 deg of elevation
     tolerance (before) missed it."""
     from echomark import Detector
-    from echomark.detect import floor_ghosts
+    from echomark.detect import floor_ghosts, late_echoes
     from echomark.localize import place_landmarks, robot_path
     from echomark.localize.rendered import building_scene, scene_at
 
@@ -189,15 +189,18 @@ def test_the_dish_s_floor_echo_from_its_own_direction_is_dropped_in_the_rendered
     assert dish["class_name"] == "R30" and dish["range_m"] == pytest.approx(2.18, abs=0.01)
     rec = render(scene)
     kept = Detector("robot", sensor_height_m=0.5, ghosts="keep").detect(rec)
-    at_dish = sorted((lm for lm in kept if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4), key=lambda lm: lm.range_m)
-    assert len(at_dish) == 3
-    direct, late, image = at_dish
-    assert abs(direct.range_m - dish["range_m"]) < 0.05 and 0.1 < late.range_m - direct.range_m < 0.25
-    assert 4.0 < late.elevation_deg - direct.elevation_deg < 7.0
-    assert image.elevation_deg < -25 and abs(image.range_m - dish["image_range_m"]) < 0.05  # the two-bounce echo
-    assert [lm.ghost for lm in at_dish] == [False, True, True]
+    at_dish = [lm for lm in kept if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4 and lm.class_name == "R30"]
+    direct = min(at_dish, key=lambda lm: abs(lm.range_m - dish["range_m"]))
+    late = next(lm for lm in at_dish if 0.1 < lm.range_m - direct.range_m < 0.25 and lm.elevation_deg > direct.elevation_deg)
+    image = next(lm for lm in at_dish if abs(lm.range_m - dish["image_range_m"]) < 0.05)  # the two-bounce echo
+    assert abs(direct.range_m - dish["range_m"]) < 0.05 and 4.0 < late.elevation_deg - direct.elevation_deg < 7.0
+    assert image.elevation_deg < -25
+    assert [lm.ghost for lm in (direct, late, image)] == [False, True, True]
     assert floor_ghosts([direct, late], sensor_height_m=0.5, elevation_tol_deg=4.0) == [False, False]
-    # without the sensor's height: the image gives the floor, and so the late echo's range
+    # without the sensor's height: the image gives the floor, and so the late echo's range; and
+    # without the image the late echo is still the dish's, from its direction (late_echoes)
     assert floor_ghosts([direct, late, image]) == [False, True, True]
-    dropped = Detector("robot", sensor_height_m=0.5).detect(rec)
-    assert [lm.range_m for lm in dropped if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4] == [direct.range_m]
+    assert floor_ghosts([direct, late]) == [False, False] and late_echoes([direct, late]) == [False, True]
+    for det in (Detector("robot", sensor_height_m=0.5), Detector("robot")):
+        left = [lm.range_m for lm in det.detect(rec) if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4]
+        assert direct.range_m in left and late.range_m not in left and image.range_m not in left

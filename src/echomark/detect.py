@@ -41,7 +41,7 @@ from .sensor.recording import Recording, load_recording
 #: benchmarks/detect.py)
 CNN_PARALLEL = 2
 
-__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "floor_ghosts", "landmark_position"]
+__all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "floor_ghosts", "landmark_position", "late_echoes"]
 
 #: The echo of a dish forms inside its bowl (the reflections between its walls), behind the rim
 #: plane the landmark's position refers to: the reported echo range exceeds the rim's by about
@@ -111,7 +111,8 @@ class Landmark:
     position_m: tuple | None = None
     covariance_m2: tuple | None = None
     timestamp_s: float | None = None
-    #: the echo is this landmark's image in the floor (see :func:`floor_ghosts`), not a landmark
+    #: the echo is another detection's landmark heard another way: its image in the floor
+    #: (:func:`floor_ghosts`) or its late echo (:func:`late_echoes`), not a landmark of its own
     ghost: bool = False
     #: the most probable classes and their calibrated probabilities, most probable first
     #: (:data:`N_HYPOTHESES` of them; "empty" may be among them)
@@ -139,8 +140,9 @@ class Detector:
         Split a measurement's candidates into up to this many batches that run at the same time
         (at least 4 cochleograms each); 1 runs them as one batch on the calling thread.
     ghosts : "drop" or "keep", default "drop"
-        Detections that are a landmark's image in the floor (:func:`floor_ghosts`): dropped, or
-        kept with ``ghost=True``.
+        Detections that are another detection's landmark heard another way (its image in the
+        floor, :func:`floor_ghosts`, or its late echo, :func:`late_echoes`): dropped, or kept
+        with ``ghost=True``.
     sensor_height_m : float, optional
         The floor's distance below the array centre, if known: then any detection under the
         floor is a ghost too.
@@ -314,6 +316,7 @@ class Detector:
                                                    for j in np.argsort(-prob[i])[:N_HYPOTHESES])))
         found = _suppress_duplicates(found)
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m)
+        flags = [f or t for f, t in zip(flags, late_echoes(found))]
         found = [replace(lm, ghost=True) if g else lm for lm, g in zip(found, flags)]
         if self.ghosts == "drop":
             found = [lm for lm in found if not lm.ghost]
@@ -345,6 +348,40 @@ class Detector:
             return Recording(recording, fs_hz, **({} if geometry is None else dict(geometry=geometry)))
         raise InputError(f"cannot detect in a {type(recording).__name__}",
                          "give a Recording, a file path (.bin, .h5, .npy, .npz) or an array (channels, samples)")
+
+
+def late_echoes(found: list[Landmark], *, angle_deg: float = 8.0, min_behind_m: float = 0.1,
+                max_behind_m: float = 1.0) -> list[bool]:
+    """Which detections are a stronger detection's late echo: the same class, within
+    ``angle_deg`` of its direction, ``min_behind_m`` to ``max_behind_m`` farther.
+
+    A dish is heard again later from its own direction: by way of the floor when the sensor's
+    height is not known or the sensor is pitched (:func:`floor_ghosts`), by way of a wall behind
+    the sensor and back, through its mount. The classifier rightly calls that echo the dish. A
+    second dish of the same class there would sit in the first one's shadow (the beam is 5-10
+    deg wide; dishes stand at least 0.25 m apart). Measured on the 200 robot scenes of
+    ``benchmarks/conditions.py`` with the robot models: 72 of the 232 false detections are
+    such echoes within 5 deg, and no dish found with the right class is, within 5 or 8 deg (8,
+    the default, also takes the localisation hall's late floor echo, 5.3 deg from its dish).
+
+    >>> a = Landmark("R30", 30.0, 2.0, 10.0, 5.0, None, 0.9, 50.0, False, position_m=(1.96, 0.35, 0.17))
+    >>> b = Landmark("R30", 30.0, 2.2, 11.0, 6.0, None, 0.8, 40.0, False, position_m=(2.14, 0.42, 0.23))
+    >>> c = Landmark("R40", 40.0, 2.2, 11.0, 6.0, None, 0.8, 40.0, False, position_m=(2.14, 0.42, 0.23))
+    >>> late_echoes([a, b]), late_echoes([a, c]), late_echoes([b, a])
+    ([False, True], [False, False], [True, False])
+    """
+    cos = np.cos(np.deg2rad(angle_deg))
+    units = [None if lm.position_m is None else np.asarray(lm.position_m, float) / max(np.linalg.norm(lm.position_m), 1e-9)
+             for lm in found]
+    late = [False] * len(found)
+    for i, b in enumerate(found):
+        for k, a in enumerate(found):
+            if k == i or a.snr_db <= b.snr_db or a.class_name != b.class_name or units[k] is None or units[i] is None:
+                continue
+            if min_behind_m < b.range_m - a.range_m <= max_behind_m and float(units[k] @ units[i]) >= cos:
+                late[i] = True
+                break
+    return late
 
 
 def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None, azimuth_tol_deg: float = 4.0,
