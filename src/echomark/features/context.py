@@ -18,6 +18,8 @@ CONTEXT_FEATURES = ("sin_azimuth", "sin_elevation", "range_per_5m", "snr_per_60d
 N_CONTEXT = len(CONTEXT_FEATURES)
 #: the scales of range and SNR in the context (about the largest ranges and SNRs the sensor gives)
 CONTEXT_RANGE_M, CONTEXT_SNR_DB = 5.0, 60.0
+#: what each echo's context is computed from: the fields of a front-end echo, the columns of a dataset
+ECHO_FIELDS = ("range_m", "azimuth_deg", "elevation_deg", "snr_db")
 
 
 def echo_context(range_m, azimuth_deg, elevation_deg, snr_db) -> np.ndarray:
@@ -45,15 +47,14 @@ def echo_context(range_m, azimuth_deg, elevation_deg, snr_db) -> np.ndarray:
 def context_of_echoes(echoes) -> np.ndarray:
     """:func:`echo_context` of front-end echoes (objects with ``range_m``, ``azimuth_deg``,
     ``elevation_deg``, ``snr_db``)."""
-    return echo_context([e.range_m for e in echoes], [e.azimuth_deg for e in echoes],
-                        [e.elevation_deg for e in echoes], [e.snr_db for e in echoes])
+    return echo_context(*([getattr(e, k) for e in echoes] for k in ECHO_FIELDS))
 
 
 def context_of_rows(data: dict) -> np.ndarray:
     """:func:`echo_context` of a dataset's rows (``range_m``, ``azimuth_deg``, ``elevation_deg``,
     ``snr_db`` columns, as :func:`echomark.dataset.load_dataset` gives them)."""
-    missing = [k for k in ("range_m", "azimuth_deg", "elevation_deg", "snr_db") if k not in data]
+    missing = [k for k in ECHO_FIELDS if k not in data]
     if missing:
         raise InputError(f"the dataset lacks the column(s) {', '.join(missing)} a context model needs",
                          "rebuild it with `echomark dataset build`")
-    return echo_context(data["range_m"], data["azimuth_deg"], data["elevation_deg"], data["snr_db"])
+    return echo_context(*(data[k] for k in ECHO_FIELDS))
