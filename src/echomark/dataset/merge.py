@@ -80,7 +80,12 @@ def merge_datasets(paths, out) -> Path:
 
     Examples
     --------
-    >>> merge_datasets(["robot.h5", "paper-robotfe.h5"], "robot+paper.h5")  # doctest: +SKIP
+    Two builds with the robot front end (``echomark dataset build --config robot`` and
+    ``--config paper3d``) into the robot models' training data::
+
+        merge_datasets(["robot.h5", "paper3d.h5"], "robot+paper.h5")
+
+    (tests/test_dataset.py runs it on two small builds).
     """
     import h5py
 
