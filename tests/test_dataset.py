@@ -235,3 +235,15 @@ def test_a_merge_keeps_every_row_its_split_and_its_scene(small, tmp_path, capsys
         f["x"] = 1
     assert main(["dataset", "merge", "--out", str(tmp_path / "x.h5"), str(a), str(tmp_path / "junk.h5")]) == 2
     assert "not an echomark dataset" in capsys.readouterr().err
+
+
+def test_every_preset_loads_and_the_robot_models_presets_share_a_front_end():
+    """Each bundled preset is a valid config; robot and paper3d (merged into the robot models'
+    training data) have the same front end and labelling, so merge_datasets accepts them."""
+    from echomark.dataset.build import PRESETS
+    from echomark.dataset.merge import SHARED_KEYS, _shared
+
+    cfgs = {name: json.loads(json.dumps(DatasetConfig.from_file(name).__dict__, default=list)) for name in PRESETS}
+    assert {"paper", "small", "ood", "robot", "paper3d"} <= set(cfgs)
+    assert all(_shared(cfgs["robot"], k) == _shared(cfgs["paper3d"], k) for k in SHARED_KEYS)
+    assert cfgs["paper3d"]["scene"] == {} and cfgs["paper3d"]["n_scenes"] == 4000 and cfgs["paper3d"]["seed"] != cfgs["robot"]["seed"]
