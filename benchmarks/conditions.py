@@ -50,13 +50,17 @@ CONDITIONS = {
 }
 
 
+def _tell_height(det: Detector, scene) -> None:
+    det.sensor_height_m = float(scene.sensor_position_m[2])
+
+
 def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, tell_height: bool = False) -> dict:
     found = wrong = missed = false = false_empty = 0
     per_landmark = []
     for seed in seeds:
         scene = random_scene(int(seed), config=config)
         if tell_height:  # a robot knows how high its sensor sits: the floor ghosts' geometry then fits
-            det.sensor_height_m = float(scene.sensor_position_m[2])
+            _tell_height(det, scene)
         truths = truth_landmarks(scene.truth)
         _, detections, extra = det.analyse(render(scene))
         used = set()
@@ -89,7 +93,7 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, 
     for seed in empty_seeds:
         scene = random_scene(int(seed), empty=True, config=config)
         if tell_height:
-            det.sensor_height_m = float(scene.sensor_position_m[2])
+            _tell_height(det, scene)
         false_empty += len(det.detect(render(scene)))
     n = max(len(per_landmark), 1)
     unproposed = sum(1 for p in per_landmark if not p["proposed"])

@@ -340,32 +340,37 @@ def cmd_dish(args) -> int:
 
 def cmd_dataset_build(args) -> int:
     from .dataset import DatasetConfig, build_dataset, load_dataset
-    from .schema import EMPTY
 
     cfg = DatasetConfig.from_file(args.config)
     _writable(args.out)
     _check_scheduler(args)
     out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet, scheduler=args.scheduler)
     d = load_dataset(out)
-    n_lm = int((d["label"] != EMPTY).sum())
     counts = " ".join(f"{n}={int((d['label'] == i).sum())}" for i, n in enumerate(d["class_names"]))
-    print(f"wrote {out}: {len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty) "
-          f"from {cfg.n_scenes} scenes; {counts}; splits train/val/test = "
-          f"{[int((d['split'] == k).sum()) for k in range(3)]}")
+    print(f"wrote {out}: {_rows_summary(d)} from {cfg.n_scenes} scenes; {counts}; splits train/val/test = "
+          f"{_split_sizes(d)}")
     return 0
+
+
+def _rows_summary(d: dict) -> str:
+    from .schema import EMPTY
+
+    n_lm = int((d["label"] != EMPTY).sum())
+    return f"{len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty)"
+
+
+def _split_sizes(d: dict) -> list:
+    return [int((d["split"] == k).sum()) for k in range(3)]
 
 
 def cmd_dataset_merge(args) -> int:
     from .dataset import load_dataset, merge_datasets
-    from .schema import EMPTY
 
     _writable(args.out)
     out = merge_datasets(args.sources, args.out)
     d = load_dataset(out)
-    n_lm = int((d["label"] != EMPTY).sum())
     parts = ", ".join(f"{s['file']} {s['rows']}" for s in d["config"]["sources"])
-    print(f"wrote {out}: {len(d['label'])} cochleograms ({n_lm} landmark, {len(d['label']) - n_lm} empty) "
-          f"from {parts}; splits train/val/test = {[int((d['split'] == k).sum()) for k in range(3)]}")
+    print(f"wrote {out}: {_rows_summary(d)} from {parts}; splits train/val/test = {_split_sizes(d)}")
     return 0
 
 

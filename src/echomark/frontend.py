@@ -28,7 +28,7 @@ from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
                         peak_candidates, smooth_energyscape)
 from .dsp.refine import RefineConfig, refine_directions
-from .dsp.sidelobes import REFERENCE_SPEED_M_S, PointSpread, SidelobeConfig, reject_sidelobes
+from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import FS_RANGE_HZ, same_rate
 from .features.cochleogram import CochleogramConfig, cochleograms
@@ -484,20 +484,10 @@ class FrontEnd:
         first, at most ``max_echoes``."""
         from .dsp.peaks import _range_halfwidth
 
-        peaks, units, c = self.peaks, self.directions.unit, plan.speed_of_sound_m_s
-        psf = self.point_spread_model
-        planar_fan = psf.planar and self.directions.kind != "3d" and np.max(np.abs(units[:, 2])) <= 1e-12
+        peaks, units, psf = self.peaks, self.directions.unit, self.point_spread_model
 
         def spread_of(ds: np.ndarray) -> np.ndarray:  # (K,) direction indices -> (K, D) point spreads
-            if planar_fan:
-                return np.interp((units[None, :, 1] - units[ds, None, 1]) * (REFERENCE_SPEED_M_S / c), *psf.sine_table)
-            if psf.planar:
-                dy = (units[None, :, 1] - units[ds, None, 1]).ravel()
-                dz = (units[None, :, 2] - units[ds, None, 2]).ravel()
-                level = psf.plane_lookup(np.stack([dy, dz], axis=1), c)
-                if level is not None:
-                    return level.reshape(len(ds), len(units))
-            return np.stack([psf.between(units[d], units, speed_of_sound_m_s=c) for d in ds])
+            return psf.spreads(units[ds], units, speed_of_sound_m_s=plan.speed_of_sound_m_s)
 
         residual, parts = subtract_point_spreads(smoothed, plan.range_m, cand[0], cand[1], spread_of, config=self.clean)
         found = peak_candidates(residual, plan.range_m, self.directions, neighbours=self._neighbours, noise_floor=noise,

@@ -49,6 +49,8 @@ from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: ``paper3d``: the paper's set-up (4,000 scenes) through the robot front end, merged into the robot
 #: models' training data (``echomark dataset merge``) so that they see dishes head-on at the sensor's height
 PRESETS = ("paper", "small", "ood", "robot", "paper3d")
+#: the config's on/off switches; a file built before one existed had it off
+SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean")
 
 
 @dataclass(frozen=True)
@@ -111,7 +113,7 @@ class DatasetConfig:
         from ..dsp.grids import parse_grid
 
         parse_grid(self.grid)
-        for name in ("equaliser", "drop_floor_ghosts", "refine", "clean"):
+        for name in SWITCHES:
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
                                  f"e.g. \"{name}\": true")
@@ -341,7 +343,7 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
                              str(out)) from None
         wanted = json.loads(json.dumps(cfg_dict, default=list))  # as the file stores it
         # switches added since (clean, ...) were off in a file that does not name them
-        made = {**{k: False for k in ("equaliser", "drop_floor_ghosts", "refine", "clean")}, **made}
+        made = {**{k: False for k in SWITCHES}, **made}
         if made != wanted:
             diff = sorted(k for k in set(made) | set(wanted) if made.get(k) != wanted.get(k))
             raise InputError(f"the output holds a dataset built with another config (differs in {diff})",
@@ -401,12 +403,7 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
     split = np.array([assign[int(s)] for s in data["scene"]], np.int8)
     tmp = out.with_name(out.name + ".partial")
     with h5py.File(tmp, "w") as f:
-        f.attrs["format"] = "echomark-dataset"
-        f.attrs["format_version"] = 1
-        f.attrs["config"] = json.dumps(cfg_dict)
-        f.attrs["class_names"] = json.dumps(CLASS_NAMES)
-        f.attrs["echomark_version"] = __version__
-        f.attrs["code_version"] = "; ".join(sorted(versions)) or code_version()
+        write_header(f, cfg_dict, CLASS_NAMES, "; ".join(sorted(versions)) or code_version())
         # the scene of each landmark for which no echo candidate lay within the labelling tolerance
         # (a scene appears once per landmark it missed)
         f.attrs["missed_landmark_scenes"] = json.dumps([int(v) for v in missed])
@@ -423,6 +420,16 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         f["scene"] = data["scene"].astype(np.int32)
         f["split"] = split
     os.replace(tmp, out)
+
+
+def write_header(f, config: dict, class_names, code_versions: str) -> None:
+    """The attributes that make an HDF5 file an echomark dataset (format, config, classes, versions)."""
+    f.attrs["format"] = "echomark-dataset"
+    f.attrs["format_version"] = 1
+    f.attrs["config"] = json.dumps(config)
+    f.attrs["class_names"] = json.dumps(class_names)
+    f.attrs["echomark_version"] = __version__
+    f.attrs["code_version"] = code_versions
 
 
 def _chunks_on_dask(scheduler: str, cfg_dict: dict, todo: list, bar) -> None:

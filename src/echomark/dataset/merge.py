@@ -25,17 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .._version import __version__
 from ..errors import InputError
+from .build import SWITCHES, write_header
 
 #: config keys that must agree between merged sources (the front end and the labelling rule)
 SHARED_KEYS = ("grid", "equaliser", "refine", "clean", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
-#: switches a dataset built before they existed did not record: off
-_OFF_UNLESS_SET = ("equaliser", "refine", "clean", "drop_floor_ghosts")
 
 
 def _shared(cfg: dict, key: str):
-    return cfg.get(key, False) if key in _OFF_UNLESS_SET else cfg.get(key)
+    return cfg.get(key, False) if key in SWITCHES else cfg.get(key)  # a switch a file does not name was off
 _ROW_KEYS = ("label", "orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "scene", "split",
              "temperature_c", "humidity_pct")
 _BLOCK = 4096  # rows copied at a time: a merge of GB-sized sets stays in a few hundred MB
@@ -144,12 +142,7 @@ def _write(tmp: Path, files, sources, merged_cfg: dict, class_names, sizes) -> N
 
     total = sum(sizes)
     with h5py.File(tmp, "w") as g:
-        g.attrs["format"] = "echomark-dataset"
-        g.attrs["format_version"] = 1
-        g.attrs["config"] = json.dumps(merged_cfg)
-        g.attrs["class_names"] = json.dumps(class_names)
-        g.attrs["echomark_version"] = __version__
-        g.attrs["code_version"] = "; ".join(sorted({s["code_version"] for s in sources if s["code_version"]}))
+        write_header(g, merged_cfg, class_names, "; ".join(sorted({s["code_version"] for s in sources if s["code_version"]})))
         missed = []
         for f, s in zip(files, sources):
             missed += [int(v) + s["scene_offset"] for v in json.loads(f.attrs.get("missed_landmark_scenes", "[]"))]

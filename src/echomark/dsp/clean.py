@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from .peaks import _number
 
 
 @dataclass(frozen=True)
@@ -59,12 +59,7 @@ class CleanConfig:
     def __post_init__(self):
         for name, lo, hi, whole in (("n_echoes", 1, 1000, True), ("window_m", 0.01, 1.0, False),
                                     ("extra_threshold_db", 0.0, 60.0, False), ("margin_db", -20.0, 40.0, False)):
-            v = getattr(self, name)
-            ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating)) and np.isfinite(v) \
-                and lo <= v <= hi and (not whole or float(v).is_integer())
-            if not ok:
-                raise InputError(f"CleanConfig.{name} must be {'a whole number' if whole else 'a number'} within "
-                                 f"{lo:g}..{hi:g}, got {v!r}", f"e.g. CleanConfig({name}={getattr(CleanConfig, name)})")
+            object.__setattr__(self, name, _number("CleanConfig", name, getattr(self, name), lo, hi, whole=whole))
 
 
 def subtract_point_spreads(image: np.ndarray, range_m: np.ndarray, cand_d, cand_r, spread_of, *,

@@ -147,6 +147,20 @@ class PointSpread:
         c = speed_of_sound_m_s
         return self.of_advances(self.advances(target_units, c) - self.advances(source_unit, c), weights)
 
+    def spreads(self, source_units, target_units, *, speed_of_sound_m_s: float) -> np.ndarray:
+        """Levels (K, D) at ``target_units`` (D, 3) of lone echoes from each of ``source_units``
+        (K, 3), re their own peaks: from :attr:`sine_table` for a planar array's fan at zero
+        elevation, from :meth:`plane_table` for other directions, else computed."""
+        src, tgt, c = np.atleast_2d(source_units), np.atleast_2d(target_units), float(speed_of_sound_m_s)
+        if self.planar and max(np.abs(src[:, 2]).max(), np.abs(tgt[:, 2]).max()) <= 1e-12:
+            return np.interp((tgt[None, :, 1] - src[:, None, 1]) * (REFERENCE_SPEED_M_S / c), *self.sine_table)
+        if self.planar:
+            d = np.stack([(tgt[None, :, 1] - src[:, None, 1]).ravel(), (tgt[None, :, 2] - src[:, None, 2]).ravel()], axis=1)
+            level = self.plane_lookup(d, c)
+            if level is not None:
+                return level.reshape(len(src), len(tgt))
+        return np.stack([self.between(u, tgt, speed_of_sound_m_s=c) for u in src])
+
     @property
     def planar(self) -> bool:
         """Whether every enabled microphone lies in the y-z plane (x = 0): the 2D fan's table applies."""
