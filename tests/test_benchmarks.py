@@ -98,3 +98,14 @@ def test_unproposed_benchmark_names_what_hides_a_dish(tmp_path, capsys):
     assert "1 of 1 landmarks never proposed" in capsys.readouterr().out
     assert _script("unproposed").main(["--scenes", "1", "--seed", "7003", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["unproposed"] == 0
+
+
+def test_conditions_benchmark_tells_the_sensor_height_and_runs_clean(tmp_path):
+    """`conditions.py --clean --sensor-height` (docs quote both): the flags reach the detector and
+    the results say so."""
+    out = tmp_path / "c.json"
+    assert _script("conditions").main(["--scenes", "1", "--empty", "1", "--only", "robot", "--model", "robot",
+                                       "--clean", "--sensor-height", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["sensor_height_told"] is True and "CleanConfig" in res["front_end"]["clean"]
+    assert list(res["conditions"]) == ["robot scenes (1-4 dishes, poles, walls, floor)"]
