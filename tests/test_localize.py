@@ -1,6 +1,8 @@
 """Landmark localisation (issue 13, first part): map, paths, odometry, association, back ends,
 scored on paths with known answers (detections drawn from the map with the detector's errors)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -341,3 +343,79 @@ def test_place_command_writes_a_map_from_a_plan_and_a_report(tmp_path, capsys):
     assert cli.main(["place", "--plan", str(tmp_path / "plan.json"), "--out", str(tmp_path / "m2.json"),
                      "--confusion", str(tmp_path / "bad.json")]) == 2
     assert "11 x 11" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("dish_h,sensor_h", [(0.8, 0.5), (0.3, 1.2), (2.0, 0.4)])
+def test_floor_paths_are_the_image_methods(dish_h, sensor_h):
+    """Each floor path's horizontal range and elevation from its reflection point, built here
+    from the geometry (the floor point on the line to the image), against `path_range`; and
+    `direct_range` takes every path back to the dish's distance."""
+    from echomark.localize.measurements import PATHS, direct_range, path_range
+
+    for d in (0.3, 1.0, 2.5, 6.0):
+        sensor, dish = np.array([0.0, 0.0, sensor_h]), np.array([d, 0.0, dish_h])
+        image = dish * [1, 1, -1]
+        t = sensor_h / (sensor_h + dish_h)
+        floor_point = sensor + t * (image - sensor)
+        assert abs(floor_point[2]) < 1e-12
+        r = np.linalg.norm(dish - sensor)
+        bounce = np.linalg.norm(floor_point - sensor) + np.linalg.norm(dish - floor_point)  # = the image's distance
+        half = (r + bounce) / 2  # one leg direct, one by the floor: the detector's range
+        to_dish, to_floor = (dish - sensor) / r, (floor_point - sensor) / np.linalg.norm(floor_point - sensor)
+        expected = {"direct": (r, to_dish), "floor": (half, to_dish), "floor-image": (half, to_floor),
+                    "image": (bounce, to_floor)}
+        heights = dict(dish_height_m=dish_h, sensor_height_m=sensor_h)
+        for path in PATHS:
+            rng_m, u = expected[path]
+            horizontal, el = path_range(d, path, **heights)
+            assert abs(horizontal - rng_m * np.hypot(u[0], u[1])) < 1e-12
+            assert abs(el - np.arctan2(u[2], np.hypot(u[0], u[1]))) < 1e-12
+            assert abs(direct_range(float(horizontal), path, **heights) - d) < 1e-9
+
+
+def test_a_dish_heard_only_by_way_of_the_floor_is_still_that_dish():
+    """A dish 3 m ahead, 0.3 m above a sensor 0.5 m up, heard only by the floor path (0.127 m
+    long): with the sensor's height the association takes it as that path and measures the dish's
+    own distance; without it the long echo fails the gate. A ghost the detector flagged is only
+    ever a floor path (left out without the height; at the direct range it fits no path)."""
+    from echomark.localize import Detection, LocalizerConfig, MapLandmark, associate
+    from echomark.localize.measurements import default_confusion, path_range
+
+    world = LandmarkMap((MapLandmark("L1", "R30", (3.0, 0.0, 0.8), 180.0),))
+    pose, cov = np.zeros(3), np.diag([0.01**2, 0.01**2, np.deg2rad(0.5) ** 2])
+    sig = np.diag([0.012**2, np.deg2rad(0.77) ** 2])
+    rho, el = path_range(3.0, "floor", dish_height_m=0.8, sensor_height_m=0.5)
+    floor_echo = Detection(float(rho), 0.0, sig, "R30", 0.9, 0.0, float(el), np.deg2rad(0.77))
+    known, unknown = LocalizerConfig(sensor_height_m=0.5), LocalizerConfig()
+    run = lambda det, cfg: associate(pose, cov, [det], world, confusion=default_confusion(), config=cfg)  # noqa: E731
+    (m,) = run(floor_echo, known)
+    assert m.landmark == 0 and m.path == "floor" and abs(m.measured.range_m - 3.0) < 0.005
+    assert run(floor_echo, unknown) == []
+    direct = Detection(3.0, 0.0, sig, "R30", 0.9, 0.0, float(np.arctan2(0.3, 3.0)), np.deg2rad(0.77))
+    (m,) = run(direct, known)
+    assert m.path == "direct" and abs(m.measured.range_m - 3.0) < 0.005
+    assert run(replace(floor_echo, ghost=True), unknown) == [] and run(replace(direct, ghost=True), known) == []
+    assert run(replace(floor_echo, ghost=True), known)[0].path == "floor"
+    # the image's elevation tells the two-bounce echo (at the dish's horizontal distance) from the direct one
+    img = replace(direct, elevation_rad=float(np.arctan2(-1.3, 3.0)))
+    (m,) = run(img, known)
+    assert m.path == "image" and abs(m.measured.range_m - 3.0) < 0.005
+    assert run(img, unknown)[0].path == "direct"  # without the height the elevation is not used
+
+
+@pytest.mark.parametrize("share", [0.5, 0.8])
+def test_floor_echoes_localise_when_the_sensor_height_is_known(share):
+    """Half or 80 % of the found dishes heard only by way of the floor (the stand-in's floor
+    path, elevations measured to 0.77 deg): told the sensor's height, the localiser associates
+    them as floor paths, none wrongly, and stays within 3 cm; without it, they fail the gate or
+    pull the estimate off (measured 0.08 and 0.16 m against 0.01)."""
+    from echomark.localize import LocalizerConfig
+    from echomark.localize.measurements import DetectorModel
+
+    model = DetectorModel(floor_echo_probability=share, elevation_sigma_deg=0.77)
+    run = lambda h: run_localization(path="figure8", length_m=40.0, seed=3, backend="gtsam", progress=False,  # noqa: E731
+                                     detector_model=model, config=LocalizerConfig(sensor_height_m=h)).summary
+    known, unknown = run(0.5), run(None)
+    assert known["wrong_associations"] == 0 and known["ate_m"] < 0.03
+    assert known["floor_associations"] > 0.4 * share * known["detections"]
+    assert unknown["floor_associations"] == 0 and unknown["ate_m"] > 4 * known["ate_m"]

@@ -715,7 +715,8 @@ def _print_localization(s, args, plot, detector_ms):
     else:
         print("no ground truth (--truth): no ATE")
     wrong = "?" if s["wrong_associations"] is None else s["wrong_associations"]
-    print(f"{s['associations']} associations of {s['detections']} detections, {wrong} wrong; "
+    print(f"{s['associations']} associations ({s['floor_associations']} by way of the floor) of {s['detections']} "
+          f"detections, {wrong} wrong; "
           f"{s['ms_per_measurement']:.1f} ms per measurement (detector {detector_ms:.1f}, back end "
           f"{s['backend_ms_per_measurement']:.1f})")
     if plot is not None:
@@ -725,10 +726,13 @@ def _print_localization(s, args, plot, detector_ms):
 
 
 def cmd_localize(args) -> int:
-    from .localize import (LandmarkMap, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
+    from .localize import (LandmarkMap, LocalizerConfig, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
                            robot_path, run_localization, write_trajectory_csv)
 
     plot = _png_path(args.plot) if args.plot else None
+    # the localiser takes the detector's floor ghosts as floor-path measurements of their dish
+    # (LocalizerConfig.sensor_height_m); without the sensor's height it leaves them out
+    args.keep_ghosts = True
     if args.demo == bool(args.recordings):
         raise InputError("give either --demo or --recordings (with --map and --odometry)",
                          "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
@@ -742,7 +746,8 @@ def cmd_localize(args) -> int:
         truth = read_trajectory_csv(args.truth) if args.truth else None
         det = _detector(args)
         r = localize_recorded(world, _drive_recordings(args.recordings, _geometry(args), args.temperature_c), odometry,
-                              det, start=args.start, truth=truth, backend=args.backend, progress=not args.json)
+                              det, start=args.start, truth=truth, backend=args.backend, progress=not args.json,
+                              config=LocalizerConfig(sensor_height_m=args.sensor_height_m))
         detector_ms = r.summary["detector_ms_per_measurement"]
         s = dict(r.summary, measurements_from=str(args.recordings), backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
@@ -769,7 +774,7 @@ def cmd_localize(args) -> int:
                 finish()
         r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
                              seed=args.seed, backend=args.backend, detections=detections, world=world,
-                             progress=not args.json)
+                             progress=not args.json, config=LocalizerConfig(sensor_height_m=args.sensor_height_m))
         s = dict(r.summary, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
                  backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]

@@ -15,13 +15,14 @@ whose best two candidates are both plausible is left out rather than guessed.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .map import LandmarkMap
-from .measurements import Detection, default_confusion, predict, turn_deg, wrap_angle
+from .measurements import PATHS, Detection, default_confusion, direct_range, path_range, predict, turn_deg, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,18 @@ class LocalizerConfig:
     #: re-acquisition (GtsamLocalizer): tried when nothing associates and the yaw sd exceeds this
     reacquire_yaw_sd_deg: float = 8.0
     reacquire_iterations: int = 10
+    #: the sensor's height above the floor (m): with it a detection may be a dish heard by way of
+    #: the floor (:data:`~echomark.localize.measurements.PATHS`); without it only direct echoes
+    #: are used and the detector's ghosts are left out
+    sensor_height_m: float | None = None
+    #: the prior that an echo the detector did not flag as a ghost came by the floor: in the
+    #: rendered hall about half the associations are (far dishes); with 0.2 a drive where 80 %
+    #: are (the stand-in, `DetectorModel(floor_echo_probability=0.8)`) took the mixtures toward
+    #: the direct echo and drifted (ATE 0.10-0.14 m against 0.01-0.02 with 0.5)
+    floor_path_prior: float = 0.5
+    floor_path_sigma_m: float = 0.02  # a floor path's range: the floor's and the heights' errors
+    elevation_model_sigma_deg: float = 3.5  # floor paths within the range resolution pull it; pitch
+    elevation_gate_chi2: float = 6.63  # 99 % for one degree of freedom
 
 
 def odometry_sigmas(inc, cfg: LocalizerConfig) -> np.ndarray:
@@ -64,15 +77,51 @@ def measurement_jacobian(pose, position_m) -> np.ndarray:
     return np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
 
 
+class Match(NamedTuple):
+    """One association: detection ``detection`` (its index) is mapped landmark ``landmark``, heard
+    most probably by ``path`` (:data:`~echomark.localize.measurements.PATHS`); ``measured`` is the
+    detection as a direct measurement of it (a floor path's range taken back to the dish's
+    horizontal distance; where two paths fit, their moment-matched mixture)."""
+
+    detection: int
+    landmark: int
+    path: str
+    measured: Detection
+
+
+def _path_priors(det: Detection, config: LocalizerConfig) -> dict[str, float]:
+    """The paths a detection may have come by, and their prior probabilities."""
+    if config.sensor_height_m is None:
+        return {} if det.ghost else {"direct": 1.0}
+    floor = {p: 1.0 / (len(PATHS) - 1) for p in PATHS[1:]}
+    if det.ghost:  # the detector has heard the same dish another way: not the direct echo
+        return floor
+    return {"direct": 1.0 - config.floor_path_prior, **{p: v * config.floor_path_prior for p, v in floor.items()}}
+
+
 def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
-              config: LocalizerConfig = LocalizerConfig()) -> list[tuple[int, int]]:
-    """``[(detection index, landmark index), ...]``: at most one detection per landmark."""
+              config: LocalizerConfig = LocalizerConfig()) -> list[Match]:
+    """The detections' mapped landmarks: at most one detection per landmark.
+
+    Each detection is tried against every landmark its class could be (by ``confusion``) and, when
+    the sensor's height above the floor is known (``config.sensor_height_m``), by every path of
+    :data:`~echomark.localize.measurements.PATHS`: a far dish is often heard only by way of the
+    floor, 0.1-0.2 m long, and the detector rightly calls that echo the dish. A path fits when its
+    predicted range and bearing pass the chi-square gate and, for a front end that measures
+    elevation, its predicted elevation (the dish's or its floor image's) is within the elevation
+    gate. A landmark's cost is the negative log of its paths' summed likelihoods.
+    """
+    infl2 = config.measurement_inflation**2
+    el_model2 = np.deg2rad(config.elevation_model_sigma_deg) ** 2
     pairs = []
     for d_i, det in enumerate(detections):
         if det.class_name not in CLASS_NAMES:
             continue
+        priors = _path_priors(det, config)
+        if not priors:
+            continue
         reported = CLASS_NAMES.index(det.class_name)
-        R = det.covariance * config.measurement_inflation**2
+        R = det.covariance * infl2
         costs = []
         for j, lm in enumerate(world.landmarks):
             p_class = confusion[CLASS_NAMES.index(lm.class_name), reported]
@@ -81,27 +130,57 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             r, b = predict(pose, lm.position_m)
             if r < 0.2:
                 continue
-            nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
-            H = measurement_jacobian(pose, lm.position_m)
-            S = H @ pose_cov @ H.T + R
-            d2 = float(nu @ np.linalg.solve(S, nu))
-            if d2 > config.gate_chi2:
-                continue
             if det.turn_deg is not None and abs(det.turn_deg - turn_deg(pose, lm.position_m, lm.facing_deg)) > \
                     config.turn_gate_deg:
                 continue
-            costs.append((d2 - 2 * np.log(p_class), j))
+            H = measurement_jacobian(pose, lm.position_m)
+            S = H @ pose_cov @ H.T + R
+            nu_b = wrap_angle(det.bearing_rad - b)
+            fits = []  # (likelihood weight, path, the dish's horizontal range by that path)
+            for path, prior in priors.items():
+                heights = dict(dish_height_m=float(lm.position_m[2]), sensor_height_m=config.sensor_height_m or 0.0)
+                if path != "direct" and heights["dish_height_m"] <= 0:
+                    continue
+                rho, el = path_range(r, path, **heights)
+                S_p = S.copy()
+                if path != "direct":
+                    S_p[0, 0] += config.floor_path_sigma_m**2
+                nu = np.array([det.range_m - float(rho), nu_b])
+                d2 = float(nu @ np.linalg.solve(S_p, nu))
+                if d2 > config.gate_chi2:
+                    continue
+                if det.elevation_rad is not None and config.sensor_height_m is not None:
+                    e2 = (det.elevation_rad - float(el)) ** 2 / (det.elevation_sigma_rad**2 * infl2 + el_model2)
+                    if e2 > config.elevation_gate_chi2:
+                        continue
+                    d2 += e2
+                range_m = det.range_m if path == "direct" else direct_range(det.range_m, path, **heights)
+                fits.append((prior * np.exp(-0.5 * d2) / np.sqrt(np.linalg.det(S_p)), path, range_m))
+            if not fits:
+                continue
+            total = sum(w for w, _, _ in fits)
+            ref = np.sqrt(np.linalg.det(S))  # a direct fit with prior 1 costs its d2, as without paths
+            cost = -2 * np.log(total * ref) - 2 * np.log(p_class)
+            w = np.array([f[0] for f in fits]) / total
+            ranges = np.array([f[2] for f in fits])
+            mean = float(w @ ranges)
+            spread = float(w @ (ranges - mean) ** 2) + float(sum(wk for wk, f in zip(w, fits) if f[1] != "direct")
+                                                            ) * config.floor_path_sigma_m**2
+            cov = det.covariance.copy()
+            cov[0, 0] += spread / infl2  # the back ends inflate a measurement's covariance by infl2
+            measured = replace(det, range_m=mean, covariance=cov)
+            costs.append((cost, j, fits[int(np.argmax(w))][1], measured))
         if not costs:
             continue
-        costs.sort()
+        costs.sort(key=lambda c: c[0])
         if len(costs) > 1 and costs[1][0] - costs[0][0] < config.ambiguity_margin:
             continue  # two landmarks explain it about equally well: better no factor than a wrong one
-        pairs.append((costs[0][0], d_i, costs[0][1]))
+        pairs.append((costs[0][0], d_i, *costs[0][1:]))
     used, out = set(), []
-    for _, d_i, j in sorted(pairs):
+    for _, d_i, j, path, measured in sorted(pairs, key=lambda p: p[0]):
         if j not in used:
             used.add(j)
-            out.append((d_i, j))
+            out.append(Match(d_i, j, path, measured))
     return out
 
 
@@ -126,7 +205,7 @@ class EkfLocalizer:
         self.P[:3, :3] = np.asarray(start_cov, np.float64)
         self.P[3, 3], self.P[4, 4] = config.odometry_scale_sigma**2, config.odometry_rotation_sigma**2
 
-    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[Match]]:
         cfg = self.config
         if increment is not None:
             fm, lm_, tm = increment
@@ -145,9 +224,9 @@ class EkfLocalizer:
             self.x[:3] = compose(self.x[:3], (f, l, t))
             self.P = F @ self.P @ F.T + G @ white @ G.T
         pose, P3 = self.x[:3], self.P[:3, :3]
-        pairs = associate(pose, P3, detections, self.world, confusion=self.confusion, config=cfg)
-        for d_i, j in pairs:
-            det, lm = detections[d_i], self.world.landmarks[j]
+        matches = associate(pose, P3, detections, self.world, confusion=self.confusion, config=cfg)
+        for m in matches:
+            det, lm = m.measured, self.world.landmarks[m.landmark]
             r, b = predict(self.x[:3], lm.position_m)
             nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
             H = np.zeros((2, 5))
@@ -156,7 +235,7 @@ class EkfLocalizer:
             K = self.P @ H.T @ np.linalg.inv(S)
             self.x = self.x + K @ nu
             self.P = (np.eye(5) - K @ H) @ self.P
-        return self.x[:3].copy(), pairs
+        return self.x[:3].copy(), matches
 
     @property
     def biases(self) -> tuple[float, float]:
@@ -242,7 +321,7 @@ class GtsamLocalizer:
             self._landmarks_in.add(j)
         return L
 
-    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[Match]]:
         g, cfg = self.gtsam, self.config
         if increment is not None:
             prev, prev_b, self.i = g.symbol("x", self.i), g.symbol("b", self.i), self.i + 1
@@ -260,16 +339,16 @@ class GtsamLocalizer:
             self.isam.update(graph, values)
             self._read(X, B)
         X, B = g.symbol("x", self.i), g.symbol("b", self.i)
-        pairs = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
+        matches = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
         relocated = False
-        if not pairs and detections and np.sqrt(self.cov[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
-            pairs = self._reacquire(detections)
-            relocated = bool(pairs)
-        if pairs:
+        if not matches and detections and np.sqrt(self.cov[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
+            matches = self._reacquire(detections)
+            relocated = bool(matches)
+        if matches:
             graph, values = g.NonlinearFactorGraph(), g.Values()
-            for d_i, j in pairs:
-                det = detections[d_i]
-                L = self._landmark(j, graph, values)
+            for m in matches:
+                det = m.measured
+                L = self._landmark(m.landmark, graph, values)
                 cov_br = (det.covariance * cfg.measurement_inflation**2)[::-1, ::-1]  # (bearing, range) order
                 noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
                                                    g.noiseModel.Gaussian.Covariance(cov_br))
@@ -279,9 +358,9 @@ class GtsamLocalizer:
                 self.isam.update()  # the trajectory swings far: let Gauss-Newton relinearise and converge
             self._read(X, B)
             self._fix = (self.i, self.pose.copy())
-        return self.pose.copy(), pairs
+        return self.pose.copy(), matches
 
-    def _reacquire(self, detections: list[Detection]) -> list[tuple[int, int]]:
+    def _reacquire(self, detections: list[Detection]) -> list[Match]:
         """Association after a large unobserved turn error.
 
         Since the last landmark fix the pose's uncertainty is dominated by one unknown, the turn
@@ -296,25 +375,27 @@ class GtsamLocalizer:
         s_est = self.bias[0]
         travelled = float(sum(np.hypot(f, l) for f, l, _ in incs))
         pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
-        best: dict[tuple[int, int], float] = {}
+        best: dict[tuple[int, int], tuple[float, Match]] = {}
         for k in np.linspace(-3 * cfg.odometry_rotation_sigma, 3 * cfg.odometry_rotation_sigma, 49):
             pose = start_pose.copy()
             for f, l, t in incs:
                 pose = compose(pose, (f / (1 + s_est), l / (1 + s_est), t / (1 + k)))
             cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
-            for d_i, j in associate(pose, cov, detections, self.world, confusion=self.confusion,
-                                    config=replace(cfg, ambiguity_margin=0.0)):
-                det, lm = detections[d_i], self.world.landmarks[j]
+            for m in associate(pose, cov, detections, self.world, confusion=self.confusion,
+                               config=replace(cfg, ambiguity_margin=0.0)):
+                det, lm = m.measured, self.world.landmarks[m.landmark]
                 r, b = predict(pose, lm.position_m)
                 nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
                 H = measurement_jacobian(pose, lm.position_m)
                 d2 = float(nu @ np.linalg.solve(H @ cov @ H.T + det.covariance * cfg.measurement_inflation**2, nu))
-                best[(d_i, j)] = min(best.get((d_i, j), np.inf), d2)
+                key = (m.detection, m.landmark)
+                if key not in best or d2 < best[key][0]:
+                    best[key] = (d2, m)
         out = []
         for d_i in {d for d, _ in best}:
-            options = sorted((v, j) for (d, j), v in best.items() if d == d_i)
+            options = sorted((v, j) for (d, j), (v, _) in best.items() if d == d_i)
             if len(options) == 1 or options[1][0] - options[0][0] > cfg.ambiguity_margin:
-                out.append((d_i, options[0][1]))
+                out.append(best[(d_i, options[0][1])][1])
         if out:
             self.reacquired += 1
         return out[:1]  # one landmark is enough to pull the trajectory back; the next step gates again

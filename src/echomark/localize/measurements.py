@@ -1,7 +1,9 @@
 """What the sensor measures of a mapped landmark from a pose, and a fast stand-in for the detector.
 
 A detection's horizontal range and bearing (sensor frame: x forward, y left) with their 2 x 2
-covariance are what the 2D back ends use. :func:`detections_from_landmarks` turns the detector's
+covariance are what the 2D back ends use; its elevation tells a dish from its image in the floor.
+A dish is also heard by way of the floor (:data:`PATHS`, :func:`path_range`): the back ends'
+association takes each detection as the direct echo or as one of the floor paths. :func:`detections_from_landmarks` turns the detector's
 :class:`~echomark.detect.Landmark` list into them; :func:`simulate_detections` draws them from the
 map with the detector's measured error model, misses, class confusions and false detections (for
 tests with known answers, and to run long paths in seconds; the rendered path goes through the
@@ -23,7 +25,9 @@ from .paths import Trajectory
 @dataclass(frozen=True)
 class Detection:
     """One landmark detection reduced to the plane: horizontal range (m), bearing (rad, left +),
-    its 2 x 2 covariance, the class, its confidence, and |turn| (deg, or None)."""
+    its 2 x 2 covariance, the class, its confidence, |turn| (deg, or None), the elevation (rad,
+    up +; None where the front end does not measure it) and its sigma, and whether the detector
+    flagged it as another detection's ghost (heard by way of the floor, or late)."""
 
     range_m: float
     bearing_rad: float
@@ -31,26 +35,97 @@ class Detection:
     class_name: str
     confidence: float = 1.0
     turn_deg: float | None = None
+    elevation_rad: float | None = None
+    elevation_sigma_rad: float | None = None
+    ghost: bool = False
+
+
+#: elevation sigmas above this are a 2D front end's guess (it steers in azimuth only), not a measurement
+MEASURED_ELEVATION_SIGMA_DEG = 2.0
 
 
 def detections_from_landmarks(landmarks) -> list[Detection]:
-    """The plane part of the detector's landmarks (its ``position_m`` and ``covariance_m2``)."""
+    """The plane part of the detector's landmarks (its ``position_m`` and ``covariance_m2``), with
+    their elevation (a 3D front end's) and ghost flag (a localiser that knows the sensor's height
+    above the floor uses ghosts as floor-path measurements; one that does not leaves them out)."""
     out = []
     for lm in landmarks:
-        if lm.position_m is None or getattr(lm, "ghost", False):
+        if lm.position_m is None:
             continue
-        x, y = lm.position_m[0], lm.position_m[1]
+        x, y, z = (float(v) for v in lm.position_m)
         r = float(np.hypot(x, y))
         if r < 1e-6:
             continue
         b = float(np.arctan2(y, x))
-        cov_xy = np.asarray(lm.covariance_m2, dtype=np.float64)[:2, :2]
+        cov = np.asarray(lm.covariance_m2, dtype=np.float64)
         # (x, y) -> (r, b): J = [[x/r, y/r], [-y/r^2, x/r^2]]
         J = np.array([[x / r, y / r], [-y / r**2, x / r**2]])
+        el = float(np.arctan2(z, r))
+        up = np.array([-np.sin(el) * x / r, -np.sin(el) * y / r, np.cos(el)])  # the elevation's tangent
+        el_sigma = float(np.sqrt(max(up @ cov @ up, 0.0))) / float(np.hypot(r, z))
+        measured = el_sigma <= np.deg2rad(MEASURED_ELEVATION_SIGMA_DEG)
         # |turn|: the association compares magnitudes (a signed model's sign is not trusted either)
         turn = None if lm.orientation_deg is None else abs(float(lm.orientation_deg))
-        out.append(Detection(r, b, J @ cov_xy @ J.T, lm.class_name, lm.confidence, turn))
+        out.append(Detection(r, b, J @ cov[:2, :2] @ J.T, lm.class_name, lm.confidence, turn,
+                             el if measured else None, el_sigma if measured else None, bool(getattr(lm, "ghost", False))))
     return out
+
+
+#: The ways a dish's echo reaches a level sensor above a floor (image method, the floor a mirror):
+#: ``direct``; ``floor``: emitter -> floor -> dish -> microphones, arriving from the dish at half
+#: the sum of the dish's and its floor image's distance; ``floor-image``: emitter -> dish -> floor
+#: -> microphones, at that range from the image's direction; ``image``: by the floor both ways, from
+#: the image at the image's distance.
+PATHS = ("direct", "floor", "floor-image", "image")
+
+
+def path_range(horizontal_m, path: str, *, dish_height_m: float, sensor_height_m: float):
+    """The horizontal range at which the detector places a dish ``horizontal_m`` away when its
+    echo comes by ``path``, and that echo's elevation (rad).
+
+    The detector turns the echo's range (half the path's length) and direction into a position,
+    so a path of length ``r + r_image`` from the dish's direction lands at
+    ``D (r + r_image) / (2 r)``, where ``D`` is the horizontal distance, ``r`` the dish's distance
+    and ``r_image`` its floor image's. Heights are above the floor (metres).
+
+    >>> d, el = path_range(3.0, "floor", dish_height_m=0.8, sensor_height_m=0.5)
+    >>> round(float(d), 3), round(float(np.rad2deg(el)), 2)
+    (3.127, 5.71)
+    >>> [round(float(path_range(3.0, p, dish_height_m=0.8, sensor_height_m=0.5)[0]), 3) for p in PATHS]
+    [3.0, 3.127, 2.883, 3.0]
+    """
+    d = np.asarray(horizontal_m, dtype=np.float64)
+    above, below = dish_height_m - sensor_height_m, dish_height_m + sensor_height_m
+    r, r_image = np.hypot(d, above), np.hypot(d, below)
+    if path == "direct":
+        return d, np.arctan2(above, d)
+    if path == "floor":
+        return d * (r + r_image) / (2 * r), np.arctan2(above, d)
+    if path == "floor-image":
+        return d * (r + r_image) / (2 * r_image), np.arctan2(-below, d)
+    if path == "image":
+        return d, np.arctan2(-below, d)
+    raise ValueError(f"unknown path {path!r}; one of {PATHS}")
+
+
+def direct_range(measured_m: float, path: str, *, dish_height_m: float, sensor_height_m: float) -> float:
+    """The horizontal distance ``D`` whose echo by ``path`` the detector places at ``measured_m``
+    (the inverse of :func:`path_range`; the factor ``path_range / D`` varies slowly with ``D``, so
+    a fixed-point iteration converges in a few steps).
+
+    >>> heights = dict(dish_height_m=0.8, sensor_height_m=0.5)
+    >>> measured = float(path_range(3.0, "floor", **heights)[0])
+    >>> round(direct_range(measured, "floor", **heights), 9)
+    3.0
+    """
+    d = float(measured_m)
+    for _ in range(60):
+        got = float(path_range(d, path, dish_height_m=dish_height_m, sensor_height_m=sensor_height_m)[0])
+        step = measured_m * d / got - d
+        d += step
+        if abs(step) < 1e-12:
+            break
+    return d
 
 
 def wrap_angle(a):
@@ -94,12 +169,19 @@ class DetectorModel:
     false_per_measurement: float = 0.02
     range_sigma_m: float = RANGE_SIGMA_M
     bearing_sigma_deg: float = AZIMUTH_SIGMA_DEG
+    #: the chance that a found dish is heard only by way of the floor (the ``floor`` path: long
+    #: by :func:`path_range`, from the dish's direction), as far dishes often are
+    floor_echo_probability: float = 0.0
+    sensor_height_m: float = 0.5
+    #: a 3D front end's elevation sigma (deg); None: no elevation (a 2D front end)
+    elevation_sigma_deg: float | None = None
 
 
 def simulate_detections(truth: Trajectory, world: LandmarkMap, *, seed: int,
                         model: DetectorModel = DetectorModel()) -> list[list[Detection]]:
     """Detections per pose, drawn from the map as the detector would give them."""
     rng = np.random.default_rng(seed)
+    paths = np.random.default_rng([seed, 1])  # floor paths and elevations: the other draws stay as they were
     conf = default_confusion(model.p_correct_class)
     sig = np.diag([model.range_sigma_m**2, np.deg2rad(model.bearing_sigma_deg) ** 2])
     out = []
@@ -116,7 +198,12 @@ def simulate_detections(truth: Trajectory, world: LandmarkMap, *, seed: int,
             k = CLASS_NAMES.index(lm.class_name)
             reported = CLASS_NAMES[int(rng.choice(EMPTY, p=conf[k]))]
             noise = rng.multivariate_normal([0, 0], sig)
-            seen.append(Detection(r + noise[0], b + noise[1], sig, reported, 0.9, turn + rng.normal(0, 8.0)))
+            path = "floor" if model.floor_echo_probability and paths.random() < model.floor_echo_probability else "direct"
+            rho, el = path_range(r, path, dish_height_m=float(lm.position_m[2]), sensor_height_m=model.sensor_height_m)
+            el_sigma = None if model.elevation_sigma_deg is None else float(np.deg2rad(model.elevation_sigma_deg))
+            el = None if el_sigma is None else float(el) + float(paths.normal(0, el_sigma))
+            seen.append(Detection(float(rho) + noise[0], b + noise[1], sig, reported, 0.9, turn + rng.normal(0, 8.0),
+                                  el, el_sigma))
         for _ in range(rng.poisson(model.false_per_measurement)):
             seen.append(Detection(rng.uniform(*model.range_m), np.deg2rad(rng.uniform(-model.bearing_deg, model.bearing_deg)),
                                   sig, CLASS_NAMES[int(rng.integers(EMPTY))], 0.6, float(rng.uniform(0, 60))))

@@ -36,7 +36,7 @@ from .map import LandmarkMap
 from .measurements import detections_from_landmarks, wrap_angle
 from .metrics import ate, rpe
 from .paths import Trajectory
-from .run import LocalizationResult, localize_sequence, wrong_associations
+from .run import LocalizationResult, localize_sequence, path_counts, wrong_associations
 
 COLUMNS = ("timestamp_s", "x_m", "y_m", "yaw_rad")
 ALIASES = {"timestamp": "timestamp_s", "time": "timestamp_s", "t": "timestamp_s", "x": "x_m", "y": "y_m",
@@ -176,7 +176,7 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
                    associations=int(sum(len(p) for p in pairs_all)), wrong_associations=None, ate_m=None,
                    ate_aligned_m=None, odometry_ate_m=None, odometry_ate_aligned_m=None, rpe_m=None,
                    ms_per_measurement=ms, detector_ms_per_measurement=float(np.median(det_ms)),
-                   reacquired=int(getattr(loc, "reacquired", 0)))
+                   reacquired=int(getattr(loc, "reacquired", 0)), **path_counts(pairs_all))
     truth_at = None
     if truth is not None:
         truth_poses = interpolate_poses(truth, times)

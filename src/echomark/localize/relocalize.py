@@ -63,6 +63,8 @@ class Relocalizer:
         step = np.deg2rad(self.circle_step_deg)
         # the circle's spacing as the start's uncertainty: half a step along it, 2 deg of yaw extra
         for det in dets:
+            if det.ghost or det.class_name not in CLASS_NAMES:
+                continue  # a ghost's range is not the dish's: seed from direct echoes
             c = CLASS_NAMES.index(det.class_name)
             for j, lm in enumerate(self.world.landmarks):
                 if self.confusion[CLASS_NAMES.index(lm.class_name), c] < self.config.min_class_probability:
@@ -80,11 +82,11 @@ class Relocalizer:
         it is unambiguous, else None."""
         self.steps += 1
         for h in self.hypotheses:
-            _, pairs = h.ekf.step(increment, dets)
-            h.hits += len(pairs)
+            _, matches = h.ekf.step(increment, dets)
+            h.hits += len(matches)
             h.offered += len(dets)
-            h.dishes.update(j for _, j in pairs)
-            h.exact += sum(dets[d].class_name == self.world.landmarks[j].class_name for d, j in pairs)
+            h.dishes.update(m.landmark for m in matches)
+            h.exact += sum(dets[m.detection].class_name == self.world.landmarks[m.landmark].class_name for m in matches)
         if dets and self.seeded < self.seed_measurements:
             self._seed(dets)
             self.seeded += 1

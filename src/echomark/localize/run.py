@@ -99,14 +99,21 @@ def localize_sequence(world: LandmarkMap, start, start_cov, increments, detectio
     return np.asarray(est), filtered, pairs_all, ms, loc
 
 
+def path_counts(pairs_all) -> dict:
+    """``floor_associations``: the associations whose detection was most probably heard by way of
+    the floor (0 when the localiser does not know the sensor's height)."""
+    return dict(floor_associations=int(sum(m.path != "direct" for pairs in pairs_all for m in pairs)))
+
+
 def wrong_associations(pairs_all, detections, truth_poses, world: LandmarkMap, *, tolerance_m: float = 0.5) -> int:
-    """Associations whose detection, placed from the true pose, lies nearer another mapped dish
-    (or farther than ``tolerance_m`` from its own)."""
+    """Associations whose measurement (the detection, a floor path's range taken back to the
+    dish's), placed from the true pose, lies nearer another mapped dish (or farther than
+    ``tolerance_m`` from its own)."""
     wrong = 0
     for i, pairs in enumerate(pairs_all):
         pose = truth_poses[i]
-        for d_i, j in pairs:
-            det = detections[i][d_i]
+        for m in pairs:
+            det, j = m.measured, m.landmark
             seen = np.array([pose[0] + det.range_m * np.cos(det.bearing_rad + pose[2]),
                              pose[1] + det.range_m * np.sin(det.bearing_rad + pose[2])])
             dist = [np.hypot(*(seen - np.asarray(lm.position_m[:2]))) for lm in world.landmarks]
@@ -148,7 +155,7 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
                    odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
                    rpe_m=rpe(est, truth_poses),
                    filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms,
-                   reacquired=int(getattr(loc, "reacquired", 0)))
+                   reacquired=int(getattr(loc, "reacquired", 0)), **path_counts(pairs_all))
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
 
 
