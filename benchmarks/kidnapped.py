@@ -7,7 +7,8 @@ For each path and seed, every pose of the 89 m drive is rendered and read by the
 detector (as ``echomark localize --demo`` does; cached in ``--cache`` by path, seed, length,
 model and sensor height, ~2-5 min a drive on two cores: clear it after changing the detector), then the robot is dropped at ``--starts`` points along it with no idea where it is
 (``Relocalizer``). Per start: whether it claimed a pose, the pose's error, the measurements, and
-the measurements with detections of >= 2 dishes, before the claim. The same drives run against
+the measurements whose detections show >= 2 mapped dishes (placed from the true pose within
+0.3 m of them; false detections and floor ghosts show none), before the claim. The same drives run against
 another building's map must never claim a pose. The issue's target: within 0.3 m after at most
 10 measurements that see >= 2 landmarks.
 """
@@ -23,7 +24,7 @@ import numpy as np
 from _results import write_results
 
 from echomark import Detector, __version__
-from echomark.localize import OdometryModel, place_landmarks, robot_path
+from echomark.localize import LocalizerConfig, OdometryModel, place_landmarks, robot_path
 from echomark.localize.measurements import Detection, default_confusion
 from echomark.localize.paths import DEMO_SENSOR_HEIGHT_M
 from echomark.localize.relocalize import Relocalizer
@@ -31,26 +32,34 @@ from echomark.localize.rendered import rendered_detections
 from echomark.schema import CLASS_NAMES
 
 
+COLUMNS = 13  # pose, range, bearing, covariance (4), class, confidence, |turn|, elevation, its sigma, ghost
+
+
 def _save(path: Path, dets) -> None:
+    nan = lambda v: np.nan if v is None else v  # noqa: E731
     rows = [(i, d.range_m, d.bearing_rad, *np.asarray(d.covariance).ravel(), CLASS_NAMES.index(d.class_name),
-             d.confidence, np.nan if d.turn_deg is None else d.turn_deg) for i, ds in enumerate(dets) for d in ds]
-    np.savez(path, rows=np.array(rows, float).reshape(-1, 10), n=len(dets))
+             d.confidence, nan(d.turn_deg), nan(d.elevation_rad), nan(d.elevation_sigma_rad), float(d.ghost))
+            for i, ds in enumerate(dets) for d in ds]
+    np.savez(path, rows=np.array(rows, float).reshape(-1, COLUMNS), n=len(dets))
 
 
 def _load(path: Path):
     with np.load(path, allow_pickle=False) as z:
         rows, n = z["rows"], int(z["n"])
+    if rows.shape[1] != COLUMNS:
+        raise SystemExit(f"{path}: a cache of an older benchmark ({rows.shape[1]} columns); delete it")
     dets = [[] for _ in range(n)]
+    value = lambda v: None if np.isnan(v) else float(v)  # noqa: E731
     for r in rows:
         dets[int(r[0])].append(Detection(float(r[1]), float(r[2]), r[3:7].reshape(2, 2), CLASS_NAMES[int(r[7])],
-                                         float(r[8]), None if np.isnan(r[9]) else float(r[9])))
+                                         float(r[8]), value(r[9]), value(r[10]), value(r[11]), bool(r[12])))
     return dets
 
 
 def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0, model: str = "paper"):
     truth = robot_path(path, length_m=length_m)
     world = place_landmarks(truth, 10, seed=seed)
-    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}-h{DEMO_SENSOR_HEIGHT_M:g}.npz"
+    f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}-h{DEMO_SENSOR_HEIGHT_M:g}-ghosts.npz"
     if f is not None and f.exists():
         return truth, world, _load(f)
     t0 = time.perf_counter()
@@ -62,14 +71,29 @@ def drive_detections(path: str, seed: int, cache: Path | None, detector, length_
     return truth, world, dets
 
 
+def dishes_seen(world, pose, dets, tolerance_m: float = 0.3) -> int:
+    """How many mapped dishes a measurement's direct detections show (each placed from the true
+    pose within ``tolerance_m`` of one): a false detection or a floor ghost sees no landmark."""
+    xy = world.positions_m[:, :2]
+    seen = set()
+    for d in dets:
+        if d.ghost:
+            continue
+        a = pose[2] + d.bearing_rad
+        dist = np.hypot(*(xy - [pose[0] + d.range_m * np.cos(a), pose[1] + d.range_m * np.sin(a)]).T)
+        if dist.min() <= tolerance_m:
+            seen.add(int(np.argmin(dist)))
+    return len(seen)
+
+
 def kidnap(truth, world, dets, inc, start, class_mix: float = 0.0):
     # class_mix: the confusion assumed, blended toward uniform (the rendered detector's real
     # confusion is far broader than the default model's neighbours-only one)
     conf = (1 - class_mix) * default_confusion() + class_mix * np.full((10, 10), 0.1)
-    rl = Relocalizer(world, confusion=conf)
-    seen2 = 0
+    rl = Relocalizer(world, confusion=conf, config=LocalizerConfig(sensor_height_m=DEMO_SENSOR_HEIGHT_M))
+    seen2 = 0  # measurements that showed >= 2 mapped dishes (the issue's count)
     for i in range(start, len(truth)):
-        seen2 += len({d.class_name for d in dets[i]}) >= 2
+        seen2 += dishes_seen(world, (truth.x[i], truth.y[i], truth.yaw[i]), dets[i]) >= 2
         pose = rl.step(None if i == start else inc[i - 1], dets[i])
         if pose is not None:
             err = float(np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]))
@@ -91,7 +115,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="detector models (unset: the default bundle; e.g. robot)")
     ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
     args = ap.parse_args(argv)
-    det = Detector(args.model, sensor_height_m=DEMO_SENSOR_HEIGHT_M)  # the robot knows its sensor's height
+    # the robot knows its sensor's height; the floor ghosts are the localiser's floor-path measurements
+    det = Detector(args.model, sensor_height_m=DEMO_SENSOR_HEIGHT_M, ghosts="keep")
     cache = Path(args.cache) if args.cache else None
     rows = []
     print(f"{'path':9s} {'seed':>4s} {'start':>5s} {'claimed':>7s} {'error m':>8s} {'meas.':>6s} {'>=2 dishes':>10s} "

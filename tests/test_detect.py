@@ -215,11 +215,8 @@ def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
                for lm in found)
     # an explicit option overrides the training data's
     assert Detector("robot", grid="2d:181").front_end_for(rec).directions.kind == "2d"
-    # the robot bundle looks for hidden echoes (front_end.clean); its first version, the
-    # localiser's detector, does not; clean=None turns it off
+    # the robot bundle looks for hidden echoes (front_end.clean); clean=None turns it off
     from echomark.dsp.clean import CleanConfig
 
     assert isinstance(fe.clean, CleanConfig)
-    v1 = Detector("robot-v1").front_end_for(rec)
-    assert v1.clean is None and v1.directions.spacing_deg == 5.0 and isinstance(v1.refine, RefineConfig)
     assert Detector("robot", clean=None).front_end_for(rec).clean is None

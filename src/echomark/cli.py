@@ -1066,10 +1066,9 @@ def build_parser() -> argparse.ArgumentParser:
     lz.add_argument("--measurements", choices=["rendered", "simulated"], default="rendered",
                     help="rendered: every pose simulated and run through the detector; simulated: drawn from "
                          "the map with the detector's error model (seconds instead of minutes)")
-    lz.add_argument("--model", default="robot-v1",
-                    help="detector models: a bundle name or folder (default: robot-v1, the first 3D models for "
-                         "dishes at any bearing and height, which localise best; robot for the newer ones; paper for "
-                         "the paper's 2D ones)")
+    lz.add_argument("--model", default="robot",
+                    help="detector models: a bundle name or folder (default: robot, the 3D models for dishes at any "
+                         "bearing and height; paper for the paper's 2D ones)")
     lz.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="detections below it are not used")
     lz.add_argument("--json", action="store_true", help="one JSON object with the errors and counts")
     lz.add_argument("--plot", help="figure (PNG): floor plan, landmarks, truth, odometry, estimate")

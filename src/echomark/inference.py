@@ -40,10 +40,7 @@ _POOL_LOCK = threading.Lock()
 
 #: the model bundles shipped in the package, by name: ``paper`` (trained on the ``paper`` dataset,
 #: the default) and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
-#: "robot-v1": the first robot models (robot data only, no CLEAN), kept as the localiser's
-#: detector: the second ("robot") finds more dishes but, with CLEAN, more of their floor echoes
-#: too, which the localiser's measurement model does not know yet (docs/localize.md)
-BUNDLES = {"paper": "bundled", "robot": "bundled_robot", "robot-v1": "bundled_robot_v1"}
+BUNDLES = {"paper": "bundled", "robot": "bundled_robot"}
 
 
 def bundled_model_dir(name: str = "paper") -> Path:

@@ -8,8 +8,9 @@ circle) from the first few measurements with a detection; each hypothesis is an
 every later measurement and counts the detections it associates. The robot is localised when
 the best hypothesis has associated ``min_hits`` detections of at least ``min_dishes`` different dishes,
 ``min_explained`` of all the detections since it was seeded, ``min_exact_share`` of its
-associations with the reported class itself (not a confusable neighbour), and ``margin`` more
-than any rival more than a metre from it.
+associations with the reported class itself (not a confusable neighbour), and ``margin`` (and ``margin_share`` of its
+hits) more than any rival more than a metre from it. Counts are over the direct detections: the
+detector's ghosts feed each hypothesis's filter as floor-path measurements but are not counted.
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ class Relocalizer:
     #: two dishes a wrong pose explains by chance happen (measured against other buildings' maps)
     min_dishes: int = 3
     margin: int = 2
+    #: ... and at least this share of its hits more: after a long drive two hypotheses each
+    #: explain ~100 detections (a corridor whose two ends show the same pair of classes, R30
+    #: across from R55: 95 against 93 hits, 17.5 m apart, measured), and two hits decide nothing
+    margin_share: float = 0.1
     #: the share of the detections since its seeding the best hypothesis must explain (false
     #: detections and misclassified dishes are the rest)
     min_explained: float = 0.6
@@ -83,8 +88,11 @@ class Relocalizer:
         self.steps += 1
         for h in self.hypotheses:
             _, matches = h.ekf.step(increment, dets)
+            # the counts are over direct detections: the detector's ghosts (a dish heard again by
+            # way of the floor or late) feed the filter but would count each dish twice or more
+            matches = [m for m in matches if not dets[m.detection].ghost]
             h.hits += len(matches)
-            h.offered += len(dets)
+            h.offered += sum(not d.ghost for d in dets)
             h.dishes.update(m.landmark for m in matches)
             h.exact += sum(dets[m.detection].class_name == self.world.landmarks[m.landmark].class_name for m in matches)
         if dets and self.seeded < self.seed_measurements:
@@ -98,6 +106,6 @@ class Relocalizer:
                 or best.exact < self.min_exact_share * best.hits:
             return None
         rivals = [h for h in ranked[1:] if np.hypot(*(h.ekf.x[:2] - best.ekf.x[:2])) > 1.0]
-        if rivals and best.hits - rivals[0].hits < self.margin:
+        if rivals and best.hits - rivals[0].hits < max(self.margin, self.margin_share * best.hits):
             return None
         return best.ekf.x[:3].copy()
