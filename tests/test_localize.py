@@ -419,3 +419,32 @@ def test_floor_echoes_localise_when_the_sensor_height_is_known(share):
     assert known["wrong_associations"] == 0 and known["ate_m"] < 0.03
     assert known["floor_associations"] > 0.4 * share * known["detections"]
     assert unknown["floor_associations"] == 0 and unknown["ate_m"] > 4 * known["ate_m"]
+
+
+def test_a_relocaliser_seeded_by_false_detections_starts_again():
+    """The first three measurements with a detection hold only false ones (an R10 2 m ahead, on
+    a map with no R10): every seed is wrong and the bank never claims a pose; with
+    ``reseed_after`` it starts again from later detections and finds the true one."""
+    from echomark.localize import Detection, OdometryModel, place_landmarks, simulate_detections
+    from echomark.localize.relocalize import Relocalizer
+
+    truth = robot_path("figure8")
+    world = place_landmarks(truth, 10, seed=0)
+    assert "R10" not in world.class_names
+    dets = simulate_detections(truth, world, seed=2)
+    inc = OdometryModel().increments(truth, seed=1)
+    start = 300
+    fake = Detection(2.0, 0.0, np.diag([0.012**2, np.deg2rad(0.77) ** 2]), "R10", 0.9, 10.0)
+    dets = [[fake] if start <= i < start + 3 else d for i, d in enumerate(dets)]
+
+    def drive(**kw):
+        rl = Relocalizer(world, **kw)
+        for i in range(start, len(truth)):
+            pose = rl.step(None if i == start else inc[i - 1], dets[i])
+            if pose is not None:
+                return i, pose, rl.reseeded
+        return None
+
+    assert drive(reseed_after=None) is None
+    i, pose, reseeded = drive(reseed_after=300)
+    assert reseeded == 1 and np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]) < 0.1

@@ -57,12 +57,18 @@ class Relocalizer:
     #: 75-100 % for right claims, 27 % for the one claim against another building's map)
     min_exact_share: float = 0.5
     seed_measurements: int = 3
+    #: measurements after the first seeding with no pose claimed, after which the bank starts
+    #: again from the next detections (its seeds may all have been false detections, or the
+    #: right hypothesis lost to a drift no seed covered)
+    reseed_after: int | None = 500
     circle_step_deg: float = 10.0
     confusion: np.ndarray = field(default_factory=default_confusion)
     config: LocalizerConfig = field(default_factory=LocalizerConfig)
     hypotheses: list = field(default_factory=list)
     seeded: int = 0
     steps: int = 0
+    reseeded: int = 0
+    _seeded_at: int | None = None
 
     def _seed(self, dets: list[Detection]) -> None:
         step = np.deg2rad(self.circle_step_deg)
@@ -86,6 +92,9 @@ class Relocalizer:
         """Feed one measurement (odometry since the last one, detections); returns the pose once
         it is unambiguous, else None."""
         self.steps += 1
+        if self.reseed_after is not None and self._seeded_at is not None and self.steps - self._seeded_at > self.reseed_after:
+            self.hypotheses, self.seeded, self._seeded_at = [], 0, None
+            self.reseeded += 1
         for h in self.hypotheses:
             _, matches = h.ekf.step(increment, dets)
             # the counts are over direct detections: the detector's ghosts (a dish heard again by
@@ -95,9 +104,11 @@ class Relocalizer:
             h.offered += sum(not d.ghost for d in dets)
             h.dishes.update(m.landmark for m in matches)
             h.exact += sum(dets[m.detection].class_name == self.world.landmarks[m.landmark].class_name for m in matches)
-        if dets and self.seeded < self.seed_measurements:
+        if any(not d.ghost for d in dets) and self.seeded < self.seed_measurements:
             self._seed(dets)
             self.seeded += 1
+            if self._seeded_at is None:
+                self._seeded_at = self.steps
         if not self.hypotheses:
             return None
         ranked = sorted(self.hypotheses, key=lambda h: -h.hits)
