@@ -15,7 +15,6 @@ whose best two candidates are both plausible is left out rather than guessed.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import NamedTuple
 
 import numpy as np
 
@@ -77,7 +76,8 @@ def measurement_jacobian(pose, position_m) -> np.ndarray:
     return np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
 
 
-class Match(NamedTuple):
+@dataclass(frozen=True)
+class Match:
     """One association: detection ``detection`` (its index) is mapped landmark ``landmark``, heard
     most probably by ``path`` (:data:`~echomark.localize.measurements.PATHS`); ``measured`` is the
     detection as a direct measurement of it (a floor path's range taken back to the dish's
