@@ -215,3 +215,30 @@ def test_a_killed_simulation_resumes_to_the_same_files(tmp_path):
         a, b = load_recording(whole / f"scene_{i:06d}.h5"), load_recording(cut / f"scene_{i:06d}.h5")
         assert np.array_equal(a.signals, b.signals) and a.provenance["truth"] == b.provenance["truth"]
     assert not list(cut.glob("*.partial"))
+
+
+def test_a_wall_echoes_as_the_rooms_own_plane_and_only_where_its_specular_point_lies_on_it():
+    """A 10 x 8 m wall 2 m ahead (clutter kind "wall") in an otherwise anechoic room gives the
+    recording that the room's own end wall, 2 m ahead with the same reflection, gives: the same
+    samples over its echo (the image method either way). Moved aside so that the specular point
+    falls off it, it gives nothing."""
+    s_pos = (3.0, 10.0, 4.0)
+
+    def scene(room_m, reflection, clutter):
+        return Scene(seed=1, room_m=room_m, wall_reflection=reflection, sensor_position_m=s_pos, sensor_yaw_deg=0.0,
+                     sensor_pitch_deg=0.0, temperature_c=20.0, humidity_pct=50.0, source_level_db=105.0,
+                     landmark=None, mount=dict(kind="wall"), clutter=clutter)  # no mount
+
+    wall = dict(kind="wall", start_m=[5.0, 5.0], end_m=[5.0, 15.0], height_m=8.0, reflection=0.8)
+    room_end = render(scene((5.0, 20.0, 8.0), 0.8, []), noise_seed=4).signals
+    partition = render(scene((30.0, 20.0, 8.0), 0.0, [wall]), noise_seed=4).signals
+    aside = render(scene((30.0, 20.0, 8.0), 0.0, [dict(wall, start_m=[5.0, 11.0], end_m=[5.0, 15.0])]),
+                   noise_seed=4).signals
+    nothing = render(scene((30.0, 20.0, 8.0), 0.0, []), noise_seed=4).signals
+    c = 343.2
+    window = slice(int(3.5 / c * 450e3), int(5.2 / c * 450e3))  # the 4 m path and the 2.5 ms call
+    echo = room_end[:, window] - nothing[:, window]
+    assert np.abs(echo).max() > 100 * np.abs(nothing[:, window]).std()
+    # equal to float32 rounding of the two sums (the room has its other, far planes besides): -100 dB
+    assert np.abs(partition[:, window] - room_end[:, window]).max() < 1e-5 * np.abs(echo).max()
+    assert np.array_equal(aside, nothing)

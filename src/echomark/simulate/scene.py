@@ -756,7 +756,10 @@ class SceneRenderer:
             self.add_cylinder(hub + leg / 2, leg / L, 0.012, L)
 
     def add_clutter(self, obj: dict) -> None:
-        """A furniture leg (cylinder), a small scatterer (power law in frequency) or a box."""
+        """A furniture leg (cylinder), a small scatterer (power law in frequency), a box or a wall."""
+        if obj["kind"] == "wall":
+            self.add_wall(obj)
+            return
         pos = np.asarray(obj["position_m"], dtype=np.float64)
         if obj["kind"] == "leg":
             self.add_cylinder(pos + np.array([0, 0, 1.0]) * obj["length_m"] / 2, np.array([0, 0, 1.0]),
@@ -767,7 +770,39 @@ class SceneRenderer:
         elif obj["kind"] == "box":
             self.add_box(obj)
         else:
-            raise InputError(f"unknown clutter kind {obj['kind']!r}", "use 'leg', 'point' or 'box'")
+            raise InputError(f"unknown clutter kind {obj['kind']!r}", "use 'leg', 'point', 'box' or 'wall'")
+
+    def add_wall(self, obj: dict) -> None:
+        """A vertical wall (a partition, a shelf's face) from ``start_m`` to ``end_m`` on the floor,
+        ``height_m`` high, reflecting ``reflection`` of the pressure: the emitter's image in its
+        plane, heard where the specular point to the array centre lies on the wall (the image
+        method over a finite plane, as for the room's planes; its edges' diffraction, far weaker
+        than the specular echo, is left out). Either face reflects."""
+        p0 = np.array([*obj["start_m"][:2], 0.0], dtype=np.float64)
+        p1 = np.array([*obj["end_m"][:2], 0.0], dtype=np.float64)
+        along = p1 - p0
+        length = float(np.linalg.norm(along))
+        if length <= 0 or obj["height_m"] <= 0:
+            raise InputError("a wall needs two different ends and a positive height", "e.g. start_m=[0, 2], end_m=[5, 2], "
+                             "height_m=2.0")
+        along /= length
+        n = np.array([-along[1], along[0], 0.0])
+        centre = self.mics.mean(axis=0)
+        side_e, side_c = float((self.emitter - p0) @ n), float((centre - p0) @ n)
+        if side_e * side_c <= 0:
+            return  # the wall passes between the emitter and the array
+        img = self.emitter - 2 * side_e * n
+        t = side_c / (side_c - float((img - p0) @ n))  # where the image-to-centre line meets the plane
+        spec = centre + t * (img - centre)
+        u = float((spec - p0) @ along)
+        if not (0.0 <= u <= length and 0.0 <= spec[2] <= obj["height_m"]):
+            return
+        L = np.linalg.norm(self.mics - img, axis=1)
+        if L.min() / self.c > self.t_max:
+            return
+        F = (obj.get("reflection", self.scene.wall_reflection) * self.emitter_directivity(spec - self.emitter)
+             * self.mic_directivity(spec - self.sensor_m) * np.exp(-self.alpha_np * L.mean()))
+        self.paths.add(F, 1.0 / L, L / self.c)
 
     def add_box(self, obj: dict) -> None:
         """A box's vertical faces and top as flat facets (PO of a rectangle, far field) at their centres."""
