@@ -448,3 +448,33 @@ def test_a_relocaliser_seeded_by_false_detections_starts_again():
     assert drive(reseed_after=None) is None
     i, pose, reseeded = drive(reseed_after=300)
     assert reseeded == 1 and np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]) < 0.1
+
+
+def test_a_warehouse_aisle_has_shelves_behind_the_dishes_on_both_sides():
+    """The corridor's aisle: shelf faces (walls) parallel to the path on both sides, each behind
+    every dish on its side and clear of the path, in sections with cross aisles and uprights; a
+    path that is not straight is refused, and so is an unknown layout."""
+    from echomark.localize import place_landmarks
+    from echomark.localize.rendered import aisle_shelves, building_scene
+
+    truth = robot_path("corridor", length_m=40.0)
+    world = place_landmarks(truth, 6, seed=1)
+    shelves = aisle_shelves(truth, world)
+    walls = [w for w in shelves if w["kind"] == "wall"]
+    lateral = world.positions_m[:, 1] - truth.y.mean()  # the corridor runs along x
+    for side in (1, -1):
+        mine = [w for w in walls if (w["start_m"][1] - truth.y.mean()) * side > 0]
+        assert len(mine) >= 3
+        for w in mine:
+            assert w["start_m"][1] == pytest.approx(w["end_m"][1])  # parallel to the path
+            assert abs(w["start_m"][1] - truth.y.mean()) == pytest.approx(np.abs(lateral[lateral * side > 0]).max() + 0.5)
+        spans = sorted((min(w["start_m"][0], w["end_m"][0]), max(w["start_m"][0], w["end_m"][0])) for w in mine)
+        assert all(b[0] - a[1] == pytest.approx(1.0) for a, b in zip(spans, spans[1:]))  # cross aisles
+        assert spans[0][0] < truth.x.min() and spans[-1][1] > truth.x.max()
+    assert sum(w["kind"] == "leg" for w in shelves) == 2 * len(walls)
+    scene = building_scene(truth, world, seed=1, layout="aisle")
+    assert sum(c["kind"] == "wall" for c in scene.clutter) == len(walls)
+    with pytest.raises(InputError, match="straight path"):
+        aisle_shelves(robot_path("figure8", length_m=40.0), world)
+    with pytest.raises(InputError, match="layout"):
+        building_scene(truth, world, seed=1, layout="maze")

@@ -768,14 +768,14 @@ def cmd_localize(args) -> int:
             args.sensor_height_m = DEMO_SENSOR_HEIGHT_M  # the robot knows how high its sensor sits
             try:
                 detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
-                                                              sensor_height_m=DEMO_SENSOR_HEIGHT_M,
+                                                              sensor_height_m=DEMO_SENSOR_HEIGHT_M, layout=args.building,
                                                               progress=not args.json, on_recording=save)
             finally:
                 finish()
         r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
                              seed=args.seed, backend=args.backend, detections=detections, world=world,
                              progress=not args.json, config=LocalizerConfig(sensor_height_m=args.sensor_height_m))
-        s = dict(r.summary, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
+        s = dict(r.summary, building=args.building, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
                  backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
         t_out = DRIVE_EPOCH_S + truth.t_s
@@ -1047,15 +1047,18 @@ def build_parser() -> argparse.ArgumentParser:
     lz.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C),
                     help="air temperature of the recordings (unset: each file's, else 20)")
     lz.add_argument("--sensor-height-m", type=_number(0.01, 20.0),
-                    help="the array centre's height above the floor in the recordings: the detector then drops the "
-                         "dishes' floor echoes by geometry (with --demo: the rendered height, "
-                         f"{DEMO_SENSOR_HEIGHT_M:g} m)")
+                    help="the array centre's height above the floor in the recordings: the detector flags the "
+                         "dishes' floor echoes by geometry and the localiser takes them as floor paths (with --demo: "
+                         f"the rendered height, {DEMO_SENSOR_HEIGHT_M:g} m)")
     lz.add_argument("--save-drive", metavar="DIR", help="with --demo: save the rendered measurements, map.json, "
                     "odometry.csv and truth.csv, to localise them again as recorded data")
     lz.add_argument("--drive-format", choices=["h5", "mcap"], default="h5",
                     help="--save-drive's measurements: .h5 files, or one MCAP log of raw PDM frames")
     lz.add_argument("--out", help="write the estimated trajectory as CSV (timestamp_s,x_m,y_m,yaw_rad)")
     lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default="figure8", help="the path driven")
+    lz.add_argument("--building", choices=["hall", "aisle"], default="hall",
+                    help="with --demo: a hall around the path, or a warehouse aisle (shelf rows behind the dishes; "
+                         "a straight path: --path corridor)")
     lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=89.0, help="path length")
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")
     lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=7.1, help="measurements per second")

@@ -2,7 +2,10 @@
 
 The building is one hall around the path (its walls, floor and ceiling reflect as the room's
 image sources), the mapped dishes on poles, and clutter (table legs, boxes, small scatterers)
-kept away from the path. At every pose the sensor, ``sensor_height_m`` up and facing the robot's
+kept away from the path. In the ``aisle`` layout (a warehouse aisle, for a straight path such as
+the corridor) rows of shelves stand behind the dishes on both sides: their faces are walls
+(:meth:`~echomark.simulate.scene.Scene` clutter kind ``wall``, reflecting by the image method),
+in sections with cross aisles between them, and each section's uprights are legs. At every pose the sensor, ``sensor_height_m`` up and facing the robot's
 heading, makes one measurement; the detector's landmarks become the back end's detections.
 """
 
@@ -21,11 +24,48 @@ from .measurements import Detection, detections_from_landmarks
 from .paths import DEMO_SENSOR_HEIGHT_M, Trajectory
 
 
+LAYOUTS = ("hall", "aisle")
+
+
+def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.5, section_m: float = 5.0,
+                  gap_m: float = 1.0, height_m: float = 2.0, reflection: float = 0.5) -> list[dict]:
+    """Shelf rows along a straight path, ``behind_m`` behind the farthest dish on each side:
+    wall sections ``section_m`` long with ``gap_m`` cross aisles, ``height_m`` high, reflecting
+    ``reflection`` (goods on shelves are no smooth wall), and a leg at each section's ends."""
+    xy = truth.xy
+    centre = xy.mean(0)
+    _, _, vt = np.linalg.svd(xy - centre, full_matrices=False)
+    along, across = vt[0], np.array([-vt[0][1], vt[0][0]])
+    lateral = (xy - centre) @ across
+    if np.ptp(lateral) > 0.5:
+        raise InputError(f"a warehouse aisle needs a straight path; this one strays {np.ptp(lateral):.1f} m across",
+                         "use the corridor path (--path corridor), or the hall layout")
+    s = (xy - centre) @ along
+    dishes = (world.positions_m[:, :2] - centre) @ across
+    out = []
+    for side in (1, -1):
+        mine = dishes[dishes * side > 0]
+        offset = side * ((np.abs(mine).max() if len(mine) else 1.5) + behind_m)
+        start = s.min() - 1.0
+        while start < s.max() + 1.0:
+            end = min(start + section_m, s.max() + 1.0)
+            a, b = (centre + along * u + across * offset for u in (start, end))
+            out.append(dict(kind="wall", start_m=a.tolist(), end_m=b.tolist(), height_m=height_m, reflection=reflection))
+            for p in (a, b):
+                out.append(dict(kind="leg", position_m=[float(p[0]), float(p[1]), 0.0], radius_m=0.025,
+                                length_m=height_m))
+            start = end + gap_m
+    return out
+
+
 def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m: float = 3.0,
                    height_m: float = 3.5, n_legs: int = 20, n_boxes: int = 8, n_points: int = 80,
-                   clear_m: float = 0.8) -> Scene:
+                   clear_m: float = 0.8, layout: str = "hall") -> Scene:
     """A hall around the path with the mapped dishes on poles and clutter at least ``clear_m``
-    from the path. The returned scene's sensor pose is the path's start; :func:`scene_at` moves it."""
+    from the path (``layout="aisle"``: with shelf rows, :func:`aisle_shelves`). The returned
+    scene's sensor pose is the path's start; :func:`scene_at` moves it."""
+    if layout not in LAYOUTS:
+        raise InputError(f"unknown building layout {layout!r}", f"use one of {', '.join(LAYOUTS)}")
     rng = np.random.default_rng(seed)
     pts = np.concatenate([truth.xy, world.positions_m[:, :2]])
     lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
@@ -72,6 +112,12 @@ def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m
         if p:
             clutter.append(dict(kind="point", position_m=p, amplitude_m=float(rng.rayleigh(0.003)),
                                 exponent=float(rng.uniform(0.0, 2.0)), phase=float(rng.uniform(0, 2 * np.pi))))
+    if layout == "aisle":
+        for wall in aisle_shelves(truth, world):
+            for key in ("start_m", "end_m", "position_m"):
+                if key in wall:
+                    wall[key] = [wall[key][0] + float(shift[0]), wall[key][1] + float(shift[1]), *wall[key][2:]]
+            clutter.append(wall)
     first, more = landmarks[0], landmarks[1:]
     scene = Scene(seed=seed, room_m=room, wall_reflection=0.8, sensor_position_m=(float(path[0, 0]), float(path[0, 1]), 0.5),
                   sensor_yaw_deg=float(np.rad2deg(truth.yaw[0])), sensor_pitch_deg=0.0, temperature_c=20.0,
@@ -92,7 +138,7 @@ def scene_at(building: Scene, pose, *, sensor_height_m: float, seed: int) -> Sce
 
 
 def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int,
-                        sensor_height_m: float = DEMO_SENSOR_HEIGHT_M,
+                        sensor_height_m: float = DEMO_SENSOR_HEIGHT_M, layout: str = "hall",
                         progress: bool = True, on_recording=None) -> tuple[list[list[Detection]], float]:
     """Detections per pose from rendered measurements, and the detector's median ms per measurement.
 
@@ -102,7 +148,7 @@ def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed
 
     from ..simulate.scene import render
 
-    building = building_scene(truth, world, seed=seed)
+    building = building_scene(truth, world, seed=seed, layout=layout)
     out, times = [], []
     bar = None
     if progress:
