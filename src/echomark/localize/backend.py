@@ -137,10 +137,10 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             S = H @ pose_cov @ H.T + R
             nu_b = wrap_angle(det.bearing_rad - b)
             fits = []  # (likelihood weight, path, the dish's horizontal range by that path)
+            heights = dict(dish_height_m=float(lm.position_m[2]), sensor_height_m=config.sensor_height_m or 0.0)
             for path, prior in priors.items():
-                heights = dict(dish_height_m=float(lm.position_m[2]), sensor_height_m=config.sensor_height_m or 0.0)
                 if path != "direct" and heights["dish_height_m"] <= 0:
-                    continue
+                    continue  # a dish on (or under) the floor has no floor path
                 rho, el = path_range(r, path, **heights)
                 S_p = S.copy()
                 if path != "direct":
