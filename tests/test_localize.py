@@ -133,12 +133,15 @@ def test_rendered_measurements_reach_the_back_end():
     assert r["associations"] >= 8 and r["wrong_associations"] == 0 and r["ate_m"] < 0.5 * r["odometry_ate_m"]
 
 
-def test_gtsam_reacquires_after_an_unobserved_turn_error():
+@pytest.mark.parametrize("backend", ["gtsam", "ekf"])
+def test_the_back_ends_reacquire_after_an_unobserved_turn_error(backend):
     """The corridor's turn on the spot comes out 18 deg too large before any turn has shown the
     bias. With no dish seen for 12 m after it, the linearised gate misses the next one; the
-    re-acquisition (turn scales re-tried along the drive since the last fix) finds it."""
-    pytest.importorskip("gtsam")
-    from dataclasses import replace
+    re-acquisition (turn scales re-tried along the drive since the last fix) finds it. The
+    smoother then pulls the whole drive back (ATE < 5 cm); the filter cannot mend the blind
+    stretch behind it (up to 3 m off there, measured), but is within 5 cm from the re-acquisition on."""
+    if backend == "gtsam":
+        pytest.importorskip("gtsam")
 
     from echomark.localize import LocalizerConfig, place_landmarks, simulate_detections
 
@@ -147,11 +150,18 @@ def test_gtsam_reacquires_after_an_unobserved_turn_error():
     dets = simulate_detections(truth, world, seed=4)
     turn = int(np.argmax(np.abs(np.diff(truth.yaw)))) + 1
     dets = [[] if turn <= i < turn + 170 else d for i, d in enumerate(dets)]  # 12 m blind after the turn
-    kw = dict(path="corridor", seed=2, backend="gtsam", detections=dets, world=world, progress=False)
+    kw = dict(path="corridor", seed=2, backend=backend, detections=dets, world=world, progress=False)
     never = run_localization(**kw, config=replace(LocalizerConfig(), reacquire_yaw_sd_deg=180.0)).summary
-    r = run_localization(**kw).summary
+    run = run_localization(**kw)
+    r = run.summary
     assert never["ate_m"] > 1.0 and never["reacquired"] == 0
-    assert r["reacquired"] >= 1 and r["ate_m"] < 0.05 and r["wrong_associations"] == 0
+    assert r["reacquired"] >= 1 and r["wrong_associations"] == 0
+    if backend == "gtsam":
+        assert r["ate_m"] < 0.05
+    else:
+        after = slice(turn + 250, None)  # 80 measurements after the blind stretch
+        err = np.hypot(run.estimate[after, 0] - truth.x[after], run.estimate[after, 1] - truth.y[after])
+        assert np.sqrt(np.mean(err**2)) < 0.05 and r["ate_m"] < 0.1 * never["ate_m"]
 
 
 @pytest.mark.parametrize("path,seed", [("figure8", 0), ("corridor", 2)])

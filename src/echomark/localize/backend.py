@@ -184,6 +184,47 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
     return out
 
 
+def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detection], *, scale_bias: float,
+              confusion: np.ndarray, config: LocalizerConfig = LocalizerConfig()):
+    """Association after a large unobserved turn error: ``(match, pose, its covariance, turn scale
+    error)`` for one detection, or None.
+
+    Since the last landmark fix (``start_pose``, then ``increments``) the pose's uncertainty is
+    dominated by one unknown, the turn scale error (a 180 deg turn on the spot, 10 % off, is 18
+    deg), and the poses it makes lie on a curve the linearised covariance cannot hold. So the
+    drive is dead reckoned again for turn scales across +/-3 sigma of their prior, and a
+    detection is associated when exactly one mapped landmark explains it for some turn scale;
+    the pose and turn scale that explain it best come with it.
+    """
+    cfg = config
+    travelled = float(sum(np.hypot(f, l) for f, l, _ in increments))
+    pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
+    cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
+    best: dict[tuple[int, int], tuple] = {}  # (detection, landmark) -> (d2, match, pose, turn scale)
+    for k in np.linspace(-3 * cfg.odometry_rotation_sigma, 3 * cfg.odometry_rotation_sigma, 49):
+        pose = np.asarray(start_pose, np.float64).copy()
+        for f, l, t in increments:
+            pose = compose(pose, (f / (1 + scale_bias), l / (1 + scale_bias), t / (1 + k)))
+        for m in associate(pose, cov, detections, world, confusion=confusion, config=replace(cfg, ambiguity_margin=0.0)):
+            det, lm = m.measured, world.landmarks[m.landmark]
+            r, b = predict(pose, lm.position_m)
+            nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
+            H = measurement_jacobian(pose, lm.position_m)
+            d2 = float(nu @ np.linalg.solve(H @ cov @ H.T + det.covariance * cfg.measurement_inflation**2, nu))
+            key = (m.detection, m.landmark)
+            if key not in best or d2 < best[key][0]:
+                best[key] = (d2, m, pose, float(k))
+    out = []
+    for d_i in sorted({d for d, _ in best}):
+        options = sorted((v[0], j) for (d, j), v in best.items() if d == d_i)
+        if len(options) == 1 or options[1][0] - options[0][0] > cfg.ambiguity_margin:
+            out.append(best[(d_i, options[0][1])])
+    if not out:
+        return None
+    _, m, pose, k = min(out, key=lambda o: o[0])
+    return m, pose, cov, k
+
+
 class EkfLocalizer:
     """Extended Kalman filter over (x, y, yaw) and the odometry's two biases, with the mapped
     landmarks known.
@@ -192,22 +233,29 @@ class EkfLocalizer:
     by ten): treated as white noise they would leave the filter sure of a pose that has drifted
     out of every gate. So the state carries the distance scale ``s`` and the turn scale ``k``
     (reported = true x (1 + bias)), with priors of ``odometry_scale_sigma`` and
-    ``odometry_rotation_sigma``, and the landmarks estimate them.
+    ``odometry_rotation_sigma``, and the landmarks estimate them. When nothing associates and the
+    yaw is uncertain, :func:`reacquire` re-tries the turn scale since the last fix, as the factor
+    graph does, and the filter restarts from what explains the detection.
     """
 
     name = "ekf"
 
-    def __init__(self, world: LandmarkMap, start, start_cov, *, confusion=None, config: LocalizerConfig = LocalizerConfig()):
-        self.world, self.config = world, config
+    def __init__(self, world: LandmarkMap, start, start_cov, *, confusion=None, config: LocalizerConfig = LocalizerConfig(),
+                 reacquire: bool = True):
+        self.world, self.config, self.reacquires = world, config, reacquire
         self.confusion = default_confusion() if confusion is None else np.asarray(confusion)
         self.x = np.concatenate([np.asarray(start, np.float64), [0.0, 0.0]])
         self.P = np.zeros((5, 5))
         self.P[:3, :3] = np.asarray(start_cov, np.float64)
         self.P[3, 3], self.P[4, 4] = config.odometry_scale_sigma**2, config.odometry_rotation_sigma**2
+        self._increments: list = []
+        self._fix = (0, self.x[:3].copy())  # the last pose a landmark fixed: (index, pose)
+        self.reacquired = 0
 
     def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[Match]]:
         cfg = self.config
         if increment is not None:
+            self._increments.append(np.asarray(increment, np.float64))
             fm, lm_, tm = increment
             s, k = self.x[3], self.x[4]
             f, l, t = fm / (1 + s), lm_ / (1 + s), tm / (1 + k)
@@ -225,6 +273,19 @@ class EkfLocalizer:
             self.P = F @ self.P @ F.T + G @ white @ G.T
         pose, P3 = self.x[:3], self.P[:3, :3]
         matches = associate(pose, P3, detections, self.world, confusion=self.confusion, config=cfg)
+        if self.reacquires and not matches and detections and np.sqrt(self.P[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
+            start_i, start_pose = self._fix
+            found = reacquire(self.world, start_pose, self._increments[start_i:], detections,
+                              scale_bias=float(self.x[3]), confusion=self.confusion, config=cfg)
+            if found is not None:
+                # the filter restarts from the pose and turn scale that explain the detection
+                m, pose, cov, k = found
+                self.x[:3], self.x[4] = pose, k
+                self.P[:3, :] = self.P[:, :3] = 0.0
+                self.P[:3, :3] = cov
+                self.P[4, 4] = (6 * cfg.odometry_rotation_sigma / 48) ** 2  # the turn scales' grid step
+                matches = [m]
+                self.reacquired += 1
         for m in matches:
             det, lm = m.measured, self.world.landmarks[m.landmark]
             r, b = predict(self.x[:3], lm.position_m)
@@ -235,6 +296,8 @@ class EkfLocalizer:
             K = self.P @ H.T @ np.linalg.inv(S)
             self.x = self.x + K @ nu
             self.P = (np.eye(5) - K @ H) @ self.P
+        if matches:
+            self._fix = (len(self._increments), self.x[:3].copy())
         return self.x[:3].copy(), matches
 
     @property
@@ -361,44 +424,14 @@ class GtsamLocalizer:
         return self.pose.copy(), matches
 
     def _reacquire(self, detections: list[Detection]) -> list[Match]:
-        """Association after a large unobserved turn error.
-
-        Since the last landmark fix the pose's uncertainty is dominated by one unknown, the turn
-        scale error (a 180 deg turn on the spot, 10 % off, is 18 deg), and the poses it makes
-        lie on a curve the linearised covariance cannot hold. So the drive since the fix is dead
-        reckoned again for turn scales across +/-3 sigma of their prior, and a detection is
-        associated when exactly one mapped landmark explains it for some turn scale.
-        """
-        cfg = self.config
+        """:func:`reacquire` over the drive since the last landmark fix."""
         start_i, start_pose = self._fix
-        incs = self._increments[start_i:self.i]
-        s_est = self.bias[0]
-        travelled = float(sum(np.hypot(f, l) for f, l, _ in incs))
-        pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
-        best: dict[tuple[int, int], tuple[float, Match]] = {}
-        for k in np.linspace(-3 * cfg.odometry_rotation_sigma, 3 * cfg.odometry_rotation_sigma, 49):
-            pose = start_pose.copy()
-            for f, l, t in incs:
-                pose = compose(pose, (f / (1 + s_est), l / (1 + s_est), t / (1 + k)))
-            cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
-            for m in associate(pose, cov, detections, self.world, confusion=self.confusion,
-                               config=replace(cfg, ambiguity_margin=0.0)):
-                det, lm = m.measured, self.world.landmarks[m.landmark]
-                r, b = predict(pose, lm.position_m)
-                nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
-                H = measurement_jacobian(pose, lm.position_m)
-                d2 = float(nu @ np.linalg.solve(H @ cov @ H.T + det.covariance * cfg.measurement_inflation**2, nu))
-                key = (m.detection, m.landmark)
-                if key not in best or d2 < best[key][0]:
-                    best[key] = (d2, m)
-        out = []
-        for d_i in {d for d, _ in best}:
-            options = sorted((v, j) for (d, j), (v, _) in best.items() if d == d_i)
-            if len(options) == 1 or options[1][0] - options[0][0] > cfg.ambiguity_margin:
-                out.append(best[(d_i, options[0][1])][1])
-        if out:
-            self.reacquired += 1
-        return out[:1]  # one landmark is enough to pull the trajectory back; the next step gates again
+        found = reacquire(self.world, start_pose, self._increments[start_i:self.i], detections,
+                          scale_bias=float(self.bias[0]), confusion=self.confusion, config=self.config)
+        if found is None:
+            return []
+        self.reacquired += 1
+        return [found[0]]
 
     def _read(self, X, B) -> None:
         est = self.isam.calculateEstimatePose2(X)

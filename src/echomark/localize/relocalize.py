@@ -85,7 +85,9 @@ class Relocalizer:
                 for phi in np.arange(0.0, 2 * np.pi, step):
                     pos = np.asarray(lm.position_m[:2]) - det.range_m * np.array([np.cos(phi), np.sin(phi)])
                     pose = np.array([pos[0], pos[1], wrap_angle(phi - det.bearing_rad)])
-                    h = _Hypothesis(EkfLocalizer(self.world, pose, cov, confusion=self.confusion, config=self.config))
+                    # a hypothesis that loses its landmarks is dropped by the counts, not re-acquired
+                    h = _Hypothesis(EkfLocalizer(self.world, pose, cov, confusion=self.confusion, config=self.config,
+                                                 reacquire=False))
                     self.hypotheses.append(h)
 
     def step(self, increment, dets: list[Detection]):
