@@ -25,7 +25,7 @@ from _results import write_results
 
 from echomark import Detector, __version__
 from echomark.localize import LocalizerConfig, OdometryModel, place_landmarks, robot_path
-from echomark.localize.measurements import Detection, default_confusion
+from echomark.localize.measurements import Detection, default_confusion, distances_to_landmarks
 from echomark.localize.paths import DEMO_SENSOR_HEIGHT_M
 from echomark.localize.relocalize import Relocalizer
 from echomark.localize.rendered import rendered_detections
@@ -74,13 +74,11 @@ def drive_detections(path: str, seed: int, cache: Path | None, detector, length_
 def dishes_seen(world, pose, dets, tolerance_m: float = 0.3) -> int:
     """How many mapped dishes a measurement's direct detections show (each placed from the true
     pose within ``tolerance_m`` of one): a false detection or a floor ghost sees no landmark."""
-    xy = world.positions_m[:, :2]
     seen = set()
     for d in dets:
         if d.ghost:
             continue
-        a = pose[2] + d.bearing_rad
-        dist = np.hypot(*(xy - [pose[0] + d.range_m * np.cos(a), pose[1] + d.range_m * np.sin(a)]).T)
+        dist = distances_to_landmarks(world, pose, d)
         if dist.min() <= tolerance_m:
             seen.add(int(np.argmin(dist)))
     return len(seen)

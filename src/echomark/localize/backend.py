@@ -163,9 +163,10 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             cost = -2 * np.log(total * ref) - 2 * np.log(p_class)
             w = np.array([f[0] for f in fits]) / total
             ranges = np.array([f[2] for f in fits])
+            by_floor = np.array([f[1] != "direct" for f in fits])
             mean = float(w @ ranges)
-            spread = float(w @ (ranges - mean) ** 2) + float(sum(wk for wk, f in zip(w, fits) if f[1] != "direct")
-                                                            ) * config.floor_path_sigma_m**2
+            # the mixture's spread, and the floor paths' own range error where they carry weight
+            spread = float(w @ (ranges - mean) ** 2) + float(w[by_floor].sum()) * config.floor_path_sigma_m**2
             cov = det.covariance.copy()
             cov[0, 0] += spread / infl2  # the back ends inflate a measurement's covariance by infl2
             measured = replace(det, range_m=mean, covariance=cov)
@@ -182,6 +183,12 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             used.add(j)
             out.append(Match(d_i, j, path, measured))
     return out
+
+
+def lost(matches: list, detections: list[Detection], yaw_var: float, config: LocalizerConfig) -> bool:
+    """When a back end tries :func:`reacquire`: nothing associates though something was detected,
+    and the yaw is uncertain by more than ``reacquire_yaw_sd_deg``."""
+    return not matches and bool(detections) and np.sqrt(yaw_var) > np.deg2rad(config.reacquire_yaw_sd_deg)
 
 
 def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detection], *, scale_bias: float,
@@ -273,7 +280,7 @@ class EkfLocalizer:
             self.P = F @ self.P @ F.T + G @ white @ G.T
         pose, P3 = self.x[:3], self.P[:3, :3]
         matches = associate(pose, P3, detections, self.world, confusion=self.confusion, config=cfg)
-        if self.reacquires and not matches and detections and np.sqrt(self.P[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
+        if self.reacquires and lost(matches, detections, self.P[2, 2], cfg):
             start_i, start_pose = self._fix
             found = reacquire(self.world, start_pose, self._increments[start_i:], detections,
                               scale_bias=float(self.x[3]), confusion=self.confusion, config=cfg)
@@ -404,7 +411,7 @@ class GtsamLocalizer:
         X, B = g.symbol("x", self.i), g.symbol("b", self.i)
         matches = associate(self.pose, self.cov, detections, self.world, confusion=self.confusion, config=cfg)
         relocated = False
-        if not matches and detections and np.sqrt(self.cov[2, 2]) > np.deg2rad(cfg.reacquire_yaw_sd_deg):
+        if lost(matches, detections, self.cov[2, 2], cfg):
             matches = self._reacquire(detections)
             relocated = bool(matches)
         if matches:

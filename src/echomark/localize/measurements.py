@@ -128,6 +128,14 @@ def direct_range(measured_m: float, path: str, *, dish_height_m: float, sensor_h
     return d
 
 
+def distances_to_landmarks(world: LandmarkMap, pose, det: Detection) -> np.ndarray:
+    """The horizontal distance (m) of every mapped landmark from where ``det`` places its dish
+    seen from ``pose`` (x, y, yaw): for scoring against a known true pose."""
+    a = pose[2] + det.bearing_rad
+    seen = np.array([pose[0] + det.range_m * np.cos(a), pose[1] + det.range_m * np.sin(a)])
+    return np.hypot(*(world.positions_m[:, :2] - seen).T)
+
+
 def wrap_angle(a):
     """Angles (rad) into [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi

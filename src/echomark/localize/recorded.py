@@ -182,7 +182,7 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
         truth_poses = interpolate_poses(truth, times)
         truth_at = Trajectory(np.array(times), truth_poses[:, 0], truth_poses[:, 1], truth_poses[:, 2])
         summary.update(path_m=float(truth_at.distance_m[-1]),
-                       wrong_associations=wrong_associations(pairs_all, dets, truth_poses, world),
+                       wrong_associations=wrong_associations(pairs_all, truth_poses, world),
                        ate_m=ate(est[:, :2], truth_at.xy), ate_aligned_m=ate(est[:, :2], truth_at.xy, align=True),
                        odometry_ate_m=ate(odo.xy, truth_at.xy), odometry_ate_aligned_m=ate(odo.xy, truth_at.xy, align=True),
                        rpe_m=rpe(est, truth_poses))

@@ -16,7 +16,7 @@ from ..errors import InputError
 from ..schema import DISH_RADII_MM
 from .backend import EkfLocalizer, GtsamLocalizer, LocalizerConfig
 from .map import LandmarkMap, MapLandmark
-from .measurements import DetectorModel, default_confusion, predict, simulate_detections
+from .measurements import DetectorModel, default_confusion, distances_to_landmarks, predict, simulate_detections
 from .metrics import ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 
@@ -105,19 +105,15 @@ def path_counts(pairs_all) -> dict:
     return dict(floor_associations=int(sum(m.path != "direct" for pairs in pairs_all for m in pairs)))
 
 
-def wrong_associations(pairs_all, detections, truth_poses, world: LandmarkMap, *, tolerance_m: float = 0.5) -> int:
+def wrong_associations(pairs_all, truth_poses, world: LandmarkMap, *, tolerance_m: float = 0.5) -> int:
     """Associations whose measurement (the detection, a floor path's range taken back to the
     dish's), placed from the true pose, lies nearer another mapped dish (or farther than
     ``tolerance_m`` from its own)."""
     wrong = 0
-    for i, pairs in enumerate(pairs_all):
-        pose = truth_poses[i]
+    for pose, pairs in zip(truth_poses, pairs_all):
         for m in pairs:
-            det, j = m.measured, m.landmark
-            seen = np.array([pose[0] + det.range_m * np.cos(det.bearing_rad + pose[2]),
-                             pose[1] + det.range_m * np.sin(det.bearing_rad + pose[2])])
-            dist = [np.hypot(*(seen - np.asarray(lm.position_m[:2]))) for lm in world.landmarks]
-            wrong += int(np.argmin(dist) != j or dist[j] > tolerance_m)
+            dist = distances_to_landmarks(world, pose, m.measured)
+            wrong += int(np.argmin(dist) != m.landmark or dist[m.landmark] > tolerance_m)
     return wrong
 
 
@@ -150,7 +146,7 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
     summary = dict(path=path, backend=backend, seed=seed, path_m=float(truth.distance_m[-1]), measurements=len(truth),
                    landmarks=len(world), detections=int(sum(len(d) for d in detections)),
                    associations=int(sum(len(p) for p in pairs_all)),
-                   wrong_associations=wrong_associations(pairs_all, detections, truth_poses, world),
+                   wrong_associations=wrong_associations(pairs_all, truth_poses, world),
                    ate_m=ate(est[:, :2], truth.xy), ate_aligned_m=ate(est[:, :2], truth.xy, align=True),
                    odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
                    rpe_m=rpe(est, truth_poses),
