@@ -442,12 +442,16 @@ def cmd_baseline(args) -> int:
     return 0
 
 
-def _detector(args, front_end_options: dict | None = None):
+def _detector(args, front_end_options: dict | None = None, *, ghosts: str | None = None,
+              sensor_height_m: float | None = None):
     from .detect import Detector
 
+    if ghosts is None:
+        ghosts = "keep" if getattr(args, "keep_ghosts", False) else "drop"
     return Detector(args.model, orient_model=getattr(args, "orient_model", None),
-                    min_confidence=args.min_confidence, ghosts="keep" if getattr(args, "keep_ghosts", False) else "drop",
-                    sensor_height_m=getattr(args, "sensor_height_m", None), **(front_end_options or {}))
+                    min_confidence=args.min_confidence, ghosts=ghosts,
+                    sensor_height_m=sensor_height_m if sensor_height_m is not None else getattr(args, "sensor_height_m", None),
+                    **(front_end_options or {}))
 
 
 def _landmark_line(lm, unsigned: bool = False) -> str:
@@ -730,9 +734,6 @@ def cmd_localize(args) -> int:
                            robot_path, run_localization, write_trajectory_csv)
 
     plot = _png_path(args.plot) if args.plot else None
-    # the localiser takes the detector's floor ghosts as floor-path measurements of their dish
-    # (LocalizerConfig.sensor_height_m); without the sensor's height it leaves them out
-    args.keep_ghosts = True
     if args.demo == bool(args.recordings):
         raise InputError("give either --demo or --recordings (with --map and --odometry)",
                          "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
@@ -744,7 +745,9 @@ def cmd_localize(args) -> int:
         world = LandmarkMap.from_json(args.map)
         odometry = read_trajectory_csv(args.odometry)
         truth = read_trajectory_csv(args.truth) if args.truth else None
-        det = _detector(args)
+        # the localiser takes the detector's floor ghosts as floor-path measurements of their dish
+        # (LocalizerConfig.sensor_height_m); without the sensor's height it leaves them out
+        det = _detector(args, ghosts="keep")
         r = localize_recorded(world, _drive_recordings(args.recordings, _geometry(args), args.temperature_c), odometry,
                               det, start=args.start, truth=truth, backend=args.backend, progress=not args.json,
                               config=LocalizerConfig(sensor_height_m=args.sensor_height_m))
@@ -755,7 +758,7 @@ def cmd_localize(args) -> int:
     else:
         truth = robot_path(args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz)
         world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(truth, args.landmarks, seed=args.seed)
-        detections, detector_ms = None, 0.0
+        detections, detector_ms, sensor_height_m = None, 0.0, args.sensor_height_m
         if args.save_drive and args.measurements != "rendered":
             raise InputError("--save-drive saves rendered measurements", "drop --measurements simulated")
         if args.measurements == "rendered":
@@ -765,16 +768,17 @@ def cmd_localize(args) -> int:
             if args.sensor_height_m is not None and args.sensor_height_m != DEMO_SENSOR_HEIGHT_M:
                 raise InputError(f"the demo's sensor is {DEMO_SENSOR_HEIGHT_M:g} m up, not {args.sensor_height_m:g}",
                                  "drop --sensor-height-m with --demo (it is for recorded data)")
-            args.sensor_height_m = DEMO_SENSOR_HEIGHT_M  # the robot knows how high its sensor sits
+            sensor_height_m = DEMO_SENSOR_HEIGHT_M  # the robot knows how high its sensor sits
             try:
-                detections, detector_ms = rendered_detections(truth, world, _detector(args), seed=args.seed,
-                                                              sensor_height_m=DEMO_SENSOR_HEIGHT_M, layout=args.building,
+                det = _detector(args, ghosts="keep", sensor_height_m=sensor_height_m)
+                detections, detector_ms = rendered_detections(truth, world, det, seed=args.seed,
+                                                              sensor_height_m=sensor_height_m, layout=args.building,
                                                               progress=not args.json, on_recording=save)
             finally:
                 finish()
         r = run_localization(path=args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz,
                              seed=args.seed, backend=args.backend, detections=detections, world=world,
-                             progress=not args.json, config=LocalizerConfig(sensor_height_m=args.sensor_height_m))
+                             progress=not args.json, config=LocalizerConfig(sensor_height_m=sensor_height_m))
         s = dict(r.summary, building=args.building, measurements_from=args.measurements, detector_ms_per_measurement=detector_ms,
                  backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]

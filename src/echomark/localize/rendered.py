@@ -28,10 +28,11 @@ LAYOUTS = ("hall", "aisle")
 
 
 def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.5, section_m: float = 5.0,
-                  gap_m: float = 1.0, height_m: float = 2.0, reflection: float = 0.5) -> list[dict]:
+                  gap_m: float = 1.0, height_m: float = 2.0, reflection: float = 0.5, shift_m=(0.0, 0.0)) -> list[dict]:
     """Shelf rows along a straight path, ``behind_m`` behind the farthest dish on each side:
     wall sections ``section_m`` long with ``gap_m`` cross aisles, ``height_m`` high, reflecting
-    ``reflection`` (goods on shelves are no smooth wall), and a leg at each section's ends."""
+    ``reflection`` (goods on shelves are no smooth wall), and a leg at each section's ends.
+    ``shift_m`` (x, y) is added to every coordinate (a scene's room starts at its origin)."""
     xy = truth.xy
     centre = xy.mean(0)
     _, _, vt = np.linalg.svd(xy - centre, full_matrices=False)
@@ -42,6 +43,7 @@ def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.
                          "use the corridor path (--path corridor), or the hall layout")
     s = (xy - centre) @ along
     dishes = (world.positions_m[:, :2] - centre) @ across
+    origin = centre + np.asarray(shift_m, float)
     out = []
     for side in (1, -1):
         mine = dishes[dishes * side > 0]
@@ -49,7 +51,7 @@ def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.
         start = s.min() - 1.0
         while start < s.max() + 1.0:
             end = min(start + section_m, s.max() + 1.0)
-            a, b = (centre + along * u + across * offset for u in (start, end))
+            a, b = (origin + along * u + across * offset for u in (start, end))
             out.append(dict(kind="wall", start_m=a.tolist(), end_m=b.tolist(), height_m=height_m, reflection=reflection))
             for p in (a, b):
                 out.append(dict(kind="leg", position_m=[float(p[0]), float(p[1]), 0.0], radius_m=0.025,
@@ -113,11 +115,7 @@ def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m
             clutter.append(dict(kind="point", position_m=p, amplitude_m=float(rng.rayleigh(0.003)),
                                 exponent=float(rng.uniform(0.0, 2.0)), phase=float(rng.uniform(0, 2 * np.pi))))
     if layout == "aisle":
-        for wall in aisle_shelves(truth, world):
-            for key in ("start_m", "end_m", "position_m"):
-                if key in wall:
-                    wall[key] = [wall[key][0] + float(shift[0]), wall[key][1] + float(shift[1]), *wall[key][2:]]
-            clutter.append(wall)
+        clutter.extend(aisle_shelves(truth, world, shift_m=shift))
     first, more = landmarks[0], landmarks[1:]
     scene = Scene(seed=seed, room_m=room, wall_reflection=0.8, sensor_position_m=(float(path[0, 0]), float(path[0, 1]), 0.5),
                   sensor_yaw_deg=float(np.rad2deg(truth.yaw[0])), sensor_pitch_deg=0.0, temperature_c=20.0,
