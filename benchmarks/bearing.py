@@ -21,6 +21,7 @@ from _results import write_results
 
 from echomark import __version__
 from echomark.dsp.grids import separation_deg
+from echomark.dsp.clean import CleanConfig
 from echomark.dsp.refine import RefineConfig
 from echomark.frontend import FrontEnd
 from echomark.simulate.points import PointReflector, point_reflector_recording
@@ -30,6 +31,8 @@ FRONT_ENDS = {
     "2D fan, refined": dict(refine=RefineConfig()),
     "3D sector 4 deg, refined": dict(grid="sector:70:40:4", refine=RefineConfig()),
     "3D sector 2.5 deg": dict(grid="sector:70:40:2.5"),
+    # the robot bundle's front end: a coarser sector, refined, and CLEAN for echoes hidden by stronger ones
+    "3D sector 5 deg, refined, CLEAN": dict(grid="sector:70:40:5", refine=RefineConfig(), clean=CleanConfig()),
 }
 
 

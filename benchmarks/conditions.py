@@ -4,7 +4,7 @@ landmarks the front end never proposed as an echo candidate ("not proposed": mis
 classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
-                                    [--sensor-height]
+                                    [--sensor-height] [--by-class]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
@@ -15,7 +15,8 @@ class; "missed" = no detection there (a dish the front end never proposed is mis
 detections are those near no landmark: per landmark scene, and per empty scene (``--empty``
 of them per condition, the sensor anywhere in the same rooms). Detections flagged as floor
 ghosts are dropped by the detector, as a robot gets them. ``--plot`` draws "found" against the
-landmarks' bearing, elevation and range.
+landmarks' bearing, elevation and range; ``--by-class`` prints, per true class, where the misses
+were lost (not proposed, called empty, or called a dish and dropped as a ghost).
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ CONDITIONS = {
 }
 
 
+def truth_index(det: Detector, truth: dict) -> int:
+    return det.class_names.index(truth["class_name"])
+
+
 def _tell_height(det: Detector, scene) -> None:
     det.sensor_height_m = float(scene.sensor_position_m[2])
 
@@ -82,7 +87,14 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, 
             wrong += outcome == "wrong"
             missed += outcome == "missed"
             # whether the front end proposed a candidate there at all (else no classifier could find it)
-            proposed = any(same_place(e, t) for e in extra["echoes"])
+            near = [i for i, e in enumerate(extra["echoes"]) if same_place(e, t)]
+            proposed = bool(near)
+            if outcome == "missed" and near:
+                # what the classifier said there: its best candidate for the true class
+                prob = extra["probabilities"]
+                k = max(near, key=lambda i: prob[i, truth_index(det, t)])
+                errors = dict(called=det.class_names[int(prob[k].argmax())], p_true=float(prob[k, truth_index(det, t)]),
+                              p_empty=float(prob[k, -1]), snr_db=float(extra["echoes"][k].snr_db))
             per_landmark.append(dict(seed=int(seed), outcome=outcome, proposed=proposed, class_name=t["class_name"],
                                      range_m=t["range_m"], azimuth_deg=t["azimuth_deg"],
                                      elevation_deg=t["elevation_deg"], **errors))
@@ -99,9 +111,27 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, 
     unproposed = sum(1 for p in per_landmark if not p["proposed"])
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
                 missed=missed / n, not_proposed=unproposed / n, false_per_measurement=false / max(len(seeds), 1),
-                errors=error_summary(per_landmark),
+                errors=error_summary(per_landmark), by_class=by_class(per_landmark),
                 empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
                 per_landmark=per_landmark)
+
+
+def by_class(per_landmark: list) -> dict:
+    """Per true class: found, wrong class, and the misses split by where they were lost: not
+    proposed by the front end, called empty at the best candidate, or called a dish there but
+    dropped (flagged as a floor ghost or a late echo, or the duplicate of a more confident
+    detection beside it)."""
+    out: dict = {}
+    for p in per_landmark:
+        row = out.setdefault(p["class_name"], dict(n=0, found=0, wrong=0, called_empty=0, dropped=0, not_proposed=0))
+        row["n"] += 1
+        if p["outcome"] in ("found", "wrong"):
+            row[p["outcome"]] += 1
+        elif not p["proposed"]:
+            row["not_proposed"] += 1
+        else:
+            row["called_empty" if p["called"] == "empty" else "dropped"] += 1
+    return dict(sorted(out.items(), key=lambda kv: float(kv[0][1:]) if kv[0][1:].replace(".", "").isdigit() else 1e9))
 
 
 def error_summary(per_landmark: list) -> dict:
@@ -160,6 +190,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sensor-height", action="store_true",
                     help="tell the detector each scene's sensor height (a robot knows it): floor ghosts by geometry")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
+    ap.add_argument("--by-class", action="store_true", help="also print where each true class's misses are")
     ap.add_argument("--plot", default=None, help="draw found vs bearing, elevation and range to this PNG")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "conditions.json"))
     args = ap.parse_args(argv)
@@ -194,6 +225,17 @@ def main(argv=None) -> int:
               f"{e['elevation_error_deg']['robust_sigma']:>6.2f}d") if e["n"] else ""
         print(f"{name:<50}{r['landmarks']:>10}{100 * r['found']:>6.0f}%{100 * r['wrong_class']:>6.0f}%"
               f"{100 * r['missed']:>6.0f}%{100 * r['not_proposed']:>7.0f}%{r['false_per_measurement']:>12.2f}{r['false_per_empty_measurement']:>12.2f}{sd}")
+    if args.by_class:
+        print("\nper true class (%): found / wrong class / called empty / dropped as a ghost / not proposed")
+        names = list(next(iter(rows.values()))["by_class"]) if rows else []
+        print(f"{'condition':<22}" + "".join(f"{c:>20}" for c in names))
+        for name, r in rows.items():
+            cells = []
+            for c in names:
+                b = r["by_class"].get(c)
+                cells.append(f"{'-':>20}" if not b else "{:>20}".format("/".join(
+                    f"{100 * b[k] / b['n']:.0f}" for k in ("found", "wrong", "called_empty", "dropped", "not_proposed"))))
+            print(f"{name[:21]:<22}" + "".join(cells))
     if args.plot:
         plot_found(rows, args.plot)
     write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled",

@@ -21,7 +21,10 @@ the default so that the machine's noise hits them alike:
 * ``3D sector``: the real-time 3D front end, a +/-70 x +/-40 deg sector 4 deg apart with every
   echo's direction refined on a 1-deg local grid (issue 12: at most 30 ms);
 * ``3D 2.5deg``: the same sector 2.5 deg apart, unrefined (the brute-force way to the same spacing);
-* ``3D 1500``: the 1500-direction hemisphere the ``robot`` dataset is built with.
+* ``3D 1500``: the 1500-direction hemisphere the ``robot`` dataset is built with;
+* ``robot bundle``: ``Detector("robot")`` as it ships: the robot models on their deployed front
+  end (a 5-deg sector, refined directions, equalised echoes, CLEAN for hidden echoes), the
+  detector ``echomark localize`` runs.
 
 The goal is a median total <= 15 ms for the 2D grid on two cores, i.e. at least twice the rate
 at which the sensor can deliver default 36.4 ms measurements. The machine is noisy: every figure
@@ -94,6 +97,7 @@ def _variants(args) -> dict:
         v["3D sector"] = (Detector(args.model, grid=SECTOR_GRID, refine=RefineConfig()), "multistage", 0.0)
         v["3D 2.5deg"] = (Detector(args.model, grid="sector:70:40:2.5"), "multistage", 0.0)
         v["3D 1500"] = (Detector(args.model, grid="3d:1500"), "multistage", 0.0)
+        v["robot bundle"] = (Detector("robot"), "multistage", 0.0)
     return v
 
 
@@ -113,7 +117,8 @@ def main(argv=None) -> int:
             for p, tc in bins:
                 time_once(det, p, tc, method)
         calls = 0
-        api, per, cand = [], {name: {k: [] for k in STAGES} for name in variants}, []
+        api, per = [], {name: {k: [] for k in STAGES} for name in variants}
+        cand = {name: [] for name in variants}
         det = variants["default"][0]
         for _ in range(max(1, args.repeats // len(bins))):
             for p, tc in bins:
@@ -126,24 +131,24 @@ def main(argv=None) -> int:
                     t = time_once(d, p, tc + drift_c * calls, method)
                     for k in STAGES:
                         per[name][k].append(t[k])
-                    if name == "default":
-                        cand.append(t["n_candidates"])
+                    cand[name].append(t["n_candidates"])
     rows = {name: {k: 1e3 * float(np.median(v)) for k, v in stages.items()} for name, stages in per.items()}
     api_ms = 1e3 * float(np.median(api))
     print(f"echomark {__version__} detector, default 2D grid (181 directions), {args.scenes} simulated scenes, "
-          f"median of {len(api)} runs per variant, {os.cpu_count()} cores, {np.median(cand):.0f} candidates")
+          f"median of {len(api)} runs per variant, {os.cpu_count()} cores")
     print(f"{'stage (ms)':<14}" + "".join(f"{name:>14}" for name in rows))
     for k in STAGES:
         print(f"{k:<14}" + "".join(f"{rows[name][k]:>14.2f}" for name in rows))
     base = rows["default"]["total"]
     print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>14.2f}" for name in rows))
+    print(f"{'candidates':<14}" + "".join(f"{np.median(cand[name]):>14.0f}" for name in rows))
     print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
     print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "
           "(goal <= 2)")
     write_results(args.out, dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
-                                   runs=len(api), candidates=float(np.median(cand)), detect_api_ms=api_ms,
+                                   runs=len(api), candidates={n: float(np.median(c)) for n, c in cand.items()}, detect_api_ms=api_ms,
                                    stages_ms=rows, ratio_to_default={n: r["total"] / base for n, r in rows.items()}))
     return 0
 

@@ -23,7 +23,8 @@ def _script(name):
 
 def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     out = tmp_path / "c.json"
-    assert _script("conditions").main(["--scenes", "1", "--out", str(out)]) == 0
+    assert _script("conditions").main(["--scenes", "1", "--by-class", "--out", str(out)]) == 0
+    assert "per true class" in capsys.readouterr().out
     res = json.loads(out.read_text())
     assert set(res["conditions"]) == set(_script("conditions").CONDITIONS)
     for row in res["conditions"].values():
@@ -33,6 +34,11 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
         assert all(p["proposed"] for p in row["per_landmark"] if p["outcome"] != "missed")
         found = [p for p in row["per_landmark"] if p["outcome"] == "found"]
         assert row["errors"]["n"] == len(found)
+        # every landmark lands in exactly one of the per-class columns
+        for name, b in row["by_class"].items():
+            mine = [p for p in row["per_landmark"] if p["class_name"] == name]
+            assert b["n"] == len(mine) == b["found"] + b["wrong"] + b["called_empty"] + b["dropped"] + b["not_proposed"]
+            assert b["found"] == sum(p["outcome"] == "found" for p in mine)
         if found:  # one found landmark: its error is the median, its rms the magnitude
             assert row["errors"]["range_error_m"]["rms"] == pytest.approx(abs(found[0]["range_error_m"]))
             assert abs(found[0]["range_error_m"]) < 0.10 and abs(found[0]["azimuth_error_deg"]) < 5
@@ -43,7 +49,8 @@ def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
     assert _script("detect").main(["--repeats", "1", "--scenes", "1", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air", "2D refined", "3D sector", "3D 2.5deg",
-            "3D 1500"} <= set(res["stages_ms"])
+            "3D 1500", "robot bundle"} <= set(res["stages_ms"])
+    assert set(res["candidates"]) == set(res["stages_ms"])
     assert res["ratio_to_default"]["default"] == 1.0
 
 
