@@ -284,16 +284,17 @@ class Detector:
             return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32))
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
-        wants = [m for m in (self.classifier, self.orienter) if m is not None and m.context]
-        ctx = context_of_echoes(echoes) if wants else None
-        out = self.classifier.run(x, ctx if self.classifier.context else None)
+        ctx = {m.context: context_of_echoes(echoes, m.context)  # each model's own feature set
+               for m in (self.classifier, self.orienter) if m is not None and m.context}
+        out = self.classifier.run(x, ctx.get(self.classifier.context))
         prob = self.classifier.probabilities(out["logits"])
         cls = prob.argmax(axis=1)
         hits = np.flatnonzero(cls != EMPTY)
         orient = None
         if hits.size:
             if self.orienter is not None:
-                orient = self.orienter.run(x[hits], ctx[hits] if self.orienter.context else None)["orientation"]
+                c = ctx.get(self.orienter.context)
+                orient = self.orienter.run(x[hits], None if c is None else c[hits])["orientation"]
                 orient = orient * self.orienter.orientation_scale_deg
             elif "orientation" in out:
                 orient = out["orientation"][hits] * self.classifier.orientation_scale_deg

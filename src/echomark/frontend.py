@@ -27,7 +27,7 @@ from .dsp.grids import Directions, parse_grid
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
                         peak_candidates, smooth_energyscape)
-from .dsp.refine import RefineConfig, refine_directions
+from .dsp.refine import RefineConfig, joint_directions, refine_directions
 from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import FS_RANGE_HZ, same_rate
@@ -508,10 +508,16 @@ class FrontEnd:
 
         c = plan.speed_of_sound_m_s
         units = unit_vectors([e.azimuth_deg for e in echoes], [e.elevation_deg for e in echoes])
-        new, _ = refine_directions(self.channel_signals(band, plan), self.geometry.positions_m[plan.das.channels],
-                                   fs_hz=self.fs_hz, speed_of_sound_m_s=c,
-                                   times_s=[2 * e.range_m / c for e in echoes], units=units, band_hz=self.band_hz,
-                                   config=self.refine, elevation=self.directions.kind == "3d")
+        signals, positions = self.channel_signals(band, plan), self.geometry.positions_m[plan.das.channels]
+        times = [2 * e.range_m / c for e in echoes]
+        new, fraction = refine_directions(signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times, units=units,
+                                   band_hz=self.band_hz, config=self.refine, elevation=self.directions.kind == "3d")
+        if self.refine.joint is not None:  # echoes sharing a window fitted together, merged lobes dropped
+            new, phantom = joint_directions(signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times,
+                                            units=new, band_hz=self.band_hz, config=self.refine, joint=self.refine.joint,
+                                            elevation=self.directions.kind == "3d")
+            echoes = [e for e, p in zip(echoes, phantom) if not p]
+            new, fraction = new[~phantom], fraction[~phantom]
         az, el = angles_of(new)
         if self.directions.kind != "3d":
             el = np.array([e.elevation_deg for e in echoes])
@@ -523,7 +529,8 @@ class FrontEnd:
         for i in range(len(echoes)):  # strongest first: a weaker one refined onto a kept one is the same echo
             if not close[i, kept].any():
                 kept.append(i)
-        return [with_(echoes[i], azimuth_deg=float(az[i]), elevation_deg=float(el[i])) for i in kept]
+        return [with_(echoes[i], azimuth_deg=float(az[i]), elevation_deg=float(el[i]), plane_wave_fraction=float(fraction[i]))
+                for i in kept]
 
     @cached_property
     def point_spread_model(self) -> PointSpread:

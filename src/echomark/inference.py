@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .features.context import CONTEXT_FEATURES, context_of_rows
+from .features.context import CONTEXT_SETS, context_of_rows
 from .schema import CLASS_NAMES, ORIENTATION_SCALE_DEG, TASKS, check_class_names
 
 #: ONNX Runtime intra-op threads per session
@@ -128,7 +128,7 @@ class OnnxModel:
         The sample rate of the cochleograms the model was trained on.
     context : tuple of str, or None
         The context features the model takes beside each cochleogram
-        (:data:`echomark.features.context.CONTEXT_FEATURES`), None for a cochleogram-only model.
+        (one of :data:`echomark.features.context.CONTEXT_SETS`), None for a cochleogram-only model.
     """
 
     def __init__(self, run_dir, *, threads: int = ONNX_THREADS, parallel: int = 1):
@@ -178,10 +178,11 @@ class OnnxModel:
                              "restore the value written by `echomark train` (450000)", src)
         self.fs_hz = float(fs)
         ctx = cfg.get("context")
-        if ctx is not None and (not isinstance(ctx, list) or tuple(ctx) != CONTEXT_FEATURES):
-            raise InputError(f"context {ctx!r} in config.json is not this version's context features",
-                             f"use a model trained with {list(CONTEXT_FEATURES)}, or retrain it with this version", src)
-        self.context = None if ctx is None else CONTEXT_FEATURES
+        if ctx is not None and (not isinstance(ctx, list) or tuple(ctx) not in CONTEXT_SETS.values()):
+            raise InputError(f"context {ctx!r} in config.json is not one of this version's sets of context features",
+                             f"use a model trained with one of {[list(v) for v in CONTEXT_SETS.values()]}, or retrain "
+                             "it with this version", src)
+        self.context = None if ctx is None else tuple(ctx)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
@@ -255,7 +256,7 @@ class OnnxModel:
     def predict_rows(self, data: dict, *, batch: int = 512) -> dict:
         """:meth:`predict` over a dataset's rows (:func:`echomark.dataset.load_dataset`): their
         cochleograms, and for a context model their context from the rows' range, direction and SNR."""
-        return self.predict(data["cochleograms"], context=None if self.context is None else context_of_rows(data),
+        return self.predict(data["cochleograms"], context=None if self.context is None else context_of_rows(data, self.context),
                             batch=batch)
 
     def probabilities(self, logits: np.ndarray, *, calibrated: bool = True) -> np.ndarray:

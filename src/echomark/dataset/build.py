@@ -15,7 +15,8 @@ Splits: 64 / 16 / 20 % by scene (no scene in two splits), stratified by the scen
 HDF5 layout (``format = "echomark-dataset"``): ``cochleograms`` (N, 40, 106) float32, and per row
 ``label`` (int8, 0..9 = class index, 10 = empty), ``orientation_deg`` (NaN for empty),
 ``range_m``, ``azimuth_deg``, ``elevation_deg``, ``snr_db``, ``scene`` (int32), ``split``
-(0 train, 1 validation, 2 test), ``temperature_c``, ``humidity_pct``; attributes ``config``
+(0 train, 1 validation, 2 test), ``temperature_c``, ``humidity_pct``, and with refined
+directions ``plane_wave_fraction`` (:class:`echomark.dsp.peaks.Echo`); attributes ``config``
 (JSON), ``class_names`` and ``echomark_version``. Scenes are processed in chunks written to
 ``OUT.parts/`` (atomic renames), so an interrupted build resumes; the final file is assembled
 when all chunks exist.
@@ -260,7 +261,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None,
                   refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
-                snr_db=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
+                snr_db=[], plane_wave_fraction=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
     missed, n_landmarks, n_ghosts = [], 0, 0
     for i in indices:
         s = scene_seed(cfg.seed, i)
@@ -295,6 +296,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
             rows["azimuth_deg"].append(e.azimuth_deg)
             rows["elevation_deg"].append(e.elevation_deg)
             rows["snr_db"].append(e.snr_db)
+            rows["plane_wave_fraction"].append(np.nan if e.plane_wave_fraction is None else e.plane_wave_fraction)
             rows["scene"].append(i)
             rows["temperature_c"].append(scene.temperature_c)
             rows["humidity_pct"].append(scene.humidity_pct)
@@ -417,6 +419,9 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         for k in ("orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "temperature_c",
                   "humidity_pct"):
             f[k] = data[k].astype(np.float32)
+        if "plane_wave_fraction" in data and np.isfinite(data["plane_wave_fraction"]).any():
+            # measured where directions are refined (the robot presets); absent otherwise
+            f["plane_wave_fraction"] = data["plane_wave_fraction"].astype(np.float32)
         f["scene"] = data["scene"].astype(np.int32)
         f["split"] = split
     os.replace(tmp, out)

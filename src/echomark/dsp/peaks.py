@@ -90,16 +90,24 @@ LEVEL_SIDELOBE_DB = 8.0
 
 @dataclass(frozen=True)
 class Echo:
-    """An echo candidate found in the energyscape."""
+    """An echo candidate found in the energyscape.
+
+    ``plane_wave_fraction``: with refined directions, the share (0-1) of the echo's energy across
+    the microphones, in the refinement window, that one plane wave from its direction explains
+    (:func:`echomark.dsp.refine.refine_directions`): near 1 for a compact reflector heard alone,
+    lower where several echoes overlap in the window or the sound comes from a spread of
+    directions. None when directions are not refined.
+    """
 
     range_m: float
     azimuth_deg: float
     elevation_deg: float
     strength: float
     snr_db: float
+    plane_wave_fraction: float | None = None
 
     def to_dict(self) -> dict:
-        return {k: float(v) for k, v in asdict(self).items()}
+        return {k: (None if v is None else float(v)) for k, v in asdict(self).items()}
 
 
 @numba.njit(inline="always")

@@ -44,11 +44,15 @@ class RefineConfig:
         The window around the echo's time of flight, rounded up to a power-of-two number of
         samples (0.4 ms at 450 kHz: 256 samples, 0.57 ms, +/- 4.9 cm of range, the bowl's
         reverberation included).
+    joint : JointConfig, optional
+        Then echoes that share a window are fitted together and merged lobes dropped
+        (:func:`joint_directions`); None refines each echo alone.
     """
 
     radius_deg: float = 3.0
     step_deg: float = 1.0
     window_s: float = 0.4e-3
+    joint: "JointConfig | None" = None
 
     def __post_init__(self):
         for name, lo, hi in (("radius_deg", 0.1, 20.0), ("step_deg", 0.05, 5.0), ("window_s", 0.05e-3, 5e-3)):
@@ -56,6 +60,9 @@ class RefineConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
                 raise InputError(f"RefineConfig {name} must be within {lo:g}..{hi:g}, got {v!r}",
                                  f"e.g. RefineConfig({name}={getattr(RefineConfig, name)})")
+        if self.joint is not None and not isinstance(self.joint, JointConfig):
+            raise InputError(f"RefineConfig joint must be a JointConfig or None, got {self.joint!r}",
+                             "e.g. RefineConfig(joint=JointConfig())")
         if self.step_deg > self.radius_deg:
             raise InputError(f"refinement step {self.step_deg} deg exceeds its radius {self.radius_deg} deg",
                              "give step_deg <= radius_deg, e.g. step 1, radius 3")
@@ -148,7 +155,9 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     Returns
     -------
     units : (C, 3) refined unit vectors
-    power : (C,) the steered power at the best local grid point (relative)
+    plane_wave_fraction : (C,) the share of the window's energy over the microphones (in the band)
+        that one plane wave from the best local grid point explains: its steered power over M
+        times the energy (the least-squares fit of one source, 0-1)
     """
     units = np.atleast_2d(np.asarray(units, np.float64))
     times = np.atleast_1d(np.asarray(times_s, np.float64))
@@ -202,4 +211,187 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     u = units + ang_a[:, None] * e_az + ang_b[:, None] * e_el
     out = u / np.linalg.norm(u, axis=1, keepdims=True)
     best_power = P.reshape(C, *shape)[rows, i, j]
-    return out, best_power
+    energy = np.einsum("ckm,ckm->c", Y.conj(), Y).real * M
+    return out, np.clip(best_power / np.maximum(energy, 1e-300), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """How echoes that share a refinement window are resolved together (:func:`joint_directions`).
+
+    Parameters
+    ----------
+    group_deg : float, default 25.0
+        Echoes closer than this in direction, and close enough in time to share a window, are
+        fitted together (the array's beam is 10-17 deg wide far off the axis: beyond about twice
+        that, one echo does not pull the other).
+    phantom_ratio : float, default 0.1
+        An echo lying between two others of its group is a merged lobe of the two (a phantom)
+        when taking it out of the fit raises the residual by less than this fraction of what
+        taking out either neighbour does.
+    sweeps : int, default 3
+        Passes of the coordinate search (each echo's direction in turn, the others held).
+    """
+
+    group_deg: float = 25.0
+    phantom_ratio: float = 0.1
+    sweeps: int = 3
+
+    def __post_init__(self):
+        for name, lo, hi in (("group_deg", 1.0, 90.0), ("phantom_ratio", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
+                raise InputError(f"JointConfig {name} must be within {lo:g}..{hi:g}, got {v!r}",
+                                 f"e.g. JointConfig({name}={getattr(JointConfig, name)})")
+        if isinstance(self.sweeps, bool) or not isinstance(self.sweeps, int) or not 1 <= self.sweeps <= 20:
+            raise InputError(f"JointConfig sweeps must be a whole number 1..20, got {self.sweeps!r}",
+                             "e.g. JointConfig(sweeps=3)")
+
+
+def _residual(X: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """sum_k ||X_k - A_k s_k||^2 with s_k the least-squares amplitudes: X (K, M), A (..., K, M, S)
+    -> (...). The normal equations, solved per bin (S is 1-4)."""
+    G = np.einsum("...kms,...kmt->...kst", A.conj(), A)
+    b = np.einsum("...kms,km->...ks", A.conj(), X)
+    S = A.shape[-1]
+    G = G + 1e-9 * np.trace(G, axis1=-2, axis2=-1).real[..., None, None] / S * np.eye(S)
+    s = np.linalg.solve(G, b[..., None])[..., 0]
+    explained = np.einsum("...ks,...ks->...k", b.conj(), s).real
+    return float(np.sum(np.abs(X) ** 2)) - explained.sum(axis=-1)
+
+
+def _residual_adding(X: np.ndarray, fixed: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """The residual of :func:`_residual` for the fixed steering (K, M, F) plus each candidate
+    (D, K, M), by the rank-one update of the fixed set's projection: per bin,
+    R = ||X_perp||^2 - |a^H X_perp|^2 / (||a||^2 - ||Q^H a||^2), Q an orthonormal basis of
+    the fixed columns and X_perp the data off them."""
+    if fixed.shape[-1]:
+        Q = np.linalg.qr(fixed)[0]  # (K, M, F)
+        X_perp = X - np.einsum("kmf,kf->km", Q, np.einsum("kmf,km->kf", Q.conj(), X))
+        qa = np.einsum("kmf,dkm->dkf", Q.conj(), cand)
+        den = np.einsum("dkm,dkm->dk", cand.conj(), cand).real - np.einsum("dkf,dkf->dk", qa.conj(), qa).real
+    else:
+        X_perp = X
+        den = np.einsum("dkm,dkm->dk", cand.conj(), cand).real
+    num = np.abs(np.einsum("dkm,km->dk", cand.conj(), X_perp)) ** 2
+    return float(np.sum(np.abs(X_perp) ** 2)) - (num / np.maximum(den, 1e-12)).sum(axis=1)
+
+
+def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
+                     times_s, units, band_hz: tuple[float, float], config: RefineConfig = RefineConfig(),
+                     joint: JointConfig = JointConfig(), elevation: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Directions of echoes that share a window, fitted together; merged lobes found and dropped.
+
+    Two echoes at one range a few beam widths apart or less pull each other's steered power
+    toward the other (each one's refined direction sits on the sum of both lobes), and when they
+    are closer than about a beam width their lobes merge into one peak between them, stronger
+    than either, with the two (found by CLEAN, :mod:`echomark.dsp.clean`) beside it. Here each
+    group of such echoes is fitted as a sum of plane waves: in the window's spectrum, microphone
+    m at frequency f holds sum_s S_s(f) exp(2j pi f u_s . p_m / c), the amplitudes S_s(f) by
+    least squares, the directions u_s by a coordinate search (each on a local grid
+    ``config.step_deg`` apart within ``config.radius_deg``, then twice on a grid four times finer)
+    that minimises the residual: the deterministic maximum-likelihood estimator for several
+    sources in white noise (the SAGE / alternating-projection family; Ziskind & Wax 1988). An
+    echo that lies between two others of its group and explains almost nothing the two do not
+    (``joint.phantom_ratio``) is their merged lobe, and is dropped.
+
+    Parameters are those of :func:`refine_directions`; ``units`` are the echoes' refined (or
+    coarse) directions, strongest echo first.
+
+    Returns
+    -------
+    units : (C, 3) directions (a lone echo's unchanged)
+    phantom : (C,) bool, True for merged lobes
+    """
+    units = np.atleast_2d(np.asarray(units, np.float64)).copy()
+    times = np.atleast_1d(np.asarray(times_s, np.float64))
+    C = units.shape[0]
+    phantom = np.zeros(C, bool)
+    if C < 2:
+        return units, phantom
+    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
+    near_t = np.abs(times[:, None] - times[None, :]) * fs_hz < W / 4
+    near_u = units @ units.T > np.cos(np.deg2rad(joint.group_deg))
+    link = near_t & near_u
+    # groups: connected components of the link graph
+    group = -np.ones(C, int)
+    for i in range(C):
+        if group[i] >= 0:
+            continue
+        group[i], stack = i, [i]
+        while stack:
+            j = stack.pop()
+            for k in np.flatnonzero(link[j] & (group < 0)):
+                group[k] = i
+                stack.append(k)
+    x = np.ascontiguousarray(signals, np.float32)
+    df = fs_hz / W
+    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
+    f = (k0 + np.arange(k1 - k0)) * df
+    c = speed_of_sound_m_s
+    for g in np.unique(group):
+        members = list(np.flatnonzero(group == g))
+        if len(members) < 2:
+            continue
+        # one window for the group, its channels aligned (to the sample) on the group's mean
+        # direction so that the taper barely moves against the echoes
+        u0 = units[members].mean(axis=0)
+        u0 /= np.linalg.norm(u0)
+        shift = np.rint(positions_m @ u0 / c * fs_hz).astype(np.int64)
+        start = int(np.rint(times[members].mean() * fs_hz)) - W // 2
+        seg = _windows(x, (start - shift)[None, :], _hann(W))[0]
+        X = np.ascontiguousarray(sfft.rfft(seg, axis=-1)[:, k0:k1].T)  # (K, M)
+
+        def steering(u):  # (..., 3) -> (..., K, M)
+            r = np.asarray(u) @ positions_m.T / c - shift / fs_hz
+            return np.exp(2j * np.pi * f[:, None] * r[..., None, :])
+
+        def search(s, fixed):
+            """Best direction of member s with the others (their steering (K, M, S-1)) held."""
+            best = units[s]
+            for level in range(3):
+                step = np.deg2rad(config.step_deg) / 4 ** level
+                n = int(np.floor(config.radius_deg / config.step_deg + 1e-9))
+                offs = np.arange(-n, n + 1) * step
+                a, b = (np.meshgrid(offs, offs, indexing="ij") if elevation else (offs[:, None], np.zeros((offs.size, 1))))
+                e_az, e_el = tangent_basis(best)
+                cand = best[None, :] + a.ravel()[:, None] * e_az + b.ravel()[:, None] * e_el
+                cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+                best = cand[int(np.argmin(_residual_adding(X, fixed, steering(cand))))]
+            return best
+
+        def fit(ms):
+            for _ in range(joint.sweeps):
+                for s in ms:
+                    others = [o for o in ms if o != s]
+                    units[s] = search(s, np.stack([steering(units[o]) for o in others], axis=-1))
+
+        fit(members)
+        # merged lobes: an echo between two others that adds almost nothing to their fit
+        while len(members) >= 3:
+            A_all = np.stack([steering(units[o]) for o in members], axis=-1)
+            full = _residual(X, A_all)
+            gain = np.array([_residual(X, np.delete(A_all, i, axis=-1)) - full for i in range(len(members))])
+            dropped = None
+            for i in np.argsort(gain):
+                s = members[i]
+                for j in range(len(members)):
+                    for k in range(j + 1, len(members)):
+                        if i in (j, k):
+                            continue
+                        uj, uk, us = units[members[j]], units[members[k]], units[s]
+                        between = (np.arccos(np.clip(us @ uj, -1, 1)) + np.arccos(np.clip(us @ uk, -1, 1))
+                                   <= np.arccos(np.clip(uj @ uk, -1, 1)) + np.deg2rad(2.0))
+                        if between and gain[i] < joint.phantom_ratio * min(gain[j], gain[k]):
+                            dropped = i
+                            break
+                    if dropped is not None:
+                        break
+                if dropped is not None:
+                    break
+            if dropped is None:
+                break
+            phantom[members[dropped]] = True
+            members.pop(dropped)
+            fit(members)
+    return units, phantom

@@ -27,7 +27,7 @@ from .._runs import atomic_path, atomic_write_text
 from .._version import __version__, code_version
 from ..dataset import load_dataset
 from ..errors import InputError
-from ..features.context import CONTEXT_FEATURES, N_CONTEXT, context_of_rows
+from ..features.context import CONTEXT_SETS, context_of_rows, context_set
 from ..schema import EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
 from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
@@ -88,7 +88,9 @@ class TrainConfig:
     with the square of the widths).
     ``context``: the network also takes each echo's direction, range and SNR
     (:mod:`echomark.features.context`), so that it need not learn the sensor's directivity from
-    the spectrum; ``config.json`` lists the features under ``context``.
+    the spectrum; ``config.json`` lists the features under ``context``. True or ``"basic"`` is that
+    set, ``"plane-wave"`` adds each echo's plane-wave fraction (a dataset built with refined
+    directions has the column); False: none.
     ``lr_schedule``: ``"constant"`` keeps ``lr``; ``"cosine"`` warms up linearly over the first
     epoch and then decays along a half cosine to zero at ``epochs`` (a function of the step alone, so
     a resumed run follows it exactly). Constant Adam at 1e-3 on the class-weighted robot data can
@@ -111,7 +113,7 @@ class TrainConfig:
     hidden: int = 128
     prior_correction: str = "auto"
     orientation_weight: float = 1.0
-    context: bool = False
+    context: bool | str = False
     lr_schedule: str = "constant"
 
     def __post_init__(self):
@@ -136,8 +138,9 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise InputError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}",
                              "e.g. --lr-schedule cosine")
-        if not isinstance(self.context, bool):
-            raise InputError(f"context must be true or false, got {self.context!r}", "e.g. --context")
+        if not isinstance(self.context, bool) and self.context not in CONTEXT_SETS:
+            raise InputError(f"context must be true, false or one of {', '.join(CONTEXT_SETS)}, got {self.context!r}",
+                             "e.g. --context (direction, range, SNR) or --context plane-wave")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}", "e.g. --precision auto")
         t = self.time_limit_s
@@ -155,11 +158,18 @@ class TrainConfig:
     def orientation_target(self) -> str:
         return self.orientation
 
+    @property
+    def context_features(self) -> tuple | None:
+        """The context feature names the network takes, or None."""
+        if self.context is False:
+            return None
+        return context_set("basic" if self.context is True else self.context)
 
-def _arrays(data: dict, task: str, orientation: str = "signed", context: bool = False):
+
+def _arrays(data: dict, task: str, orientation: str = "signed", context: tuple | None = None):
     """Cochleograms, labels, orientation targets (/ 60 deg) and contexts (None without) of one split."""
     x = data["cochleograms"].astype(np.float32)
-    c = context_of_rows(data) if context else None
+    c = context_of_rows(data, context) if context else None
     y = data["label"].astype(np.int64)
     o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / ORIENTATION_SCALE_DEG, nan=0.0)
     if orientation == "unsigned":
@@ -258,8 +268,8 @@ class _Training:
         self.cfg, self.data_path, self.progress = cfg, data_path, progress
         self.use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported())
         tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
-        self.xt, self.yt, self.ot, self.ct = _arrays(tr, cfg.task, cfg.orientation, cfg.context)
-        self.xv, self.yv, self.ov, self.cv = _arrays(va, cfg.task, cfg.orientation, cfg.context)
+        self.xt, self.yt, self.ot, self.ct = _arrays(tr, cfg.task, cfg.orientation, cfg.context_features)
+        self.xv, self.yv, self.ov, self.cv = _arrays(va, cfg.task, cfg.orientation, cfg.context_features)
         if len(self.yt) == 0 or len(self.yv) == 0:
             raise InputError("the dataset has an empty train or validation split for this task",
                              "build a larger dataset (more scenes)", str(data_path))
@@ -273,7 +283,7 @@ class _Training:
         self.weights = class_weights(self.yt)
         # channels-last lets oneDNN pick its fast convolution kernels (about 2x per epoch on 2 cores)
         self.model = LandmarkCNN(cfg.task, channels=cfg.channels, hidden=cfg.hidden,
-                                 context=N_CONTEXT if cfg.context else 0).to(memory_format=torch.channels_last)
+                                 context=len(cfg.context_features or ())).to(memory_format=torch.channels_last)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(self.weights, dtype=torch.float32))
         self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
@@ -282,7 +292,7 @@ class _Training:
                            code_version=code_version(), data_code_version=tr.get("code_version"),
                            orientation_scale_deg=ORIENTATION_SCALE_DEG, orientation_target=cfg.orientation,
                            fs_hz=450e3, channels=list(cfg.channels),
-                           context=list(CONTEXT_FEATURES) if cfg.context else None)
+                           context=list(cfg.context_features) if cfg.context_features else None)
         self.config.pop("orientation")
         self.start, self.best, self.best_epoch = 0, np.inf, -1
         self.last = self.out / "last.safetensors"
