@@ -361,3 +361,76 @@ def test_clean_config_is_validated():
             CleanConfig(**bad)
     with pytest.raises(InputError, match="clean must be a CleanConfig"):
         FrontEnd(clean=True)
+
+
+# -- echoes fitted together, and how much of an echo one direction explains --------------------------
+@pytest.mark.parametrize("grid", ["2d:181", "sector:70:40:5"])
+def test_plane_wave_fraction_of_a_lone_echo_and_of_two_in_one_window(grid):
+    """One point echo is one plane wave across the array: the refinement's fit explains > 95 % of
+    its energy. Two equal echoes at one range 15 deg apart share the window: one direction
+    explains about half. Without refinement nothing is measured (None)."""
+    from echomark.dsp.refine import RefineConfig
+
+    fe = FrontEnd(grid=grid, refine=RefineConfig())
+    el = 10.0 if grid.startswith("sector") else 0.0
+    lone = fe.process(point_reflector_recording([PointReflector(2.0, 25.0, el)], noise_rms=1e-3, seed=0)).echoes
+    assert lone[0].plane_wave_fraction > 0.95
+    pair = point_reflector_recording([PointReflector(2.0, 0.0, el), PointReflector(2.0, 15.0, el)], noise_rms=1e-3, seed=0)
+    two = fe.process(pair).echoes[:2]
+    assert all(0.3 < e.plane_wave_fraction < 0.75 for e in two), [e.plane_wave_fraction for e in two]
+    assert FrontEnd(grid=grid).process(pair).echoes[0].plane_wave_fraction is None
+    assert lone[0].to_dict()["plane_wave_fraction"] == pytest.approx(lone[0].plane_wave_fraction)
+
+
+def test_joint_fit_resolves_equal_echoes_far_off_the_axis():
+    """Two equal echoes at one range 15 deg apart, 35-60 deg off the axis, where the beam is
+    10-17 deg wide: refined one at a time (CLEAN proposing both) each leans up to 4 deg toward
+    the other, and the merged lobe between them is the strongest candidate. Fitted together
+    (``RefineConfig(joint=JointConfig())``) both are within 0.5 deg and the merged lobe is gone."""
+    from echomark.dsp.clean import CleanConfig
+    from echomark.dsp.grids import separation_deg
+    from echomark.dsp.refine import JointConfig, RefineConfig
+
+    alone = FrontEnd(refine=RefineConfig(), clean=CleanConfig())
+    joint = FrontEnd(refine=RefineConfig(joint=JointConfig()), clean=CleanConfig())
+    worst_alone = []
+    for k, (a, b, r) in enumerate([(38.0, 53.0, 1.0), (-57.0, -42.0, 1.4), (43.0, 58.0, 1.1)]):
+        rec = point_reflector_recording([PointReflector(r, a), PointReflector(r, b)], noise_rms=1e-3, seed=k)
+        for fe, errs in ((alone, worst_alone), (joint, None)):
+            es = fe.process(rec).echoes
+            e = [min(separation_deg(x.azimuth_deg, x.elevation_deg, t, 0.0) for x in es) for t in (a, b)]
+            if errs is None:
+                assert max(e) < 0.5, (a, b, e)
+                mid = (a + b) / 2
+                assert not any(abs(x.range_m - r) < 0.05 and abs(x.azimuth_deg - mid) < 3 for x in es)
+            else:
+                errs.append(max(e))
+    assert max(worst_alone) > 1.5  # the case is a real one: alone, the fit is biased
+
+
+@pytest.mark.parametrize("grid", ["2d:181", "sector:70:40:5"])
+def test_joint_fit_keeps_a_weak_echo_beside_a_strong_one_and_unbiases_it(grid):
+    """CLEAN's case (15 dB weaker, 8 deg away, 3 cm behind): refined alone the weak echo leans
+    2-3 deg toward the strong one; fitted together it is within 0.3 deg, the strong one within
+    0.1 deg, and neither is taken for a merged lobe."""
+    from echomark.dsp.clean import CleanConfig
+    from echomark.dsp.refine import JointConfig, RefineConfig
+
+    strong, weak = PointReflector(2.0, 0.0, 0.0, 1.0), PointReflector(2.03, 8.0, 0.0, 10 ** (-15 / 20))
+    rec = point_reflector_recording([strong, weak], noise_rms=0.01, seed=4)
+    es = FrontEnd(grid=grid, refine=RefineConfig(joint=JointConfig()), clean=CleanConfig()).process(rec).echoes
+    assert len(es) == 2
+    s, w = _match(es, [strong, weak], tol_r=0.02, tol_deg=0.3)
+    assert abs(s.azimuth_deg) < 0.1 and abs(w.azimuth_deg - 8.0) < 0.3
+    alone = FrontEnd(grid=grid, refine=RefineConfig(), clean=CleanConfig()).process(rec).echoes
+    assert abs(max(e.azimuth_deg for e in alone) - 8.0) > 1.5
+
+
+def test_joint_config_is_validated():
+    from echomark.dsp.refine import JointConfig, RefineConfig
+
+    for bad in (dict(group_deg=0.0), dict(phantom_ratio=2.0), dict(sweeps=0), dict(sweeps=2.5), dict(group_deg=True)):
+        with pytest.raises(InputError, match="JointConfig"):
+            JointConfig(**bad)
+    with pytest.raises(InputError, match="joint must be a JointConfig"):
+        RefineConfig(joint=True)

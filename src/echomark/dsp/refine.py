@@ -248,6 +248,10 @@ class JointConfig:
                              "e.g. JointConfig(sweeps=3)")
 
 
+#: grid levels of the joint fit's direction search: ``step_deg``, then 4x and 16x finer (0.06 deg)
+_LEVELS = 3
+
+
 def _residual(X: np.ndarray, A: np.ndarray) -> np.ndarray:
     """sum_k ||X_k - A_k s_k||^2 with s_k the least-squares amplitudes: X (K, M), A (..., K, M, S)
     -> (...). The normal equations, solved per bin (S is 1-4)."""
@@ -260,21 +264,54 @@ def _residual(X: np.ndarray, A: np.ndarray) -> np.ndarray:
     return float(np.sum(np.abs(X) ** 2)) - explained.sum(axis=-1)
 
 
-def _residual_adding(X: np.ndarray, fixed: np.ndarray, cand: np.ndarray) -> np.ndarray:
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _gain_adding(Xp, Q, f0, df, r):  # pragma: no cover - compiled
+    # For each candidate d with steering a_k[m] = exp(2j pi (f0 + k df) r[d, m]): the energy it
+    # adds to the fit, sum_k |a^H Xp_k|^2 / (||a||^2 - ||Q_k^H a||^2); Xp (K, M) the data off the
+    # fixed columns, Q (K, M, F) their orthonormal basis. The phase advances by a recurrence.
+    K, M = Xp.shape
+    F = Q.shape[2]
+    D = r.shape[0]
+    out = np.zeros(D)
+    for d in numba.prange(D):
+        a = np.empty(M, np.complex128)
+        step = np.empty(M, np.complex128)
+        for m in range(M):
+            a[m] = np.exp(2j * np.pi * f0 * r[d, m])
+            step[m] = np.exp(2j * np.pi * df * r[d, m])
+        acc = 0.0
+        for k in range(K):
+            num = 0j
+            for m in range(M):
+                num += np.conj(a[m]) * Xp[k, m]
+            proj = 0.0
+            for j in range(F):
+                q = 0j
+                for m in range(M):
+                    q += np.conj(Q[k, m, j]) * a[m]
+                proj += q.real * q.real + q.imag * q.imag
+            den = M - proj
+            if den > 1e-9 * M:
+                acc += (num.real * num.real + num.imag * num.imag) / den
+            for m in range(M):
+                a[m] *= step[m]
+        out[d] = acc
+    return out
+
+
+def _residual_adding(X: np.ndarray, fixed: np.ndarray, r: np.ndarray, f0: float, df: float) -> np.ndarray:
     """The residual of :func:`_residual` for the fixed steering (K, M, F) plus each candidate
-    (D, K, M), by the rank-one update of the fixed set's projection: per bin,
-    R = ||X_perp||^2 - |a^H X_perp|^2 / (||a||^2 - ||Q^H a||^2), Q an orthonormal basis of
-    the fixed columns and X_perp the data off them."""
+    direction (its residual delays r (D, M), bins f0 + k df), by the rank-one update of the fixed
+    set's projection: per bin, R = ||X_perp||^2 - |a^H X_perp|^2 / (||a||^2 - ||Q^H a||^2), Q an
+    orthonormal basis of the fixed columns and X_perp the data off them."""
     if fixed.shape[-1]:
         Q = np.linalg.qr(fixed)[0]  # (K, M, F)
         X_perp = X - np.einsum("kmf,kf->km", Q, np.einsum("kmf,km->kf", Q.conj(), X))
-        qa = np.einsum("kmf,dkm->dkf", Q.conj(), cand)
-        den = np.einsum("dkm,dkm->dk", cand.conj(), cand).real - np.einsum("dkf,dkf->dk", qa.conj(), qa).real
     else:
-        X_perp = X
-        den = np.einsum("dkm,dkm->dk", cand.conj(), cand).real
-    num = np.abs(np.einsum("dkm,km->dk", cand.conj(), X_perp)) ** 2
-    return float(np.sum(np.abs(X_perp) ** 2)) - (num / np.maximum(den, 1e-12)).sum(axis=1)
+        Q, X_perp = np.zeros(X.shape + (0,), np.complex128), X
+    gain = _gain_adding(np.ascontiguousarray(X_perp), np.ascontiguousarray(Q), float(f0), float(df),
+                        np.ascontiguousarray(r, np.float64))
+    return float(np.sum(np.abs(X_perp) ** 2)) - gain
 
 
 def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
@@ -310,7 +347,7 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
     if C < 2:
         return units, phantom
     W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
-    near_t = np.abs(times[:, None] - times[None, :]) * fs_hz < W / 4
+    near_t = np.abs(times[:, None] - times[None, :]) * fs_hz < W / 2
     near_u = units @ units.T > np.cos(np.deg2rad(joint.group_deg))
     link = near_t & near_u
     # groups: connected components of the link graph
@@ -340,16 +377,23 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
         shift = np.rint(positions_m @ u0 / c * fs_hz).astype(np.int64)
         start = int(np.rint(times[members].mean() * fs_hz)) - W // 2
         seg = _windows(x, (start - shift)[None, :], _hann(W))[0]
-        X = np.ascontiguousarray(sfft.rfft(seg, axis=-1)[:, k0:k1].T)  # (K, M)
+        X = np.ascontiguousarray(sfft.rfft(seg, axis=-1)[:, k0:k1].T).astype(np.complex128)  # (K, M)
 
         def steering(u):  # (..., 3) -> (..., K, M)
             r = np.asarray(u) @ positions_m.T / c - shift / fs_hz
-            return np.exp(2j * np.pi * f[:, None] * r[..., None, :])
+            # exp(2j pi f_k r) over the bins by a running product from f_0 in steps of df: two
+            # complex exponentials per (direction, microphone) instead of one per bin
+            # (in double precision: the residual is a small difference of two large energies)
+            first = np.exp(2j * np.pi * f[0] * r)
+            step = np.exp(2j * np.pi * df * r)
+            factors = np.broadcast_to(step[..., None, :], r.shape[:-1] + (f.size, r.shape[-1])).copy()
+            factors[..., 0, :] = first
+            return np.cumprod(factors, axis=-2)
 
         def search(s, fixed):
             """Best direction of member s with the others (their steering (K, M, S-1)) held."""
             best = units[s]
-            for level in range(3):
+            for level in range(_LEVELS):
                 step = np.deg2rad(config.step_deg) / 4 ** level
                 n = int(np.floor(config.radius_deg / config.step_deg + 1e-9))
                 offs = np.arange(-n, n + 1) * step
@@ -357,14 +401,20 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
                 e_az, e_el = tangent_basis(best)
                 cand = best[None, :] + a.ravel()[:, None] * e_az + b.ravel()[:, None] * e_el
                 cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-                best = cand[int(np.argmin(_residual_adding(X, fixed, steering(cand))))]
+                r = cand @ positions_m.T / c - shift / fs_hz
+                best = cand[int(np.argmin(_residual_adding(X, fixed, r, f[0], df)))]
             return best
 
         def fit(ms):
             for _ in range(joint.sweeps):
+                moved = 0.0
                 for s in ms:
                     others = [o for o in ms if o != s]
-                    units[s] = search(s, np.stack([steering(units[o]) for o in others], axis=-1))
+                    new = search(s, np.stack([steering(units[o]) for o in others], axis=-1))
+                    moved = max(moved, float(np.arccos(np.clip(new @ units[s], -1.0, 1.0))))
+                    units[s] = new
+                if moved < np.deg2rad(config.step_deg) / 4 ** _LEVELS:  # settled at the finest grid's step
+                    break
 
         fit(members)
         # merged lobes: an echo between two others that adds almost nothing to their fit
