@@ -22,7 +22,7 @@ from _results import write_results
 from echomark import __version__
 from echomark.dsp.grids import separation_deg
 from echomark.dsp.clean import CleanConfig
-from echomark.dsp.refine import RefineConfig
+from echomark.dsp.refine import JointConfig, RefineConfig
 from echomark.frontend import FrontEnd
 from echomark.simulate.points import PointReflector, point_reflector_recording
 
@@ -33,6 +33,10 @@ FRONT_ENDS = {
     "3D sector 2.5 deg": dict(grid="sector:70:40:2.5"),
     # the robot bundle's front end: a coarser sector, refined, and CLEAN for echoes hidden by stronger ones
     "3D sector 5 deg, refined, CLEAN": dict(grid="sector:70:40:5", refine=RefineConfig(), clean=CleanConfig()),
+    # echoes that share a refinement window fitted together, merged lobes dropped (joint_directions)
+    "2D fan, refined, CLEAN, joint": dict(refine=RefineConfig(joint=JointConfig()), clean=CleanConfig()),
+    "3D sector 5 deg, CLEAN, joint": dict(grid="sector:70:40:5", refine=RefineConfig(joint=JointConfig()),
+                                          clean=CleanConfig()),
 }
 
 
@@ -74,9 +78,9 @@ def main(argv=None) -> int:
     rows = {name: measure(FrontEnd(**kw), args.cases, args.separation_deg, args.seed) for name, kw in FRONT_ENDS.items()}
     print(f"echomark {__version__}: {args.cases} isolated echoes and {args.cases} pairs {args.separation_deg:g} deg "
           "apart per front end (deg)")
-    print(f"{'front end':<28}{'isolated rms':>14}{'max':>7}{'pairs rms':>11}{'|az|<=30':>10}{'merged':>8}")
+    print(f"{'front end':<34}{'isolated rms':>14}{'max':>7}{'pairs rms':>11}{'|az|<=30':>10}{'merged':>8}")
     for name, r in rows.items():
-        print(f"{name:<28}{r['isolated_rms_deg']:>14.2f}{r['isolated_max_deg']:>7.2f}{r['pair_rms_deg']:>11.2f}"
+        print(f"{name:<34}{r['isolated_rms_deg']:>14.2f}{r['isolated_max_deg']:>7.2f}{r['pair_rms_deg']:>11.2f}"
               f"{r['pair_rms_within_30_deg']:>10.2f}{r['merged_pairs']:>5}/{r['cases']}")
     write_results(args.out, dict(echomark_version=__version__, separation_deg=args.separation_deg, front_ends=rows))
     return 0
