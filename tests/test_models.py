@@ -311,3 +311,48 @@ def test_a_context_model_takes_each_echos_direction_range_and_snr(data, tmp_path
     cfg_path.write_text(json.dumps(bad))
     with pytest.raises(InputError, match="context features"):
         OnnxModel(runs["orient"])
+
+
+def test_a_plane_wave_context_model_needs_the_column_and_refined_echoes(data, tmp_path):
+    """``--context plane-wave``: the network also takes each echo's plane-wave fraction. A dataset
+    without the column is refused with a way out; with it the model records the five features,
+    its ONNX graph takes them, and the detector feeds them from refined echoes (an unrefined front
+    end measures none: refused, saying how to refine). The orientation model keeps its own set."""
+    import shutil
+
+    import h5py
+
+    from echomark.detect import Detector
+    from echomark.dsp.refine import RefineConfig
+    from echomark.errors import InputError
+    from echomark.features import PLANE_WAVE_FEATURES, context_of_rows
+    from echomark.simulate import random_scene, render
+
+    run = tmp_path / "pw"
+    args = ["train", "--task", "classify", "--out", str(run), "--epochs", "2", "--batch-size", "16",
+            "--channels", "4,8,8", "--hidden", "16", "--context", "plane-wave", "--quiet"]
+    assert main([*args, "--data", str(data)]) == 2  # the small preset's 2D fan measures no plane-wave fraction
+    with_pw = tmp_path / "small-pw.h5"
+    shutil.copy(data, with_pw)
+    with h5py.File(with_pw, "a") as f:  # a stand-in column: strong echoes are the compact ones
+        snr = f["snr_db"][()]
+        f["plane_wave_fraction"] = np.clip(snr / 80.0, 0.0, 1.0).astype(np.float32)
+    assert main([*args, "--data", str(with_pw)]) == 0
+    model, cfg = load_model(run)
+    assert cfg["context"] == list(PLANE_WAVE_FEATURES) and model.n_context == 5
+    te = load_dataset(with_pw, split=2)
+    c = context_of_rows(te, PLANE_WAVE_FEATURES)
+    assert c.shape[1] == 5 and np.allclose(c[:, 4], te["plane_wave_fraction"])
+    onnx = OnnxModel(run)
+    assert onnx.context == PLANE_WAVE_FEATURES and onnx.predict_rows(te)["logits"].shape == (len(c), N_CLASSES)
+    rec = render(random_scene(4))
+    with pytest.raises(InputError, match="refine"):
+        Detector(run, min_confidence=0.0).analyse(rec)
+    _, _, extra = Detector(run, min_confidence=0.0, refine=RefineConfig()).analyse(rec)
+    assert len(extra["echoes"]) > 3 and all(0 <= e.plane_wave_fraction <= 1 for e in extra["echoes"])
+    # a basic-context orientation model beside it gets its own four features
+    orient = tmp_path / "orient"
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(orient), "--epochs", "1",
+                 "--batch-size", "16", "--channels", "4,8,8", "--hidden", "16", "--context", "--quiet"]) == 0
+    _, found, _ = Detector(run, orient_model=orient, min_confidence=0.0, refine=RefineConfig()).analyse(rec)
+    assert all(lm.orientation_deg is not None for lm in found)
