@@ -5,7 +5,8 @@
 # (dataset chunks, training checkpoints), so it may span sessions. Needs the [train] extra.
 # On the 2-core development machine: robot dataset 17 min, paper3d 5 min, merge 1 min,
 # classifier 25-35 min (20 epochs of 84k cochleograms, with other work beside it), |turn| 9 min.
-# Both networks take each echo's context (direction, range, SNR) and a cosine schedule.
+# Both networks take each echo's context (direction, range, SNR; the classifier also its
+# plane-wave fraction) and a cosine schedule.
 set -euo pipefail
 DATA=${DATA:-data}
 RUNS=${RUNS:-runs-robot}
@@ -16,7 +17,7 @@ echomark dataset build --config robot --out "$DATA/robot.h5" --workers 2
 echomark dataset build --config paper3d --out "$DATA/paper3d.h5" --workers 2
 [ -e "$DATA/robot+paper.h5" ] || echomark dataset merge --out "$DATA/robot+paper.h5" "$DATA/robot.h5" "$DATA/paper3d.h5"
 D="$DATA/robot+paper.h5"
-echomark train --data "$D" --task classify --out "$RUNS/classify" --context --lr-schedule cosine \
+echomark train --data "$D" --task classify --out "$RUNS/classify" --context plane-wave --lr-schedule cosine \
   --epochs 20 --time-limit-min "$LIMIT_CLS"
 echomark train --data "$D" --task orient --orientation unsigned --out "$RUNS/orient" --context \
   --lr-schedule cosine --epochs 20 --time-limit-min "$LIMIT_ORI"
