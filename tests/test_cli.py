@@ -22,6 +22,12 @@ def test_echoes_json_lists_the_example_reflectors(example, capsys):
     got = sorted((round(e["range_m"], 2), round(e["azimuth_deg"])) for e in echoes)
     assert got == [(1.2, -30), (2.0, 10), (3.1, 35)]
     assert [e["strength"] for e in echoes] == sorted([e["strength"] for e in echoes], reverse=True)
+    assert all(e["plane_wave_fraction"] is None for e in echoes)  # measured only with refined directions
+    for flag in ("--refine", "--joint"):  # the example's three reflectors are far apart: the joint fit changes nothing
+        assert main(["echoes", str(example / "scene.h5"), "--json", flag]) == 0
+        refined = json.loads(capsys.readouterr().out)["echoes"]
+        assert sorted((round(e["range_m"], 2), round(e["azimuth_deg"])) for e in refined) == got
+        assert all(e["plane_wave_fraction"] > 0.9 for e in refined)
 
 
 def test_vendor_bin_with_a_custom_call_flag_and_3d_grid(tmp_path, capsys):

@@ -128,6 +128,9 @@ def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None 
                    + ("" if grid_default else " (unset: the model's training grid)"))
     p.add_argument("--refine", action="store_true",
                    help="refine every echo's direction on a 1-deg local grid (windowed steered power)")
+    p.add_argument("--joint", action="store_true",
+                   help="refine, fitting echoes that share a window together and dropping merged lobes "
+                        "(resolves close pairs; echomark.dsp.refine.joint_directions)")
     p.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
                    help="ranges imaged, in metres")
     p.add_argument("--exclude-bad-channels", action="store_true",
@@ -163,10 +166,10 @@ def _front_end_options(args) -> dict:
     kw = dict(range_min_m=lo, range_max_m=hi, exclude_bad_channels=args.exclude_bad_channels)
     if args.grid:
         kw["grid"] = args.grid
-    if args.refine:
-        from .dsp.refine import RefineConfig
+    if args.refine or getattr(args, "joint", False):
+        from .dsp.refine import JointConfig, RefineConfig
 
-        kw["refine"] = RefineConfig()
+        kw["refine"] = RefineConfig(joint=JointConfig() if getattr(args, "joint", False) else None)
     return kw
 
 
