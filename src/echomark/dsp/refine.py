@@ -314,23 +314,86 @@ def _residual_adding(X: np.ndarray, fixed: np.ndarray, r: np.ndarray, f0: float,
     return float(np.sum(np.abs(X_perp) ** 2)) - gain
 
 
+class _WindowFit:
+    """Plane waves fitted to one window of the microphones' signals (:func:`joint_directions`):
+    the window's band spectrum X (K, M), its channels aligned to the sample on ``u0``."""
+
+    def __init__(self, x, positions_m, u0, time_s, *, W, fs_hz, c, k0, k1, config, elevation):
+        self.positions, self.fs, self.c, self.config, self.elevation = positions_m, fs_hz, c, config, elevation
+        self.shift = np.rint(positions_m @ u0 / c * fs_hz).astype(np.int64)
+        start = int(np.rint(time_s * fs_hz)) - W // 2
+        seg = _windows(x, (start - self.shift)[None, :], _hann(W))[0]
+        self.X = np.ascontiguousarray(sfft.rfft(seg, axis=-1)[:, k0:k1].T).astype(np.complex128)  # (K, M)
+        self.df = fs_hz / W
+        self.f = (k0 + np.arange(k1 - k0)) * self.df
+        self.energy = float(np.sum(np.abs(self.X) ** 2))
+
+    def delays(self, u):
+        return np.asarray(u) @ self.positions.T / self.c - self.shift / self.fs
+
+    def steering(self, u):  # (..., 3) -> (..., K, M)
+        r = self.delays(u)
+        # exp(2j pi f_k r) over the bins by a running product from f_0 in steps of df: two
+        # complex exponentials per (direction, microphone) instead of one per bin (in double
+        # precision: the residual is a small difference of two large energies)
+        factors = np.broadcast_to(np.exp(2j * np.pi * self.df * r)[..., None, :], r.shape[:-1] + self.f.shape + r.shape[-1:]).copy()
+        factors[..., 0, :] = np.exp(2j * np.pi * self.f[0] * r)
+        return np.cumprod(factors, axis=-2)
+
+    def residual(self, dirs) -> float:
+        """The energy left after the least-squares fit of plane waves from ``dirs`` (S, 3)."""
+        return float(_residual(self.X, np.stack([self.steering(u) for u in dirs], axis=-1)))
+
+    def search(self, u, fixed):
+        """The best direction near ``u`` with the other plane waves (their steering (K, M, F)) held."""
+        cfg = self.config
+        n = int(np.floor(cfg.radius_deg / cfg.step_deg + 1e-9))
+        for level in range(_LEVELS):
+            offs = np.arange(-n, n + 1) * np.deg2rad(cfg.step_deg) / 4 ** level
+            a, b = (np.meshgrid(offs, offs, indexing="ij") if self.elevation else (offs[:, None], np.zeros((offs.size, 1))))
+            e_az, e_el = tangent_basis(u)
+            cand = u[None, :] + a.ravel()[:, None] * e_az + b.ravel()[:, None] * e_el
+            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+            u = cand[int(np.argmin(_residual_adding(self.X, fixed, self.delays(cand), self.f[0], self.df)))]
+        return u
+
+    def fit(self, dirs, sweeps: int) -> np.ndarray:
+        """Coordinate search over the directions (S, 3), each in turn with the others held."""
+        dirs = np.array(dirs, np.float64)
+        for _ in range(sweeps):
+            moved = 0.0
+            for s in range(len(dirs)):
+                others = [self.steering(dirs[o]) for o in range(len(dirs)) if o != s]
+                fixed = np.stack(others, axis=-1) if others else np.zeros(self.X.shape + (0,), np.complex128)
+                new = self.search(dirs[s], fixed)
+                moved = max(moved, float(np.arccos(np.clip(new @ dirs[s], -1.0, 1.0))))
+                dirs[s] = new
+            if moved < np.deg2rad(self.config.step_deg) / 4 ** _LEVELS:  # settled at the finest grid's step
+                break
+        return dirs
+
+
 def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
                      times_s, units, band_hz: tuple[float, float], config: RefineConfig = RefineConfig(),
                      joint: JointConfig = JointConfig(), elevation: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Directions of echoes that share a window, fitted together; merged lobes found and dropped.
+    """Directions of echoes that share a window, fitted together; merged lobes dropped.
 
     Two echoes at one range a few beam widths apart or less pull each other's steered power
     toward the other (each one's refined direction sits on the sum of both lobes), and when they
     are closer than about a beam width their lobes merge into one peak between them, stronger
-    than either, with the two (found by CLEAN, :mod:`echomark.dsp.clean`) beside it. Here each
-    group of such echoes is fitted as a sum of plane waves: in the window's spectrum, microphone
-    m at frequency f holds sum_s S_s(f) exp(2j pi f u_s . p_m / c), the amplitudes S_s(f) by
-    least squares, the directions u_s by a coordinate search (each on a local grid
+    than either, usually with the two (found by CLEAN, :mod:`echomark.dsp.clean`) beside it. Here
+    each group of such echoes is fitted as a sum of plane waves: in the window's spectrum,
+    microphone m at frequency f holds sum_s S_s(f) exp(2j pi f u_s . p_m / c), the amplitudes
+    S_s(f) by least squares, the directions u_s by a coordinate search (each on a local grid
     ``config.step_deg`` apart within ``config.radius_deg``, then twice on a grid four times finer)
     that minimises the residual: the deterministic maximum-likelihood estimator for several
     sources in white noise (the SAGE / alternating-projection family; Ziskind & Wax 1988). An
     echo that lies between two others of its group and explains almost nothing the two do not
-    (``joint.phantom_ratio``) is their merged lobe, and is dropped.
+    (``joint.phantom_ratio``) is their merged lobe, and is dropped. (When CLEAN proposed neither
+    echo of a merged pair, the lobe has no neighbours to be explained by and stays: 2 of 30 pairs
+    in ``benchmarks/bearing.py``'s 3D case. Splitting every echo that one plane wave explains
+    poorly was tried: the two echoes of a resolved pair each share their window with the other
+    and were split again, and diffuse clutter split into two; it made the pairs worse.)
 
     Parameters are those of :func:`refine_directions`; ``units`` are the echoes' refined (or
     coarse) directions, strongest echo first.
@@ -342,11 +405,15 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
     """
     units = np.atleast_2d(np.asarray(units, np.float64)).copy()
     times = np.atleast_1d(np.asarray(times_s, np.float64))
+    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
+    x = np.ascontiguousarray(signals, np.float32)
+    df = fs_hz / W
+    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
+    window = dict(W=W, fs_hz=fs_hz, c=speed_of_sound_m_s, k0=k0, k1=k1, config=config, elevation=elevation)
     C = units.shape[0]
     phantom = np.zeros(C, bool)
     if C < 2:
         return units, phantom
-    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
     near_t = np.abs(times[:, None] - times[None, :]) * fs_hz < W / 2
     near_u = units @ units.T > np.cos(np.deg2rad(joint.group_deg))
     link = near_t & near_u
@@ -361,75 +428,28 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
             for k in np.flatnonzero(link[j] & (group < 0)):
                 group[k] = i
                 stack.append(k)
-    x = np.ascontiguousarray(signals, np.float32)
-    df = fs_hz / W
-    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
-    f = (k0 + np.arange(k1 - k0)) * df
-    c = speed_of_sound_m_s
     for g in np.unique(group):
         members = list(np.flatnonzero(group == g))
         if len(members) < 2:
             continue
-        # one window for the group, its channels aligned (to the sample) on the group's mean
-        # direction so that the taper barely moves against the echoes
+        # one window for the group, aligned on the group's mean direction so that the taper
+        # barely moves against the echoes
         u0 = units[members].mean(axis=0)
-        u0 /= np.linalg.norm(u0)
-        shift = np.rint(positions_m @ u0 / c * fs_hz).astype(np.int64)
-        start = int(np.rint(times[members].mean() * fs_hz)) - W // 2
-        seg = _windows(x, (start - shift)[None, :], _hann(W))[0]
-        X = np.ascontiguousarray(sfft.rfft(seg, axis=-1)[:, k0:k1].T).astype(np.complex128)  # (K, M)
-
-        def steering(u):  # (..., 3) -> (..., K, M)
-            r = np.asarray(u) @ positions_m.T / c - shift / fs_hz
-            # exp(2j pi f_k r) over the bins by a running product from f_0 in steps of df: two
-            # complex exponentials per (direction, microphone) instead of one per bin
-            # (in double precision: the residual is a small difference of two large energies)
-            first = np.exp(2j * np.pi * f[0] * r)
-            step = np.exp(2j * np.pi * df * r)
-            factors = np.broadcast_to(step[..., None, :], r.shape[:-1] + (f.size, r.shape[-1])).copy()
-            factors[..., 0, :] = first
-            return np.cumprod(factors, axis=-2)
-
-        def search(s, fixed):
-            """Best direction of member s with the others (their steering (K, M, S-1)) held."""
-            best = units[s]
-            for level in range(_LEVELS):
-                step = np.deg2rad(config.step_deg) / 4 ** level
-                n = int(np.floor(config.radius_deg / config.step_deg + 1e-9))
-                offs = np.arange(-n, n + 1) * step
-                a, b = (np.meshgrid(offs, offs, indexing="ij") if elevation else (offs[:, None], np.zeros((offs.size, 1))))
-                e_az, e_el = tangent_basis(best)
-                cand = best[None, :] + a.ravel()[:, None] * e_az + b.ravel()[:, None] * e_el
-                cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-                r = cand @ positions_m.T / c - shift / fs_hz
-                best = cand[int(np.argmin(_residual_adding(X, fixed, r, f[0], df)))]
-            return best
-
-        def fit(ms):
-            for _ in range(joint.sweeps):
-                moved = 0.0
-                for s in ms:
-                    others = [o for o in ms if o != s]
-                    new = search(s, np.stack([steering(units[o]) for o in others], axis=-1))
-                    moved = max(moved, float(np.arccos(np.clip(new @ units[s], -1.0, 1.0))))
-                    units[s] = new
-                if moved < np.deg2rad(config.step_deg) / 4 ** _LEVELS:  # settled at the finest grid's step
-                    break
-
-        fit(members)
+        wf = _WindowFit(x, positions_m, u0 / np.linalg.norm(u0), times[members].mean(), **window)
+        units[members] = wf.fit(units[members], joint.sweeps)
         # merged lobes: an echo between two others that adds almost nothing to their fit
         while len(members) >= 3:
-            A_all = np.stack([steering(units[o]) for o in members], axis=-1)
-            full = _residual(X, A_all)
-            gain = np.array([_residual(X, np.delete(A_all, i, axis=-1)) - full for i in range(len(members))])
+            A_all = np.stack([wf.steering(units[o]) for o in members], axis=-1)
+            full = _residual(wf.X, A_all)
+            gain = np.array([_residual(wf.X, np.delete(A_all, i, axis=-1)) - full for i in range(len(members))])
             dropped = None
             for i in np.argsort(gain):
-                s = members[i]
+                us = units[members[i]]
                 for j in range(len(members)):
                     for k in range(j + 1, len(members)):
                         if i in (j, k):
                             continue
-                        uj, uk, us = units[members[j]], units[members[k]], units[s]
+                        uj, uk = units[members[j]], units[members[k]]
                         between = (np.arccos(np.clip(us @ uj, -1, 1)) + np.arccos(np.clip(us @ uk, -1, 1))
                                    <= np.arccos(np.clip(uj @ uk, -1, 1)) + np.deg2rad(2.0))
                         if between and gain[i] < joint.phantom_ratio * min(gain[j], gain[k]):
@@ -443,5 +463,5 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
                 break
             phantom[members[dropped]] = True
             members.pop(dropped)
-            fit(members)
+            units[members] = wf.fit(units[members], joint.sweeps)
     return units, phantom
