@@ -216,7 +216,7 @@ class OnnxModel:
             return {"cochleogram": x}
         if context is None:
             raise InputError("this model takes each echo's context (direction, range, SNR) too",
-                             "pass context=echomark.features.context_of_echoes(echoes)", str(self.path))
+                             "pass context=echomark.features.context_of_echoes(echoes, model.context)", str(self.path))
         c = np.ascontiguousarray(context, dtype=np.float32)
         if c.shape != (len(x), len(self.context)):
             raise InputError(f"context must have shape ({len(x)}, {len(self.context)}), got {c.shape}",
