@@ -217,6 +217,16 @@ def test_a_merge_keeps_every_row_its_split_and_its_scene(small, tmp_path, capsys
     assert m["n_landmarks"] == da["n_landmarks"] + db["n_landmarks"]
     assert sorted(m["missed_landmark_scenes"]) == sorted(da["missed_landmark_scenes"] +
                                                          [s + 40 for s in db["missed_landmark_scenes"]])
+    # a column only one source has (a refined front end's plane-wave fraction) is left out, and said
+    with h5py.File(b, "a") as f:
+        f["plane_wave_fraction"] = np.full(len(db["label"]), 0.9, np.float32)
+    assert main(["dataset", "merge", "--out", str(tmp_path / "m2.h5"), str(a), str(b)]) == 0
+    assert "plane_wave_fraction left out" in capsys.readouterr().err
+    assert "plane_wave_fraction" not in load_dataset(tmp_path / "m2.h5")
+    import shutil
+
+    merged = merge_datasets([b, shutil.copy(b, tmp_path / "b2.h5")], tmp_path / "m3.h5")
+    assert np.all(load_dataset(merged)["plane_wave_fraction"] == np.float32(0.9))  # kept where every source has it
     # a merge of a merge offsets past all of its scenes
     merge_datasets([tmp_path / "m.h5", b], tmp_path / "mm.h5")
     assert load_dataset(tmp_path / "mm.h5")["scene"].max() == db["scene"].max() + 52

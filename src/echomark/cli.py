@@ -374,6 +374,19 @@ def cmd_dataset_merge(args) -> int:
     d = load_dataset(out)
     parts = ", ".join(f"{s['file']} {s['rows']}" for s in d["config"]["sources"])
     print(f"wrote {out}: {_rows_summary(d)} from {parts}; splits train/val/test = {_split_sizes(d)}")
+    import h5py
+
+    from .dataset.merge import OPTIONAL_ROW_KEYS
+
+    for key in OPTIONAL_ROW_KEYS:  # a column some sources have is left out of the merge: say so
+        having = []
+        for path in args.sources:
+            with h5py.File(path, "r") as f:
+                if key in f:
+                    having.append(str(path))
+        if having and key not in d:
+            print(f"echomark: note: {key} left out: only {', '.join(having)} of the sources have it "
+                  f"(a model trained with --context plane-wave needs it in every one)", file=sys.stderr)
     return 0
 
 

@@ -37,7 +37,7 @@ def _shared(cfg: dict, key: str):
 _ROW_KEYS = ("label", "orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "scene", "split",
              "temperature_c", "humidity_pct")
 #: columns only some datasets have (measured by a refined front end): merged where every source has them
-_OPTIONAL_ROW_KEYS = ("plane_wave_fraction",)
+OPTIONAL_ROW_KEYS = ("plane_wave_fraction",)
 _BLOCK = 4096  # rows copied at a time: a merge of GB-sized sets stays in a few hundred MB
 
 
@@ -153,7 +153,7 @@ def _write(tmp: Path, files, sources, merged_cfg: dict, class_names, sizes) -> N
             g.attrs[key] = int(sum(int(f.attrs.get(key, 0)) for f in files))
         coch = g.create_dataset("cochleograms", shape=(total, 40, 106), dtype=np.float32, compression="gzip",
                                 chunks=(min(256, max(1, total)), 40, 106))
-        keys = _ROW_KEYS + tuple(k for k in _OPTIONAL_ROW_KEYS if all(k in f for f in files))
+        keys = _ROW_KEYS + tuple(k for k in OPTIONAL_ROW_KEYS if all(k in f for f in files))
         cols = {k: g.create_dataset(k, shape=(total,), dtype=files[0][k].dtype) for k in keys}
         at = 0
         for f, s, n in zip(files, sources, sizes):
