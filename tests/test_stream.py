@@ -200,6 +200,33 @@ def small_pool(pool):
     return FramePool(pool.words[:, :SMALL].copy(), pool.truths, pool.config)
 
 
+def test_a_stop_flag_ends_the_run_even_when_the_interrupt_was_swallowed(small_pool):
+    """``run_stream(stop=event)``: a signal handler sets the event as well as raising
+    KeyboardInterrupt; if library code catches the exception (here the handler itself does), the
+    run still ends at the next frame, as interrupted."""
+    import threading
+
+    sim = SensorSimulator(small_pool, rate_hz=50.0)  # until stopped
+    sim.start()
+    stop, seen = threading.Event(), []
+
+    def handle(kind, item):
+        seen.append(item.index)
+        if len(seen) == 3:
+            stop.set()
+            try:
+                raise KeyboardInterrupt  # what the handler raises, swallowed on its way up
+            except KeyboardInterrupt:
+                pass
+        return True
+
+    try:
+        stats = run_stream(sim.address, handle, frame_words=SMALL, stop=stop)
+    finally:
+        sim.stop()
+    assert stats.ended_because == "interrupted" and len(seen) == 3
+
+
 def test_sensor_simulator_sends_the_pool_at_its_rate_with_counting_indices(small_pool):
     sim = SensorSimulator(small_pool, rate_hz=50.0, frames=10)
     sim.start()

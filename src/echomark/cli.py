@@ -562,13 +562,19 @@ def cmd_stream(args) -> int:
         view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every)
     if args.mcap:
         log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding)
-    previous = signal.getsignal(signal.SIGTERM)
+    import threading
 
-    def terminate(signum, frame):  # a service manager's stop: end like Ctrl-C, closing the log
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stopping = threading.Event()
+
+    def terminate(signum, frame):  # Ctrl-C, or a service manager's stop: end the run, closing the log
+        # the flag too: the run checks it at every frame, should a library have caught the exception
+        stopping.set()
         raise KeyboardInterrupt
 
     if _on_main_thread():
-        signal.signal(signal.SIGTERM, terminate)
+        for sig in previous:
+            signal.signal(sig, terminate)
     try:
         live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
                             temperature_c=20.0 if args.temperature_c is None else args.temperature_c,
@@ -577,14 +583,15 @@ def cmd_stream(args) -> int:
         if not args.json:
             print(f"echomark: reading {args.source} (Ctrl-C to stop)", file=sys.stderr)
         stats = live.run(open_source(args.source, baud=args.baud), frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
-                         reconnect=args.reconnect, max_frames=args.frames)
+                         reconnect=args.reconnect, max_frames=args.frames, stop=stopping)
     finally:
         if log is not None:
             log.close()
         if view is not None:
             view.close()
         if _on_main_thread():
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     s = live.summary
     lat = s["latency"]
     print(f"echomark: {s['received']} frames received, {s['processed']} processed, {s['dropped']} dropped (processing "

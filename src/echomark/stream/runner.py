@@ -240,7 +240,7 @@ def default_drop_policy(source: Source) -> str:
 
 
 def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | None = None, queue_frames: int = 2,
-               reconnect: bool = False, max_frames: int | None = None, on_frame=None) -> StreamStats:
+               reconnect: bool = False, max_frames: int | None = None, on_frame=None, stop=None) -> StreamStats:
     """Read frames from ``source`` and call ``handle(kind, item)`` for each event, on this thread.
 
     ``kind`` is ``"frame"`` (item: a :class:`FrameArrival`), ``"dropped"`` or ``"reconnected"``
@@ -248,7 +248,10 @@ def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | 
     must not raise for a bad frame), else True or the frame's latency in ms (arrival to result,
     when it does more after the result, such as logging; True: the latency is taken on its return). Returns the run's :class:`StreamStats`; a
     ``KeyboardInterrupt`` (Ctrl-C) ends the run like the source ending (``ended_because ==
-    "interrupted"``), so that the caller can close its files.
+    "interrupted"``), so that the caller can close its files. ``stop`` (a ``threading.Event``),
+    if given, is checked before every event and ends the run the same way once set: a signal
+    handler that sets it as well as raising ``KeyboardInterrupt`` ends the run even where library
+    code caught the exception.
     """
     src = open_source(source) if isinstance(source, str) else source
     reader = FrameReader(src, frame_words=frame_words, queue_frames=queue_frames,
@@ -259,6 +262,8 @@ def run_stream(source, handle, *, frame_words: int = DEFAULT_WORDS, drop: str | 
     reader.start()
     try:
         for kind, item in reader.events():
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
             if kind == "frame":
                 ok = handle(kind, item)
                 if ok is False:
