@@ -20,10 +20,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import combinations
 
 import numba
 import numpy as np
 from scipy import fft as sfft
+from scipy.sparse.csgraph import connected_components
 
 from ..errors import InputError
 from .grids import tangent_basis
@@ -128,6 +130,14 @@ def _windows(x, first, taper):  # pragma: no cover - compiled
     return seg
 
 
+def _window_bins(config: RefineConfig, fs_hz: float, band_hz) -> tuple[int, int, int]:
+    """The refinement window's length W (a power of two, at least ``config.window_s``) and the
+    first and past-the-last FFT bins of the band in it."""
+    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
+    df = fs_hz / W
+    return W, int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
+
+
 @lru_cache(maxsize=8)
 def _hann(n: int) -> np.ndarray:
     return np.hanning(n).astype(np.float32)
@@ -164,7 +174,7 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     C, (M, N) = units.shape[0], signals.shape
     if C == 0:
         return units.copy(), np.zeros(0)
-    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
+    W, k0, k1 = _window_bins(config, fs_hz, band_hz)
     adv0 = units @ positions_m.T / speed_of_sound_m_s  # (C, M): the wave's earlier arrival at each mic
     shift = np.rint(adv0 * fs_hz).astype(np.int64)
     start = np.rint(times * fs_hz).astype(np.int64) - W // 2
@@ -173,7 +183,6 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     seg = _windows(np.ascontiguousarray(signals, np.float32), start[:, None] - shift, _hann(W))
     spec = sfft.rfft(seg, axis=-1, workers=-1)  # (C, M, W//2+1)
     df = fs_hz / W
-    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
     Y = np.ascontiguousarray(np.transpose(spec[:, :, k0:k1], (0, 2, 1)))  # (C, K, M)
     offs = np.deg2rad(config.offsets_deg())
     n = offs.size
@@ -373,6 +382,19 @@ class _WindowFit:
         return dirs
 
 
+def _merged_lobe(units: np.ndarray, gain: np.ndarray, ratio: float) -> int | None:
+    """Of a group's directions (S, 3) and what each adds to the group's fit (S,), the one (least
+    adding first) that lies between two others (within 2 deg of their great circle's arc) and
+    adds less than ``ratio`` of what either of them does; None if none."""
+    angle = lambda a, b: np.arccos(np.clip(a @ b, -1.0, 1.0))  # noqa: E731
+    for i in np.argsort(gain):
+        for j, k in combinations([m for m in range(len(units)) if m != i], 2):
+            between = angle(units[i], units[j]) + angle(units[i], units[k]) <= angle(units[j], units[k]) + np.deg2rad(2.0)
+            if between and gain[i] < ratio * min(gain[j], gain[k]):
+                return int(i)
+    return None
+
+
 def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
                      times_s, units, band_hz: tuple[float, float], config: RefineConfig = RefineConfig(),
                      joint: JointConfig = JointConfig(), elevation: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -405,10 +427,8 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
     """
     units = np.atleast_2d(np.asarray(units, np.float64)).copy()
     times = np.atleast_1d(np.asarray(times_s, np.float64))
-    W = int(2 ** np.ceil(np.log2(max(config.window_s * fs_hz, 16))))
+    W, k0, k1 = _window_bins(config, fs_hz, band_hz)
     x = np.ascontiguousarray(signals, np.float32)
-    df = fs_hz / W
-    k0, k1 = int(np.ceil(band_hz[0] / df)), int(np.floor(band_hz[1] / df)) + 1
     window = dict(W=W, fs_hz=fs_hz, c=speed_of_sound_m_s, k0=k0, k1=k1, config=config, elevation=elevation)
     C = units.shape[0]
     phantom = np.zeros(C, bool)
@@ -416,18 +436,8 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
         return units, phantom
     near_t = np.abs(times[:, None] - times[None, :]) * fs_hz < W / 2
     near_u = units @ units.T > np.cos(np.deg2rad(joint.group_deg))
-    link = near_t & near_u
     # groups: connected components of the link graph
-    group = -np.ones(C, int)
-    for i in range(C):
-        if group[i] >= 0:
-            continue
-        group[i], stack = i, [i]
-        while stack:
-            j = stack.pop()
-            for k in np.flatnonzero(link[j] & (group < 0)):
-                group[k] = i
-                stack.append(k)
+    group = connected_components(near_t & near_u, directed=False)[1]
     for g in np.unique(group):
         members = list(np.flatnonzero(group == g))
         if len(members) < 2:
@@ -442,23 +452,7 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
             A_all = np.stack([wf.steering(units[o]) for o in members], axis=-1)
             full = _residual(wf.X, A_all)
             gain = np.array([_residual(wf.X, np.delete(A_all, i, axis=-1)) - full for i in range(len(members))])
-            dropped = None
-            for i in np.argsort(gain):
-                us = units[members[i]]
-                for j in range(len(members)):
-                    for k in range(j + 1, len(members)):
-                        if i in (j, k):
-                            continue
-                        uj, uk = units[members[j]], units[members[k]]
-                        between = (np.arccos(np.clip(us @ uj, -1, 1)) + np.arccos(np.clip(us @ uk, -1, 1))
-                                   <= np.arccos(np.clip(uj @ uk, -1, 1)) + np.deg2rad(2.0))
-                        if between and gain[i] < joint.phantom_ratio * min(gain[j], gain[k]):
-                            dropped = i
-                            break
-                    if dropped is not None:
-                        break
-                if dropped is not None:
-                    break
+            dropped = _merged_lobe(units[members], gain, joint.phantom_ratio)
             if dropped is None:
                 break
             phantom[members[dropped]] = True
