@@ -1,6 +1,11 @@
 """End-to-end detector latency: a vendor ``.bin`` measurement in, landmarks out.
 
-    python benchmarks/detect.py [--repeats 40] [--model DIR] [--out benchmarks/results/detect.json]
+    python benchmarks/detect.py [--repeats 40] [--model paper|DIR] [--out benchmarks/results/detect.json]
+
+The baseline ("default") is the ``paper`` models on the 2D fan (181 directions), as the
+package's default detector was until session 11; the detector a plain ``Detector()`` runs now is
+the ``robot bundle`` row. ``--model`` changes the baseline's models (and every variant's but the
+robot bundle).
 
 Scenes: simulated cluttered rooms with a landmark (``random_scene``), rendered, encoded to PDM
 words and written as bare ``.bin`` files, as the sensor delivers them. Per measurement it times
@@ -105,7 +110,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=40, help="runs per variant (spread over the scenes)")
     ap.add_argument("--scenes", type=int, default=5)
-    ap.add_argument("--model", default=None)
+    ap.add_argument("--model", default="paper", help="the baseline's models (default: paper, the 2D ones)")
     ap.add_argument("--compare-model", default=None, help="a second model folder, timed as a variant")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "detect.json"))
     ap.add_argument("--no-3d", action="store_true", help="skip the refined and 3D variants")
@@ -134,7 +139,7 @@ def main(argv=None) -> int:
                     cand[name].append(t["n_candidates"])
     rows = {name: {k: 1e3 * float(np.median(v)) for k, v in stages.items()} for name, stages in per.items()}
     api_ms = 1e3 * float(np.median(api))
-    print(f"echomark {__version__} detector, default 2D grid (181 directions), {args.scenes} simulated scenes, "
+    print(f"echomark {__version__} detector; baseline (\"default\"): the {args.model} models on their front end (paper: the 2D fan, 181 directions); {args.scenes} simulated scenes, "
           f"median of {len(api)} runs per variant, {os.cpu_count()} cores")
     print(f"{'stage (ms)':<14}" + "".join(f"{name:>14}" for name in rows))
     for k in STAGES:

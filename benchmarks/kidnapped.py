@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--length-m", type=float, default=89.0)
     ap.add_argument("--class-mix", type=float, default=0.0,
                     help="blend the assumed confusion toward uniform (0: the default model; 0.5: half uniform)")
-    ap.add_argument("--model", default=None, help="detector models (unset: the default bundle; e.g. robot)")
+    ap.add_argument("--model", default="robot", help="detector models: a bundle name (robot, the default; paper) or a folder")
     ap.add_argument("--out", default="benchmarks/results/kidnapped.json")
     args = ap.parse_args(argv)
     # the robot knows its sensor's height; the floor ghosts are the localiser's floor-path measurements
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     drives = {}
     for path in args.paths.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            truth, world, dets = drive_detections(path, seed, cache, det, args.length_m, args.model or "paper")
+            truth, world, dets = drive_detections(path, seed, cache, det, args.length_m, args.model)
             drives[(path, seed)] = (truth, dets)
             inc = OdometryModel().increments(truth, seed=seed + 1)
             for k in range(args.starts):
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
                    median_measurements_seeing_2=float(np.median([r["measurements_seeing_2"] for r in claimed]))
                    if claimed else None)
     print(f"\n{summary}")
-    write_results(args.out, dict(version=__version__, model=args.model or "paper", class_mix=args.class_mix, rows=rows,
+    write_results(args.out, dict(version=__version__, model=args.model, class_mix=args.class_mix, rows=rows,
                                  summary=summary))
     return 0
 

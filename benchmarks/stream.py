@@ -13,7 +13,7 @@ p90, p99), the serialisation time per frame and whether every message reads back
 
 Variants:
 
-* ``2D``: the default detector (2D fan), detections and echoes logged; the goal is >= 1,000
+* ``2D``: the paper models on the 2D fan, detections and echoes logged; the goal is >= 1,000
   frames at 27.5 Hz with 0 dropped and a median latency <= 20 ms;
 * ``2D + image + raw``: also the energyscape every 10th frame (float32) and every raw frame;
 * ``3D robot @ R Hz``: the robot models on their 3D sector, at decreasing rates, to find the
@@ -135,8 +135,8 @@ def main(argv=None) -> int:
         pool = render_pool(args.pool, seed=2026)
         pool.save(pool_file)
         print(f"rendered a pool of {args.pool} scenes in {time.perf_counter() - t0:.1f} s")
-        variants = [("2D", dict(model=None), dict(frames=args.frames, rate_hz=args.rate_hz)),
-                    ("2D + image + raw", dict(model=None),
+        variants = [("2D", dict(model="paper"), dict(frames=args.frames, rate_hz=args.rate_hz)),
+                    ("2D + image + raw", dict(model="paper"),
                      dict(frames=max(args.frames // 4, 2), rate_hz=args.rate_hz, raw=True, image_every=10))]
         if not args.no_3d:
             for r in [float(x) for x in args.rates_3d.split(",")]:
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
               f"{'p90':>7s} {'p99':>7s} {'ser. ms':>8s} {'image':>7s} {'raw':>6s}  read back")
         rows = {}
         for name, dkw, vkw in variants:
-            key = dkw["model"] or "paper"
+            key = dkw["model"]
             if key not in detectors:
                 detectors[key] = Detector(dkw["model"])
                 baseline[key] = offline_ms(detectors[key], pool, args.repeats)

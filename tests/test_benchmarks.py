@@ -2,9 +2,10 @@
 
 import importlib.util
 import json
-
-import pytest
 import sys
+
+import numpy as np
+import pytest
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -39,9 +40,10 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
             mine = [p for p in row["per_landmark"] if p["class_name"] == name]
             assert b["n"] == len(mine) == b["found"] + b["wrong"] + b["called_empty"] + b["dropped"] + b["not_proposed"]
             assert b["found"] == sum(p["outcome"] == "found" for p in mine)
-        if found:  # one found landmark: its error is the median, its rms the magnitude
-            assert row["errors"]["range_error_m"]["rms"] == pytest.approx(abs(found[0]["range_error_m"]))
-            assert abs(found[0]["range_error_m"]) < 0.10 and abs(found[0]["azimuth_error_deg"]) < 5
+        if found:  # the rms over the found landmarks' errors, each within the labelling rule
+            err = np.array([p["range_error_m"] for p in found])
+            assert row["errors"]["range_error_m"]["rms"] == pytest.approx(np.sqrt(np.mean(err**2)))
+            assert all(abs(p["range_error_m"]) < 0.10 and abs(p["azimuth_error_deg"]) < 5 for p in found)
 
 
 def test_detector_benchmark_runs_every_variant(tmp_path, capsys):

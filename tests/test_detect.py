@@ -18,7 +18,12 @@ SEEDS = list(range(500, 512))
 
 @pytest.fixture(scope="module")
 def det():
-    return Detector()
+    return Detector()  # the default: the robot bundle
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return Detector("paper")
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +36,24 @@ def _match(found, truth):
             and abs(lm.azimuth_deg - truth["azimuth_deg"]) <= 5]
 
 
-def test_bundled_models_are_there_and_small():
-    root = bundled_model_dir()
+def _scenes_made(data_config: dict) -> list:
+    """What a dataset was made of, whatever code version built it: each source's scenes and seed,
+    and the front end (grid, equaliser, refinement)."""
+    sources = data_config.get("sources") or [dict(config=data_config)]
+    return [(s["config"]["n_scenes"], s["config"]["seed"], s["config"].get("grid"), bool(s["config"].get("equaliser")),
+             bool(s["config"].get("refine"))) for s in sources]
+
+
+def test_the_default_bundle_is_the_robot_one_and_the_paper_one_stays_by_name():
+    assert bundled_model_dir() == bundled_model_dir("robot") != bundled_model_dir("paper")
+    assert Detector().classifier.path == Detector("robot").classifier.path
+    with pytest.raises(InputError, match="no bundled models named"):
+        bundled_model_dir("papr")
+
+
+@pytest.mark.parametrize("name", ["robot", "paper"])
+def test_bundled_models_are_there_and_small(name):
+    root = bundled_model_dir(name)
     for run in ("classify", "orient"):
         for f in ("model.onnx", "model.safetensors", "config.json"):
             assert (root / run / f).stat().st_size < 4e6
@@ -43,11 +64,18 @@ def test_bundled_models_are_there_and_small():
     assert cfg["decision"]["applied"] and np.allclose(off[w > 0], -np.log(w[w > 0]))
     ori = json.loads((root / "orient" / "config.json").read_text())
     assert ori["task"] == "orient" and ori["orientation_target"] == "unsigned"
-    # both trained on the same data, made by a recorded code version
-    assert ori["data_config"] == cfg["data_config"] and cfg["data_code_version"].startswith("0.")
+    # both trained on the same scenes, made by a recorded code version (the robot bundle's
+    # orientation network on an earlier build of them, before CLEAN and the plane-wave fraction)
+    assert cfg["data_code_version"].startswith("0.") and ori["data_code_version"].startswith("0.")
+    if name == "paper":
+        assert ori["data_config"] == cfg["data_config"]
+    else:
+        assert _scenes_made(ori["data_config"]) == _scenes_made(cfg["data_config"]) == [
+            (12000, 3, "sector:70:40:4", True, True), (4000, 21, "sector:70:40:4", True, True)]
 
 
-def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
+def test_the_paper_models_find_and_classify_landmarks_in_paper_scenes(paper, scenes):
+    det = paper
     found_right_place, right_class, orient_err, false_alarms = 0, 0, [], 0
     for scene in scenes:
         t = scene.truth
@@ -73,6 +101,32 @@ def test_landmarks_in_simulated_scenes_are_found_and_classified(det, scenes):
     assert right_class >= 0.75 * n
     assert np.sqrt(np.mean(np.square(orient_err))) < 12
     assert false_alarms <= 0.25 * n
+
+
+def test_the_default_robot_models_find_landmarks_in_robot_scenes(det):
+    """Dishes at any bearing, height and range, 1-4 a scene. On robot scenes 600-619 (55 dishes)
+    the bundle finds 31 with the right class within 0.10 m / 5 deg, names 3 wrong, and makes
+    18 false detections in the 20 measurements (benchmarks/conditions.py: 61 % found, 0.67 false
+    per measurement over 200 such scenes); the paper models find 1."""
+    from echomark.dsp.grids import same_place
+    from echomark.simulate import SceneConfig
+    from echomark.simulate.scene import ROBOT_SCENE, truth_landmarks
+
+    found = right = n = false = 0
+    for seed in range(600, 620):
+        scene = random_scene(seed, config=SceneConfig(**ROBOT_SCENE))
+        got = det.detect(render(scene))
+        used = set()
+        for t in truth_landmarks(scene.truth):
+            n += 1
+            hit = [i for i, lm in enumerate(got) if same_place(lm, t) and i not in used]
+            if hit:
+                used.add(hit[0])
+                found += 1
+                right += got[hit[0]].class_name == t["class_name"]
+        false += len(got) - len(used)
+    assert n == 55
+    assert right >= 28 and found <= right + 6 and false <= 22
 
 
 def test_noise_only_and_garbage_recordings_give_no_landmarks(det, tmp_path):
@@ -159,14 +213,16 @@ def test_the_models_decision_offsets_are_applied_and_validated(tmp_path, scenes)
         Detector(bundle)
 
 
-def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_errors(det):
+@pytest.mark.parametrize("name", ["robot", "paper"])
+def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_errors(name, det, paper):
     """On fresh scenes (not those the bowl offset and error model were measured on, 2000-2149):
-    the position is the rim-plane centre the truth refers to, and the covariance is neither far
-    too tight nor far too loose (squared Mahalanobis distances of a 3-D Gaussian: mean 3, 95 %
-    below 7.81)."""
+    the position of a dish found with the right class (the bowl offset is the class's) is the
+    rim-plane centre the truth refers to, and the covariance is neither far too tight nor far too
+    loose (squared Mahalanobis distances of a 3-D Gaussian: mean 3, 95 % below 7.81)."""
     from echomark.dsp.grids import unit_vectors
     from echomark.sensor import Recording
 
+    det = det if name == "robot" else paper
     d2, radial = [], []
     for seed in range(3000, 3040):
         scene = random_scene(seed)
@@ -175,7 +231,7 @@ def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_error
         rec = Recording(rec.signals, rec.fs_hz, rec.geometry, rec.call, rec.temperature_c, rec.provenance,
                         timestamp_s=1.7e9 + seed)
         hit = _match(det.detect(rec), t)
-        if not hit:
+        if not hit or hit[0].class_name != t["class_name"]:
             continue
         lm = hit[0]
         assert lm.timestamp_s == 1.7e9 + seed
@@ -189,8 +245,8 @@ def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_error
 
 
 def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
-    """Detector("robot"): the bundled robot models, with the sector grid, direction refinement
-    and equaliser of their training data; the paper models stay the default."""
+    """Detector("robot"), the default: the bundled robot models, with the sector grid, direction
+    refinement and equaliser of their training data; the paper models run the 2D fan."""
     from echomark import Detector
     from echomark.dsp.refine import RefineConfig
     from echomark.sensor.directivity import Directivity
@@ -203,7 +259,7 @@ def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
     rec = render(random_scene(101, config=SceneConfig(**ROBOT_SCENE)))
     fe = robot.front_end_for(rec)
     assert fe.directions.kind == "3d" and isinstance(fe.refine, RefineConfig) and isinstance(fe.equaliser, Directivity)
-    assert Detector().front_end_for(rec).directions.kind == "2d"
+    assert Detector("paper").front_end_for(rec).directions.kind == "2d"
     found = robot.detect(rec)
     # the grid's +/-40 deg plus the refinement's 3 deg reach
     assert all(-43.5 <= lm.elevation_deg <= 43.5 and not lm.ghost for lm in found)

@@ -647,14 +647,17 @@ def cmd_demo(args) -> int:
 
     out = _png_path(args.out)
     det = _detector(args)
-    d = run_demo(args.seed, detector=det)
-    scene, t = d.scene, d.truth
+    d = run_demo(args.seed, detector=det, scene=args.scene)
+    scene = d.scene
     unsigned = det.orientation_target == "unsigned"
-    print(f"echomark demo (seed {d.seed}; rerun with --seed {d.seed}): a {scene.room_m[0]:.1f} x {scene.room_m[1]:.1f} x "
-          f"{scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, {scene.temperature_c:.1f} C")
-    print(f"truth:     {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range {t['range_m']:5.2f} m  azimuth "
-          f"{t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  orientation "
-          f"{t['orientation_deg']:+5.1f} deg")
+    rerun = f"--seed {d.seed}" + (" --scene robot" if args.scene == "robot" else "")
+    print(f"echomark demo ({args.scene} scene, seed {d.seed}; rerun with {rerun}): a {scene.room_m[0]:.1f} x "
+          f"{scene.room_m[1]:.1f} x {scene.room_m[2]:.1f} m room, {len(scene.clutter)} clutter objects, "
+          f"{scene.temperature_c:.1f} C")
+    for i, t in enumerate(d.true_landmarks):
+        print(("truth:    " if i == 0 else "          ") + f" {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range "
+              f"{t['range_m']:5.2f} m  azimuth {t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  "
+              f"orientation {t['orientation_deg']:+5.1f} deg")
     if not d.landmarks:
         print("detected:  nothing")
     for i, lm in enumerate(d.landmarks):
@@ -1108,7 +1111,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "detection, save a figure", cmd_demo)
     dm.add_argument("--seed", type=_number(0, 2**32 - 1, whole=True), help="scene seed (unset: a random one, printed)")
     dm.add_argument("--out", default="echomark-demo.png", help="figure path")
-    dm.add_argument("--model", help="model folder (unset: the bundled models)")
+    dm.add_argument("--scene", choices=["paper", "robot"], default="paper",
+                    help="paper: one dish in front of the sensor at its height (the paper's set-up); robot: 1-4 dishes "
+                         "at any bearing, height and range, as a robot meets them")
+    dm.add_argument("--model", help="a bundle name (robot, the default; paper) or a model folder")
     dm.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
 
     x = command("example", "write an example recording of three point reflectors (.h5, .bin or .npy)", cmd_example)

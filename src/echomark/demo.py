@@ -1,5 +1,9 @@
-"""The demo: simulate a cluttered room with a dish landmark, run the detector, set what it found
+"""The demo: simulate a cluttered room with dish landmarks, run the detector, set what it found
 beside the truth (``echomark demo``).
+
+The ``paper`` scene is the paper's set-up (one dish on a tripod, in front of the sensor at its
+height); a ``robot`` scene is one as a robot meets them (1-4 dishes at any bearing, height and
+range, on tripods, poles and walls, the sensor pitched and rolled).
 
 >>> from echomark.demo import run_demo
 >>> d = run_demo(7, repeats=1)
@@ -17,7 +21,11 @@ import numpy as np
 from .detect import Detector, Landmark
 from .dsp.grids import same_place
 from .frontend import FrontEndResult
-from .simulate.scene import Scene, SceneConfig, random_scene, render
+from .errors import InputError
+from .simulate.scene import ROBOT_SCENE, Scene, SceneConfig, random_scene, render, truth_landmarks
+
+#: the kinds of scene the demo draws
+DEMO_SCENES = ("paper", "robot")
 
 
 @dataclass
@@ -35,28 +43,50 @@ class DemoResult:
     def truth(self) -> dict:
         return self.scene.truth
 
+    @property
+    def true_landmarks(self) -> list[dict]:
+        """Every landmark of the scene (one in a paper scene, 1-4 in a robot scene)."""
+        return truth_landmarks(self.scene.truth)
+
 
 def verdict(found: list[Landmark], truth: dict) -> str:
     """"correct", "found at the right place but called X" or "missed", and how many other
-    detections there were; "at the landmark" is the dataset's labelling rule."""
-    if truth.get("class_index", -1) < 0:
+    detections there were; "at the landmark" is the dataset's labelling rule. With several
+    landmarks: one such word for each, in the truth's order."""
+    landmarks = truth_landmarks(truth)
+    if not landmarks:
         return "no landmark in the scene" + (f", and {len(found)} false detection(s)" if found else ", none detected")
-    hit = [lm for lm in found if same_place(lm, truth)]
-    text = ("correct" if hit and hit[0].class_name == truth["class_name"] else
-            f"found at the right place but called {hit[0].class_name}" if hit else "missed")
-    extra = len(found) - (1 if hit else 0)
+    words, matched = [], set()
+    for t in landmarks:
+        hit = [i for i, lm in enumerate(found) if same_place(lm, t) and i not in matched]
+        right = [i for i in hit if found[i].class_name == t["class_name"]]
+        if right:
+            matched.add(right[0])
+            words.append("correct")
+        elif hit:
+            matched.add(hit[0])
+            words.append(f"found at the right place but called {found[hit[0]].class_name}")
+        else:
+            words.append("missed")
+    text = words[0] if len(words) == 1 else "; ".join(f"{t['class_name']} {w}" for t, w in zip(landmarks, words))
+    extra = len(found) - len(matched)
     if extra:
         text += f", and {extra} other detection(s) elsewhere"
     return text
 
 
-def run_demo(seed: int | None = None, *, detector: Detector | None = None, repeats: int = 5) -> DemoResult:
-    """Draw scene ``seed`` (default: a random seed), render it and detect in it ``repeats`` times
-    (the time reported is the median; the first call, which builds the front end, is not timed)."""
+def run_demo(seed: int | None = None, *, detector: Detector | None = None, repeats: int = 5,
+             scene: str = "paper") -> DemoResult:
+    """Draw scene ``seed`` (default: a random seed) of kind ``scene`` (:data:`DEMO_SCENES`),
+    render it and detect in it ``repeats`` times (the time reported is the median; the first call,
+    which builds the front end, is not timed)."""
+    if scene not in DEMO_SCENES:
+        raise InputError(f"demo scene {scene!r} is not one of {DEMO_SCENES}", "use scene='paper' or 'robot'")
     if seed is None:
         seed = int(np.random.default_rng().integers(1 << 31))
     det = detector or Detector()
-    scene = random_scene(seed, config=SceneConfig())
+    config = SceneConfig(**ROBOT_SCENE) if scene == "robot" else SceneConfig()
+    scene = random_scene(seed, config=config)
     rec = render(scene)
     res, found, _ = det.analyse(rec)
     times = []
@@ -71,9 +101,10 @@ def plot_demo(demo: DemoResult, out, *, unsigned_orientation: bool = True) -> No
     """The energyscape with candidates, detections and the truth, and the first detection's cochleogram."""
     from .plotting import plot_detections
 
-    t, found = demo.truth, demo.landmarks
+    truths, found = demo.true_landmarks, demo.landmarks
     coch = demo.result.cochleogram(range_m=found[0].range_m, azimuth_deg=found[0].azimuth_deg,
                                    elevation_deg=found[0].elevation_deg) if found else None
-    plot_detections(demo.result, found, out, truth=t, cochleogram=coch,
-                    title=f"demo seed {demo.seed}: truth {t['class_name']} at {t['range_m']:.2f} m",
-                    unsigned_orientation=unsigned_orientation)
+    said = (", ".join(f"{t['class_name']} at {t['range_m']:.2f} m" for t in truths) if len(truths) < 3 else
+            f"{len(truths)} dishes ({', '.join(t['class_name'] for t in truths)})") or "no landmark"
+    plot_detections(demo.result, found, out, truth=truths, cochleogram=coch,
+                    title=f"demo seed {demo.seed}: truth {said}", unsigned_orientation=unsigned_orientation)

@@ -14,8 +14,9 @@ is in the evaluation report. Detections below ``min_confidence`` are still retur
 
 Models are folders written by ``echomark train`` (``model.onnx`` + ``config.json``). The
 detector loads either one folder (a ``classify`` or ``multitask`` run) or a bundle folder holding
-``classify/`` and ``orient/`` runs; by default the bundle shipped in the package
-(``echomark/models/bundled``), trained on the ``paper`` simulated dataset.
+``classify/`` and ``orient/`` runs; by default the ``robot`` bundle shipped in the package
+(``echomark/models/bundled_robot``: a 3D front end, trained on the ``robot`` and ``paper3d``
+simulated datasets); ``Detector("paper")`` loads the paper's 2D models.
 """
 
 from __future__ import annotations
@@ -58,13 +59,20 @@ N_HYPOTHESES = 3
 RANGE_SIGMA_M = 0.012
 AZIMUTH_SIGMA_DEG = 0.77
 ELEVATION_SIGMA_2D_DEG = 5.0
+#: The same for a 3D front end (the robot bundle: 5-deg sector, refined, CLEAN), measured on 274
+#: dishes found with the right class (paper scenes 2000-2149 and robot scenes 2000-2099; session
+#: 11): azimuth 0.62 deg rms, elevation 0.89 deg rms (0.82 / 1.02 in the paper's small cluttered
+#: rooms, 0.31 / 0.74 in the robot scenes), range 12.8 mm; none of them falls with SNR.
+AZIMUTH_SIGMA_3D_DEG = 0.62
+ELEVATION_SIGMA_3D_DEG = 0.89
 
 
 def landmark_position(range_m: float, azimuth_deg: float, elevation_deg: float, radius_mm: float, *,
                       elevation_measured: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The dish's rim-plane centre in the sensor frame (x forward, y left, z up; metres) and its
     3 x 3 covariance (m^2), from one echo: the echo range less the bowl offset
-    (:data:`ECHO_DEPTH_PER_RADIUS`), with the measured errors along range, azimuth and elevation.
+    (:data:`ECHO_DEPTH_PER_RADIUS`), with the measured errors along range, azimuth and elevation
+    (``elevation_measured``: a 3D front end's, else the 2D fan's).
 
     >>> p, cov = landmark_position(2.0, 0.0, 0.0, 50.0)
     >>> [round(float(v), 4) for v in p], round(float(np.sqrt(cov[0, 0])), 3)
@@ -75,9 +83,10 @@ def landmark_position(range_m: float, azimuth_deg: float, elevation_deg: float, 
     r = max(float(range_m) - ECHO_DEPTH_PER_RADIUS * radius_mm * 1e-3, 0.0)
     radial = unit_vectors(azimuth_deg, elevation_deg).reshape(3)
     along_az, along_el = (v[0] for v in tangent_basis(radial))
-    sigma_el = AZIMUTH_SIGMA_DEG if elevation_measured else ELEVATION_SIGMA_2D_DEG
+    sigma_az, sigma_el = ((AZIMUTH_SIGMA_3D_DEG, ELEVATION_SIGMA_3D_DEG) if elevation_measured
+                          else (AZIMUTH_SIGMA_DEG, ELEVATION_SIGMA_2D_DEG))
     basis = np.stack([radial, along_az, along_el], axis=1)
-    spread = np.diag([RANGE_SIGMA_M**2, (r * np.deg2rad(AZIMUTH_SIGMA_DEG)) ** 2, (r * np.deg2rad(sigma_el)) ** 2])
+    spread = np.diag([RANGE_SIGMA_M**2, (r * np.deg2rad(sigma_az)) ** 2, (r * np.deg2rad(sigma_el)) ** 2])
     return r * radial, basis @ spread @ basis.T
 
 
@@ -129,7 +138,8 @@ class Detector:
     ----------
     model : path or name, optional
         A run folder (``classify`` or ``multitask``), a bundle folder with ``classify/`` and
-        ``orient/``, or a bundled set by name: ``"paper"`` (the default) or ``"robot"``.
+        ``orient/``, or a bundled set by name: ``"robot"`` (the default: 3D, landmarks anywhere in view)
+        or ``"paper"`` (the paper's 2D set-up: boresight, one height).
     orient_model : path, optional
         A separate orientation run, used with a ``classify`` model.
     min_confidence : float, default 0.5
@@ -489,8 +499,8 @@ def load_models(model=None, orient_model=None, *, threads: int = ONNX_THREADS, p
     """The classifier and orientation models a detector runs: ``(classifier, orienter or None)``.
 
     ``model`` is a run folder (``classify`` or ``multitask``), a bundle folder holding
-    ``classify/`` (and ``orient/``), or a bundled set by name (``"paper"``, the default, or
-    ``"robot"``; :data:`echomark.inference.BUNDLES`). ``orient_model`` is a separate
+    ``classify/`` (and ``orient/``), or a bundled set by name (``"robot"``, the default, or
+    ``"paper"``; :data:`echomark.inference.BUNDLES`). ``orient_model`` is a separate
     orientation run. A multitask run orients with its own head unless ``orient_model`` is given.
     """
     from .inference import BUNDLES

@@ -41,9 +41,12 @@ _POOL_LOCK = threading.Lock()
 #: the model bundles shipped in the package, by name: ``paper`` (trained on the ``paper`` dataset,
 #: the default) and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
 BUNDLES = {"paper": "bundled", "robot": "bundled_robot"}
+#: the bundle a plain ``Detector()`` loads: the robot models (landmarks anywhere in view, 3D);
+#: they meet the paper's test-split figures too (97.5 % / 99.3 % empty / |turn| 7.0 deg, README)
+DEFAULT_BUNDLE = "robot"
 
 
-def bundled_model_dir(name: str = "paper") -> Path:
+def bundled_model_dir(name: str = DEFAULT_BUNDLE) -> Path:
     """A model bundle shipped in the package (``classify/`` + ``orient/``), by name (:data:`BUNDLES`)."""
     if name not in BUNDLES:
         raise InputError(f"no bundled models named {name!r}", f"use one of {', '.join(BUNDLES)}, or a folder")

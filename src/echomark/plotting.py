@@ -69,10 +69,11 @@ def plot_cochleogram(coch, out, *, title: str = "", centre_frequencies_hz=None, 
     plt.close(fig)
 
 
-def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochleogram=None,
+def plot_detections(result, landmarks, out, *, truth: dict | list | None = None, cochleogram=None,
                     dynamic_range_db: float = 40.0, title: str = "", unsigned_orientation: bool = False) -> None:
-    """Energyscape (2D grid: range vs azimuth) with the echo candidates, the detected landmarks
-    and, if given, the true landmark; beside it the cochleogram of the first detection."""
+    """Energyscape (2D grid: range vs azimuth; 3D: each direction's strongest echo) with the echo
+    candidates, the detected landmarks and, if given, the true landmark (a dict) or landmarks (a
+    list of dicts); beside it the cochleogram of the first detection."""
     plt = _plt()
     img = result.smoothed
     peak = float(img.max()) if img.size else 0.0
@@ -102,11 +103,15 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
         ax.plot(x, y, "o", mfc="none", mec=colour, ms=14, mew=2)
         orient = "" if lm.orientation_deg is None else (f", |turn| {lm.orientation_deg:.0f} deg" if unsigned_orientation
                                                         else f", {lm.orientation_deg:+.0f} deg")
+        # the 2D fan stacks the labels (detections there share an azimuth); in 3D they sit apart
         ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%{orient}", (x, y), color=colour,
-                    xytext=(10, 10 + 14 * k), textcoords="offset points", fontsize=9)
-    has_truth = bool(truth and truth.get("class_index", -1) >= 0)
-    if has_truth:
-        ax.plot(*pos(truth), "wx", ms=10, mew=2)
+                    xytext=(10, 10 + 14 * k) if d.kind == "2d" else (9, 5), textcoords="offset points", fontsize=9)
+    truths = [t for t in (truth if isinstance(truth, list) else [truth] if truth else [])
+              if t.get("class_index", -1) >= 0]
+    has_truth = bool(truths)
+    for t in truths:  # a white cross edged in black: seen on light and dark pixels alike
+        ax.plot(*pos(t), "kx", ms=11, mew=4)
+        ax.plot(*pos(t), "wx", ms=10, mew=2)
     # the legend explains every mark, whether or not this figure has one of each kind
     from matplotlib.lines import Line2D
 
@@ -115,8 +120,11 @@ def plot_detections(result, landmarks, out, *, truth: dict | None = None, cochle
             Line2D([], [], ls="none", marker="o", mfc="none", mec="yellow", ms=10, mew=2, label="low confidence")]
     if has_truth:
         keys.append(Line2D([], [], ls="none", marker="x", color="w", mec="k", ms=9, mew=2,
-                           label=f"truth {truth.get('class_name', '')}"))
-    ax.legend(handles=keys, loc="upper right", fontsize=8, facecolor="0.85")
+                           label="truth " + " ".join(t.get("class_name", "") for t in truths)))
+    if d.kind == "2d":
+        ax.legend(handles=keys, loc="upper right", fontsize=8, facecolor="0.85")
+    else:  # below the axes: a 3D view has marks everywhere
+        ax.legend(handles=keys, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize=8, facecolor="0.85")
     fig.colorbar(m, ax=ax, label="dB re max")
     ax.set_title(title or f"energyscape: {len(result.echoes)} candidates, {len(landmarks)} landmarks")
     if cochleogram is not None:
