@@ -488,3 +488,61 @@ def test_a_warehouse_aisle_has_shelves_behind_the_dishes_on_both_sides():
         aisle_shelves(robot_path("figure8", length_m=40.0), world)
     with pytest.raises(InputError, match="layout"):
         building_scene(truth, world, seed=1, layout="maze")
+
+
+def test_a_building_with_rooms_has_doorways_where_the_path_passes():
+    """The figure-eight's hall cut into rooms: every partition has a doorway at each place the
+    path crosses it (and nowhere else), the sensor's room is the scene's room, and a dish in
+    another room is heard only when the line to it passes a doorway."""
+    from echomark.localize import place_landmarks
+    from echomark.localize.rendered import DOOR_WIDTH_M, building_scene, scene_at, visible_through_doors
+
+    truth = robot_path("figure8", length_m=89.0)
+    world = place_landmarks(truth, 10, seed=0)
+    building = building_scene(truth, world, seed=0, layout="rooms", n_rooms=3)
+    walls, axis = building.truth["partitions"], building.truth["partition_axis"]
+    assert axis == 0 and len(walls) == 2
+    path = truth.xy + np.asarray(building.truth["shift_m"])
+    for w in walls:
+        side = np.sign(path[:, 0] - w["at_m"])
+        crossings = path[np.flatnonzero(side[:-1] != side[1:]), 1]
+        assert len(crossings) == len(w["doors"]) == 2  # a figure-eight's lobe: in and out
+        for c, (lo, hi) in zip(sorted(crossings), w["doors"]):
+            assert lo < c < hi and hi - lo == pytest.approx(DOOR_WIDTH_M)
+        assert np.min(np.abs(world.positions_m[:, 0] + building.truth["shift_m"][0] - w["at_m"])) >= 0.6
+    # straight through a doorway, through the wall beside it, over the doorway's lintel
+    at, (lo, hi) = walls[0]["at_m"], walls[0]["doors"][0]
+    mid = (lo + hi) / 2
+    assert visible_through_doors((at - 2, mid, 0.5), (at + 2, mid, 0.5), walls, axis=0)
+    assert not visible_through_doors((at - 2, mid, 0.5), (at + 2, mid + 3, 0.5), walls, axis=0)
+    assert not visible_through_doors((at - 1, mid, 0.5), (at + 1, mid, 4.0), walls, axis=0)
+    seen_counts = []
+    for i in range(0, len(truth), 60):
+        scene = scene_at(building, (truth.x[i], truth.y[i], truth.yaw[i]), sensor_height_m=0.5, seed=i)
+        sensor = np.asarray(scene.sensor_position_m)
+        edges = [0.0, walls[0]["at_m"], walls[1]["at_m"], building.room_m[0]]
+        k = int(np.searchsorted(edges, path[i, 0]) - 1)
+        assert scene.room_m[0] == pytest.approx(edges[k + 1] - edges[k]) and 0 < sensor[0] < scene.room_m[0]
+        assert scene.room_m[1:] == building.room_m[1:]
+        seen = scene.landmarks
+        seen_counts.append(len(seen))
+        # each dish kept is visible from the sensor through the doorways (world coordinates again)
+        back = np.array([edges[k], 0.0, 0.0])
+        for lm, _ in seen:
+            assert visible_through_doors(sensor + back, np.asarray(lm["position_m"]) + back, walls, axis=0)
+    assert min(seen_counts) < 10 and max(seen_counts) <= 10 and min(seen_counts) >= 1
+
+
+def test_a_rendered_drive_through_rooms_localises(capsys):
+    """`localize --demo --building rooms` on a short corridor through two rooms (24 m there and
+    back, 2 measurements a second: 97, 4 dishes): the dishes heard through the doorway and in the
+    robot's own room associate, none wrongly."""
+    import json
+
+    from echomark.cli import main
+
+    assert main(["localize", "--demo", "--path", "corridor", "--building", "rooms", "--length-m", "24", "--rate-hz", "2",
+                 "--landmarks", "4", "--backend", "ekf", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["building"] == "rooms" and s["measurements"] == 97
+    assert s["associations"] >= 35 and s["wrong_associations"] == 0 and s["ate_m"] < 0.1 * s["odometry_ate_m"]  # 49; 0.020 vs 1.40 m

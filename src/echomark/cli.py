@@ -1087,9 +1087,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="--save-drive's measurements: .h5 files, or one MCAP log of raw PDM frames")
     lz.add_argument("--out", help="write the estimated trajectory as CSV (timestamp_s,x_m,y_m,yaw_rad)")
     lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default="figure8", help="the path driven")
-    lz.add_argument("--building", choices=["hall", "aisle"], default="hall",
-                    help="with --demo: a hall around the path, or a warehouse aisle (shelf rows behind the dishes; "
-                         "a straight path: --path corridor)")
+    lz.add_argument("--building", choices=["hall", "aisle", "rooms"], default="hall",
+                    help="with --demo: a hall around the path; a warehouse aisle (shelf rows behind the dishes; "
+                         "a straight path: --path corridor); or rooms (the hall cut by partitions with doorways "
+                         "where the path passes: what is in another room is heard only through a doorway)")
     lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=89.0, help="path length")
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")
     lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=7.1, help="measurements per second")

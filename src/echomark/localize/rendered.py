@@ -5,8 +5,14 @@ image sources), the mapped dishes on poles, and clutter (table legs, boxes, smal
 kept away from the path. In the ``aisle`` layout (a warehouse aisle, for a straight path such as
 the corridor) rows of shelves stand behind the dishes on both sides: their faces are walls
 (:meth:`~echomark.simulate.scene.Scene` clutter kind ``wall``, reflecting by the image method),
-in sections with cross aisles between them, and each section's uprights are legs. At every pose the sensor, ``sensor_height_m`` up and facing the robot's
-heading, makes one measurement; the detector's landmarks become the back end's detections.
+in sections with cross aisles between them, and each section's uprights are legs. In the
+``rooms`` layout partitions across the hall's long axis divide it into rooms joined by doorways
+where the path passes (:func:`room_partitions`); from each pose the room the robot is in is the
+scene's room (its walls, floor and ceiling reflect as image sources: a doorway is a small part of
+a wall, left out of the reflection), and what stands in the other rooms is heard only through the
+doorways (:func:`visible_through_doors`). At every pose the sensor, ``sensor_height_m`` up and
+facing the robot's heading, makes one measurement; the detector's landmarks become the back end's
+detections.
 """
 
 from __future__ import annotations
@@ -24,7 +30,71 @@ from .measurements import Detection, detections_from_landmarks
 from .paths import DEMO_SENSOR_HEIGHT_M, Trajectory
 
 
-LAYOUTS = ("hall", "aisle")
+LAYOUTS = ("hall", "aisle", "rooms")
+#: a doorway's width and height (m)
+DOOR_WIDTH_M = 1.2
+DOOR_HEIGHT_M = 2.1
+
+
+def room_partitions(path_xy: np.ndarray, dishes_xy: np.ndarray, *, length_m: float, width_m: float, axis: int,
+                    n_rooms: int, door_width_m: float = DOOR_WIDTH_M, keep_clear_m: float = 0.6) -> list[dict]:
+    """Partitions across ``axis`` (0: x, 1: y) of a hall ``length_m`` long along it and
+    ``width_m`` across, splitting it into ``n_rooms`` rooms of about equal length, each moved
+    (by at most a fifth of a room) to keep ``keep_clear_m`` from every dish; a doorway
+    ``door_width_m`` wide is cut wherever the path crosses a partition (doorways that would
+    overlap become one). Coordinates are the scene's (the hall from 0). Returns
+    ``[{"at_m": position along axis, "doors": [(lo, hi), ...] across it}, ...]`` in order.
+
+    >>> path = np.stack([np.linspace(1, 29, 50), np.full(50, 5.0)], 1)
+    >>> [(round(p["at_m"], 1), p["doors"]) for p in room_partitions(path, np.zeros((0, 2)), length_m=30, width_m=10,
+    ...                                                              axis=0, n_rooms=3)]
+    [(10.0, [(4.4, 5.6)]), (20.0, [(4.4, 5.6)])]
+    """
+    if isinstance(n_rooms, bool) or not isinstance(n_rooms, (int, np.integer)) or not 1 <= n_rooms <= 20:
+        raise InputError(f"n_rooms must be a whole number within 1..20, got {n_rooms!r}", "e.g. 3")
+    across = 1 - axis
+    out = []
+    room = length_m / n_rooms
+    for k in range(1, n_rooms):
+        at = k * room
+        options = at + np.linspace(-room / 5, room / 5, 41)
+        clear = [o for o in options if not len(dishes_xy) or np.min(np.abs(dishes_xy[:, axis] - o)) >= keep_clear_m]
+        if not clear:
+            raise InputError(f"no place for partition {k} clear of the dishes", "use fewer rooms")
+        at = float(min(clear, key=lambda o: abs(o - at)))
+        a, b = path_xy[:-1], path_xy[1:]
+        crossing = (a[:, axis] - at) * (b[:, axis] - at) <= 0
+        doors = []
+        for p0, p1 in zip(a[crossing], b[crossing]):
+            d = p1[axis] - p0[axis]
+            t = 0.5 if d == 0 else (at - p0[axis]) / d
+            c = float(p0[across] + t * (p1[across] - p0[across]))
+            doors.append((max(c - door_width_m / 2, 0.0), min(c + door_width_m / 2, width_m)))
+        merged = []
+        for lo, hi in sorted(doors):
+            if merged and lo <= merged[-1][1]:
+                merged[-1] = (merged[-1][0], max(hi, merged[-1][1]))
+            else:
+                merged.append((lo, hi))
+        out.append(dict(at_m=at, doors=[(round(lo, 3), round(hi, 3)) for lo, hi in merged]))
+    return out
+
+
+def visible_through_doors(sensor_m, point_m, partitions: list[dict], *, axis: int,
+                          door_height_m: float = DOOR_HEIGHT_M) -> bool:
+    """Whether the straight line from the sensor to a point passes every partition between them
+    through a doorway (the partitions floor to ceiling, a doorway ``door_height_m`` high)."""
+    s, p = np.asarray(sensor_m, float), np.asarray(point_m, float)
+    across = 1 - axis
+    for wall in partitions:
+        at = wall["at_m"]
+        if (s[axis] - at) * (p[axis] - at) >= 0:
+            continue  # both on one side
+        t = (at - s[axis]) / (p[axis] - s[axis])
+        c, z = s[across] + t * (p[across] - s[across]), s[2] + t * (p[2] - s[2])
+        if not (z <= door_height_m and any(lo <= c <= hi for lo, hi in wall["doors"])):
+            return False
+    return True
 
 
 def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.5, section_m: float = 5.0,
@@ -62,10 +132,12 @@ def aisle_shelves(truth: Trajectory, world: LandmarkMap, *, behind_m: float = 0.
 
 def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m: float = 3.0,
                    height_m: float = 3.5, n_legs: int = 20, n_boxes: int = 8, n_points: int = 80,
-                   clear_m: float = 0.8, layout: str = "hall") -> Scene:
+                   clear_m: float = 0.8, layout: str = "hall", n_rooms: int | None = None) -> Scene:
     """A hall around the path with the mapped dishes on poles and clutter at least ``clear_m``
-    from the path (``layout="aisle"``: with shelf rows, :func:`aisle_shelves`). The returned
-    scene's sensor pose is the path's start; :func:`scene_at` moves it."""
+    from the path (``layout="aisle"``: with shelf rows, :func:`aisle_shelves`; ``"rooms"``: cut
+    into ``n_rooms`` rooms, default one per 12 m of the hall's length, by partitions with
+    doorways, :func:`room_partitions`). The returned scene's sensor pose is the path's start;
+    :func:`scene_at` moves it."""
     if layout not in LAYOUTS:
         raise InputError(f"unknown building layout {layout!r}", f"use one of {', '.join(LAYOUTS)}")
     rng = np.random.default_rng(seed)
@@ -116,28 +188,84 @@ def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m
                                 exponent=float(rng.uniform(0.0, 2.0)), phase=float(rng.uniform(0, 2 * np.pi))))
     if layout == "aisle":
         clutter.extend(aisle_shelves(truth, world, shift_m=shift))
+    partitions, axis = [], int(room[1] > room[0])
+    if layout == "rooms":
+        n = max(2, int(round(room[axis] / 12.0))) if n_rooms is None else n_rooms
+        partitions = room_partitions(path, world.positions_m[:, :2] + shift, length_m=room[axis],
+                                     width_m=room[1 - axis], axis=axis, n_rooms=n)
+        # clutter stays clear of the partitions (a box through a wall would be heard from both rooms)
+        clutter = [c for c in clutter if c["kind"] == "wall" or
+                   min(abs(c["position_m"][axis] - w["at_m"]) for w in partitions) > 0.4]
     first, more = landmarks[0], landmarks[1:]
     scene = Scene(seed=seed, room_m=room, wall_reflection=0.8, sensor_position_m=(float(path[0, 0]), float(path[0, 1]), 0.5),
                   sensor_yaw_deg=float(np.rad2deg(truth.yaw[0])), sensor_pitch_deg=0.0, temperature_c=20.0,
                   humidity_pct=50.0, source_level_db=105.0, landmark={k: v for k, v in first.items() if k != "mount"},
                   mount=first["mount"], clutter=clutter, more_landmarks=more, floor_multipath=True)
-    scene.truth = {"shift_m": shift.tolist()}
+    scene.truth = {"shift_m": shift.tolist(), "partitions": partitions, "partition_axis": axis}
     return scene
 
 
 def scene_at(building: Scene, pose, *, sensor_height_m: float, seed: int) -> Scene:
-    """The building seen from one pose (world frame x, y, yaw in radians)."""
+    """The building seen from one pose (world frame x, y, yaw in radians). In a building with
+    rooms: the room the sensor is in as the scene's room, and of the other rooms only what the
+    sensor sees through the doorways (dishes with their mounts, clutter)."""
     shift = building.truth["shift_m"]
-    s = dataclasses.replace(building, seed=int(seed), sensor_position_m=(float(pose[0] + shift[0]), float(pose[1] + shift[1]),
-                                                                         float(sensor_height_m)),
-                            sensor_yaw_deg=float(np.rad2deg(pose[2])))
+    sensor = (float(pose[0] + shift[0]), float(pose[1] + shift[1]), float(sensor_height_m))
+    s = dataclasses.replace(building, seed=int(seed), sensor_position_m=sensor, sensor_yaw_deg=float(np.rad2deg(pose[2])))
+    partitions = building.truth.get("partitions") or []
+    if partitions:
+        s = _room_view(s, partitions, int(building.truth["partition_axis"]))
     s.truth = scene_truth(s)
     return s
 
 
+def _room_view(s: Scene, partitions: list[dict], axis: int) -> Scene:
+    """:func:`scene_at`'s scene in a building with rooms: the sensor's room, moved to start at the
+    origin, and what is visible from the sensor through the doorways."""
+    sensor = np.asarray(s.sensor_position_m, float)
+    edges = [0.0] + [w["at_m"] for w in partitions] + [float(s.room_m[axis])]
+    k = int(np.searchsorted(edges, sensor[axis]) - 1)
+    k = min(max(k, 0), len(edges) - 2)
+    lo, hi = edges[k], edges[k + 1]
+    move = np.zeros(3)
+    move[axis] = -lo
+
+    def seen(p) -> bool:
+        return visible_through_doors(sensor, p, partitions, axis=axis)
+
+    def moved(p):
+        return (np.asarray(p, float) + move[:len(p)]).tolist()
+
+    def moved_mount(m: dict) -> dict:
+        m = dict(m)
+        for key in ("top_m", "head_m"):
+            if key in m:
+                m[key] = moved(m[key])
+        return m
+
+    landmarks = [(dict(lm), m) for lm, m in s.landmarks if seen(lm["position_m"])]
+    for lm, m in landmarks:
+        lm["position_m"] = moved(lm["position_m"])
+        lm.pop("mount", None)
+    clutter = []
+    for c in s.clutter:
+        if c["kind"] == "wall":  # shelf faces are the aisle's; a building with rooms has none
+            clutter.append(c)
+            continue
+        if seen(c["position_m"]):
+            clutter.append({**c, "position_m": moved(c["position_m"])})
+    room = list(s.room_m)
+    room[axis] = hi - lo
+    first = landmarks[0] if landmarks else (None, dict(kind="wall", plane=0))
+    more = [{**lm, "mount": moved_mount(m)} for lm, m in landmarks[1:]]
+    return dataclasses.replace(s, room_m=tuple(room), sensor_position_m=tuple(moved(sensor)), landmark=first[0],
+                               mount=moved_mount(first[1]), clutter=clutter, more_landmarks=more)
+
+
 def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int,
                         sensor_height_m: float = DEMO_SENSOR_HEIGHT_M, layout: str = "hall",
-                        progress: bool = True, on_recording=None) -> tuple[list[list[Detection]], float]:
+                        progress: bool = True, on_recording=None, n_rooms: int | None = None
+                        ) -> tuple[list[list[Detection]], float]:
     """Detections per pose from rendered measurements, and the detector's median ms per measurement.
 
     ``on_recording(i, recording)``, if given, receives each rendered measurement (e.g. to save
@@ -146,7 +274,7 @@ def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed
 
     from ..simulate.scene import render
 
-    building = building_scene(truth, world, seed=seed, layout=layout)
+    building = building_scene(truth, world, seed=seed, layout=layout, n_rooms=n_rooms)
     out, times = [], []
     bar = None
     if progress:
