@@ -4,7 +4,7 @@ landmarks the front end never proposed as an echo candidate ("not proposed": mis
 classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
-                                    [--sensor-height] [--by-class]
+                                    [--sensor-height] [--by-class] [--operating-points]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
@@ -17,6 +17,10 @@ of them per condition, the sensor anywhere in the same rooms). Detections flagge
 ghosts are dropped by the detector, as a robot gets them. ``--plot`` draws "found" against the
 landmarks' bearing, elevation and range; ``--by-class`` prints, per true class, where the misses
 were lost (not proposed, called empty, or called a dish and dropped as a ghost).
+``--operating-points`` prints found and false detections against the confidence a robot would
+demand (``Detector(min_confidence=...)``; the table above counts every detection, low-confidence
+ones too): a found landmark counts at a threshold when its detection's confidence reaches it, a
+false detection likewise.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ def _tell_height(det: Detector, scene) -> None:
 
 def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, tell_height: bool = False) -> dict:
     found = wrong = missed = false = false_empty = 0
-    per_landmark = []
+    per_landmark, false_confidences, false_empty_confidences = [], [], []
     for seed in seeds:
         scene = random_scene(int(seed), config=config)
         if tell_height:  # a robot knows how high its sensor sits: the floor ghosts' geometry then fits
@@ -100,20 +104,44 @@ def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, 
                                      elevation_deg=t["elevation_deg"], **errors))
         # a second detection of a landmark already found is a duplicate, not a new landmark: it
         # is counted false only when it is near no landmark
-        false += sum(1 for i, lm in enumerate(detections)
-                     if i not in used and not any(same_place(lm, t) for t in truths))
+        stray = [lm.confidence for i, lm in enumerate(detections)
+                 if i not in used and not any(same_place(lm, t) for t in truths)]
+        false += len(stray)
+        false_confidences.extend(stray)
     for seed in empty_seeds:
         scene = random_scene(int(seed), empty=True, config=config)
         if tell_height:
             _tell_height(det, scene)
-        false_empty += len(det.detect(render(scene)))
+        stray = [lm.confidence for lm in det.detect(render(scene))]
+        false_empty += len(stray)
+        false_empty_confidences.extend(stray)
     n = max(len(per_landmark), 1)
     unproposed = sum(1 for p in per_landmark if not p["proposed"])
     return dict(scenes=len(seeds), landmarks=len(per_landmark), found=found / n, wrong_class=wrong / n,
                 missed=missed / n, not_proposed=unproposed / n, false_per_measurement=false / max(len(seeds), 1),
                 errors=error_summary(per_landmark), by_class=by_class(per_landmark),
                 empty_scenes=len(empty_seeds), false_per_empty_measurement=false_empty / max(len(empty_seeds), 1),
-                per_landmark=per_landmark)
+                operating_points=operating_points(per_landmark, false_confidences, false_empty_confidences,
+                                                  len(seeds), len(empty_seeds)),
+                per_landmark=per_landmark, false_confidences=false_confidences,
+                false_empty_confidences=false_empty_confidences)
+
+
+#: the confidences ``--operating-points`` reports (0: every detection, as the main table)
+THRESHOLDS = (0.0, 0.5, 0.7, 0.9, 0.95, 0.99)
+
+
+def operating_points(per_landmark: list, false_conf: list, false_empty_conf: list, n_scenes: int, n_empty: int) -> list:
+    """Found (right class) and false detections per measurement if only detections of at least
+    each of :data:`THRESHOLDS` confidence were kept."""
+    n = max(len(per_landmark), 1)
+    out = []
+    for th in THRESHOLDS:
+        out.append(dict(min_confidence=th,
+                        found=sum(p["outcome"] == "found" and p["confidence"] >= th for p in per_landmark) / n,
+                        false_per_measurement=sum(c >= th for c in false_conf) / max(n_scenes, 1),
+                        false_per_empty_measurement=sum(c >= th for c in false_empty_conf) / max(n_empty, 1)))
+    return out
 
 
 def by_class(per_landmark: list) -> dict:
@@ -191,6 +219,8 @@ def main(argv=None) -> int:
                     help="tell the detector each scene's sensor height (a robot knows it): floor ghosts by geometry")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
     ap.add_argument("--by-class", action="store_true", help="also print where each true class's misses are")
+    ap.add_argument("--operating-points", action="store_true",
+                    help="also print found / false against the confidence demanded of a detection")
     ap.add_argument("--plot", default=None, help="draw found vs bearing, elevation and range to this PNG")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "conditions.json"))
     args = ap.parse_args(argv)
@@ -236,6 +266,13 @@ def main(argv=None) -> int:
                 cells.append(f"{'-':>20}" if not b else "{:>20}".format("/".join(
                     f"{100 * b[k] / b['n']:.0f}" for k in ("found", "wrong", "called_empty", "dropped", "not_proposed"))))
             print(f"{name[:21]:<22}" + "".join(cells))
+    if args.operating_points:
+        print("\nfound % / false per landmark measurement / false per empty measurement, keeping detections of at least "
+              "this confidence")
+        print(f"{'condition':<22}" + "".join(f"{th:>17g}" for th in THRESHOLDS))
+        for name, r in rows.items():
+            print(f"{name[:21]:<22}" + "".join(f"{100 * o['found']:>7.0f}/{o['false_per_measurement']:.2f}/"
+                                                f"{o['false_per_empty_measurement']:.2f}" for o in r["operating_points"]))
     if args.plot:
         plot_found(rows, args.plot)
     write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled",

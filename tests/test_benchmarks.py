@@ -24,8 +24,9 @@ def _script(name):
 
 def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     out = tmp_path / "c.json"
-    assert _script("conditions").main(["--scenes", "1", "--by-class", "--out", str(out)]) == 0
-    assert "per true class" in capsys.readouterr().out
+    assert _script("conditions").main(["--scenes", "1", "--by-class", "--operating-points", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "per true class" in printed and "keeping detections of at least" in printed
     res = json.loads(out.read_text())
     assert set(res["conditions"]) == set(_script("conditions").CONDITIONS)
     for row in res["conditions"].values():
@@ -44,6 +45,13 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
             err = np.array([p["range_error_m"] for p in found])
             assert row["errors"]["range_error_m"]["rms"] == pytest.approx(np.sqrt(np.mean(err**2)))
             assert all(abs(p["range_error_m"]) < 0.10 and abs(p["azimuth_error_deg"]) < 5 for p in found)
+        # demanding no confidence is the table itself; demanding more keeps fewer of each
+        points = row["operating_points"]
+        assert points[0]["min_confidence"] == 0 and points[0]["found"] == row["found"]
+        assert points[0]["false_per_measurement"] == row["false_per_measurement"] == len(row["false_confidences"])
+        for a, b in zip(points, points[1:]):
+            assert b["found"] <= a["found"] and b["false_per_measurement"] <= a["false_per_measurement"]
+        assert points[-1]["found"] == sum(p["outcome"] == "found" and p["confidence"] >= 0.99 for p in found) / row["landmarks"]
 
 
 def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
