@@ -546,3 +546,20 @@ def test_a_rendered_drive_through_rooms_localises(capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["building"] == "rooms" and s["measurements"] == 97
     assert s["associations"] >= 35 and s["wrong_associations"] == 0 and s["ate_m"] < 0.1 * s["odometry_ate_m"]  # 49; 0.020 vs 1.40 m
+
+
+def test_a_building_s_partitions_are_drawn_with_their_doorways_open():
+    from echomark.localize import place_landmarks
+    from echomark.localize.rendered import building_scene, partition_segments
+
+    truth = robot_path("corridor", length_m=40.0)
+    world = place_landmarks(truth, 4, seed=0)
+    building = building_scene(truth, world, seed=0, layout="rooms", n_rooms=2)
+    (wall,) = building.truth["partitions"]
+    segments = partition_segments(building)
+    assert len(segments) == 2  # one doorway on the path: the wall on either side of it
+    (a0, a1), (b0, b1) = segments
+    x = wall["at_m"] - building.truth["shift_m"][0]
+    assert a0[0] == a1[0] == b0[0] == b1[0] == pytest.approx(x)
+    gap = b0[1] - a1[1]
+    assert gap == pytest.approx(1.2) and a1[1] < truth.y[0] < b0[1]  # the path passes through it

@@ -760,6 +760,7 @@ def cmd_localize(args) -> int:
                            robot_path, run_localization, write_trajectory_csv)
 
     plot = _png_path(args.plot) if args.plot else None
+    walls = ()  # a building's partitions, for the floor plan
     if args.demo == bool(args.recordings):
         raise InputError("give either --demo or --recordings (with --map and --odometry)",
                          "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
@@ -809,10 +810,14 @@ def cmd_localize(args) -> int:
                  backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
         t_out = DRIVE_EPOCH_S + truth.t_s
+        if args.building == "rooms" and args.measurements == "rendered":
+            from .localize.rendered import building_scene, partition_segments
+
+            walls = partition_segments(building_scene(truth, world, seed=args.seed, layout="rooms"))
     if args.out:
         write_trajectory_csv(args.out, t_out, r.estimate)
     if plot is not None:
-        plot_localization(r, plot)
+        plot_localization(r, plot, walls=walls)
     _print_localization(s, args, plot, detector_ms)
     return 0
 

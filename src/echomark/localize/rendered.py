@@ -80,6 +80,25 @@ def room_partitions(path_xy: np.ndarray, dishes_xy: np.ndarray, *, length_m: flo
     return out
 
 
+def partition_segments(building: Scene) -> list:
+    """A building's partitions as wall segments in the map frame, ``[((x0, y0), (x1, y1)), ...]``,
+    the doorways left open (for a floor plan)."""
+    shift, axis = np.asarray(building.truth["shift_m"], float), int(building.truth.get("partition_axis", 0))
+    out = []
+    for wall in building.truth.get("partitions") or []:
+        edges = [0.0]
+        for lo, hi in wall["doors"]:
+            edges += [lo, hi]
+        edges.append(float(building.room_m[1 - axis]))
+        for lo, hi in zip(edges[::2], edges[1::2]):
+            if hi > lo:
+                a, b = np.zeros(2), np.zeros(2)
+                a[axis] = b[axis] = wall["at_m"]
+                a[1 - axis], b[1 - axis] = lo, hi
+                out.append((tuple((a - shift).tolist()), tuple((b - shift).tolist())))
+    return out
+
+
 def visible_through_doors(sensor_m, point_m, partitions: list[dict], *, axis: int,
                           door_height_m: float = DOOR_HEIGHT_M) -> bool:
     """Whether the straight line from the sensor to a point passes every partition between them

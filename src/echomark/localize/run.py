@@ -155,8 +155,10 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
 
 
-def plot_localization(result: LocalizationResult, path) -> None:
-    """Floor plan: landmarks, the true path, odometry and the estimate."""
+def plot_localization(result: LocalizationResult, path, *, walls=()) -> None:
+    """Floor plan: landmarks, the true path, odometry and the estimate; ``walls``: segments
+    ``((x0, y0), (x1, y1))`` in the map frame to draw (a building's partitions, see
+    :func:`~echomark.localize.rendered.partition_segments`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -168,6 +170,8 @@ def plot_localization(result: LocalizationResult, path) -> None:
     def ate_label(key, fmt):
         return "" if s.get(key) is None else f" (ATE {s[key]:{fmt}} m)"
 
+    for k, (a, b) in enumerate(walls):
+        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="0.45", lw=3, label="partitions" if k == 0 else None)
     if t is not None:
         ax.plot(t.x, t.y, "k-", lw=1.5, label="truth")
     ax.plot(o.x, o.y, "-", color="tab:orange", lw=1, label="odometry" + ate_label("odometry_ate_m", ".2f"))
