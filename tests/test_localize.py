@@ -563,3 +563,22 @@ def test_a_building_s_partitions_are_drawn_with_their_doorways_open():
     assert a0[0] == a1[0] == b0[0] == b1[0] == pytest.approx(x)
     gap = b0[1] - a1[1]
     assert gap == pytest.approx(1.2) and a1[1] < truth.y[0] < b0[1]  # the path passes through it
+
+
+def test_dishes_at_other_heights_keep_their_places_and_classes(tmp_path, capsys):
+    from echomark.cli import main
+    from echomark.localize import place_landmarks
+
+    truth = robot_path("figure8", length_m=40.0)
+    level = place_landmarks(truth, 6, seed=3)
+    spread = place_landmarks(truth, 6, seed=3, height_m=(0.3, 2.0))
+    assert level.class_names == spread.class_names
+    assert np.allclose(level.positions_m[:, :2], spread.positions_m[:, :2]) and np.all(level.positions_m[:, 2] == 0.8)
+    z = spread.positions_m[:, 2]
+    assert np.all((z >= 0.3) & (z <= 2.0)) and np.ptp(z) > 0.5
+    with pytest.raises(InputError, match="heights"):
+        place_landmarks(truth, 6, seed=3, height_m=(2.0, 0.3))
+    level.to_json(tmp_path / "map.json")
+    assert main(["localize", "--demo", "--measurements", "simulated", "--map", str(tmp_path / "map.json"),
+                 "--landmark-height-m", "0.3:2.0"]) == 2
+    assert "a --map gives their heights itself" in capsys.readouterr().err

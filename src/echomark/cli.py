@@ -44,6 +44,18 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _height_range(text: str):
+    """``--landmark-height-m``: one height (m) or ``LOW:HIGH``."""
+    parts = text.split(":")
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a height in metres or LOW:HIGH (e.g. 0.8 or 0.3:2.0)") from None
+    if len(values) > 2 or not all(np.isfinite(v) and 0.05 <= v <= 20 for v in values) or values != sorted(values):
+        raise argparse.ArgumentTypeError(f"{text!r}: give one height or LOW:HIGH within 0.05..20 m, LOW <= HIGH")
+    return values[0] if len(values) == 1 else tuple(values)
+
+
 def _number(lo: float, hi: float, *, whole: bool = False, what: str = "a number"):
     """An argparse type: a finite number (a whole one if ``whole``) within [lo, hi]."""
     def parse(text: str):
@@ -784,7 +796,11 @@ def cmd_localize(args) -> int:
         t_out = r.t_s
     else:
         truth = robot_path(args.path, length_m=args.length_m, speed_m_s=args.speed_m_s, rate_hz=args.rate_hz)
-        world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(truth, args.landmarks, seed=args.seed)
+        if args.map and args.landmark_height_m is not None:
+            raise InputError("--landmark-height-m places the demo's dishes; a --map gives their heights itself",
+                             "drop one of them")
+        world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(
+            truth, args.landmarks, seed=args.seed, height_m=0.8 if args.landmark_height_m is None else args.landmark_height_m)
         detections, detector_ms, sensor_height_m = None, 0.0, args.sensor_height_m
         if args.save_drive and args.measurements != "rendered":
             raise InputError("--save-drive saves rendered measurements", "drop --measurements simulated")
@@ -1100,6 +1116,9 @@ def build_parser() -> argparse.ArgumentParser:
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")
     lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=7.1, help="measurements per second")
     lz.add_argument("--landmarks", type=_number(1, 200, whole=True), default=10, help="dishes placed along the path")
+    lz.add_argument("--landmark-height-m", type=_height_range, default=None,
+                    help="the placed dishes' centre height: one value (default 0.8, the sensor 0.5 m up) or LOW:HIGH "
+                         "to draw each dish's, e.g. 0.3:2.0")
     lz.add_argument("--map", help="a map JSON instead of the placed dishes (see docs/localize.md)")
     lz.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=0, help="path, map, odometry and noise seed")
     lz.add_argument("--backend", choices=["gtsam", "ekf"], default="gtsam", help="factor graph (needs gtsam) or EKF")

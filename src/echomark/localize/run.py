@@ -23,10 +23,19 @@ from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 BACKENDS = ("gtsam", "ekf")
 
 
-def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1.5, height_m: float = 0.8) -> LandmarkMap:
+def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1.5, height_m=0.8) -> LandmarkMap:
     """``n`` dishes beside the path, evenly along it, ``offset_m`` to alternate sides, each facing
     the point of the path 3 m before it (so the robot sees it on the way in); classes assigned so that dishes near each other differ in radius by as much as the ten
-    classes allow (neighbouring radii are what the classifier confuses)."""
+    classes allow (neighbouring radii are what the classifier confuses). ``height_m``: every
+    dish's centre height, or ``(low, high)`` to draw each one's uniformly (from a stream of its
+    own: the dishes' places and classes stay those of the same seed at one height)."""
+    if isinstance(height_m, (tuple, list)):
+        lo, hi = (float(v) for v in height_m)
+        if not 0.05 <= lo <= hi <= 20:
+            raise InputError(f"landmark heights {height_m!r} are not a range within 0.05..20 m", "e.g. (0.3, 2.0)")
+        heights = np.random.default_rng([int(seed), 0x4E16]).uniform(lo, hi, n)
+    else:
+        heights = np.full(n, float(height_m))
     rng = np.random.default_rng(seed)
     d = truth.distance_m
     at = (np.arange(n) + 0.5) / n * d[-1]
@@ -46,7 +55,7 @@ def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1
                 break
             i = (i + 7) % len(truth)
         nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
-        p = (truth.x[i] + offset_m * nx + rng.normal(0, 0.1), truth.y[i] + offset_m * ny + rng.normal(0, 0.1), height_m)
+        p = (truth.x[i] + offset_m * nx + rng.normal(0, 0.1), truth.y[i] + offset_m * ny + rng.normal(0, 0.1), heights[k])
         before = int(np.searchsorted(d, max(s - 3.0, 0.0)))
         facing = float(np.rad2deg(np.arctan2(truth.y[before] - p[1], truth.x[before] - p[0])))
         marks.append((p, facing))
