@@ -132,13 +132,15 @@ THRESHOLDS = (0.0, 0.5, 0.7, 0.9, 0.95, 0.99)
 
 
 def operating_points(per_landmark: list, false_conf: list, false_empty_conf: list, n_scenes: int, n_empty: int) -> list:
-    """Found (right class) and false detections per measurement if only detections of at least
-    each of :data:`THRESHOLDS` confidence were kept."""
+    """Found (right class), wrong class (a detection at the landmark naming another class) and
+    false detections per measurement if only detections of at least each of :data:`THRESHOLDS`
+    confidence were kept."""
     n = max(len(per_landmark), 1)
     out = []
     for th in THRESHOLDS:
         out.append(dict(min_confidence=th,
                         found=sum(p["outcome"] == "found" and p["confidence"] >= th for p in per_landmark) / n,
+                        wrong_class=sum(p["outcome"] == "wrong" and p["confidence"] >= th for p in per_landmark) / n,
                         false_per_measurement=sum(c >= th for c in false_conf) / max(n_scenes, 1),
                         false_per_empty_measurement=sum(c >= th for c in false_empty_conf) / max(n_empty, 1)))
     return out

@@ -48,6 +48,7 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
         # demanding no confidence is the table itself; demanding more keeps fewer of each
         points = row["operating_points"]
         assert points[0]["min_confidence"] == 0 and points[0]["found"] == row["found"]
+        assert points[0]["wrong_class"] == row["wrong_class"]
         assert points[0]["false_per_measurement"] == row["false_per_measurement"] == len(row["false_confidences"])
         for a, b in zip(points, points[1:]):
             assert b["found"] <= a["found"] and b["false_per_measurement"] <= a["false_per_measurement"]

@@ -276,3 +276,17 @@ def test_the_robot_bundle_runs_the_front_end_it_was_trained_with():
 
     assert isinstance(fe.clean, CleanConfig)
     assert Detector("robot", clean=None).front_end_for(rec).clean is None
+
+
+def test_the_demo_verdict_does_not_depend_on_the_truth_s_order():
+    """One detection between two dishes of a robot scene: it is the one whose class it names,
+    whichever order the truth lists them in; the other is missed."""
+    from echomark.demo import verdict
+
+    r10 = dict(class_index=0, class_name="R10", range_m=2.0, azimuth_deg=0.0, elevation_deg=0.0)
+    r15 = dict(class_index=1, class_name="R15", range_m=2.02, azimuth_deg=1.0, elevation_deg=0.0)
+    lm = Landmark("R15", 15.0, 2.01, 0.5, 0.0, None, 0.9, 40.0, False)
+    assert verdict([lm], dict(r10, landmarks=[r10, r15])) == "R10 missed; R15 correct"
+    assert verdict([lm], dict(r15, landmarks=[r15, r10])) == "R15 correct; R10 missed"
+    assert verdict([lm], r10) == "found at the right place but called R15"
+    assert verdict([], dict(class_index=-1)) == "no landmark in the scene, none detected"

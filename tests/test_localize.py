@@ -524,6 +524,10 @@ def test_a_building_with_rooms_has_doorways_where_the_path_passes():
         k = int(np.searchsorted(edges, path[i, 0]) - 1)
         assert scene.room_m[0] == pytest.approx(edges[k + 1] - edges[k]) and 0 < sensor[0] < scene.room_m[0]
         assert scene.room_m[1:] == building.room_m[1:]
+        # the doorways of the partitions bounding this room are openings in its end planes
+        bounding = ([walls[k - 1]] if k > 0 else []) + ([walls[k]] if k < len(walls) else [])
+        assert len(scene.openings) == sum(len(w["doors"]) for w in bounding)
+        assert all(o["plane"] in (0, 1) and o["hi"][1] == pytest.approx(2.1) for o in scene.openings)
         seen = scene.landmarks
         seen_counts.append(len(seen))
         # each dish kept is visible from the sensor through the doorways (world coordinates again)

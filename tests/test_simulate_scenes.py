@@ -242,3 +242,37 @@ def test_a_wall_echoes_as_the_rooms_own_plane_and_only_where_its_specular_point_
     # equal to float32 rounding of the two sums (the room has its other, far planes besides): -100 dB
     assert np.abs(partition[:, window] - room_end[:, window]).max() < 1e-5 * np.abs(echo).max()
     assert np.array_equal(aside, nothing)
+
+
+def test_a_doorway_in_a_room_plane_reflects_nothing():
+    """The image method with an opening: the wall's echo straight ahead is gone when a doorway
+    is cut where the path meets it, and only the paths that reflect there go (the corner path
+    to the floor meets the wall at its foot, below the door's lower edge here)."""
+    import dataclasses
+
+    from echomark.simulate.scene import SceneRenderer
+
+    scene = dataclasses.replace(random_scene(3), clutter=[], sensor_position_m=(2.0, 2.0, 1.0), sensor_yaw_deg=0.0,
+                                sensor_pitch_deg=0.0)
+    lx = scene.room_m[0]
+    r = SceneRenderer(scene)
+    (b,) = r.bounce_points((1,))
+    assert b == pytest.approx([lx, 2.0, 1.0])  # straight ahead, on the far wall
+    first, second = r.bounce_points((0, 1))
+    assert first[0] == pytest.approx(0.0) and second[0] == pytest.approx(lx)
+    door = dict(plane=1, lo=[1.4, 0.2], hi=[2.6, 2.1])
+    holed = SceneRenderer(dataclasses.replace(scene, openings=[door]))
+    assert holed._through_an_opening((1,)) and holed._through_an_opening((0, 1))
+    assert not holed._through_an_opening((1, 4))  # at the wall's foot, z = 0 < 0.2
+    assert not holed._through_an_opening((3,)) and not r._through_an_opening((1,))
+    # the far wall's echo, 2 (Lx - 2) away, is in the recording without the doorway, not with it
+    from echomark.simulate.scene import render
+
+    def level_at(rec, distance_m):
+        x = rec.signals.mean(axis=0)
+        i = int(round(distance_m / 343.0 * rec.fs_hz))
+        return float(np.abs(x[i - 200:i + 1400]).max())  # the 2.5 ms call starts at the echo's arrival
+
+    wall_m = 2 * (lx - 2.0)
+    assert level_at(render(dataclasses.replace(scene, openings=[door]), noise_seed=1), wall_m) < \
+        0.5 * level_at(render(scene, noise_seed=1), wall_m)

@@ -778,6 +778,9 @@ def cmd_localize(args) -> int:
                          "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
                          "localises a recorded one")
     if args.recordings:
+        if args.landmark_height_m is not None:
+            raise InputError("--landmark-height-m places the demo's dishes; recorded data has its --map",
+                             "drop --landmark-height-m")
         if not (args.map and args.odometry):
             raise InputError("--recordings needs --map MAP.json and --odometry ODOMETRY.csv",
                              "see docs/localize.md (recorded data)")

@@ -56,18 +56,18 @@ def verdict(found: list[Landmark], truth: dict) -> str:
     landmarks = truth_landmarks(truth)
     if not landmarks:
         return "no landmark in the scene" + (f", and {len(found)} false detection(s)" if found else ", none detected")
-    words, matched = [], set()
-    for t in landmarks:
-        hit = [i for i, lm in enumerate(found) if same_place(lm, t) and i not in matched]
-        right = [i for i in hit if found[i].class_name == t["class_name"]]
-        if right:
-            matched.add(right[0])
-            words.append("correct")
-        elif hit:
-            matched.add(hit[0])
-            words.append(f"found at the right place but called {found[hit[0]].class_name}")
-        else:
-            words.append("missed")
+    words, matched = ["missed"] * len(landmarks), set()
+    # right-class matches first, for every landmark, then the wrong-class ones: the verdict does
+    # not depend on the order the truth lists the landmarks in
+    for right in (True, False):
+        for j, t in enumerate(landmarks):
+            if words[j] != "missed":
+                continue
+            hit = [i for i, lm in enumerate(found) if i not in matched and same_place(lm, t)
+                   and (found[i].class_name == t["class_name"]) == right]
+            if hit:
+                matched.add(hit[0])
+                words[j] = "correct" if right else f"found at the right place but called {found[hit[0]].class_name}"
     text = words[0] if len(words) == 1 else "; ".join(f"{t['class_name']} {w}" for t, w in zip(landmarks, words))
     extra = len(found) - len(matched)
     if extra:

@@ -106,7 +106,7 @@ def plot_detections(result, landmarks, out, *, truth: dict | list | None = None,
         # the 2D fan stacks the labels (detections there share an azimuth); in 3D they sit apart
         ax.annotate(f"{lm.class_name} {100 * lm.confidence:.0f}%{orient}", (x, y), color=colour,
                     xytext=(10, 10 + 14 * k) if d.kind == "2d" else (9, 5), textcoords="offset points", fontsize=9)
-    truths = [t for t in (truth if isinstance(truth, list) else [truth] if truth else [])
+    truths = [t for t in (list(truth) if isinstance(truth, (list, tuple)) else [truth] if truth else [])
               if t.get("class_index", -1) >= 0]
     has_truth = bool(truths)
     for t in truths:  # a white cross edged in black: seen on light and dark pixels alike

@@ -60,7 +60,8 @@ def room_partitions(path_xy: np.ndarray, dishes_xy: np.ndarray, *, length_m: flo
         options = at + np.linspace(-room / 5, room / 5, 41)
         clear = [o for o in options if not len(dishes_xy) or np.min(np.abs(dishes_xy[:, axis] - o)) >= keep_clear_m]
         if not clear:
-            raise InputError(f"no place for partition {k} clear of the dishes", "use fewer rooms")
+            raise InputError(f"no place for partition {k} of {n_rooms - 1} at least {keep_clear_m} m from every dish",
+                             "place fewer dishes (--landmarks) or use the hall layout")
         at = float(min(clear, key=lambda o: abs(o - at)))
         a, b = path_xy[:-1], path_xy[1:]
         crossing = (a[:, axis] - at) * (b[:, axis] - at) <= 0
@@ -107,8 +108,8 @@ def visible_through_doors(sensor_m, point_m, partitions: list[dict], *, axis: in
     across = 1 - axis
     for wall in partitions:
         at = wall["at_m"]
-        if (s[axis] - at) * (p[axis] - at) >= 0:
-            continue  # both on one side
+        if (s[axis] - at) * (p[axis] - at) > 0 or s[axis] == p[axis]:
+            continue  # both on one side (a point on the plane itself must be in a doorway)
         t = (at - s[axis]) / (p[axis] - s[axis])
         c, z = s[across] + t * (p[across] - s[across]), s[2] + t * (p[2] - s[2])
         if not (z <= door_height_m and any(lo <= c <= hi for lo, hi in wall["doors"])):
@@ -163,7 +164,9 @@ def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m
     pts = np.concatenate([truth.xy, world.positions_m[:, :2]])
     lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
     shift = -lo  # the scene's room starts at the origin
-    room = (float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(height_m))
+    # tall enough for its highest dish (a map may hang them high)
+    height_m = max(float(height_m), float(world.positions_m[:, 2].max()) + 0.5)
+    room = (float(hi[0] - lo[0]), float(hi[1] - lo[1]), height_m)
     path = truth.xy + shift
 
     def clear(p) -> bool:
@@ -213,8 +216,8 @@ def building_scene(truth: Trajectory, world: LandmarkMap, *, seed: int, margin_m
         partitions = room_partitions(path, world.positions_m[:, :2] + shift, length_m=room[axis],
                                      width_m=room[1 - axis], axis=axis, n_rooms=n)
         # clutter stays clear of the partitions (a box through a wall would be heard from both rooms)
-        clutter = [c for c in clutter if c["kind"] == "wall" or
-                   min(abs(c["position_m"][axis] - w["at_m"]) for w in partitions) > 0.4]
+        clutter = [c for c in clutter if c["kind"] == "wall" or not partitions or
+                   min(abs(c["position_m"][axis] - w["at_m"]) for w in partitions) > 0.5]
     first, more = landmarks[0], landmarks[1:]
     scene = Scene(seed=seed, room_m=room, wall_reflection=0.8, sensor_position_m=(float(path[0, 0]), float(path[0, 1]), 0.5),
                   sensor_yaw_deg=float(np.rad2deg(truth.yaw[0])), sensor_pitch_deg=0.0, temperature_c=20.0,
@@ -269,7 +272,7 @@ def _room_view(s: Scene, partitions: list[dict], axis: int) -> Scene:
     clutter = []
     for c in s.clutter:
         if c["kind"] == "wall":  # shelf faces are the aisle's; a building with rooms has none
-            clutter.append(c)
+            clutter.append({**c, "start_m": moved(c["start_m"][:2]), "end_m": moved(c["end_m"][:2])})
             continue
         if seen(c["position_m"]):
             clutter.append({**c, "position_m": moved(c["position_m"])})
@@ -277,8 +280,14 @@ def _room_view(s: Scene, partitions: list[dict], axis: int) -> Scene:
     room[axis] = hi - lo
     first = landmarks[0] if landmarks else (None, dict(kind="wall", plane=0))
     more = [{**lm, "mount": moved_mount(m)} for lm, m in landmarks[1:]]
+    # the room's end planes are partitions (or the hall's own walls) with the doorways in them
+    openings = []
+    for plane, wall in ((2 * axis, partitions[k - 1] if k > 0 else None),
+                        (2 * axis + 1, partitions[k] if k < len(partitions) else None)):
+        for lo_d, hi_d in (wall or {}).get("doors", []):
+            openings.append(dict(plane=plane, lo=[lo_d, 0.0], hi=[hi_d, DOOR_HEIGHT_M]))
     return dataclasses.replace(s, room_m=tuple(room), sensor_position_m=tuple(moved(sensor)), landmark=first[0],
-                               mount=moved_mount(first[1]), clutter=clutter, more_landmarks=more)
+                               mount=moved_mount(first[1]), clutter=clutter, more_landmarks=more, openings=openings)
 
 
 def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int,

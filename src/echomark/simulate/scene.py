@@ -120,6 +120,11 @@ class Scene:
     floor_multipath: bool = False
     #: this scene's sensor: SensorModel fields that differ from the defaults (see :meth:`sensor_model`)
     sensor: dict = field(default_factory=dict)
+    #: openings in the room's planes (doorways): ``{"plane": p, "lo": [u, v], "hi": [u, v]}`` with
+    #: p in :data:`ROOM_PLANE_AXES` order and (u, v) the plane's other two coordinates in axis
+    #: order; a room image whose path meets a plane inside one of its openings is left out (the
+    #: sound goes through; what lies beyond is the caller's to add)
+    openings: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -846,13 +851,44 @@ class SceneRenderer:
             out.append((seq, img))
         return out
 
+    def bounce_points(self, seq) -> list[np.ndarray]:
+        """Where the path of the emitter's image in ``seq`` (planes in the order the sound meets
+        them) reflects on each plane, first bounce first: unfolded from the array centre back
+        through the successive images."""
+        Lx, Ly, Lz = self.scene.room_m
+        at = (0.0, Lx, 0.0, Ly, 0.0, Lz)
+        images = [self.emitter.copy()]
+        for p in seq:
+            img = images[-1].copy()
+            img[ROOM_PLANE_AXES[p]] = 2 * at[p] - img[ROOM_PLANE_AXES[p]]
+            images.append(img)
+        point, out = self.mics.mean(axis=0), []
+        for k in range(len(seq) - 1, -1, -1):  # the last bounce first, from the receiver
+            ax, target = ROOM_PLANE_AXES[seq[k]], images[k + 1]
+            d = target - point
+            t = (at[seq[k]] - point[ax]) / d[ax] if d[ax] != 0 else 0.0
+            point = point + t * d
+            out.append(point.copy())
+        return out[::-1]
+
+    def _through_an_opening(self, seq) -> bool:
+        if not self.scene.openings:
+            return False
+        for p, b in zip(seq, self.bounce_points(seq)):
+            uv = np.delete(b, ROOM_PLANE_AXES[p])
+            for o in self.scene.openings:
+                if o["plane"] == p and np.all(uv >= np.asarray(o["lo"])) and np.all(uv <= np.asarray(o["hi"])):
+                    return True
+        return False
+
     def add_room_images(self) -> None:
         """Walls, floor and ceiling: the paths of :meth:`room_images`, each reflection scaled by
-        the scene's wall reflection coefficient."""
+        the scene's wall reflection coefficient; none that meets a plane in one of the scene's
+        ``openings`` (a doorway reflects nothing)."""
         centre = self.mics.mean(axis=0)
         for seq, img in self.room_images():
             L = np.linalg.norm(self.mics - img, axis=1)
-            if L.min() / self.c > self.t_max:
+            if L.min() / self.c > self.t_max or self._through_an_opening(seq):
                 continue
             # departure direction from the emitter: unfold the path from the array centre backwards
             d = centre - img
