@@ -194,6 +194,18 @@ def test_demo_prints_truth_and_detection(tmp_path, capsys):
     assert (tmp_path / "demo.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_the_robot_demo_names_every_landmark(tmp_path, capsys):
+    """`demo --scene robot`: every true landmark on its own line, a verdict for each (seed 7:
+    four dishes, all found with the right class, one false detection), the rerun command."""
+    assert main(["demo", "--seed", "7", "--scene", "robot", "--out", str(tmp_path / "demo.png")]) == 0
+    out = capsys.readouterr().out
+    truth = out[out.index("truth:"):out.index("detected:")].strip().splitlines()
+    assert [next(w for w in line.split() if w[0] == "R" and w[1:].isdigit()) for line in truth] == ["R50", "R55", "R55", "R40"]
+    assert "R50 correct; R55 correct; R55 correct; R40 correct, and 1 other detection(s) elsewhere" in out
+    assert "rerun with --seed 7 --scene robot" in out and (tmp_path / "demo.png").stat().st_size > 10_000
+    assert main(["demo", "--scene", "maze"]) == 2
+
+
 def test_the_models_decision_offsets_are_applied_and_validated(tmp_path, scenes):
     import shutil
 
