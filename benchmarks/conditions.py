@@ -60,7 +60,9 @@ def truth_index(det: Detector, truth: dict) -> int:
 
 
 def _tell_height(det: Detector, scene) -> None:
+    """What a robot knows of its sensor: its height above the floor and (an IMU's) attitude."""
     det.sensor_height_m = float(scene.sensor_position_m[2])
+    det.sensor_pitch_deg, det.sensor_roll_deg = float(scene.sensor_pitch_deg), float(scene.sensor_roll_deg)
 
 
 def run_condition(det: Detector, config: SceneConfig, seeds, empty_seeds=(), *, tell_height: bool = False) -> dict:
@@ -218,7 +220,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
     ap.add_argument("--clean", action="store_true", help="also look for echoes hidden by stronger ones (CleanConfig())")
     ap.add_argument("--sensor-height", action="store_true",
-                    help="tell the detector each scene's sensor height (a robot knows it): floor ghosts by geometry")
+                    help="tell the detector each scene's sensor height and attitude (a robot knows them): floor ghosts by geometry")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
     ap.add_argument("--by-class", action="store_true", help="also print where each true class's misses are")
     ap.add_argument("--operating-points", action="store_true",

@@ -204,3 +204,41 @@ def test_the_dish_s_floor_echo_from_its_own_direction_is_dropped_in_the_rendered
     for det in (Detector("robot", sensor_height_m=0.5), Detector("robot")):
         left = [lm.range_m for lm in det.detect(rec) if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4]
         assert direct.range_m in left and late.range_m not in left and image.range_m not in left
+
+
+def test_the_floor_test_works_in_the_level_frame_of_a_pitched_sensor():
+    """A dish 2 m ahead at the sensor's height, the floor 1 m below: its echo by way of the floor
+    from its own direction comes at half the sum of its and its image's distance. Seen by a
+    sensor pitched 10 deg, that echo is taken for another dish unless the detector is told the
+    attitude; told, it is the dish's floor echo. Bad attitudes are refused."""
+    from dataclasses import replace
+
+    import numpy as np
+    import pytest
+
+    from echomark import Detector
+    from echomark.detect import Landmark, floor_ghosts
+    from echomark.dsp.grids import angles_of, unit_vectors
+    from echomark.errors import InputError
+    from echomark.simulate.scene import sensor_rotation
+
+    r_floor = (2.0 + np.hypot(2.0, 2.0)) / 2
+    dish = Landmark("R50", 50.0, 2.0, 0.0, 0.0, None, 0.99, 60.0, False, position_m=(2.0, 0.0, 0.0))
+    late = Landmark("R50", 50.0, r_floor, 0.0, 0.0, None, 0.9, 40.0, False, position_m=(r_floor, 0.0, 0.0))
+    R = sensor_rotation(0.0, 10.0, 0.0)  # sensor -> level
+
+    def seen_pitched(lm):
+        az, el = angles_of(R.T @ unit_vectors(lm.azimuth_deg, lm.elevation_deg).reshape(3))
+        return replace(lm, azimuth_deg=float(az), elevation_deg=float(el), position_m=tuple(R.T @ np.array(lm.position_m)))
+
+    seen = [seen_pitched(dish), seen_pitched(late)]
+    assert seen[0].elevation_deg == pytest.approx(-10.0)
+    assert floor_ghosts([dish, late], sensor_height_m=1.0) == [False, True]  # level: known
+    assert floor_ghosts(seen, sensor_height_m=1.0) == [False, False]
+    assert floor_ghosts(seen, sensor_height_m=1.0, sensor_pitch_deg=10.0) == [False, True]
+    det = Detector(sensor_height_m=1.0, sensor_pitch_deg=10.0, sensor_roll_deg=-3.0)
+    assert (det.sensor_pitch_deg, det.sensor_roll_deg) == (10.0, -3.0)
+    with pytest.raises(InputError, match="sensor_pitch_deg"):
+        Detector(sensor_pitch_deg=90.0)
+    with pytest.raises(InputError, match="sensor_roll_deg"):
+        Detector(sensor_roll_deg="level")

@@ -156,6 +156,10 @@ class Detector:
     sensor_height_m : float, optional
         The floor's distance below the array centre, if known: then any detection under the
         floor is a ghost too.
+    sensor_pitch_deg, sensor_roll_deg : float, default 0
+        The sensor's attitude against the floor (an IMU's; pitch up and roll left side up
+        positive, as :func:`echomark.simulate.scene.sensor_rotation`): the floor test works in
+        the level frame. A robot that knows them sets them per measurement (attributes).
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
         with the grid, equaliser, direction refinement and CLEAN of the classifier's training data
@@ -178,7 +182,8 @@ class Detector:
     """
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5, ghosts: str = "drop",
-                 sensor_height_m: float | None = None, front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
+                 sensor_height_m: float | None = None, sensor_pitch_deg: float = 0.0, sensor_roll_deg: float = 0.0,
+                 front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
         tune_openmp_spin()
         if isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float)) or \
@@ -190,7 +195,12 @@ class Detector:
                                             or not 0 < sensor_height_m < 20):
             raise InputError(f"sensor_height_m must be a height in metres (0-20), got {sensor_height_m!r}",
                              "give the array centre's height above the floor, e.g. 0.8, or None")
+        for name, v in (("sensor_pitch_deg", sensor_pitch_deg), ("sensor_roll_deg", sensor_roll_deg)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not -60 <= v <= 60:
+                raise InputError(f"{name} must be an angle within -60..60 deg, got {v!r}",
+                                 "give the sensor's attitude against the floor in degrees, e.g. 0 for a level sensor")
         self.ghosts, self.sensor_height_m = ghosts, sensor_height_m
+        self.sensor_pitch_deg, self.sensor_roll_deg = float(sensor_pitch_deg), float(sensor_roll_deg)
         if int(onnx_threads) < 1 or int(cnn_parallel) < 1:
             raise InputError(f"onnx_threads and cnn_parallel must be >= 1, got {onnx_threads}, {cnn_parallel}",
                              "e.g. onnx_threads=1, cnn_parallel=2 (the defaults on two cores)")
@@ -326,7 +336,8 @@ class Detector:
                                   hypotheses=tuple((self.class_names[j], float(prob[i, j]))
                                                    for j in np.argsort(-prob[i])[:N_HYPOTHESES])))
         found = _suppress_duplicates(found)
-        flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m)
+        flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m, sensor_pitch_deg=self.sensor_pitch_deg,
+                             sensor_roll_deg=self.sensor_roll_deg)
         flags = [f or t for f, t in zip(flags, late_echoes(found))]
         found = [replace(lm, ghost=True) if g else lm for lm, g in zip(found, flags)]
         if self.ghosts == "drop":
@@ -396,7 +407,8 @@ def late_echoes(found: list[Landmark], *, angle_deg: float = 8.0, min_behind_m: 
 
 
 def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None, azimuth_tol_deg: float = 4.0,
-                 elevation_tol_deg: float = 7.0, range_tol_m: float = 0.10, height_tol_m: float = 0.15) -> list[bool]:
+                 elevation_tol_deg: float = 7.0, range_tol_m: float = 0.10, height_tol_m: float = 0.15,
+                 sensor_pitch_deg: float = 0.0, sensor_roll_deg: float = 0.0) -> list[bool]:
     """Which detections are a landmark heard by way of the floor.
 
     A dish's echo also reaches the sensor over the floor, by two paths of the same length:
@@ -418,7 +430,8 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
     ``echomark localize --demo``, a sensor 0.5 m up, three such echoes in 100 poses lay 4.4-6.1
     deg above A; 4 deg missed them).
 
-    The sensor is taken to be level (pitch and roll within a few degrees). With
+    The geometry is the floor's: detections are turned into the level frame by the sensor's
+    ``sensor_pitch_deg`` and ``sensor_roll_deg`` first (default: a level sensor). With
     ``sensor_height_m`` (the floor's distance below the array centre) any detection below the
     floor is a ghost too.
 
@@ -431,6 +444,8 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
     >>> floor_ghosts([a, b, c]), floor_ghosts([a, c]), floor_ghosts([a, c], sensor_height_m=1.0)
     ([False, True, True], [False, False], [False, True])
     """
+    if sensor_pitch_deg or sensor_roll_deg:
+        found = _levelled(found, sensor_pitch_deg, sensor_roll_deg)
     n = len(found)
     ghost = [False] * n
     floor_range: list[float | None] = [None] * n
@@ -479,6 +494,20 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
                     abs(b.elevation_deg - a.elevation_deg) <= elevation_tol_deg and abs(b.range_m - r_floor) <= range_tol_m:
                 ghost[i] = True
     return ghost
+
+
+def _levelled(found: list[Landmark], pitch_deg: float, roll_deg: float) -> list[Landmark]:
+    """The detections in the level frame of a sensor pitched and rolled so (the yaw kept)."""
+    from .dsp.grids import angles_of, unit_vectors
+    from .simulate.scene import sensor_rotation
+
+    R = sensor_rotation(0.0, pitch_deg, roll_deg)
+    out = []
+    for lm in found:
+        az, el = angles_of(R @ unit_vectors(lm.azimuth_deg, lm.elevation_deg).reshape(3))
+        pos = None if lm.position_m is None else tuple(float(v) for v in R @ np.asarray(lm.position_m, float))
+        out.append(replace(lm, azimuth_deg=float(az), elevation_deg=float(el), position_m=pos))
+    return out
 
 
 def _suppress_duplicates(found: list[Landmark], *, range_m: float = LABEL_RANGE_M,
