@@ -302,3 +302,14 @@ def test_the_demo_verdict_does_not_depend_on_the_truth_s_order():
     assert verdict([lm], dict(r15, landmarks=[r15, r10])) == "R15 correct; R10 missed"
     assert verdict([lm], r10) == "found at the right place but called R15"
     assert verdict([], dict(class_index=-1)) == "no landmark in the scene, none detected"
+
+
+def test_cli_detect_takes_the_sensor_s_attitude(tmp_path, capsys):
+    path = tmp_path / "m.bin"
+    assert main(["example", str(path)]) == 0
+    capsys.readouterr()
+    assert main(["detect", str(path), "--sensor-height-m", "0.5", "--sensor-pitch-deg", "8", "--sensor-roll-deg", "-4",
+                 "--json"]) == 0
+    assert "landmarks" in json.loads(capsys.readouterr().out.splitlines()[0])
+    assert main(["detect", str(path), "--sensor-pitch-deg", "75"]) == 2
+    assert "--sensor-pitch-deg" in capsys.readouterr().err

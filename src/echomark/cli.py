@@ -479,6 +479,8 @@ def _detector(args, front_end_options: dict | None = None, *, ghosts: str | None
     return Detector(args.model, orient_model=getattr(args, "orient_model", None),
                     min_confidence=args.min_confidence, ghosts=ghosts,
                     sensor_height_m=sensor_height_m if sensor_height_m is not None else getattr(args, "sensor_height_m", None),
+                    sensor_pitch_deg=getattr(args, "sensor_pitch_deg", None) or 0.0,
+                    sensor_roll_deg=getattr(args, "sensor_roll_deg", None) or 0.0,
                     **(front_end_options or {}))
 
 
@@ -1017,6 +1019,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="keep detections that are a landmark's image in the floor, marked (unset: dropped)")
     dt.add_argument("--sensor-height-m", type=_number(0.01, 20.0),
                     help="the array centre's height above the floor: anything below the floor is a ghost")
+    dt.add_argument("--sensor-pitch-deg", type=_number(-60.0, 60.0), default=0.0,
+                    help="the sensor's pitch against the floor (up positive; default 0, level): the floor test's frame")
+    dt.add_argument("--sensor-roll-deg", type=_number(-60.0, 60.0), default=0.0,
+                    help="the sensor's roll against the floor (left side up positive; default 0)")
     dt.add_argument("--json", action="store_true", help="one JSON line per recording with a list 'landmarks'")
     dt.add_argument("--plot", help="figure (PNG) of the energyscape with detections; one per file if several")
 
@@ -1069,6 +1075,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--exclude-bad-channels", action="store_true", help="leave dead and clipped channels out")
     st.add_argument("--keep-ghosts", action="store_true", help="keep floor ghosts, marked")
     st.add_argument("--sensor-height-m", type=_number(0.01, 20.0), help="the array centre's height above the floor")
+    st.add_argument("--sensor-pitch-deg", type=_number(-60.0, 60.0), default=0.0,
+                    help="the sensor's pitch against the floor (up positive; default 0, level)")
+    st.add_argument("--sensor-roll-deg", type=_number(-60.0, 60.0), default=0.0,
+                    help="the sensor's roll against the floor (left side up positive; default 0)")
 
     ss = command("sensor-sim", "a simulated eRTIS on a TCP port: pre-rendered scenes sent as the sensor's serial "
                                "frames at its rate", cmd_sensor_sim)
