@@ -21,11 +21,7 @@ import numpy as np
 from .detect import Detector, Landmark
 from .dsp.grids import same_place
 from .frontend import FrontEndResult
-from .errors import InputError
-from .simulate.scene import ROBOT_SCENE, Scene, SceneConfig, random_scene, render, truth_landmarks
-
-#: the kinds of scene the demo draws
-DEMO_SCENES = ("paper", "robot")
+from .simulate.scene import Scene, random_scene, render, scene_config, truth_landmarks
 
 
 @dataclass
@@ -77,15 +73,14 @@ def verdict(found: list[Landmark], truth: dict) -> str:
 
 def run_demo(seed: int | None = None, *, detector: Detector | None = None, repeats: int = 5,
              scene: str = "paper") -> DemoResult:
-    """Draw scene ``seed`` (default: a random seed) of kind ``scene`` (:data:`DEMO_SCENES`),
+    """Draw scene ``seed`` (default: a random seed) of kind ``scene``
+    (:data:`~echomark.simulate.scene.SCENE_KINDS`),
     render it and detect in it ``repeats`` times (the time reported is the median; the first call,
     which builds the front end, is not timed)."""
-    if scene not in DEMO_SCENES:
-        raise InputError(f"demo scene {scene!r} is not one of {DEMO_SCENES}", "use scene='paper' or 'robot'")
+    config = scene_config(scene)
     if seed is None:
         seed = int(np.random.default_rng().integers(1 << 31))
     det = detector or Detector()
-    config = SceneConfig(**ROBOT_SCENE) if scene == "robot" else SceneConfig()
     scene = random_scene(seed, config=config)
     rec = render(scene)
     res, found, _ = det.analyse(rec)

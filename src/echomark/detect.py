@@ -158,7 +158,7 @@ class Detector:
         floor is a ghost too.
     sensor_pitch_deg, sensor_roll_deg : float, default 0
         The sensor's attitude against the floor (an IMU's; pitch up and roll left side up
-        positive, as :func:`echomark.simulate.scene.sensor_rotation`): the floor test works in
+        positive, as :func:`echomark.dsp.grids.sensor_rotation`): the floor test works in
         the level frame. A robot that knows them sets them per measurement (attributes).
     front_end : FrontEnd, optional
         Default: one built for each recording's geometry, call, rate and temperature (cached),
@@ -498,8 +498,7 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
 
 def _levelled(found: list[Landmark], pitch_deg: float, roll_deg: float) -> list[Landmark]:
     """The detections in the level frame of a sensor pitched and rolled so (the yaw kept)."""
-    from .dsp.grids import angles_of, unit_vectors
-    from .simulate.scene import sensor_rotation
+    from .dsp.grids import angles_of, sensor_rotation, unit_vectors
 
     R = sensor_rotation(0.0, pitch_deg, roll_deg)
     out = []

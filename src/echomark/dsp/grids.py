@@ -200,3 +200,25 @@ def parse_grid(spec: str) -> Directions:
         raise InputError(f"grid {spec!r} has more than {MAX_DIRECTIONS[kind]} directions",
                          f"use --grid {kind}:N with N <= {MAX_DIRECTIONS[kind]}")
     return fan_2d(n) if kind == "2d" else hemisphere_3d(n)
+
+
+def _rot_z(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def _rot_y(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1.0, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _rot_x(deg):
+    a = np.deg2rad(deg)
+    return np.array([[1.0, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+def sensor_rotation(yaw_deg, pitch_deg, roll_deg=0.0) -> np.ndarray:
+    """Sensor-to-world rotation: yaw about z (toward +y), pitch up (toward +z), then roll about the
+    sensor's forward axis (its left side up for positive roll). Here, not in the simulator, so that
+    the detector levels its detections (:func:`echomark.detect.floor_ghosts`) without loading it."""
+    return _rot_z(yaw_deg) @ _rot_y(-pitch_deg) @ _rot_x(roll_deg)

@@ -8,9 +8,9 @@ the corridor) rows of shelves stand behind the dishes on both sides: their faces
 in sections with cross aisles between them, and each section's uprights are legs. In the
 ``rooms`` layout partitions across the hall's long axis divide it into rooms joined by doorways
 where the path passes (:func:`room_partitions`); from each pose the room the robot is in is the
-scene's room (its walls, floor and ceiling reflect as image sources: a doorway is a small part of
-a wall, left out of the reflection), and what stands in the other rooms is heard only through the
-doorways (:func:`visible_through_doors`). At every pose the sensor, ``sensor_height_m`` up and
+scene's room (its walls, floor and ceiling reflect as image sources, its doorways as openings
+that reflect nothing: ``Scene.openings``), and what stands in the other rooms is heard only
+through the doorways (:func:`visible_through_doors`). At every pose the sensor, ``sensor_height_m`` up and
 facing the robot's heading, makes one measurement; the detector's landmarks become the back end's
 detections.
 """

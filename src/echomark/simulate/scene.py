@@ -28,6 +28,7 @@ import numba
 import numpy as np
 from scipy import fft as sfft
 
+from ..dsp.grids import sensor_rotation
 from ..errors import InputError
 from ..sensor.call import Call, speed_of_sound
 from ..sensor.directivity import Directivity, piston_directivity
@@ -230,27 +231,16 @@ ROBOT_SCENE = dict(room_x_m=(6.0, 14.0), room_y_m=(3.0, 10.0), room_z_m=(2.6, 4.
                    pole_fraction=0.25, wall_fraction=0.25, floor_multipath=True, noise_excess_db=(0.0, 15.0),
                    direct_path_gain=(0.02, 0.25), gain_mismatch_db=(0.5, 2.0), delay_mismatch_us=(0.1, 0.5),
                    emitter_slope_db=(-6.0, 6.0))
+#: the kinds of scene the demo and the simulated sensor draw: the paper's set-up, or as a robot meets them
+SCENE_KINDS = ("paper", "robot")
 
 
-def _rot_z(deg):
-    a = np.deg2rad(deg)
-    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
-
-
-def _rot_y(deg):
-    a = np.deg2rad(deg)
-    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1.0, 0], [-np.sin(a), 0, np.cos(a)]])
-
-
-def _rot_x(deg):
-    a = np.deg2rad(deg)
-    return np.array([[1.0, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-
-
-def sensor_rotation(yaw_deg, pitch_deg, roll_deg=0.0) -> np.ndarray:
-    """Sensor-to-world rotation: yaw about z (toward +y), pitch up (toward +z), then roll about the
-    sensor's forward axis (its left side up for positive roll)."""
-    return _rot_z(yaw_deg) @ _rot_y(-pitch_deg) @ _rot_x(roll_deg)
+def scene_config(kind: str) -> "SceneConfig":
+    """The :class:`SceneConfig` of a scene kind (:data:`SCENE_KINDS`): ``"paper"`` the defaults,
+    ``"robot"`` :data:`ROBOT_SCENE`."""
+    if kind not in SCENE_KINDS:
+        raise InputError(f"scene kind {kind!r} is not one of {SCENE_KINDS}", "use paper or robot (--scene)")
+    return SceneConfig(**ROBOT_SCENE) if kind == "robot" else SceneConfig()
 
 
 #: the mount kinds a landmark stands on
@@ -363,7 +353,7 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
         else:
             heading = np.rad2deg(np.arctan2(to_sensor[1], to_sensor[0]))
             tilt = ue(config.tilt_deg)
-            axis = _tilted(_rot_z(heading + gamma) @ np.array([1.0, 0, 0]), tilt)
+            axis = _tilted(sensor_rotation(heading + gamma, 0.0) @ np.array([1.0, 0, 0]), tilt)
         # the class is the paper's class index whenever the radius is one of the ten (datasets use
         # those names), else the index within config.classes_mm
         out = dict(class_index=paper.index(radius) if radius in paper else k, radius_mm=radius,
@@ -812,7 +802,7 @@ class SceneRenderer:
     def add_box(self, obj: dict) -> None:
         """A box's vertical faces and top as flat facets (PO of a rectangle, far field) at their centres."""
         sx, sy, sz = obj["size_m"]
-        Rz = _rot_z(obj["yaw_deg"])
+        Rz = sensor_rotation(obj["yaw_deg"], 0.0)  # a yaw alone
         base = np.asarray(obj["position_m"])
         k = self.k
         for normal, (w, h), off in (((1, 0, 0), (sy, sz), sx / 2), ((-1, 0, 0), (sy, sz), sx / 2),
@@ -837,31 +827,30 @@ class SceneRenderer:
 
             self.add_point(P, facet)
 
+    def _plane_at(self) -> tuple:
+        """Each room plane's coordinate along its axis (:data:`ROOM_PLANE_AXES` order)."""
+        Lx, Ly, Lz = self.scene.room_m
+        return (0.0, Lx, 0.0, Ly, 0.0, Lz)
+
+    def _image_chain(self, seq) -> list[np.ndarray]:
+        """The emitter and its successive images in the planes of ``seq``, in order."""
+        at, chain = self._plane_at(), [self.emitter.copy()]
+        for p in seq:
+            img = chain[-1].copy()
+            img[ROOM_PLANE_AXES[p]] = 2 * at[p] - img[ROOM_PLANE_AXES[p]]
+            chain.append(img)
+        return chain
+
     def room_images(self) -> list[tuple[tuple[int, ...], np.ndarray]]:
         """The emitter's image sources in the room's planes: ``[(planes, position), ...]`` for
         :data:`IMAGE_ORDERS` (6 of order 1, 12 distinct corners of order 2)."""
-        Lx, Ly, Lz = self.scene.room_m
-        at = (0.0, Lx, 0.0, Ly, 0.0, Lz)
-        out = []
-        for seq in IMAGE_ORDERS:
-            img = self.emitter.copy()
-            for p in seq:
-                ax = ROOM_PLANE_AXES[p]
-                img[ax] = 2 * at[p] - img[ax]
-            out.append((seq, img))
-        return out
+        return [(seq, self._image_chain(seq)[-1]) for seq in IMAGE_ORDERS]
 
     def bounce_points(self, seq) -> list[np.ndarray]:
         """Where the path of the emitter's image in ``seq`` (planes in the order the sound meets
         them) reflects on each plane, first bounce first: unfolded from the array centre back
         through the successive images."""
-        Lx, Ly, Lz = self.scene.room_m
-        at = (0.0, Lx, 0.0, Ly, 0.0, Lz)
-        images = [self.emitter.copy()]
-        for p in seq:
-            img = images[-1].copy()
-            img[ROOM_PLANE_AXES[p]] = 2 * at[p] - img[ROOM_PLANE_AXES[p]]
-            images.append(img)
+        at, images = self._plane_at(), self._image_chain(seq)
         point, out = self.mics.mean(axis=0), []
         for k in range(len(seq) - 1, -1, -1):  # the last bounce first, from the receiver
             ax, target = ROOM_PLANE_AXES[seq[k]], images[k + 1]

@@ -27,7 +27,6 @@ from ..errors import InputError
 from ..sensor.pdm_file import SERIAL_FOOTER, SERIAL_HEADER, WORD_BLOCK
 
 SENSOR_RATE_HZ = 27.5
-SCENE_KINDS = ("paper", "robot")
 
 
 @dataclass(frozen=True)
@@ -104,13 +103,11 @@ def render_pool(n_frames: int = 8, *, seed: int = 0, scene: str = "paper", empty
                 progress: bool = False) -> FramePool:
     """Render ``n_frames`` random scenes (each with its own sensor) and encode them as PDM words."""
     from ..simulate.batch import scene_seed
-    from ..simulate.scene import ROBOT_SCENE, SceneConfig, random_scene, render
+    from ..simulate.scene import random_scene, render, scene_config
     from ..simulate.sigma_delta import clipped_pcm_to_pdm
 
-    if scene not in SCENE_KINDS:
-        raise InputError(f"scene kind {scene!r} is not one of {SCENE_KINDS}", "use --scene paper or robot")
+    config = scene_config(scene)
     _check_pool_size(n_frames)
-    config = SceneConfig(**ROBOT_SCENE) if scene == "robot" else SceneConfig()
     rng = np.random.default_rng([int(seed), 0x5E5])
     words, truths = [], []
     it = range(n_frames)
