@@ -164,6 +164,65 @@ def test_the_back_ends_reacquire_after_an_unobserved_turn_error(backend):
         assert np.sqrt(np.mean(err**2)) < 0.05 and r["ate_m"] < 0.1 * never["ate_m"]
 
 
+@pytest.mark.parametrize("backend", ["gtsam", "ekf"])
+def test_a_localiser_sure_of_a_wrong_pose_widens_its_gate(backend):
+    """Started 0.8 m to the side while told 5 cm: every detection falls outside the gate. After ten
+    measurements in a row of direct detections that associate with nothing, the gate widens
+    (``lost_after_measurements``), and the drive comes back to the truth; without it the
+    localiser stays lost."""
+    if backend == "gtsam":
+        pytest.importorskip("gtsam")
+    from echomark.localize import LocalizerConfig, place_landmarks, simulate_detections
+    from echomark.localize.run import localize_sequence
+
+    truth = robot_path("loop", length_m=40.0)
+    world = place_landmarks(truth, 5, seed=0)
+    dets = simulate_detections(truth, world, seed=2)
+    inc = OdometryModel().increments(truth, seed=1)
+    start = (truth.x[0], truth.y[0] + 0.8, truth.yaw[0])
+    start_cov = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
+
+    def run(config):
+        est, _, pairs, _, loc = localize_sequence(world, start, start_cov, inc, dets, backend=backend, config=config,
+                                                  progress=False)
+        late = slice(len(truth) // 2, None)
+        return float(np.sqrt(np.mean((est[late, 0] - truth.x[late]) ** 2 + (est[late, 1] - truth.y[late]) ** 2))), \
+            sum(map(len, pairs)), loc.widened
+
+    never = run(LocalizerConfig(lost_after_measurements=10**9))
+    widened = run(LocalizerConfig())
+    assert never[0] > 1.0 and never[2] == 0
+    assert widened[2] >= 1 and widened[0] < 0.05 and widened[1] > 3 * never[1], (never, widened)
+
+
+def test_reacquisition_takes_no_ghost():
+    """A dish 3 m ahead and 18 deg off the dead-reckoned heading: reacquire() finds the turn
+    scale that explains its direct echo, but not from the same echo flagged as a ghost (heard by
+    way of the floor: its floor paths fit wrong dishes too easily, as in the rendered corridor
+    of seed 3, where one fixed the pose 40 deg off)."""
+    from echomark.localize import Detection, LocalizerConfig, MapLandmark
+    from echomark.localize.backend import reacquire
+    from echomark.localize.measurements import default_confusion
+
+    world = LandmarkMap((MapLandmark("a", "R30", (3.0, 0.0, 0.8), 180.0),))
+    # a 180 deg turn on the spot reported 10 % large (198 deg): the dish, truly dead ahead after
+    # it, appears 18 deg to the left of where dead reckoning points
+    increments = [(0.0, 0.0, np.deg2rad(198.0))]
+    start = (0.0, 0.0, np.pi)
+    det = Detection(3.0, 0.0, np.diag([0.012**2, np.deg2rad(0.8) ** 2]), "R30", 0.9, 0.0)
+    cfg = LocalizerConfig(sensor_height_m=0.5)
+    found = reacquire(world, start, increments, [det], scale_bias=0.0, confusion=default_confusion(), config=cfg)
+    assert found is not None
+    match, pose, _, turn_scale = found
+    assert match.landmark == 0 and match.detection == 0
+    assert abs(np.rad2deg((pose[2] + np.pi) % (2 * np.pi) - np.pi)) < 2.0 and abs(turn_scale - 0.1) < 0.03
+    ghost = replace(det, ghost=True)
+    assert reacquire(world, start, increments, [ghost], scale_bias=0.0, confusion=default_confusion(), config=cfg) is None
+    # the direct one is found beside a ghost, and its index is its own in the list given
+    found = reacquire(world, start, increments, [ghost, det], scale_bias=0.0, confusion=default_confusion(), config=cfg)
+    assert found is not None and found[0].detection == 1
+
+
 @pytest.mark.parametrize("path,seed", [("figure8", 0), ("corridor", 2)])
 def test_the_kidnapped_robot_finds_itself(path, seed):
     """Dropped 300-400 measurements into the path with no idea where: the hypotheses seeded on
@@ -433,8 +492,9 @@ def test_floor_echoes_localise_when_the_sensor_height_is_known(share):
 
 def test_a_relocaliser_seeded_by_false_detections_starts_again():
     """The first three measurements with a detection hold only false ones (an R10 2 m ahead, on
-    a map with no R10): every seed is wrong and the bank never claims a pose; with
-    ``reseed_after`` it starts again from later detections and finds the true one."""
+    a map with no R10): every seed is wrong and, seeding from those alone, the bank never claims a
+    pose; with ``reseed_after`` it starts again from later detections and finds the true one, and
+    seeding on every ``seed_every`` measurements finds it sooner."""
     from echomark.localize import Detection, OdometryModel, place_landmarks, simulate_detections
     from echomark.localize.relocalize import Relocalizer
 
@@ -455,9 +515,13 @@ def test_a_relocaliser_seeded_by_false_detections_starts_again():
                 return i, pose, rl.reseeded
         return None
 
-    assert drive(reseed_after=None) is None
-    i, pose, reseeded = drive(reseed_after=300)
+    assert drive(reseed_after=None, seed_every=None) is None
+    i, pose, reseeded = drive(reseed_after=300, seed_every=None)
     assert reseeded == 1 and np.hypot(pose[0] - truth.x[i], pose[1] - truth.y[i]) < 0.1
+    # seeding on from later detections (the default) finds it without starting again, sooner
+    i_rolling, pose, reseeded = drive()
+    assert reseeded == 0 and np.hypot(pose[0] - truth.x[i_rolling], pose[1] - truth.y[i_rolling]) < 0.1
+    assert i_rolling < i - 200, (i_rolling, i)
 
 
 def test_a_warehouse_aisle_has_shelves_behind_the_dishes_on_both_sides():

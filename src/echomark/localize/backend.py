@@ -41,6 +41,15 @@ class LocalizerConfig:
     #: re-acquisition (GtsamLocalizer): tried when nothing associates and the yaw sd exceeds this
     reacquire_yaw_sd_deg: float = 8.0
     reacquire_iterations: int = 10
+    #: after this many measurements in a row whose direct detections none associated, the gate
+    #: widens by ``lost_position_sd_m`` and ``lost_yaw_deg`` (:func:`widened_association`): a pose
+    #: pulled off by a biased detection, then dead reckoned on a wrong scale estimate, can be
+    #: sure of itself and 0.7 m off (measured: rendered corridor, seed 5, a small dish's late echo
+    #: taken for it at the start; 40 clean detections of the next dish then fell outside the
+    #: gate, ATE 7.1 m)
+    lost_after_measurements: int = 10
+    lost_position_sd_m: float = 0.5
+    lost_yaw_deg: float = 4.0
     #: the sensor's height above the floor (m): with it a detection may be a dish heard by way of
     #: the floor (:data:`~echomark.localize.measurements.PATHS`); without it only direct echoes
     #: are used and the detector's ghosts are left out
@@ -191,6 +200,32 @@ def lost(matches: list, detections: list[Detection], yaw_var: float, config: Loc
     return not matches and bool(detections) and np.sqrt(yaw_var) > np.deg2rad(config.reacquire_yaw_sd_deg)
 
 
+def widened_association(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
+                         config: LocalizerConfig = LocalizerConfig()) -> tuple[list[Match], np.ndarray]:
+    """Association for a localiser that has stopped explaining its detections
+    (``config.lost_after_measurements``): its direct detections (not the ghosts, as
+    :func:`reacquire`) against the pose covariance widened by ``lost_position_sd_m`` and
+    ``lost_yaw_deg``, still with the ambiguity test. Returns the matches and the widened covariance."""
+    extra = np.diag([config.lost_position_sd_m**2, config.lost_position_sd_m**2, np.deg2rad(config.lost_yaw_deg) ** 2])
+    cov = np.asarray(pose_cov, np.float64) + extra
+    direct = [k for k, d in enumerate(detections) if not d.ghost]
+    found = associate(pose, cov, [detections[k] for k in direct], world, confusion=confusion, config=config)
+    return [replace(m, detection=direct[m.detection]) for m in found], cov
+
+
+class _Unexplained:
+    """Counts the measurements in a row with direct detections of a dish class and no association."""
+
+    def __init__(self):
+        self.run = 0
+
+    def update(self, matches: list, detections: list[Detection]) -> None:
+        if matches:
+            self.run = 0
+        elif any(not d.ghost and d.class_name in CLASS_NAMES for d in detections):
+            self.run += 1
+
+
 def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detection], *, scale_bias: float,
               confusion: np.ndarray, config: LocalizerConfig = LocalizerConfig()):
     """Association after a large unobserved turn error: ``(match, pose, its covariance, turn scale
@@ -204,6 +239,12 @@ def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detec
     the pose and turn scale that explain it best come with it.
     """
     cfg = config
+    # from the direct detections only, as the relocaliser seeds: a ghost (the detector has heard
+    # the same dish another way) fits a wrong dish by its floor paths too easily (measured:
+    # rendered corridor, seed 3, after the end turn a ghost R10 that was an R35 by the floor
+    # fixed the pose 1.5 m and 40 deg off, and the drive never recovered: ATE 12.6 m)
+    direct = [k for k, d in enumerate(detections) if not d.ghost]
+    detections = [detections[k] for k in direct]
     travelled = float(sum(np.hypot(f, l) for f, l, _ in increments))
     pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
     cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
@@ -229,7 +270,7 @@ def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detec
     if not out:
         return None
     _, m, pose, k = min(out, key=lambda o: o[0])
-    return m, pose, cov, k
+    return replace(m, detection=direct[m.detection]), pose, cov, k
 
 
 class EkfLocalizer:
@@ -258,6 +299,8 @@ class EkfLocalizer:
         self._increments: list = []
         self._fix = (0, self.x[:3].copy())  # the last pose a landmark fixed: (index, pose)
         self.reacquired = 0
+        self.widened = 0  # associations made through the widened gate
+        self._unexplained = _Unexplained()
 
     def step(self, increment, detections: list[Detection]) -> tuple[np.ndarray, list[Match]]:
         cfg = self.config
@@ -293,6 +336,13 @@ class EkfLocalizer:
                 self.P[4, 4] = (6 * cfg.odometry_rotation_sigma / 48) ** 2  # the turn scales' grid step
                 matches = [m]
                 self.reacquired += 1
+        if not matches and self._unexplained.run >= cfg.lost_after_measurements:
+            matches, cov = widened_association(self.x[:3], self.P[:3, :3], detections, self.world,
+                                               confusion=self.confusion, config=cfg)
+            if matches:  # the filter was surer than it had reason to be: it takes the widened covariance
+                self.P[:3, :3] = cov
+                self.widened += len(matches)
+        self._unexplained.update(matches, detections)
         for m in matches:
             det, lm = m.measured, self.world.landmarks[m.landmark]
             r, b = predict(self.x[:3], lm.position_m)
@@ -344,6 +394,8 @@ class GtsamLocalizer:
         self._increments: list = []
         self._fix = (0, self.pose.copy())  # the last pose a landmark fixed: (index, pose)
         self.reacquired = 0
+        self.widened = 0  # associations made through the widened gate
+        self._unexplained = _Unexplained()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         X, B = gtsam.symbol("x", 0), gtsam.symbol("b", 0)
         graph.add(gtsam.PriorFactorPose2(X, gtsam.Pose2(*self.pose), gtsam.noiseModel.Gaussian.Covariance(self.cov)))
@@ -414,6 +466,12 @@ class GtsamLocalizer:
         if lost(matches, detections, self.cov[2, 2], cfg):
             matches = self._reacquire(detections)
             relocated = bool(matches)
+        if not matches and self._unexplained.run >= cfg.lost_after_measurements:
+            matches, _ = widened_association(self.pose, self.cov, detections, self.world, confusion=self.confusion,
+                                             config=cfg)
+            relocated = bool(matches)
+            self.widened += len(matches)
+        self._unexplained.update(matches, detections)
         if matches:
             graph, values = g.NonlinearFactorGraph(), g.Values()
             for m in matches:

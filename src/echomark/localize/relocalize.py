@@ -57,6 +57,19 @@ class Relocalizer:
     #: 75-100 % for right claims, 27 % for the one claim against another building's map)
     min_exact_share: float = 0.5
     seed_measurements: int = 3
+    #: after the first seeding, seed again from a measurement with a direct detection once this
+    #: many measurements have passed since the last seeding (None: only the first seeds): the
+    #: first detections after a kidnapping may all be false or far ones, whose circles hold no
+    #: hypothesis near the truth (measured, rendered corridor from measurement 716: 360 seeds,
+    #: the nearest 0.3-5 m off with no hits, never claimed)
+    seed_every: int | None = 25
+    #: a hypothesis offered at least ``prune_after`` direct detections that explains fewer than
+    #: ``prune_share`` of them is dropped (the right pose explains most of its detections; the
+    #: claim needs ``min_explained``): keeps the bank small while it goes on seeding
+    prune_after: int = 8
+    prune_share: float = 0.25
+    #: the bank's cap: beyond it the hypotheses explaining the smallest share are dropped
+    max_hypotheses: int = 3000
     #: measurements after the first seeding with no pose claimed, after which the bank starts
     #: again from the next detections (its seeds may all have been false detections, or the
     #: right hypothesis lost to a drift no seed covered)
@@ -69,6 +82,7 @@ class Relocalizer:
     steps: int = 0
     reseeded: int = 0
     _seeded_at: int | None = None
+    _last_seed: int | None = None
 
     def _seed(self, dets: list[Detection]) -> None:
         step = np.deg2rad(self.circle_step_deg)
@@ -95,7 +109,7 @@ class Relocalizer:
         it is unambiguous, else None."""
         self.steps += 1
         if self.reseed_after is not None and self._seeded_at is not None and self.steps - self._seeded_at > self.reseed_after:
-            self.hypotheses, self.seeded, self._seeded_at = [], 0, None
+            self.hypotheses, self.seeded, self._seeded_at, self._last_seed = [], 0, None, None
             self.reseeded += 1
         for h in self.hypotheses:
             _, matches = h.ekf.step(increment, dets)
@@ -106,11 +120,21 @@ class Relocalizer:
             h.offered += sum(not d.ghost for d in dets)
             h.dishes.update(m.landmark for m in matches)
             h.exact += sum(dets[m.detection].class_name == self.world.landmarks[m.landmark].class_name for m in matches)
-        if any(not d.ghost for d in dets) and self.seeded < self.seed_measurements:
+        if self.prune_share > 0:
+            self.hypotheses = [h for h in self.hypotheses
+                               if h.offered < self.prune_after or h.hits >= self.prune_share * h.offered]
+        direct = any(not d.ghost for d in dets)
+        again = self.seed_every is not None and self._last_seed is not None and \
+            self.steps - self._last_seed >= self.seed_every
+        if direct and (self.seeded < self.seed_measurements or again):
             self._seed(dets)
             self.seeded += 1
+            self._last_seed = self.steps
             if self._seeded_at is None:
                 self._seeded_at = self.steps
+            if len(self.hypotheses) > self.max_hypotheses:
+                share = lambda h: h.hits / max(h.offered, 1) if h.offered else 1.0  # noqa: E731  (new: kept)
+                self.hypotheses = sorted(self.hypotheses, key=share, reverse=True)[:self.max_hypotheses]
         if not self.hypotheses:
             return None
         ranked = sorted(self.hypotheses, key=lambda h: -h.hits)

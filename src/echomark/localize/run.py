@@ -160,7 +160,8 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
                    odometry_ate_m=ate(odo.xy, truth.xy), odometry_ate_aligned_m=ate(odo.xy, truth.xy, align=True),
                    rpe_m=rpe(est, truth_poses),
                    filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms,
-                   reacquired=int(getattr(loc, "reacquired", 0)), **path_counts(pairs_all))
+                   reacquired=int(getattr(loc, "reacquired", 0)), widened=int(getattr(loc, "widened", 0)),
+                   **path_counts(pairs_all))
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
 
 
