@@ -195,6 +195,56 @@ def test_a_localiser_sure_of_a_wrong_pose_widens_its_gate(backend):
     assert widened[2] >= 1 and widened[0] < 0.05 and widened[1] > 3 * never[1], (never, widened)
 
 
+def _pitched(det, pitch_deg):
+    """A detection as a sensor pitched ``pitch_deg`` up (the robot level) reports it (the stand-in's
+    false detections have no elevation: as they were)."""
+    from echomark.dsp.grids import sensor_rotation
+
+    if det.elevation_rad is None:
+        return det
+    r, b, el = det.range_m, det.bearing_rad, det.elevation_rad
+    level = np.array([r * np.cos(b), r * np.sin(b), r * np.tan(el)])
+    s = sensor_rotation(0.0, pitch_deg).T @ level
+    rho = float(np.hypot(s[0], s[1]))
+    return replace(det, range_m=rho, bearing_rad=float(np.arctan2(s[1], s[0])), elevation_rad=float(np.arctan2(s[2], rho)))
+
+
+def test_the_3d_back_end_estimates_the_sensor_height_and_uses_its_attitude():
+    """Pose3 + 3D landmarks (dishes at 0.3-2.0 m, a 3D front end's 0.9 deg elevation sigma). Not
+    told the sensor's height, the dishes' elevations give it (truth 0.5 m) with a level attitude,
+    as accurate in the plane as the planar back end. A sensor pitched 3 deg down on its mount:
+    told so (``sensor_pitch_deg``), the 3D back end turns the detections into the robot's level
+    frame and is as good as level; the planar one takes the sensor as level and is 3x worse
+    (measured 0.045 against 0.015 m)."""
+    pytest.importorskip("gtsam")
+    from echomark.localize import DetectorModel, LocalizerConfig, place_landmarks, simulate_detections
+    from echomark.localize.run import attitude_summary, localize_sequence
+
+    truth = robot_path("loop", length_m=40.0)
+    world = place_landmarks(truth, 5, seed=0, height_m=(0.3, 2.0))
+    dets = simulate_detections(truth, world, seed=2, model=DetectorModel(elevation_sigma_deg=0.9))
+    inc = OdometryModel().increments(truth, seed=1)
+    start = (truth.x[0], truth.y[0], truth.yaw[0])
+    start_cov = np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2])
+
+    def run(backend, detections, config):
+        est, _, pairs, _, loc = localize_sequence(world, start, start_cov, inc, detections, backend=backend,
+                                                  config=config, progress=False)
+        return ate(est[:, :2], truth.xy), sum(map(len, pairs)), attitude_summary(loc)
+
+    planar = run("gtsam", dets, LocalizerConfig())
+    level = run("gtsam3d", dets, LocalizerConfig())
+    assert abs(level[2]["sensor_height_estimate_m"] - 0.5) < 0.02
+    assert abs(level[2]["pitch_estimate_deg"]) < 0.2 and abs(level[2]["roll_estimate_deg"]) < 0.2
+    assert level[0] < 0.03 and level[0] < 1.2 * planar[0] and level[1] == planar[1]
+    pitched = [[_pitched(d, -3.0) for d in ds] for ds in dets]
+    told = LocalizerConfig(sensor_height_m=0.5, sensor_pitch_deg=-3.0)
+    planar_pitched = run("gtsam", pitched, told)
+    told_3d = run("gtsam3d", pitched, told)
+    assert told_3d[0] < 0.025 and told_3d[0] < 0.5 * planar_pitched[0], (told_3d, planar_pitched)
+    assert abs(told_3d[2]["sensor_height_estimate_m"] - 0.5) < 0.02
+
+
 def test_reacquisition_takes_no_ghost():
     """A dish 3 m ahead and 18 deg off the dead-reckoned heading: reacquire() finds the turn
     scale that explains its direct echo, but not from the same echo flagged as a ghost (heard by

@@ -1134,7 +1134,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "to draw each dish's, e.g. 0.3:2.0")
     lz.add_argument("--map", help="a map JSON instead of the placed dishes (see docs/localize.md)")
     lz.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=0, help="path, map, odometry and noise seed")
-    lz.add_argument("--backend", choices=["gtsam", "ekf"], default="gtsam", help="factor graph (needs gtsam) or EKF")
+    lz.add_argument("--backend", choices=["gtsam", "gtsam3d", "ekf"], default="gtsam",
+                    help="factor graph over planar poses (needs gtsam), over 3D poses and landmarks (gtsam3d), or EKF")
     lz.add_argument("--measurements", choices=["rendered", "simulated"], default="rendered",
                     help="rendered: every pose simulated and run through the detector; simulated: drawn from "
                          "the map with the detector's error model (seconds instead of minutes)")

@@ -7,7 +7,7 @@ two back ends (GTSAM iSAM2 factor graph, EKF), scored by ATE and RPE.
 True
 """
 
-from .backend import EkfLocalizer, GtsamLocalizer, LocalizerConfig, associate
+from .backend import EkfLocalizer, GtsamLocalizer, GtsamLocalizer3D, LocalizerConfig, associate
 from .map import LandmarkMap, MapLandmark
 from .measurements import Detection, DetectorModel, detections_from_landmarks, simulate_detections
 from .metrics import align_rigid, ate, rpe
@@ -17,7 +17,7 @@ from .placement import Placement, assign_classes, place, read_floor_plan
 from .recorded import localize_recorded, read_trajectory_csv, write_trajectory_csv
 from .run import place_landmarks, plot_localization, run_localization
 
-__all__ = ["Placement", "assign_classes", "place", "read_floor_plan", "Detection", "DetectorModel", "EkfLocalizer", "GtsamLocalizer", "LandmarkMap", "LocalizerConfig",
+__all__ = ["Placement", "assign_classes", "place", "read_floor_plan", "Detection", "DetectorModel", "EkfLocalizer", "GtsamLocalizer", "GtsamLocalizer3D", "LandmarkMap", "LocalizerConfig",
            "MapLandmark", "OdometryModel", "Relocalizer", "Trajectory", "align_rigid", "associate", "ate", "dead_reckon",
            "detections_from_landmarks", "localize_recorded", "place_landmarks", "plot_localization",
            "read_trajectory_csv", "robot_path", "rpe", "run_localization", "simulate_detections",

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..dsp.grids import sensor_rotation
 from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .map import LandmarkMap
@@ -59,6 +60,11 @@ class LocalizerConfig:
     #: are (the stand-in, `DetectorModel(floor_echo_probability=0.8)`) took the mixtures toward
     #: the direct echo and drifted (ATE 0.10-0.14 m against 0.01-0.02 with 0.5)
     floor_path_prior: float = 0.5
+    #: the sensor's attitude on the robot (deg; as ``Detector(sensor_pitch_deg=, sensor_roll_deg=)``:
+    #: pitch up, roll left side up): the 3D back end turns each detection into the robot's level
+    #: frame with it; the planar back ends take the sensor as level
+    sensor_pitch_deg: float = 0.0
+    sensor_roll_deg: float = 0.0
     floor_path_sigma_m: float = 0.02  # a floor path's range: the floor's and the heights' errors
     elevation_model_sigma_deg: float = 3.5  # floor paths within the range resolution pull it; pitch
     elevation_gate_chi2: float = 6.63  # 99 % for one degree of freedom
@@ -398,12 +404,31 @@ class GtsamLocalizer:
         self._unexplained = _Unexplained()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         X, B = gtsam.symbol("x", 0), gtsam.symbol("b", 0)
-        graph.add(gtsam.PriorFactorPose2(X, gtsam.Pose2(*self.pose), gtsam.noiseModel.Gaussian.Covariance(self.cov)))
+        self._start_prior(graph, values, X)
         graph.add(gtsam.PriorFactorVector(B, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(
             np.array([config.odometry_scale_sigma, config.odometry_rotation_sigma]))))
-        values.insert(X, gtsam.Pose2(*self.pose))
         values.insert(B, np.zeros(2))
         self.isam.update(graph, values)
+
+    def _start_prior(self, graph, values, X) -> None:
+        g = self.gtsam
+        graph.add(g.PriorFactorPose2(X, g.Pose2(*self.pose), g.noiseModel.Gaussian.Covariance(self.cov)))
+        values.insert(X, g.Pose2(*self.pose))
+
+    def _pose_value(self, pose):
+        """The graph's value for a planar pose guess (x, y, yaw)."""
+        return self.gtsam.Pose2(*pose)
+
+    def _measurement_factor(self, X, L, m: Match):
+        g, cfg = self.gtsam, self.config
+        det = m.measured
+        cov_br = (det.covariance * cfg.measurement_inflation**2)[::-1, ::-1]  # (bearing, range) order
+        noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
+                                           g.noiseModel.Gaussian.Covariance(cov_br))
+        return g.BearingRangeFactor2D(X, L, g.Rot2.fromAngle(det.bearing_rad), det.range_m, noise)
+
+    def _odometry_noise(self, increment):
+        return self.gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(increment, self.config))
 
     def _odometry_factor(self, k0, k1, kb, increment, noise):
         g = self.gtsam
@@ -450,13 +475,12 @@ class GtsamLocalizer:
             X, B = g.symbol("x", self.i), g.symbol("b", self.i)
             graph, values = g.NonlinearFactorGraph(), g.Values()
             f, l, t = increment
-            graph.add(self._odometry_factor(prev, X, prev_b, increment,
-                                            g.noiseModel.Diagonal.Sigmas(odometry_sigmas(increment, cfg))))
+            graph.add(self._odometry_factor(prev, X, prev_b, increment, self._odometry_noise(increment)))
             graph.add(g.BetweenFactorVector(prev_b, B, np.zeros(2), g.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4]))))
             self._increments.append(np.asarray(increment, np.float64))
             s, k = self.bias
             guess = compose(self.pose, (f / (1 + s), l / (1 + s), t / (1 + k)))
-            values.insert(X, g.Pose2(*guess))
+            values.insert(X, self._pose_value(guess))
             values.insert(B, self.bias.copy())
             self.isam.update(graph, values)
             self._read(X, B)
@@ -475,12 +499,7 @@ class GtsamLocalizer:
         if matches:
             graph, values = g.NonlinearFactorGraph(), g.Values()
             for m in matches:
-                det = m.measured
-                L = self._landmark(m.landmark, graph, values)
-                cov_br = (det.covariance * cfg.measurement_inflation**2)[::-1, ::-1]  # (bearing, range) order
-                noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
-                                                   g.noiseModel.Gaussian.Covariance(cov_br))
-                graph.add(g.BearingRangeFactor2D(X, L, g.Rot2.fromAngle(det.bearing_rad), det.range_m, noise))
+                graph.add(self._measurement_factor(X, self._landmark(m.landmark, graph, values), m))
             self.isam.update(graph, values)
             for _ in range(cfg.reacquire_iterations if relocated else 0):
                 self.isam.update()  # the trajectory swings far: let Gauss-Newton relinearise and converge
@@ -518,3 +537,165 @@ class GtsamLocalizer:
         return np.array([[p.x(), p.y(), p.theta()] for p in
                          (est.atPose2(self.gtsam.symbol("x", k)) for k in range(self.i + 1))])
 
+
+
+class GtsamLocalizer3D(GtsamLocalizer):
+    """iSAM2 over 3D poses (``Pose3``: the sensor's position and attitude) and 3D landmarks: the
+    back end for landmarks at other heights than the sensor's, on floors that need not be level.
+
+    Each direct-path association is a factor on the dish's position in the sensor frame (the
+    detection's range, bearing and elevation with their covariance; a Huber loss); a detection
+    without a measured elevation (a 2D front end), or one the association took as a floor path,
+    constrains only the horizontal range and bearing, as in :class:`GtsamLocalizer`. Odometry is
+    planar (forward, left, turn, corrected by the same estimated biases) with a random walk of
+    ``floor_slope_sigma_deg`` in roll and pitch and ``floor_step_sigma_m`` in height per
+    measurement: the floor as the sensor rides on it. The start's height is
+    ``config.sensor_height_m`` (1 cm); when that is unknown, 0.5 m with a 1 m sigma, and the
+    dishes' elevations estimate it. The association and the re-acquisition work on the planar
+    part of the pose, as in the planar back end.
+    """
+
+    name = "gtsam3d"
+    #: the floor as the robot sees it between two measurements: slope change (deg) and step (m)
+    floor_slope_sigma_deg: float = 0.05
+    floor_step_sigma_m: float = 0.0005
+    #: the sensor's roll and pitch at the start (deg): its mounting, unknown to a few degrees
+    start_attitude_sigma_deg: float = 5.0
+
+    def _start_prior(self, graph, values, X) -> None:
+        g, cfg = self.gtsam, self.config
+        x, y, yaw = self.pose
+        z, z_sd = (cfg.sensor_height_m, 0.01) if cfg.sensor_height_m is not None else (0.5, 1.0)
+        start = g.Pose3(g.Rot3.Yaw(yaw), g.Point3(x, y, z))
+        # tangent order (roll, pitch, yaw, x, y, z), in the body frame: the planar covariance
+        # (world frame, x y yaw) turned into it
+        c, sn = np.cos(yaw), np.sin(yaw)
+        to_body = np.array([[c, sn], [-sn, c]])
+        cov = np.zeros((6, 6))
+        cov[0, 0] = cov[1, 1] = np.deg2rad(self.start_attitude_sigma_deg) ** 2
+        cov[2, 2] = self.cov[2, 2]
+        cov[3:5, 3:5] = to_body @ self.cov[:2, :2] @ to_body.T
+        cov[2, 3:5] = cov[3:5, 2] = to_body @ self.cov[:2, 2]
+        cov[5, 5] = z_sd**2
+        graph.add(g.PriorFactorPose3(X, start, g.noiseModel.Gaussian.Covariance(cov)))
+        values.insert(X, start)
+        self.pose3 = start
+
+    def _pose_value(self, pose):
+        """A planar guess on the latest pose's height and attitude."""
+        g = self.gtsam
+        r = self.pose3.rotation()
+        return g.Pose3(g.Rot3.Ypr(pose[2], r.pitch(), r.roll()), g.Point3(pose[0], pose[1], self.pose3.z()))
+
+    def _odometry_noise(self, increment):
+        f, l, t = odometry_sigmas(increment, self.config)
+        slope = np.deg2rad(self.floor_slope_sigma_deg)
+        return self.gtsam.noiseModel.Diagonal.Sigmas(np.array([slope, slope, t, f, l, self.floor_step_sigma_m]))
+
+    def _odometry_factor(self, k0, k1, kb, increment, noise):
+        g = self.gtsam
+        f, l, t = (float(v) for v in increment)
+
+        def residual(p0, p1, b):
+            corrected = g.Pose3(g.Rot3.Yaw(t / (1 + b[1])), g.Point3(f / (1 + b[0]), l / (1 + b[0]), 0.0))
+            return g.Pose3.Logmap(corrected.between(p0.between(p1)))
+
+        def error(this, values, H):
+            p0, p1, b = values.atPose3(k0), values.atPose3(k1), values.atVector(kb)
+            e = residual(p0, p1, b)
+            if H is not None:  # numerical, as in the planar factor
+                eps = 1e-6
+                J0, J1, Jb = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 2))
+                for d in range(6):
+                    dv = np.zeros(6)
+                    dv[d] = eps
+                    J0[:, d] = (residual(p0.retract(dv), p1, b) - residual(p0.retract(-dv), p1, b)) / (2 * eps)
+                    J1[:, d] = (residual(p0, p1.retract(dv), b) - residual(p0, p1.retract(-dv), b)) / (2 * eps)
+                for d in range(2):
+                    db = np.zeros(2)
+                    db[d] = eps
+                    Jb[:, d] = (residual(p0, p1, b + db) - residual(p0, p1, b - db)) / (2 * eps)
+                H[0], H[1], H[2] = J0, J1, Jb
+            return e
+
+        return g.CustomFactor(noise, [k0, k1, kb], error)
+
+    def _landmark(self, j, graph, values):
+        g = self.gtsam
+        L = g.symbol("l", j)
+        if j not in self._landmarks_in:
+            p = np.asarray(self.world.landmarks[j].position_m, np.float64)
+            graph.add(g.PriorFactorPoint3(L, p, g.noiseModel.Isotropic.Sigma(3, self.config.landmark_sigma_m)))
+            values.insert(L, p)
+            self._landmarks_in.add(j)
+        return L
+
+    def _measurement_factor(self, X, L, m: Match):
+        g, cfg = self.gtsam, self.config
+        det = m.measured
+        infl2 = cfg.measurement_inflation**2
+        huber = g.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
+        r, b = det.range_m, det.bearing_rad
+        if det.elevation_rad is not None and m.path == "direct":
+            el = det.elevation_rad
+            seen = np.array([r * np.cos(b), r * np.sin(b), r * np.tan(el)])
+            # (horizontal range, bearing, elevation) -> (x, y, z) in the sensor frame
+            J = np.array([[np.cos(b), -r * np.sin(b), 0.0], [np.sin(b), r * np.cos(b), 0.0],
+                          [np.tan(el), 0.0, r / np.cos(el) ** 2]])
+            rbe = np.zeros((3, 3))
+            rbe[:2, :2] = det.covariance
+            rbe[2, 2] = det.elevation_sigma_rad**2
+            # the sensor's frame -> the robot's level frame (its mounting attitude)
+            mount = sensor_rotation(0.0, cfg.sensor_pitch_deg, cfg.sensor_roll_deg)
+            seen = mount @ seen
+            noise = g.noiseModel.Robust.Create(huber, g.noiseModel.Gaussian.Covariance(
+                mount @ J @ rbe @ J.T @ mount.T * infl2))
+
+            def error(this, values, H):
+                q = values.atPose3(X).transformTo(values.atPoint3(L), self._H1, self._H2)
+                if H is not None:
+                    H[0], H[1] = self._H1.copy(), self._H2.copy()
+                return q - seen
+
+            return g.CustomFactor(noise, [X, L], error)
+        noise = g.noiseModel.Robust.Create(huber, g.noiseModel.Gaussian.Covariance(det.covariance * infl2))
+
+        def planar(this, values, H):
+            q = values.atPose3(X).transformTo(values.atPoint3(L), self._H1, self._H2)
+            rho = float(np.hypot(q[0], q[1]))
+            D = np.array([[q[0] / rho, q[1] / rho, 0.0], [-q[1] / rho**2, q[0] / rho**2, 0.0]])
+            if H is not None:
+                H[0], H[1] = D @ self._H1, D @ self._H2
+            return np.array([rho - r, float(wrap_angle(np.arctan2(q[1], q[0]) - b))])
+
+        return g.CustomFactor(noise, [X, L], planar)
+
+    _H1 = np.zeros((3, 6), order="F")
+    _H2 = np.zeros((3, 3), order="F")
+
+    def _read(self, X, B) -> None:
+        est = self.isam.calculateEstimatePose3(X)
+        self.pose3 = est
+        yaw = est.rotation().yaw()
+        self.pose = np.array([est.x(), est.y(), yaw])
+        # the planar marginal: (x, y, yaw) of the body-frame 6 x 6 (roll, pitch, yaw, x, y, z), to the world
+        m = self.isam.marginalCovariance(X)
+        idx = [3, 4, 2]
+        c, sn = np.cos(yaw), np.sin(yaw)
+        to_world = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        self.cov = to_world @ m[np.ix_(idx, idx)] @ to_world.T
+        self.bias = np.asarray(self.isam.calculateEstimateVector(B), dtype=np.float64)
+
+    def trajectory(self) -> np.ndarray:
+        """The smoothed estimate of every pose so far, planar: (n, 3) x, y, yaw."""
+        return self.trajectory3d()[:, [0, 1, 5]]
+
+    def trajectory3d(self) -> np.ndarray:
+        """The smoothed estimate of every pose so far: (n, 6) x, y, z (m), roll, pitch, yaw (rad)."""
+        est = self.isam.calculateEstimate()
+        out = []
+        for k in range(self.i + 1):
+            p = est.atPose3(self.gtsam.symbol("x", k))
+            r = p.rotation()
+            out.append([p.x(), p.y(), p.z(), r.roll(), r.pitch(), r.yaw()])
+        return np.array(out)

@@ -36,7 +36,7 @@ from .map import LandmarkMap
 from .measurements import detections_from_landmarks, wrap_angle
 from .metrics import ate, rpe
 from .paths import Trajectory
-from .run import LocalizationResult, localize_sequence, path_counts, wrong_associations
+from .run import LocalizationResult, attitude_summary, localize_sequence, path_counts, wrong_associations
 
 COLUMNS = ("timestamp_s", "x_m", "y_m", "yaw_rad")
 ALIASES = {"timestamp": "timestamp_s", "time": "timestamp_s", "t": "timestamp_s", "x": "x_m", "y": "y_m",
@@ -186,6 +186,7 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
                        ate_m=ate(est[:, :2], truth_at.xy), ate_aligned_m=ate(est[:, :2], truth_at.xy, align=True),
                        odometry_ate_m=ate(odo.xy, truth_at.xy), odometry_ate_aligned_m=ate(odo.xy, truth_at.xy, align=True),
                        rpe_m=rpe(est, truth_poses))
+    summary.update(attitude_summary(loc))
     result = LocalizationResult(truth_at, odo, est, world, pairs_all, summary)
     result.t_s = np.array(times)
     return result

@@ -14,13 +14,14 @@ import numpy as np
 
 from ..errors import InputError
 from ..schema import DISH_RADII_MM
-from .backend import EkfLocalizer, GtsamLocalizer, LocalizerConfig
+from .backend import EkfLocalizer, GtsamLocalizer, GtsamLocalizer3D, LocalizerConfig
 from .map import LandmarkMap, MapLandmark
 from .measurements import DetectorModel, default_confusion, distances_to_landmarks, predict, simulate_detections
 from .metrics import ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 
-BACKENDS = ("gtsam", "ekf")
+#: the factor graph over planar poses, over 3D poses (``Pose3``, 3D landmarks), and the EKF
+BACKENDS = ("gtsam", "gtsam3d", "ekf")
 
 
 def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1.5, height_m=0.8) -> LandmarkMap:
@@ -86,7 +87,7 @@ def localize_sequence(world: LandmarkMap, start, start_cov, increments, detectio
     measurement, back-end ms per measurement, the localiser)."""
     if backend not in BACKENDS:
         raise InputError(f"unknown back end {backend!r}", f"use one of {', '.join(BACKENDS)}")
-    cls = GtsamLocalizer if backend == "gtsam" else EkfLocalizer
+    cls = {"gtsam": GtsamLocalizer, "gtsam3d": GtsamLocalizer3D, "ekf": EkfLocalizer}[backend]
     loc = cls(world, start, start_cov, confusion=default_confusion(), config=config)
     filtered, pairs_all = [], []
     bar = None
@@ -162,7 +163,18 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
                    filtered_ate_m=ate(np.array(filtered)[:, :2], truth.xy), ms_per_measurement=ms,
                    reacquired=int(getattr(loc, "reacquired", 0)), widened=int(getattr(loc, "widened", 0)),
                    **path_counts(pairs_all))
+    summary.update(attitude_summary(loc))
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
+
+
+def attitude_summary(loc) -> dict:
+    """A 3D back end's estimate of the sensor's height (m, median) and its roll and pitch (deg,
+    medians; the floor's slope as the robot rode it): nothing for a planar back end."""
+    if not hasattr(loc, "trajectory3d"):
+        return {}
+    t3 = loc.trajectory3d()
+    return dict(sensor_height_estimate_m=float(np.median(t3[:, 2])), roll_estimate_deg=float(np.rad2deg(np.median(t3[:, 3]))),
+                pitch_estimate_deg=float(np.rad2deg(np.median(t3[:, 4]))))
 
 
 def plot_localization(result: LocalizationResult, path, *, walls=()) -> None:
