@@ -9,7 +9,8 @@ model and sensor height, ~2-5 min a drive on two cores: clear it after changing 
 (``Relocalizer``). Per start: whether it claimed a pose, the pose's error, the measurements, and
 the measurements whose detections show >= 2 mapped dishes (placed from the true pose within
 0.3 m of them; false detections and floor ghosts show none), before the claim. The same drives run against
-another building's map must never claim a pose. The issue's target: within 0.3 m after at most
+other buildings' maps (two of loop seed 5, figure8 seed 6, corridor seed 7: those of other paths) must never
+claim a pose. The issue's target: within 0.3 m after at most
 10 measurements that see >= 2 landmarks.
 """
 
@@ -132,19 +133,25 @@ def main(argv=None) -> int:
                 print(f"{path:9s} {seed:4d} {start:5d} {'yes' if r['claimed'] else 'no':>7s} "
                       f"{r.get('error_m', float('nan')):8.3f} {r['measurements']:6d} {r['measurements_seeing_2']:10d} "
                       f"{r.get('metres', float('nan')):7.1f}", flush=True)
-    # against another building's map: never a claim
-    false_claims = 0
-    other = place_landmarks(robot_path("loop", length_m=args.length_m), 10, seed=5)
+    # against other buildings' maps (other paths': a map of the same path with another seed puts
+    # its dishes at the same places, +/- 0.1 m, and is the same building relabelled): never a claim
+    false_claims = false_tries = 0
+    others = [(p, place_landmarks(robot_path(p, length_m=args.length_m), 10, seed=s))
+              for p, s in (("loop", 5), ("figure8", 6), ("corridor", 7))]
     for (path, seed), (truth, dets) in drives.items():
         inc = OdometryModel().increments(truth, seed=seed + 1)
         for k in range(args.starts):
             start = int((k + 0.25) / args.starts * len(truth) * 0.8)
-            false_claims += kidnap(truth, other, dets, inc, start, args.class_mix)["claimed"]
+            for other_path, other in others:
+                if other_path != path:
+                    false_tries += 1
+                    false_claims += kidnap(truth, other, dets, inc, start, args.class_mix)["claimed"]
     claimed = [r for r in rows if r["claimed"]]
     within = [r for r in claimed if r["error_m"] <= 0.3]
     target = [r for r in within if r["measurements_seeing_2"] <= 10]
     summary = dict(kidnappings=len(rows), claimed=len(claimed), within_0_3_m=len(within),
                    within_0_3_m_after_at_most_10_seeing_2=len(target), false_claims_other_map=false_claims,
+                   tries_other_map=false_tries,
                    median_error_m=float(np.median([r["error_m"] for r in claimed])) if claimed else None,
                    median_measurements_seeing_2=float(np.median([r["measurements_seeing_2"] for r in claimed]))
                    if claimed else None)

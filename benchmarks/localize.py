@@ -1,4 +1,4 @@
-"""The localiser's back ends: time per measurement and error, GTSAM iSAM2 against the EKF.
+"""The localiser's back ends: time per measurement and error, GTSAM iSAM2 (planar and 3D poses) against the EKF.
 
     python benchmarks/localize.py [--paths figure8,loop,corridor] [--seeds 0,1,2] [--out benchmarks/results/localize.json]
 
@@ -22,6 +22,8 @@ from _results import write_results
 from echomark import __version__
 from echomark.localize import run_localization
 
+BACKENDS = ("ekf", "gtsam", "gtsam3d")  # the EKF first: every ratio's baseline
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
     for path in args.paths.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
             base = None
-            for backend in ("ekf", "gtsam"):
+            for backend in BACKENDS:
                 s = run_localization(path=path, length_m=args.length_m, seed=seed, backend=backend,
                                      progress=False).summary
                 base = base or s["ms_per_measurement"]
@@ -53,7 +55,7 @@ def main(argv=None) -> int:
                        median_ratio_to_ekf=float(np.median([r["ratio_to_ekf"] for r in rows if r["backend"] == b])),
                        max_ate_m=float(max(r["ate_m"] for r in rows if r["backend"] == b)),
                        wrong_associations=int(sum(r["wrong_associations"] for r in rows if r["backend"] == b)))
-               for b in ("ekf", "gtsam")}
+               for b in BACKENDS}
     print(f"\n{summary}")
     write_results(args.out, dict(version=__version__, machine=platform.machine(), cpus=os.cpu_count(), rows=rows,
                                  summary=summary))

@@ -91,13 +91,14 @@ def test_kidnapped_benchmark_runs(tmp_path, capsys):
     assert _script("kidnapped").main(["--paths", "loop", "--starts", "1", "--length-m", "8", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["summary"]["kidnappings"] == 1 and len(res["rows"]) == 1
+    assert res["summary"]["tries_other_map"] == 2  # the figure8 and corridor maps, not the same path's
 
 
 def test_localize_benchmark_runs_both_back_ends(tmp_path, capsys):
     out = tmp_path / "l.json"
     assert _script("localize").main(["--paths", "loop", "--seeds", "0", "--length-m", "10", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
-    assert [r["backend"] for r in res["rows"]] == ["ekf", "gtsam"] and res["rows"][0]["ratio_to_ekf"] == 1.0
+    assert [r["backend"] for r in res["rows"]] == ["ekf", "gtsam", "gtsam3d"] and res["rows"][0]["ratio_to_ekf"] == 1.0
     assert all(r["ate_m"] < r["odometry_ate_m"] for r in res["rows"])
 
 

@@ -831,7 +831,7 @@ def cmd_localize(args) -> int:
                  backend_ms_per_measurement=r.summary["ms_per_measurement"])
         s["ms_per_measurement"] = detector_ms + r.summary["ms_per_measurement"]
         t_out = DRIVE_EPOCH_S + truth.t_s
-        if args.building == "rooms" and args.measurements == "rendered":
+        if plot is not None and args.building == "rooms" and args.measurements == "rendered":
             from .localize.rendered import building_scene, partition_segments
 
             walls = partition_segments(building_scene(truth, world, seed=args.seed, layout="rooms"))
