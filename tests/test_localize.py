@@ -243,6 +243,11 @@ def test_the_3d_back_end_estimates_the_sensor_height_and_uses_its_attitude():
     told_3d = run("gtsam3d", pitched, told)
     assert told_3d[0] < 0.025 and told_3d[0] < 0.5 * planar_pitched[0], (told_3d, planar_pitched)
     assert abs(told_3d[2]["sensor_height_estimate_m"] - 0.5) < 0.02
+    # a 2D front end (no elevations): horizontal factors only, the planar result, no height claimed
+    flat = simulate_detections(truth, world, seed=2)
+    planar_2d, in_3d = run("gtsam", flat, LocalizerConfig()), run("gtsam3d", flat, LocalizerConfig())
+    assert abs(in_3d[0] - planar_2d[0]) < 0.002 and in_3d[1] == planar_2d[1]
+    assert in_3d[2]["sensor_height_estimate_m"] is None
 
 
 def test_reacquisition_takes_no_ghost():

@@ -556,6 +556,7 @@ class GtsamLocalizer3D(GtsamLocalizer):
     """
 
     name = "gtsam3d"
+    factors_3d = 0  # associations with a measured elevation: without any, height and attitude are the priors
     #: the floor as the robot sees it between two measurements: slope change (deg) and step (m)
     floor_slope_sigma_deg: float = 0.05
     floor_step_sigma_m: float = 0.0005
@@ -637,6 +638,7 @@ class GtsamLocalizer3D(GtsamLocalizer):
         huber = g.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
         r, b = det.range_m, det.bearing_rad
         if det.elevation_rad is not None and m.path == "direct":
+            self.factors_3d += 1
             el = det.elevation_rad
             seen = np.array([r * np.cos(b), r * np.sin(b), r * np.tan(el)])
             # (horizontal range, bearing, elevation) -> (x, y, z) in the sensor frame
@@ -660,13 +662,35 @@ class GtsamLocalizer3D(GtsamLocalizer):
             return g.CustomFactor(noise, [X, L], error)
         noise = g.noiseModel.Robust.Create(huber, g.noiseModel.Gaussian.Covariance(det.covariance * infl2))
 
+        # in the robot's yaw frame, horizontally: the pose's height, roll and pitch play no part
+        # (a 2D front end cannot see them; through a tilted frame they would trade against the
+        # dish's height and wander, measured: the height estimate went to -0.5 m)
+        def horizontal(pose, point):
+            d = np.asarray(point) - np.asarray(pose.translation())
+            yaw = pose.rotation().yaw()
+            c, sn = np.cos(yaw), np.sin(yaw)
+            return np.array([c * d[0] + sn * d[1], -sn * d[0] + c * d[1]])
+
+        def residual(pose, point):
+            q = horizontal(pose, point)
+            return np.array([float(np.hypot(q[0], q[1])) - r, float(wrap_angle(np.arctan2(q[1], q[0]) - b))])
+
         def planar(this, values, H):
-            q = values.atPose3(X).transformTo(values.atPoint3(L), self._H1, self._H2)
-            rho = float(np.hypot(q[0], q[1]))
-            D = np.array([[q[0] / rho, q[1] / rho, 0.0], [-q[1] / rho**2, q[0] / rho**2, 0.0]])
+            pose, point = values.atPose3(X), values.atPoint3(L)
+            e = residual(pose, point)
             if H is not None:
-                H[0], H[1] = D @ self._H1, D @ self._H2
-            return np.array([rho - r, float(wrap_angle(np.arctan2(q[1], q[0]) - b))])
+                eps = 1e-6
+                Jp, Jl = np.zeros((2, 6)), np.zeros((2, 3))
+                for k in range(6):
+                    dv = np.zeros(6)
+                    dv[k] = eps
+                    Jp[:, k] = (residual(pose.retract(dv), point) - residual(pose.retract(-dv), point)) / (2 * eps)
+                for k in range(3):
+                    dl = np.zeros(3)
+                    dl[k] = eps
+                    Jl[:, k] = (residual(pose, point + dl) - residual(pose, point - dl)) / (2 * eps)
+                H[0], H[1] = Jp, Jl
+            return e
 
         return g.CustomFactor(noise, [X, L], planar)
 

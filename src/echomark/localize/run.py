@@ -8,10 +8,11 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..detect import ELEVATION_SIGMA_3D_DEG
 from ..errors import InputError
 from ..schema import DISH_RADII_MM
 from .backend import EkfLocalizer, GtsamLocalizer, GtsamLocalizer3D, LocalizerConfig
@@ -146,6 +147,9 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
     start = (truth.x[0], truth.y[0], truth.yaw[0])
     odo = dead_reckon(inc, start)
     if detections is None:
+        if backend == "gtsam3d" and detector_model.elevation_sigma_deg is None:
+            # the 3D back end is for a 3D front end: the stand-in measures elevations as it does
+            detector_model = replace(detector_model, elevation_sigma_deg=ELEVATION_SIGMA_3D_DEG)
         detections = simulate_detections(truth, world, seed=seed + 2, model=detector_model)
     if len(detections) != len(truth):
         raise InputError(f"{len(detections)} measurements for {len(truth)} poses", "give one detection list per pose")
@@ -169,9 +173,12 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
 
 def attitude_summary(loc) -> dict:
     """A 3D back end's estimate of the sensor's height (m, median) and its roll and pitch (deg,
-    medians; the floor's slope as the robot rode it): nothing for a planar back end."""
+    medians; the floor's slope as the robot rode it): nothing for a planar back end, None where no
+    detection had a measured elevation (a 2D front end: the height is unobserved)."""
     if not hasattr(loc, "trajectory3d"):
         return {}
+    if not loc.factors_3d:
+        return dict(sensor_height_estimate_m=None, roll_estimate_deg=None, pitch_estimate_deg=None)
     t3 = loc.trajectory3d()
     return dict(sensor_height_estimate_m=float(np.median(t3[:, 2])), roll_estimate_deg=float(np.rad2deg(np.median(t3[:, 3]))),
                 pitch_estimate_deg=float(np.rad2deg(np.median(t3[:, 4]))))
