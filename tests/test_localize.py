@@ -656,6 +656,25 @@ def test_a_building_with_rooms_has_doorways_where_the_path_passes():
     assert min(seen_counts) < 10 and max(seen_counts) <= 10 and min(seen_counts) >= 1
 
 
+def test_the_next_room_s_far_wall_is_heard_through_the_doorway():
+    """Behind each doorway of the sensor's room, the next room's far plane (its other partition,
+    or the hall's end wall) is a wall as wide as the doorway and as high, in the room's
+    coordinates, less that partition's own doorway where the two overlap (it reflects nothing);
+    a wall parallel to the partition echoes from the foot of the perpendicular, which passes the
+    doorway exactly when the sensor stands in front of it."""
+    from echomark.localize.rendered import DOOR_HEIGHT_M, next_room_walls
+
+    walls = [{"at_m": 10.0, "doors": [(2.0, 3.2)]}, {"at_m": 20.0, "doors": [(2.5, 3.7)]}]
+    edges = [0.0, 10.0, 20.0, 30.0]
+    middle = next_room_walls(walls, edges, 1, axis=0, offset_m=10.0, reflection=0.8)
+    assert [(w["start_m"], w["end_m"]) for w in middle] == [([-10.0, 2.0], [-10.0, 3.2]), ([20.0, 2.5], [20.0, 3.7])]
+    assert all(w["kind"] == "wall" and w["height_m"] == DOOR_HEIGHT_M and w["reflection"] == 0.8 for w in middle)
+    first = next_room_walls(walls, edges, 0, axis=0, offset_m=0.0, reflection=0.8)
+    assert [(w["start_m"], w["end_m"]) for w in first] == [([20.0, 2.0], [20.0, 2.5])]  # the rest opens on
+    across = next_room_walls(walls, edges, 2, axis=1, offset_m=20.0, reflection=0.5)
+    assert [(w["start_m"], w["end_m"]) for w in across] == [([3.2, -10.0], [3.7, -10.0])]
+
+
 def test_a_rendered_drive_through_rooms_localises(capsys):
     """`localize --demo --building rooms` on a short corridor through two rooms (24 m there and
     back, 2 measurements a second: 97, 4 dishes): the dishes heard through the doorway and in the

@@ -286,8 +286,53 @@ def _room_view(s: Scene, partitions: list[dict], axis: int) -> Scene:
                         (2 * axis + 1, partitions[k] if k < len(partitions) else None)):
         for lo_d, hi_d in (wall or {}).get("doors", []):
             openings.append(dict(plane=plane, lo=[lo_d, 0.0], hi=[hi_d, DOOR_HEIGHT_M]))
+    clutter += next_room_walls(partitions, edges, k, axis=axis, offset_m=lo, reflection=s.wall_reflection)
     return dataclasses.replace(s, room_m=tuple(room), sensor_position_m=tuple(moved(sensor)), landmark=first[0],
                                mount=moved_mount(first[1]), clutter=clutter, more_landmarks=more, openings=openings)
+
+
+def _minus(intervals: list, holes: list) -> list:
+    """``intervals`` (lo, hi) with ``holes`` taken out."""
+    out = list(intervals)
+    for h_lo, h_hi in holes:
+        cut = []
+        for a, b in out:
+            if h_hi <= a or h_lo >= b:
+                cut.append((a, b))
+                continue
+            if a < h_lo:
+                cut.append((a, h_lo))
+            if h_hi < b:
+                cut.append((h_hi, b))
+        out = cut
+    return out
+
+
+def next_room_walls(partitions: list[dict], edges: list, k: int, *, axis: int, offset_m: float,
+                    reflection: float) -> list[dict]:
+    """The next rooms' far walls as heard from room ``k`` through its doorways: for each doorway
+    of the room's end partitions, the part of the next room's far plane (its other partition, or
+    the hall's end wall) straight behind the doorway, as a wall ``DOOR_HEIGHT_M`` high (less that
+    partition's own doorways, which reflect nothing), in the room's coordinates (``offset_m`` its
+    start along ``axis``).
+
+    A plane parallel to the partition echoes from the foot of the perpendicular from the sensor,
+    and that line crosses the partition at the same lateral place and height: so the wall's
+    specular echo (:meth:`~echomark.simulate.scene.SceneRenderer.add_wall`) is heard exactly
+    when the sensor stands in front of the doorway, below its lintel. Diffraction at the doorway's
+    edges and sound that goes on through a second doorway are left out.
+    """
+    out = []
+    for wall_i, far_i, far_plane in ((k - 1, k - 2, edges[k - 1] if k >= 1 else None),
+                                     (k, k + 1, edges[k + 2] if k + 2 < len(edges) else None)):
+        if not 0 <= wall_i < len(partitions) or far_plane is None:
+            continue
+        far_doors = partitions[far_i]["doors"] if 0 <= far_i < len(partitions) else []
+        at = float(far_plane) - offset_m
+        for a, b in _minus([tuple(d) for d in partitions[wall_i]["doors"]], [tuple(d) for d in far_doors]):
+            ends = ([at, a], [at, b]) if axis == 0 else ([a, at], [b, at])
+            out.append(dict(kind="wall", start_m=ends[0], end_m=ends[1], height_m=DOOR_HEIGHT_M, reflection=reflection))
+    return out
 
 
 def rendered_detections(truth: Trajectory, world: LandmarkMap, detector, *, seed: int,
