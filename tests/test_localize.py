@@ -250,6 +250,18 @@ def test_the_3d_back_end_estimates_the_sensor_height_and_uses_its_attitude():
     assert in_3d[2]["sensor_height_estimate_m"] is None
 
 
+@pytest.mark.parametrize("bad", [dict(seed_every=0), dict(prune_share=1.0), dict(max_hypotheses=0),
+                                 dict(min_dishes=0), dict(circle_step_deg=float("nan")), dict(reseed_after=-5)])
+def test_a_relocaliser_with_a_bad_setting_says_which(bad):
+    from echomark.localize import place_landmarks
+    from echomark.localize.relocalize import Relocalizer
+
+    world = place_landmarks(robot_path("loop", length_m=20.0), 3, seed=0)
+    name = next(iter(bad))
+    with pytest.raises(InputError, match=name):
+        Relocalizer(world, **bad)
+
+
 def test_reacquisition_takes_no_ghost():
     """A dish 3 m ahead and 18 deg off the dead-reckoned heading: reacquire() finds the turn
     scale that explains its direct echo, but not from the same echo flagged as a ghost (heard by

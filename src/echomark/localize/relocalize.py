@@ -3,7 +3,8 @@
 One detection of a mapped dish puts the robot on a circle around it (its range), facing so that
 the dish appears at its bearing. :class:`Relocalizer` seeds a bank of hypotheses on those circles
 (every mapped dish the detection's class could be, by the confusion matrix; 10 deg apart on the
-circle) from the first few measurements with a detection; each hypothesis is an
+circle) from the first few measurements with a detection, and again every ``seed_every``
+measurements while no pose is claimed (a hypothesis that explains too little is pruned); each hypothesis is an
 :class:`~echomark.localize.backend.EkfLocalizer` (the odometry's biases included) that runs on
 every later measurement and counts the detections it associates. The robot is localised when
 the best hypothesis has associated ``min_hits`` detections of at least ``min_dishes`` different dishes,
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .backend import EkfLocalizer, LocalizerConfig
 from .map import LandmarkMap
@@ -83,6 +85,21 @@ class Relocalizer:
     reseeded: int = 0
     _seeded_at: int | None = None
     _last_seed: int | None = None
+
+    def __post_init__(self):
+        checks = [("min_hits", self.min_hits, 1, None), ("min_dishes", self.min_dishes, 1, None),
+                  ("seed_measurements", self.seed_measurements, 1, None), ("prune_after", self.prune_after, 1, None),
+                  ("max_hypotheses", self.max_hypotheses, 1, None), ("circle_step_deg", self.circle_step_deg, 0.5, 90.0),
+                  ("prune_share", self.prune_share, 0.0, 0.99), ("min_explained", self.min_explained, 0.0, 1.0),
+                  ("min_exact_share", self.min_exact_share, 0.0, 1.0), ("margin_share", self.margin_share, 0.0, 1.0)]
+        if self.seed_every is not None:
+            checks.append(("seed_every", self.seed_every, 1, None))
+        if self.reseed_after is not None:
+            checks.append(("reseed_after", self.reseed_after, 1, None))
+        for name, value, lo, hi in checks:
+            if isinstance(value, bool) or not np.isfinite(value) or value < lo or (hi is not None and value > hi):
+                span = f">= {lo:g}" if hi is None else f"within {lo:g}..{hi:g}"
+                raise InputError(f"Relocalizer {name}={value!r} is not {span}", f"give {name} {span}")
 
     def _seed(self, dets: list[Detection]) -> None:
         step = np.deg2rad(self.circle_step_deg)
