@@ -206,6 +206,16 @@ def lost(matches: list, detections: list[Detection], yaw_var: float, config: Loc
     return not matches and bool(detections) and np.sqrt(yaw_var) > np.deg2rad(config.reacquire_yaw_sd_deg)
 
 
+def associate_direct(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
+                     config: LocalizerConfig = LocalizerConfig()) -> list[Match]:
+    """:func:`associate` over the direct detections only (the ghosts, the dishes the detector has
+    heard another way, left out), each match's index into ``detections`` itself: for the ways
+    back after the pose is lost, where a ghost fits a wrong dish by its floor paths too easily."""
+    direct = [k for k, d in enumerate(detections) if not d.ghost]
+    found = associate(pose, pose_cov, [detections[k] for k in direct], world, confusion=confusion, config=config)
+    return [replace(m, detection=direct[m.detection]) for m in found]
+
+
 def widened_association(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
                          config: LocalizerConfig = LocalizerConfig()) -> tuple[list[Match], np.ndarray]:
     """Association for a localiser that has stopped explaining its detections
@@ -214,9 +224,28 @@ def widened_association(pose, pose_cov, detections: list[Detection], world: Land
     ``lost_yaw_deg``, still with the ambiguity test. Returns the matches and the widened covariance."""
     extra = np.diag([config.lost_position_sd_m**2, config.lost_position_sd_m**2, np.deg2rad(config.lost_yaw_deg) ** 2])
     cov = np.asarray(pose_cov, np.float64) + extra
-    direct = [k for k, d in enumerate(detections) if not d.ghost]
-    found = associate(pose, cov, [detections[k] for k in direct], world, confusion=confusion, config=config)
-    return [replace(m, detection=direct[m.detection]) for m in found], cov
+    return associate_direct(pose, cov, detections, world, confusion=confusion, config=config), cov
+
+
+def _central_jacobians(residual, args, dims, eps: float = 1e-6) -> list[np.ndarray]:
+    """Central-difference Jacobians of ``residual(*args)`` with respect to each argument: a GTSAM
+    manifold value, moved along its tangent space by ``retract``, or a numpy vector; ``dims``
+    their tangent sizes. For the Python factors no stock GTSAM factor provides (see their
+    docstrings)."""
+    out = []
+    for i, (a, n) in enumerate(zip(args, dims)):
+        cols = []
+        for d in range(n):
+            dv = np.zeros(n)
+            dv[d] = eps
+            plus, minus = list(args), list(args)
+            if isinstance(a, np.ndarray):
+                plus[i], minus[i] = a + dv, a - dv
+            else:
+                plus[i], minus[i] = a.retract(dv), a.retract(-dv)
+            cols.append((residual(*plus) - residual(*minus)) / (2 * eps))
+        out.append(np.stack(cols, axis=1))
+    return out
 
 
 class _Unexplained:
@@ -245,12 +274,6 @@ def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detec
     the pose and turn scale that explain it best come with it.
     """
     cfg = config
-    # from the direct detections only, as the relocaliser seeds: a ghost (the detector has heard
-    # the same dish another way) fits a wrong dish by its floor paths too easily (measured:
-    # rendered corridor, seed 3, after the end turn a ghost R10 that was an R35 by the floor
-    # fixed the pose 1.5 m and 40 deg off, and the drive never recovered: ATE 12.6 m)
-    direct = [k for k, d in enumerate(detections) if not d.ghost]
-    detections = [detections[k] for k in direct]
     travelled = float(sum(np.hypot(f, l) for f, l, _ in increments))
     pos_var = (0.05 + cfg.odometry_scale_sigma * 0.5 * travelled) ** 2
     cov = np.diag([pos_var, pos_var, np.deg2rad(2.0) ** 2])
@@ -259,7 +282,11 @@ def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detec
         pose = np.asarray(start_pose, np.float64).copy()
         for f, l, t in increments:
             pose = compose(pose, (f / (1 + scale_bias), l / (1 + scale_bias), t / (1 + k)))
-        for m in associate(pose, cov, detections, world, confusion=confusion, config=replace(cfg, ambiguity_margin=0.0)):
+        # from the direct detections only, as the relocaliser seeds (measured: rendered corridor,
+        # seed 3, after the end turn a ghost R10 that was an R35 by the floor fixed the pose 1.5 m
+        # and 40 deg off, and the drive never recovered: ATE 12.6 m)
+        for m in associate_direct(pose, cov, detections, world, confusion=confusion,
+                                  config=replace(cfg, ambiguity_margin=0.0)):
             det, lm = m.measured, world.landmarks[m.landmark]
             r, b = predict(pose, lm.position_m)
             nu = np.array([det.range_m - r, wrap_angle(det.bearing_rad - b)])
@@ -276,7 +303,7 @@ def reacquire(world: LandmarkMap, start_pose, increments, detections: list[Detec
     if not out:
         return None
     _, m, pose, k = min(out, key=lambda o: o[0])
-    return replace(m, detection=direct[m.detection]), pose, cov, k
+    return m, pose, cov, k
 
 
 class EkfLocalizer:
@@ -382,6 +409,7 @@ class GtsamLocalizer:
     """
 
     name = "gtsam"
+    _pose_dim = 3  # the pose's tangent size (Pose2)
 
     def __init__(self, world: LandmarkMap, start, start_cov, *, confusion=None, config: LocalizerConfig = LocalizerConfig()):
         try:
@@ -430,31 +458,27 @@ class GtsamLocalizer:
     def _odometry_noise(self, increment):
         return self.gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(increment, self.config))
 
+    def _corrected_increment(self, f: float, l: float, t: float):
+        """The odometry increment with the biases taken out, as the graph's pose type."""
+        return self.gtsam.Pose2(f, l, t)
+
+    def _pose_at(self, values, key):
+        return values.atPose2(key)
+
     def _odometry_factor(self, k0, k1, kb, increment, noise):
         g = self.gtsam
         f, l, t = (float(v) for v in increment)
+        dim = self._pose_dim
 
         def residual(p0, p1, b):
-            corrected = g.Pose2(f / (1 + b[0]), l / (1 + b[0]), t / (1 + b[1]))
-            return g.Pose2.Logmap(corrected.between(p0.between(p1)))
+            corrected = self._corrected_increment(f / (1 + b[0]), l / (1 + b[0]), t / (1 + b[1]))
+            return type(corrected).Logmap(corrected.between(p0.between(p1)))
 
         def error(this, values, H):
-            p0, p1, b = values.atPose2(k0), values.atPose2(k1), values.atVector(kb)
-            e = residual(p0, p1, b)
+            p0, p1, b = self._pose_at(values, k0), self._pose_at(values, k1), values.atVector(kb)
             if H is not None:
-                eps = 1e-6
-                J0, J1, Jb = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 2))
-                for d in range(3):
-                    dv = np.zeros(3)
-                    dv[d] = eps
-                    J0[:, d] = (residual(p0.retract(dv), p1, b) - residual(p0.retract(-dv), p1, b)) / (2 * eps)
-                    J1[:, d] = (residual(p0, p1.retract(dv), b) - residual(p0, p1.retract(-dv), b)) / (2 * eps)
-                for d in range(2):
-                    db = np.zeros(2)
-                    db[d] = eps
-                    Jb[:, d] = (residual(p0, p1, b + db) - residual(p0, p1, b - db)) / (2 * eps)
-                H[0], H[1], H[2] = J0, J1, Jb
-            return e
+                H[0], H[1], H[2] = _central_jacobians(residual, (p0, p1, b), (dim, dim, 2))
+            return residual(p0, p1, b)
 
         return g.CustomFactor(noise, [k0, k1, kb], error)
 
@@ -556,6 +580,7 @@ class GtsamLocalizer3D(GtsamLocalizer):
     """
 
     name = "gtsam3d"
+    _pose_dim = 6  # Pose3
     factors_3d = 0  # associations with a measured elevation: without any, height and attitude are the priors
     #: the floor as the robot sees it between two measurements: slope change (deg) and step (m)
     floor_slope_sigma_deg: float = 0.05
@@ -593,33 +618,12 @@ class GtsamLocalizer3D(GtsamLocalizer):
         slope = np.deg2rad(self.floor_slope_sigma_deg)
         return self.gtsam.noiseModel.Diagonal.Sigmas(np.array([slope, slope, t, f, l, self.floor_step_sigma_m]))
 
-    def _odometry_factor(self, k0, k1, kb, increment, noise):
+    def _corrected_increment(self, f: float, l: float, t: float):
         g = self.gtsam
-        f, l, t = (float(v) for v in increment)
+        return g.Pose3(g.Rot3.Yaw(t), g.Point3(f, l, 0.0))
 
-        def residual(p0, p1, b):
-            corrected = g.Pose3(g.Rot3.Yaw(t / (1 + b[1])), g.Point3(f / (1 + b[0]), l / (1 + b[0]), 0.0))
-            return g.Pose3.Logmap(corrected.between(p0.between(p1)))
-
-        def error(this, values, H):
-            p0, p1, b = values.atPose3(k0), values.atPose3(k1), values.atVector(kb)
-            e = residual(p0, p1, b)
-            if H is not None:  # numerical, as in the planar factor
-                eps = 1e-6
-                J0, J1, Jb = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 2))
-                for d in range(6):
-                    dv = np.zeros(6)
-                    dv[d] = eps
-                    J0[:, d] = (residual(p0.retract(dv), p1, b) - residual(p0.retract(-dv), p1, b)) / (2 * eps)
-                    J1[:, d] = (residual(p0, p1.retract(dv), b) - residual(p0, p1.retract(-dv), b)) / (2 * eps)
-                for d in range(2):
-                    db = np.zeros(2)
-                    db[d] = eps
-                    Jb[:, d] = (residual(p0, p1, b + db) - residual(p0, p1, b - db)) / (2 * eps)
-                H[0], H[1], H[2] = J0, J1, Jb
-            return e
-
-        return g.CustomFactor(noise, [k0, k1, kb], error)
+    def _pose_at(self, values, key):
+        return values.atPose3(key)
 
     def _landmark(self, j, graph, values):
         g = self.gtsam
@@ -654,9 +658,10 @@ class GtsamLocalizer3D(GtsamLocalizer):
                 mount @ J @ rbe @ J.T @ mount.T * infl2))
 
             def error(this, values, H):
-                q = values.atPose3(X).transformTo(values.atPoint3(L), self._H1, self._H2)
+                H_pose, H_point = np.zeros((3, 6), order="F"), np.zeros((3, 3), order="F")
+                q = values.atPose3(X).transformTo(values.atPoint3(L), H_pose, H_point)
                 if H is not None:
-                    H[0], H[1] = self._H1.copy(), self._H2.copy()
+                    H[0], H[1] = H_pose, H_point
                 return q - seen
 
             return g.CustomFactor(noise, [X, L], error)
@@ -677,25 +682,11 @@ class GtsamLocalizer3D(GtsamLocalizer):
 
         def planar(this, values, H):
             pose, point = values.atPose3(X), values.atPoint3(L)
-            e = residual(pose, point)
             if H is not None:
-                eps = 1e-6
-                Jp, Jl = np.zeros((2, 6)), np.zeros((2, 3))
-                for k in range(6):
-                    dv = np.zeros(6)
-                    dv[k] = eps
-                    Jp[:, k] = (residual(pose.retract(dv), point) - residual(pose.retract(-dv), point)) / (2 * eps)
-                for k in range(3):
-                    dl = np.zeros(3)
-                    dl[k] = eps
-                    Jl[:, k] = (residual(pose, point + dl) - residual(pose, point - dl)) / (2 * eps)
-                H[0], H[1] = Jp, Jl
-            return e
+                H[0], H[1] = _central_jacobians(residual, (pose, point), (6, 3))
+            return residual(pose, point)
 
         return g.CustomFactor(noise, [X, L], planar)
-
-    _H1 = np.zeros((3, 6), order="F")
-    _H2 = np.zeros((3, 3), order="F")
 
     def _read(self, X, B) -> None:
         est = self.isam.calculateEstimatePose3(X)

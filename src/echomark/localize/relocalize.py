@@ -149,9 +149,9 @@ class Relocalizer:
             self._last_seed = self.steps
             if self._seeded_at is None:
                 self._seeded_at = self.steps
-            if len(self.hypotheses) > self.max_hypotheses:
-                share = lambda h: h.hits / max(h.offered, 1) if h.offered else 1.0  # noqa: E731  (new: kept)
-                self.hypotheses = sorted(self.hypotheses, key=share, reverse=True)[:self.max_hypotheses]
+            if len(self.hypotheses) > self.max_hypotheses:  # the new ones (offered nothing yet) are kept
+                self.hypotheses = sorted(self.hypotheses, key=lambda h: h.hits / h.offered if h.offered else 1.0,
+                                         reverse=True)[:self.max_hypotheses]
         if not self.hypotheses:
             return None
         ranked = sorted(self.hypotheses, key=lambda h: -h.hits)
