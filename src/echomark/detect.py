@@ -164,7 +164,8 @@ class Detector:
         Default: one built for each recording's geometry, call, rate and temperature (cached),
         with the grid, equaliser, direction refinement and CLEAN of the classifier's training data
         (its ``data_config``; in its config.json a ``front_end.grid`` names a cheaper grid to run
-        on, a ``front_end.clean`` turns the search for hidden echoes on or off).
+        on, a ``front_end.clean`` turns the search for hidden echoes on or off, a
+        ``front_end.separate`` the subtraction of strong echoes from the channels).
     **front_end_kwargs
         Passed to :class:`FrontEnd` when the detector builds it (e.g. ``grid="3d:1000"``); they
         override the training data's grid and equaliser.
@@ -232,6 +233,10 @@ class Detector:
             from .dsp.clean import CleanConfig
 
             trained["clean"] = CleanConfig()
+        if made.get("separate") is True:
+            from .dsp.separate import SeparateConfig
+
+            trained["separate"] = SeparateConfig()
         # a model may name the grid it is run on, when a cheaper one than its data's serves as well
         # (measured: the robot bundle finds as many dishes on a 5-deg sector, 1.2x faster)
         deploy = self.classifier.config.get("front_end") or {}
@@ -249,6 +254,14 @@ class Detector:
             from .dsp.clean import CleanConfig
 
             trained["clean"] = CleanConfig() if deploy["clean"] else None
+        # ... and whether it subtracts strong echoes from the channels to hear hidden ones (echomark.dsp.separate)
+        if "separate" in deploy:
+            if not isinstance(deploy["separate"], bool):
+                raise InputError(f"the model's front_end.separate must be true or false, got {deploy['separate']!r}",
+                                 "fix config.json", str(self.classifier.path))
+            from .dsp.separate import SeparateConfig
+
+            trained["separate"] = SeparateConfig() if deploy["separate"] else None
         front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:

@@ -23,11 +23,12 @@ from ._timing import stage_timer
 from .dsp.beamform import DelayAndSum
 from .dsp.clean import CleanConfig, hidden_candidates, subtract_point_spreads
 from .dsp.envelope import EnvelopeConfig, envelope_at
-from .dsp.grids import Directions, parse_grid
+from .dsp.grids import Directions, parse_grid, same_place
 from .dsp.matched_filter import call_spectrum
 from .dsp.peaks import (Echo, PeakConfig, SmoothingConfig, centroid_echoes, noise_floor_of, padded_neighbours,
                         peak_candidates, smooth_energyscape)
 from .dsp.refine import RefineConfig, joint_directions, refine_directions
+from .dsp.separate import SeparateConfig, subtract_echoes
 from .dsp.sidelobes import PointSpread, SidelobeConfig, reject_sidelobes
 from .errors import InputError
 from .schema import FS_RANGE_HZ, same_rate
@@ -93,16 +94,22 @@ class FrontEndResult:
     _weights: np.ndarray | None = field(repr=False)
     #: why the recording gave no echoes without being looked at (e.g. every channel dead), else None
     no_echoes_because: str | None = None
+    #: the band after the strongest echoes were subtracted (FrontEnd ``separate``), else None
+    _residual_band: tuple | None = field(default=None, repr=False)
 
-    def steer(self, azimuth_deg, elevation_deg=0.0) -> np.ndarray:
+    def steer(self, azimuth_deg, elevation_deg=0.0, *, residual: bool = False) -> np.ndarray:
         """The matched-filtered, band-limited, beamformed signal toward one or more directions.
 
         Returns float32 (n_used,) for one direction, (n_directions, n_used) for arrays, at the
         recording's rate; sample n is time n / fs (range ``n c / (2 fs)``). Valid up to the range
-        axis' end plus a cochleogram window.
+        axis' end plus a cochleogram window. ``residual``: from the channels after the strongest
+        echoes were subtracted (FrontEnd ``separate``; the echoes found there are steered so).
         """
         plan = self._plan
-        b = plan.das.steer(self._band, azimuth_deg, elevation_deg)
+        if residual and self._residual_band is None:
+            raise InputError("this result has no residual: its front end did not separate echoes",
+                             "build the FrontEnd with separate=SeparateConfig()")
+        b = plan.das.steer(self._residual_band if residual else self._band, azimuth_deg, elevation_deg)
         eq = self.frontend.equaliser
         if eq is not None:  # the sensor's colouring of echoes from these directions divided out
             from .dsp.grids import unit_vectors
@@ -160,8 +167,17 @@ class FrontEndResult:
         if range_m.size == 0:
             return np.zeros((0, n_win), np.float32)
         starts = self._window_starts(range_m)
-        sig = self.steer(azimuth_deg, elevation_deg)
-        return sig[np.arange(range_m.size)[:, None], starts[:, None] + np.arange(n_win)[None, :]]
+        take = starts[:, None] + np.arange(n_win)[None, :]
+        hidden = np.zeros(range_m.size, bool)
+        if echoes is not None:
+            hidden = np.array([bool(getattr(e, "separated", False)) for e in echoes])
+        out = np.empty((range_m.size, n_win), np.float32)
+        for flag in (False, True):  # echoes found in the residual are heard in it (FrontEnd separate)
+            rows = np.flatnonzero(hidden == flag)
+            if rows.size:
+                sig = np.atleast_2d(self.steer(azimuth_deg[rows], elevation_deg[rows], residual=flag))
+                out[rows] = sig[np.arange(rows.size)[:, None], take[rows]]
+        return out
 
     def echo_window(self, echo: Echo | None = None, *, range_m: float | None = None,
                     azimuth_deg: float | None = None, elevation_deg: float = 0.0) -> np.ndarray:
@@ -249,6 +265,11 @@ class FrontEnd:
         Also look for echoes hidden by stronger ones at their range: subtract the strongest
         candidates' point spreads from the energyscape and add the residual's clear peaks
         (:mod:`echomark.dsp.clean`). ``None``: only the energyscape's own peaks.
+    separate : SeparateConfig or None, default None
+        Also look for echoes hidden by stronger ones after subtracting the strongest candidates
+        from the microphones' signals (:mod:`echomark.dsp.separate`): the residual is beamformed
+        again; its echoes carry ``separated=True`` and are steered, refined and windowed from the
+        residual. ``None``: not done.
     **options
         Any field of the configs by its flat name (:data:`FLAT_OPTIONS`, e.g. ``threshold_db=15``
         or ``sidelobe_rule="level"``), which overrides the config object's value.
@@ -261,7 +282,7 @@ class FrontEnd:
                  peaks: PeakConfig = PeakConfig(), sidelobes: SidelobeConfig = SidelobeConfig(),
                  exclude_bad_channels: bool = False, cochleogram_config: CochleogramConfig = CochleogramConfig(),
                  refine: RefineConfig | None = None, equaliser: Directivity | None = None,
-                 clean: CleanConfig | None = None, **options):
+                 clean: CleanConfig | None = None, separate: SeparateConfig | None = None, **options):
         unknown = sorted(set(options) - set(FLAT_OPTIONS))
         if unknown:
             raise InputError(f"unknown front-end option(s) {unknown}",
@@ -319,6 +340,14 @@ class FrontEnd:
             raise InputError(f"clean must be a CleanConfig or None, got {type(clean).__name__}",
                              "e.g. clean=CleanConfig() (echoes hidden by stronger ones, echomark.dsp.clean)")
         self.clean = clean
+        if separate is not None and not isinstance(separate, SeparateConfig):
+            raise InputError(f"separate must be a SeparateConfig or None, got {type(separate).__name__}",
+                             "e.g. separate=SeparateConfig() (strong echoes subtracted from the channels, "
+                             "echomark.dsp.separate)")
+        if separate is not None and refine is not None and refine.joint is not None:
+            raise InputError("refine.joint and separate cannot be combined yet (the joint fit takes one band)",
+                             "use RefineConfig(joint=None) with separate=SeparateConfig()")
+        self.separate = separate
         self._plans: dict[tuple[int, float], _Plan] = {}
 
     @classmethod
@@ -438,6 +467,26 @@ class FrontEnd:
         lap("validate")
         band = self.matched_band(rec.signals, plan, weights)
         lap("matched_filter")
+        image, smoothed, noise, cand, echoes = self._image_echoes(band, plan, weights, lap=lap)
+        if self.clean is not None and echoes:
+            echoes = self._with_hidden(echoes, smoothed, plan, cand, noise)
+        residual = None
+        if self.separate is not None and echoes:
+            echoes, residual = self._separated(echoes, band, plan, weights, noise)
+        if self.refine is not None and echoes:
+            echoes = self._refined(echoes, band, plan, residual)
+        lap("peaks")
+        because = None
+        if dead_all:
+            echoes, because = [], f"every channel is dead ({health.describe()}): no signal to find echoes in"
+        return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
+                              self, band, plan, weights, because, residual)
+
+    def _image_echoes(self, band: tuple, plan: _Plan, weights, *, noise: float | None = None, lap=None):
+        """Beamform -> envelope -> smoothing -> peaks of one band: ``(image, smoothed, noise, candidates,
+        echoes)``; ``noise`` given: that floor (the residual of :meth:`_separated` is measured
+        against the recording's own)."""
+        lap = lap or (lambda stage: None)
         folded = plan.das.beamform(band, fold=plan.n_fft // self.envelope_q)
         lap("beamform")
         image = envelope_at(folded, self.envelope_q, fs_hz=self.fs_hz, out_fs_hz=self.envelope_fs_hz,
@@ -446,7 +495,8 @@ class FrontEnd:
         lap("envelope")
         smoothed = smooth_energyscape(image, self.directions, kernel=self._smoothing_kernel, **asdict(self.smoothing))
         lap("smooth")
-        noise = noise_floor_of(smoothed)
+        if noise is None:
+            noise = noise_floor_of(smoothed)
         peaks, psf_rule = self.peaks, self.sidelobes.rule == "psf"
         cand = peak_candidates(smoothed, plan.range_m, self.directions, neighbours=self._neighbours, noise_floor=noise,
                                threshold_db=peaks.threshold_db, dynamic_range_db=peaks.dynamic_range_db,
@@ -460,16 +510,35 @@ class FrontEnd:
             cand = tuple(a[keep][: peaks.max_echoes] for a in cand)
         echoes = centroid_echoes(smoothed, plan.range_m, self.directions, *cand, neighbours=self._neighbours,
                                  peak_range_m=peaks.peak_range_m, noise_floor=noise)
-        if self.clean is not None and echoes:
-            echoes = self._with_hidden(echoes, smoothed, plan, cand, noise)
-        if self.refine is not None and echoes:
-            echoes = self._refined(echoes, band, plan)
-        lap("peaks")
-        because = None
-        if dead_all:
-            echoes, because = [], f"every channel is dead ({health.describe()}): no signal to find echoes in"
-        return FrontEndResult(image, smoothed, plan.range_m, self.directions, echoes, noise, health, excluded,
-                              self, band, plan, weights, because)
+        return image, smoothed, noise, cand, echoes
+
+    def _separated(self, echoes: list, band: tuple, plan: _Plan, weights, noise: float) -> tuple[list, tuple]:
+        """``echoes`` and those found once the strongest of them are subtracted from the channels
+        (:mod:`echomark.dsp.separate`), strongest first, at most ``max_echoes``; and the residual's band."""
+        from dataclasses import replace as with_
+
+        from .dsp.grids import unit_vectors
+
+        cfg, peaks, c = self.separate, self.peaks, plan.speed_of_sound_m_s
+        strong = sorted(echoes, key=lambda e: -e.strength)[: cfg.n_echoes]
+        units = unit_vectors([e.azimuth_deg for e in strong], [e.elevation_deg for e in strong])
+        xr, xi, scale = band
+        full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex128)
+        full[:, plan.das.bins] = (xr + 1j * xi).T
+        # the whole periodic record (not cut to n_used): band spectra -> signals -> band spectra is exact
+        signals = sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)
+        residual, _ = subtract_echoes(signals, self.geometry.positions_m[plan.das.channels], fs_hz=self.fs_hz,
+                                      speed_of_sound_m_s=c, band_hz=self.band_hz,
+                                      ranges_m=[e.range_m for e in strong], units=units, config=cfg)
+        spec = sfft.rfft(residual, plan.n_fft, axis=-1, workers=-1)[:, plan.das.bins]
+        rband = (np.ascontiguousarray(spec.real.T, np.float32), np.ascontiguousarray(spec.imag.T, np.float32), scale)
+        _, _, _, _, found = self._image_echoes(rband, plan, weights, noise=noise)
+        reach_m = cfg.reach_s * c / 2 + peaks.peak_range_m
+        span = [e.range_m for e in strong]
+        new = [with_(e, separated=True) for e in found
+               if any(abs(e.range_m - r) <= reach_m for r in span)  # elsewhere the residual is the record
+               and not any(same_place(e, b, range_m=peaks.peak_range_m, angle_deg=cfg.min_separation_deg) for b in echoes)]
+        return sorted(echoes + new, key=lambda e: -e.strength)[: peaks.max_echoes], rband
 
     def channel_signals(self, band: tuple, plan: _Plan) -> np.ndarray:
         """The used microphones' matched-filtered, band-limited signals (M, n_used), from the
@@ -501,17 +570,24 @@ class FrontEnd:
                                  peak_range_m=peaks.peak_range_m, noise_floor=noise)
         return sorted(echoes + hidden, key=lambda e: -e.strength)[: peaks.max_echoes]
 
-    def _refined(self, echoes: list, band: tuple, plan: _Plan) -> list:
+    def _refined(self, echoes: list, band: tuple, plan: _Plan, residual: tuple | None = None) -> list:
         from dataclasses import replace as with_
 
         from .dsp.grids import angles_of, unit_vectors
 
         c = plan.speed_of_sound_m_s
         units = unit_vectors([e.azimuth_deg for e in echoes], [e.elevation_deg for e in echoes])
-        signals, positions = self.channel_signals(band, plan), self.geometry.positions_m[plan.das.channels]
-        times = [2 * e.range_m / c for e in echoes]
-        new, fraction = refine_directions(signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times, units=units,
-                                   band_hz=self.band_hz, config=self.refine, elevation=self.directions.kind == "3d")
+        positions = self.geometry.positions_m[plan.das.channels]
+        times = np.array([2 * e.range_m / c for e in echoes])
+        hidden = np.array([e.separated for e in echoes]) if residual is not None else np.zeros(len(echoes), bool)
+        new, fraction = np.empty_like(units), np.empty(len(echoes))
+        for flag, source in ((False, band), (True, residual)):  # echoes found in the residual are refined in it
+            rows = np.flatnonzero(hidden == flag)
+            if rows.size:
+                signals = self.channel_signals(source, plan)
+                new[rows], fraction[rows] = refine_directions(
+                    signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times[rows], units=units[rows],
+                    band_hz=self.band_hz, config=self.refine, elevation=self.directions.kind == "3d")
         if self.refine.joint is not None:  # echoes sharing a window fitted together, merged lobes dropped
             new, phantom = joint_directions(signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times,
                                             units=new, band_hz=self.band_hz, config=self.refine, joint=self.refine.joint,

@@ -40,6 +40,7 @@ from ..errors import InputError
 from ..frontend import FrontEnd
 from ..dsp.clean import CleanConfig
 from ..dsp.refine import RefineConfig
+from ..dsp.separate import SeparateConfig
 from ..sensor.directivity import Directivity
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
 from ..simulate.batch import _is_empty, scene_seed
@@ -51,7 +52,7 @@ from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: models' training data (``echomark dataset merge``) so that they see dishes head-on at the sensor's height
 PRESETS = ("paper", "small", "ood", "robot", "paper3d")
 #: the config's on/off switches; a file built before one existed had it off
-SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean")
+SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean", "separate")
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,9 @@ class DatasetConfig:
     refine: bool = False
     #: also propose the echoes hidden by stronger ones (FrontEnd ``clean=CleanConfig()``), as the detector then does
     clean: bool = False
+    #: also propose the echoes heard once the strongest are subtracted from the channels (FrontEnd
+    #: ``separate=SeparateConfig()``), as the detector then does
+    separate: bool = False
 
     def __post_init__(self):
         def whole(name, lo, hi):
@@ -259,7 +263,8 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     scfg = cfg.scene_config()
     # each scene in its own air, as the detector processes it
     fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None,
-                  refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None)
+                  refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None,
+                  separate=SeparateConfig() if cfg.separate else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], plane_wave_fraction=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
     missed, n_landmarks, n_ghosts = [], 0, 0

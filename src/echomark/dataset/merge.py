@@ -6,7 +6,7 @@ and the merged file records every source, so a model trained on it names what it
 
 Rules:
 
-- The front end must be the same in every source (``grid``, ``equaliser``, ``refine``, ``clean``) and so
+- The front end must be the same in every source (``grid``, ``equaliser``, ``refine``, ``clean``, ``separate``) and so
   must the labelling rule (``label_range_m``, ``label_angle_deg``, ``drop_floor_ghosts``) and the
   class names: a network trained on a mixture of front ends would be run on only one of them.
 - Rows keep their split (every source is split by scene already). Scene numbers are offset by
@@ -29,7 +29,7 @@ from ..errors import InputError
 from .build import SWITCHES, write_header
 
 #: config keys that must agree between merged sources (the front end and the labelling rule)
-SHARED_KEYS = ("grid", "equaliser", "refine", "clean", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
+SHARED_KEYS = ("grid", "equaliser", "refine", "clean", "separate", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
 
 
 def _shared(cfg: dict, key: str):

@@ -97,6 +97,9 @@ class Echo:
     (:func:`echomark.dsp.refine.refine_directions`): near 1 for a compact reflector heard alone,
     lower where several echoes overlap in the window or the sound comes from a spread of
     directions. None when directions are not refined.
+
+    ``separated``: found only after the strongest echoes were subtracted from the channels
+    (:mod:`echomark.dsp.separate`); it is steered and windowed from that residual.
     """
 
     range_m: float
@@ -105,9 +108,10 @@ class Echo:
     strength: float
     snr_db: float
     plane_wave_fraction: float | None = None
+    separated: bool = False
 
     def to_dict(self) -> dict:
-        return {k: (None if v is None else float(v)) for k, v in asdict(self).items()}
+        return {k: (v if isinstance(v, bool) or v is None else float(v)) for k, v in asdict(self).items()}
 
 
 @numba.njit(inline="always")
