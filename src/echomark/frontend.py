@@ -527,17 +527,42 @@ class FrontEnd:
         full[:, plan.das.bins] = (xr + 1j * xi).T
         # the whole periodic record (not cut to n_used): band spectra -> signals -> band spectra is exact
         signals = sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)
-        residual, _ = subtract_echoes(signals, self.geometry.positions_m[plan.das.channels], fs_hz=self.fs_hz,
-                                      speed_of_sound_m_s=c, band_hz=self.band_hz,
-                                      ranges_m=[e.range_m for e in strong], units=units, config=cfg)
-        spec = sfft.rfft(residual, plan.n_fft, axis=-1, workers=-1)[:, plan.das.bins]
-        rband = (np.ascontiguousarray(spec.real.T, np.float32), np.ascontiguousarray(spec.imag.T, np.float32), scale)
-        _, _, _, _, found = self._image_echoes(rband, plan, weights, noise=noise)
+        where = dict(positions_m=self.geometry.positions_m[plan.das.channels], fs_hz=self.fs_hz, speed_of_sound_m_s=c,
+                     band_hz=self.band_hz, config=cfg)
+
+        def remove(x, group, calibration=None):
+            u = unit_vectors([e.azimuth_deg for e in group], [e.elevation_deg for e in group])
+            return subtract_echoes(x, ranges_m=[e.range_m for e in group], units=u, calibration=calibration, **where)
+
+        def to_band(x):
+            spec = sfft.rfft(x, plan.n_fft, axis=-1, workers=-1)[:, plan.das.bins]
+            return np.ascontiguousarray(spec.real.T, np.float32), np.ascontiguousarray(spec.imag.T, np.float32), scale
+
         reach_m = cfg.reach_s * c / 2 + peaks.peak_range_m
-        span = [e.range_m for e in strong]
-        new = [with_(e, separated=True) for e in found
-               if any(abs(e.range_m - r) <= reach_m for r in span)  # elsewhere the residual is the record
-               and not any(same_place(e, b, range_m=peaks.peak_range_m, angle_deg=cfg.min_separation_deg) for b in echoes)]
+        levels = [(e.range_m, 20 * np.log10(max(e.strength, 1e-300))) for e in strong]
+
+        def hidden_in(rband):
+            found = self._image_echoes(rband, plan, weights, noise=noise)[4]
+            keep = []
+            for e in found:
+                over = [lv for r, lv in levels if abs(e.range_m - r) <= reach_m]  # elsewhere the residual is the record
+                if over and 20 * np.log10(max(e.strength, 1e-300)) >= max(over) - cfg.depth_db and not any(
+                        same_place(e, b, range_m=peaks.peak_range_m, angle_deg=cfg.min_separation_deg) for b in echoes):
+                    keep.append(e)
+            return keep
+
+        residual, _, calibration = remove(signals, strong)
+        rband = to_band(residual)
+        new = hidden_in(rband)
+        for _ in range(cfg.passes - 1):
+            if not new:
+                break
+            # the hidden ones out first, the strong ones fitted again without them, the hidden ones back
+            hidden_part = residual - remove(residual, new, calibration)[0]
+            residual = remove(signals - hidden_part, strong, calibration)[0] + hidden_part
+            rband = to_band(residual)
+            new = hidden_in(rband)
+        new = [with_(e, separated=True) for e in new]
         return sorted(echoes + new, key=lambda e: -e.strength)[: peaks.max_echoes], rband
 
     def channel_signals(self, band: tuple, plan: _Plan) -> np.ndarray:

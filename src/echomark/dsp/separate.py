@@ -56,6 +56,21 @@ class SeparateConfig:
     min_separation_deg : float, default 3.0
         A peak of the residual within this (and the peak range) of a candidate already found is
         that candidate's remainder, not a hidden echo.
+    calibration_echoes : int, default 6
+        The microphones' own lag and gain (their mismatch: a property of the array, not of an
+        echo) are the median of free per-channel fits to this many of the strongest echoes (at
+        least three; fewer: none assumed). Each echo is then fitted with four numbers only (a
+        common lag, a direction correction, one gain), so that a weaker echo in its window is not
+        absorbed into it.
+    passes : int, default 2
+        Subtracting a strong echo also subtracts what a weaker one in its window puts in its beam,
+        and leaves a mirrored lobe of the weaker one on the strong one's other side. From the
+        second pass on, the echoes found in the residual are subtracted first and the strong ones
+        fitted again without them (alternating projection, as in SAGE); their residual is looked
+        at again.
+    depth_db : float, default 40
+        A hidden echo must be within this of the strongest echo subtracted at its range: further
+        down lie the subtraction's own leftovers (a dish's echo rings 40-45 dB down beyond the window).
     """
 
     n_echoes: int = 16
@@ -64,12 +79,16 @@ class SeparateConfig:
     max_lag_s: float = 4e-6
     iterations: int = 2
     min_separation_deg: float = 3.0
+    calibration_echoes: int = 6
+    passes: int = 2
+    depth_db: float = 40.0
 
     def __post_init__(self):
         for name, lo, hi, whole in (("n_echoes", 1, 256, True), ("half_window_s", 2e-5, 5e-3, False),
                                     ("taper_s", 1e-6, 2e-3, False), ("max_lag_s", 0.0, 5e-5, False),
                                     ("iterations", 1, 10, True),
-                                    ("min_separation_deg", 0.0, 30.0, False)):
+                                    ("min_separation_deg", 0.0, 30.0, False), ("calibration_echoes", 0, 64, True), ("passes", 1, 4, True),
+                                    ("depth_db", 0.0, 80.0, False)):
             object.__setattr__(self, name, _number("SeparateConfig", name, getattr(self, name), lo, hi, whole=whole))
 
     @property
@@ -89,8 +108,8 @@ def _segment_length(config: SeparateConfig, positions_m: np.ndarray, fs_hz: floa
 
 
 def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
-                    band_hz: tuple[float, float], ranges_m, units, config: SeparateConfig = SeparateConfig()
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    band_hz: tuple[float, float], ranges_m, units, config: SeparateConfig = SeparateConfig(),
+                    calibration: tuple | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
     """The channels with the given echoes subtracted, strongest first.
 
     Parameters
@@ -104,12 +123,16 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     band_hz : (lo, hi) the band the signals hold.
     ranges_m : (K,) echo ranges, strongest first; ``units`` (K, 3) their directions.
     config : SeparateConfig
+    calibration : (lag_s (M,), gain (M,)), optional
+        The microphones' own lag and gain, e.g. from an earlier call on the same recording;
+        default: estimated from the strongest ``config.calibration_echoes`` echoes given.
 
     Returns
     -------
     residual : float64 (M, N)
     removed_db : (K,) how much of the energy of the segment around each echo, over all channels,
         the subtraction removed (0 where a fit would have added energy, and the echo was left).
+    calibration : (lag_s, gain) used (zeros and ones when fewer than three echoes were given)
 
     Examples
     --------
@@ -130,7 +153,7 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     >>> t0 = 2 * r / c
     >>> spec = band * np.exp(-2j * np.pi * f * (t0 - lead[:, None]))
     >>> x = np.fft.irfft(spec, n)
-    >>> res, removed = subtract_echoes(x, pos, fs_hz=fs, speed_of_sound_m_s=c, band_hz=(25e3, 80e3),
+    >>> res, removed, _ = subtract_echoes(x, pos, fs_hz=fs, speed_of_sound_m_s=c, band_hz=(25e3, 80e3),
     ...                                ranges_m=[r], units=[u])
     >>> bool(removed[0] > 60)
     True
@@ -141,62 +164,130 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     ranges_m = np.atleast_1d(np.asarray(ranges_m, np.float64))
     units = np.atleast_2d(np.asarray(units, np.float64))
     removed = np.zeros(ranges_m.size)
-    L = min(_segment_length(config, pos, fs_hz, speed_of_sound_m_s), N)
-    f_all = sfft.rfftfreq(L, 1.0 / fs_hz)
-    sel = np.flatnonzero((f_all >= band_hz[0]) & (f_all <= band_hz[1]))
-    if sel.size == 0:
-        return x, removed
-    f = f_all[sel]
-    t = np.arange(L) / fs_hz
-    n_lag = int(round(config.max_lag_s / LAG_STEP_S))
-    lags = np.arange(-n_lag, n_lag + 1) * LAG_STEP_S
-    lag_phase = np.exp(-2j * np.pi * f[:, None] * lags[None, :])  # (F, lags)
-    c = float(speed_of_sound_m_s)
+    fit = _Fitter(config, pos, fs_hz, speed_of_sound_m_s, band_hz, N)
+    if fit.sel.size == 0 or ranges_m.size == 0:
+        return x, removed, (fit.lag_cal, fit.gain_cal)
+    if calibration is not None:
+        fit.lag_cal, fit.gain_cal = (np.asarray(a, np.float64) for a in calibration)
+    else:  # the array's own per-microphone lag and gain (mismatch), the median over the strongest echoes
+        fit.calibrate(x, ranges_m[: config.calibration_echoes], units[: config.calibration_echoes])
     for k, (r, u) in enumerate(zip(ranges_m, units)):
-        lead = (r - np.linalg.norm(r * u[None, :] - pos, axis=1)) / c
-        i0 = int(round(2 * r / c * fs_hz)) - L // 2
-        idx = (i0 + np.arange(L)) % N  # the record is periodic (see signals)
+        idx, seg, model = fit.model(x, r, u)
+        if model is None:
+            continue
+        before = float(np.sum(seg ** 2))
+        after = float(np.sum((seg - model) ** 2))
+        if after < before:  # a fit that adds energy is no echo's: leave the channels alone
+            x[:, idx] = seg - model
+            removed[k] = 10 * np.log10(before / max(after, 1e-300))
+    return x, removed, (fit.lag_cal, fit.gain_cal)
+
+
+class _Fitter:
+    """One recording's segments, lag search and array calibration (see :func:`subtract_echoes`)."""
+
+    def __init__(self, config: SeparateConfig, pos: np.ndarray, fs_hz: float, c: float, band_hz, n: int):
+        self.config, self.pos, self.fs, self.c, self.N = config, pos, float(fs_hz), float(c), n
+        self.L = L = min(_segment_length(config, pos, fs_hz, c), n)
+        f_all = sfft.rfftfreq(L, 1.0 / fs_hz)
+        self.sel = np.flatnonzero((f_all >= band_hz[0]) & (f_all <= band_hz[1]))
+        self.f = f_all[self.sel]
+        self.t = np.arange(L) / fs_hz
+        n_lag = int(round(config.max_lag_s / LAG_STEP_S))
+        self.lags = np.arange(-n_lag, n_lag + 1) * LAG_STEP_S
+        self.lag_phase = np.exp(-2j * np.pi * self.f[:, None] * self.lags[None, :])  # (F, lags)
+        # lags linear in the microphone position (a direction error) and a common one: 4 unknowns
+        self.design = np.column_stack([np.ones(len(pos)), pos])
+        self.lag_cal = np.zeros(len(pos))
+        self.gain_cal = np.ones(len(pos))
+
+    def _segment(self, x, r):
+        i0 = int(round(2 * r / self.c * self.fs)) - self.L // 2
+        idx = (i0 + np.arange(self.L)) % self.N  # the record is periodic (see subtract_echoes)
         seg = x[:, idx]
-        X = sfft.rfft(seg, axis=1)[:, sel]  # (M, F)
-        g = np.ones(M, np.complex128)
-        tp = None
-        for it in range(config.iterations):
+        return idx, seg, sfft.rfft(seg, axis=1)[:, self.sel]
+
+    def _channel_lags(self, Z):
+        """Each channel's lag (s) at the peak of its cross-correlation envelope with the template."""
+        lags = self.lags
+        if lags.size < 3:
+            return np.zeros(Z.shape[0])
+        C = np.abs(Z @ self.lag_phase)  # (M, lags)
+        j = np.clip(np.argmax(C, axis=1), 1, lags.size - 2)
+        rows = np.arange(Z.shape[0])
+        a, b, e = C[rows, j - 1], C[rows, j], C[rows, j + 1]
+        den = a - 2 * b + e
+        off = np.where(den < 0, 0.5 * (a - e) / np.where(den < 0, den, -1.0), 0.0)
+        return lags[j] + np.clip(off, -1, 1) * LAG_STEP_S
+
+    def _fit(self, X, r, u, *, free: bool):
+        """Template and per-channel model of the echo at range r, direction u in segment spectra X.
+
+        ``free``: every channel's lag and complex gain fitted (calibration); else the calibrated
+        array with a lag plane (common lag + direction error) and one complex gain."""
+        cfg, f = self.config, self.f
+        lead = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c + self.lag_cal
+        gain = self.gain_cal.astype(np.complex128)
+        tp, S = None, None
+        for _ in range(cfg.iterations):
             ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
-            # steer: undo each channel's lead (and, after a fit, its phase) and average
-            Y = (X * ph * (np.conj(g) / np.maximum(np.abs(g), 1e-30))[:, None]).mean(axis=0)
-            if tp is None:  # the echo's peak, within the search window around its nominal time
-                an = np.zeros(L, np.complex128)
-                an[sel] = Y
+            # steer: undo each channel's lead and gain, average
+            Y = (X * ph / gain[:, None]).mean(axis=0)
+            if tp is None:  # the echo's peak, near its nominal time
+                an = np.zeros(self.L, np.complex128)
+                an[self.sel] = Y
                 env = np.abs(sfft.ifft(an))
-                w0 = min(int(3e-4 * fs_hz), L // 2 - 1)
-                tp = (L // 2 - w0 + int(np.argmax(env[L // 2 - w0:L // 2 + w0]))) / fs_hz
-            q = np.clip((np.abs(t - tp) - config.half_window_s) / config.taper_s, 0.0, 1.0)
-            window = 0.5 + 0.5 * np.cos(np.pi * q)
-            full = np.zeros(L // 2 + 1, np.complex128)
-            full[sel] = Y
-            S = sfft.rfft(window * sfft.irfft(full, L))[sel]  # the echo's waveform, windowed
+                w0 = min(int(3e-4 * self.fs), self.L // 2 - 1)
+                tp = (self.L // 2 - w0 + int(np.argmax(env[self.L // 2 - w0:self.L // 2 + w0]))) / self.fs
+            q = np.clip((np.abs(self.t - tp) - cfg.half_window_s) / cfg.taper_s, 0.0, 1.0)
+            full = np.zeros(self.L // 2 + 1, np.complex128)
+            full[self.sel] = Y
+            S = sfft.rfft((0.5 + 0.5 * np.cos(np.pi * q)) * sfft.irfft(full, self.L))[self.sel]
             power = float(np.sum(np.abs(S) ** 2))
             if power <= 0.0:
-                break
+                return None, None, None
             Z = X * np.conj(S)[None, :] * ph  # per channel: cross-spectrum at the modelled lead
-            if n_lag:
-                C = np.abs(Z @ lag_phase)  # (M, lags): the cross-correlation envelope near the lead
-                j = np.clip(np.argmax(C, axis=1), 1, lags.size - 2)
-                a, b, e = (C[np.arange(M), j + d] for d in (-1, 0, 1))
-                den = a - 2 * b + e
-                off = np.where(den < 0, 0.5 * (a - e) / np.where(den < 0, den, -1.0), 0.0)
-                lead = lead + lags[j] + np.clip(off, -1, 1) * LAG_STEP_S
-                ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
-                Z = X * np.conj(S)[None, :] * ph
-            g = Z.sum(axis=1) / power
-        else:
-            model = g[:, None] * S[None, :] * np.conj(ph)
-            full = np.zeros((M, L // 2 + 1), np.complex128)
-            full[:, sel] = model
-            xm = sfft.irfft(full, L, axis=1)
-            before = float(np.sum(seg ** 2))
-            after = float(np.sum((seg - xm) ** 2))
-            if after < before:  # a fit that adds energy is no echo's: leave the channels alone
-                x[:, idx] = seg - xm
-                removed[k] = 10 * np.log10(before / max(after, 1e-300))
-    return x, removed
+            tau = self._channel_lags(Z)
+            if not free:  # only the plane of lags: a weaker echo in the window cannot be absorbed
+                coef, *_ = np.linalg.lstsq(self.design, tau, rcond=None)
+                tau = self.design @ coef
+            lead = lead + tau
+            ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
+            z = (X * np.conj(S)[None, :] * ph).sum(axis=1) / power  # per-channel complex gain
+            if free:
+                gain = z
+            else:
+                cal = self.gain_cal
+                gain = cal * (np.sum(cal * z) / np.sum(cal * cal))
+        return S, lead, gain
+
+    def calibrate(self, x, ranges_m, units):
+        """The per-channel lag and gain common to the strongest echoes (at least three), from
+        free fits: the microphones' mismatch, not any one echo's."""
+        if len(ranges_m) < 3:
+            return
+        lags, gains = [], []
+        for r, u in zip(ranges_m, units):
+            _, _, X = self._segment(x, r)
+            S, lead, gain = self._fit(X, r, u, free=True)
+            if S is None:
+                continue
+            nominal = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c
+            extra = lead - nominal
+            coef, *_ = np.linalg.lstsq(self.design, extra, rcond=None)  # its direction error and time
+            lags.append(extra - self.design @ coef)
+            mag = np.abs(gain)
+            gains.append(mag / np.mean(mag))
+        if len(lags) >= 3:
+            self.lag_cal = np.median(lags, axis=0)
+            self.gain_cal = np.median(gains, axis=0)
+
+    def model(self, x, r, u):
+        """``(indices, segment, model)`` of the echo at r, u in the current signals ``x``."""
+        idx, seg, X = self._segment(x, r)
+        S, lead, gain = self._fit(X, r, u, free=False)
+        if S is None:
+            return idx, seg, None
+        full = np.zeros((len(self.pos), self.L // 2 + 1), np.complex128)
+        full[:, self.sel] = gain[:, None] * S[None, :] * np.exp(2j * np.pi * self.f[None, :] * lead[:, None])
+        return idx, seg, sfft.irfft(full, self.L, axis=1)
