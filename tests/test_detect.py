@@ -313,3 +313,29 @@ def test_cli_detect_takes_the_sensor_s_attitude(tmp_path, capsys):
     assert "landmarks" in json.loads(capsys.readouterr().out.splitlines()[0])
     assert main(["detect", str(path), "--sensor-pitch-deg", "75"]) == 2
     assert "--sensor-pitch-deg" in capsys.readouterr().err
+
+
+def test_a_model_s_config_turns_the_separation_of_hidden_echoes_on_and_says_when_it_is_wrong(tmp_path):
+    """``data_config.separate`` (the data was made so) and ``front_end.separate`` (the model is
+    run so) reach the front end; a value that is not a boolean names the file."""
+    import shutil
+
+    from echomark.dsp.separate import SeparateConfig
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(bundled_model_dir("robot"), bundle)
+    cfg_path = bundle / "classify" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    rec = render(random_scene(1))
+    assert Detector(bundle).front_end_for(rec).separate is None
+    cfg["data_config"]["separate"] = True
+    cfg_path.write_text(json.dumps(cfg))
+    assert isinstance(Detector(bundle).front_end_for(rec).separate, SeparateConfig)
+    assert Detector(bundle, separate=None).front_end_for(rec).separate is None  # the caller's word wins
+    cfg["front_end"] = {**cfg.get("front_end", {}), "separate": False}
+    cfg_path.write_text(json.dumps(cfg))
+    assert Detector(bundle).front_end_for(rec).separate is None
+    cfg["front_end"]["separate"] = "yes"
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(InputError, match="front_end.separate must be true or false"):
+        Detector(bundle)

@@ -434,3 +434,87 @@ def test_joint_config_is_validated():
             JointConfig(**bad)
     with pytest.raises(InputError, match="joint must be a JointConfig"):
         RefineConfig(joint=True)
+
+
+@pytest.mark.parametrize("level_db, apart_deg, behind_m", [(25.0, 10.0, 0.01), (30.0, 12.0, 0.0)])
+def test_separate_finds_an_echo_hidden_at_the_strong_one_s_range(level_db, apart_deg, behind_m):
+    """A point echo 25-30 dB below another, 10-12 deg from it and at its range (0-1 cm behind),
+    is no peak of the energyscape, nor of CLEAN's residual; once the strong echo is subtracted
+    from the channels it is, at its place (within 0.3 deg and 5 mm), flagged ``separated``, and
+    nothing else appears (no mirrored lobe, no leftover of the strong one)."""
+    from echomark.dsp.clean import CleanConfig
+    from echomark.dsp.refine import RefineConfig
+    from echomark.dsp.separate import SeparateConfig
+
+    strong = PointReflector(2.0, 0.0, 0.0, 1.0)
+    weak = PointReflector(2.0 + behind_m, apart_deg, 0.0, 10 ** (-level_db / 20))
+    rec = point_reflector_recording([strong, weak], noise_rms=0.01, seed=4)
+    grid = "sector:70:40:5"
+    plain = FrontEnd(grid=grid, refine=RefineConfig()).process(rec)
+    cleaned = FrontEnd(grid=grid, refine=RefineConfig(), clean=CleanConfig()).process(rec)
+    separated = FrontEnd(grid=grid, refine=RefineConfig(), separate=SeparateConfig()).process(rec)
+    assert len(plain.echoes) == 1 and len(cleaned.echoes) == 1
+    assert len(separated.echoes) == 2 and separated.echoes[0] == plain.echoes[0]
+    hidden = separated.echoes[1]
+    assert hidden.separated and not separated.echoes[0].separated
+    assert abs(hidden.range_m - weak.range_m) < 0.005
+    assert abs(hidden.azimuth_deg - apart_deg) < 0.3 and abs(hidden.elevation_deg) < 0.3
+    # its cochleogram window comes from the residual, where the strong echo is gone
+    near_strong = dict(range_m=[2.0], azimuth_deg=[0.0], elevation_deg=[0.0])
+    before = np.sum(separated.echo_windows(**near_strong) ** 2)
+    from dataclasses import replace
+
+    after = np.sum(separated.echo_windows([replace(hidden, azimuth_deg=0.0, range_m=2.0)]) ** 2)
+    assert 10 * np.log10(before / after) > 30
+    lone = point_reflector_recording([strong], noise_rms=0.01, seed=4)
+    assert len(FrontEnd(grid=grid, refine=RefineConfig(), separate=SeparateConfig()).process(lone).echoes) == 1
+
+
+def test_separate_learns_the_array_s_mismatch_and_removes_every_echo_to_the_noise():
+    """Six point echoes from all over the view on an array whose microphones differ by up to
+    +/-2 dB in gain and 0.5 us in lag: the calibration recovers each microphone's gain within
+    0.1 dB and lag within 0.05 us (relative to the array's mean), and each echo is removed by
+    more than 40 dB; without the calibration (an ideal array assumed) by less than 25 dB."""
+    from echomark.dsp.separate import subtract_echoes
+    from echomark.dsp.grids import unit_vectors
+
+    pos = ertis_v3d1().positions_m
+    fs, c, n = 450e3, 343.0, 16384
+    f = np.fft.rfftfreq(n, 1 / fs)
+    shape = np.zeros(f.size)
+    inside = (f > 25e3) & (f < 80e3)
+    shape[inside] = np.hanning(inside.sum() + 2)[1:-1]
+    rng = np.random.default_rng(3)
+    gain_db, lag_s = rng.uniform(-2, 2, len(pos)), rng.uniform(-0.5e-6, 0.5e-6, len(pos))
+    ranges = np.array([1.0, 1.6, 2.2, 2.9, 3.5, 4.2])
+    units = unit_vectors(rng.uniform(-60, 60, 6), rng.uniform(-30, 30, 6))
+    spec = np.zeros((len(pos), f.size), complex)
+    for k, (r, u) in enumerate(zip(ranges, units)):
+        lead = (r - np.linalg.norm(r * u - pos, axis=1)) / c - lag_s
+        spec += 10 ** (-k / 10) * shape * np.exp(-2j * np.pi * f * (2 * r / c - lead[:, None]))
+    x = np.fft.irfft(spec * 10 ** (gain_db[:, None] / 20), n)
+    kw = dict(fs_hz=fs, speed_of_sound_m_s=c, band_hz=(25e3, 80e3), ranges_m=ranges, units=units)
+    _, removed, (lag_cal, gain_cal) = subtract_echoes(x, pos, **kw)
+    assert removed.min() > 40
+    relative = gain_db - np.mean(gain_db)
+    assert np.max(np.abs(20 * np.log10(gain_cal / np.exp(np.mean(np.log(gain_cal)))) - relative)) < 0.1
+    lag_error = -lag_s - lag_cal  # a lag that makes a microphone late is a negative lead
+    assert np.max(np.abs(lag_error - np.mean(lag_error))) < 0.05e-6
+    _, ideal, _ = subtract_echoes(x, pos, calibration=(np.zeros(len(pos)), np.ones(len(pos))), **kw)
+    assert ideal.max() < 25
+
+
+def test_separate_config_is_validated():
+    from echomark.dsp.refine import JointConfig, RefineConfig
+    from echomark.dsp.separate import SeparateConfig
+
+    for bad in (dict(n_echoes=0), dict(half_window_s=-1.0), dict(passes=2.5), dict(depth_db=float("nan")),
+                dict(iterations=True)):
+        with pytest.raises(InputError, match="SeparateConfig"):
+            SeparateConfig(**bad)
+    with pytest.raises(InputError, match="separate must be a SeparateConfig"):
+        FrontEnd(separate=True)
+    with pytest.raises(InputError, match="joint and separate"):
+        FrontEnd(refine=RefineConfig(joint=JointConfig()), separate=SeparateConfig())
+    with pytest.raises(InputError, match="no residual"):
+        FrontEnd().process(point_reflector_recording([PointReflector(2.0, 0.0)])).steer(0.0, residual=True)
