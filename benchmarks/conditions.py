@@ -4,6 +4,7 @@ landmarks the front end never proposed as an echo candidate ("not proposed": mis
 classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
+                                    [--separate | --no-separate]
                                     [--sensor-height] [--by-class] [--operating-points]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
@@ -219,6 +220,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", default=None, help="front-end grid (default: the one the model was trained with)")
     ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
     ap.add_argument("--clean", action="store_true", help="also look for echoes hidden by stronger ones (CleanConfig())")
+    ap.add_argument("--separate", action=argparse.BooleanOptionalAction, default=None,
+                    help="subtract the strongest echoes from the channels and look again (SeparateConfig()); "
+                         "default: as the model's data was made")
     ap.add_argument("--sensor-height", action="store_true",
                     help="tell the detector each scene's sensor height and attitude (a robot knows them): floor ghosts by geometry")
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
@@ -239,6 +243,10 @@ def main(argv=None) -> int:
         from echomark.dsp.clean import CleanConfig
 
         kw["clean"] = CleanConfig()
+    if args.separate is not None:
+        from echomark.dsp.separate import SeparateConfig
+
+        kw["separate"] = SeparateConfig() if args.separate else None
     det = Detector(args.model, **kw)
     seeds = np.arange(args.seed, args.seed + args.scenes)
     n_empty = args.scenes // 4 if args.empty is None else args.empty

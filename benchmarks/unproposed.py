@@ -1,6 +1,6 @@
 """Why the front end never proposes some landmarks: which part of the scene hides each one.
 
-    python benchmarks/unproposed.py [--scenes 200] [--seed 7000] [--model robot] [--no-clean]
+    python benchmarks/unproposed.py [--scenes 200] [--seed 7000] [--model robot] [--no-clean] [--separate]
                                     [--condition "robot scenes"] [--out benchmarks/results/unproposed.json]
 
 For every landmark of fresh scenes (``conditions.py``'s conditions and seeds) that no echo
@@ -113,23 +113,31 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="robot", help="model folder or bundled name (its front end is used)")
     ap.add_argument("--condition", default="robot scenes", help="a conditions.py condition (its name's start)")
     ap.add_argument("--no-clean", action="store_true", help="the model's front end without CLEAN (echomark.dsp.clean)")
+    ap.add_argument("--separate", action="store_true",
+                    help="the model's front end with the strongest echoes subtracted from the channels (echomark.dsp.separate)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "unproposed.json"))
     args = ap.parse_args(argv)
     names = [k for k in CONDITIONS if k.startswith(args.condition)]
     if len(names) != 1:
         ap.error(f"--condition must start exactly one of {list(CONDITIONS)}")
-    det = Detector(args.model, **({"clean": None} if args.no_clean else {}))
+    kw = {"clean": None} if args.no_clean else {}
+    if args.separate:
+        from echomark.dsp.separate import SeparateConfig
+
+        kw["separate"] = SeparateConfig()
+    det = Detector(args.model, **kw)
     t0 = time.perf_counter()
     res = diagnose(det, dataclasses.replace(SceneConfig(), **CONDITIONS[names[0]]),
                    np.arange(args.seed, args.seed + args.scenes))
     u = max(res["unproposed"], 1)
-    print(f"echomark {__version__}, model {args.model}{' without CLEAN' if args.no_clean else ''}, {names[0]}, seeds {args.seed}-{args.seed + args.scenes - 1}, "
+    print(f"echomark {__version__}, model {args.model}{' without CLEAN' if args.no_clean else ''}"
+          f"{', separated' if args.separate else ''}, {names[0]}, seeds {args.seed}-{args.seed + args.scenes - 1}, "
           f"{time.perf_counter() - t0:.0f} s: {res['unproposed']} of {res['landmarks']} landmarks never proposed "
           f"({100 * res['unproposed'] / max(res['landmarks'], 1):.0f} %); by mount {res['unproposed_by_mount']}")
     print(f"{'proposed once this is taken away':<36}{'landmarks':>10}{'share':>8}")
     for p in PARTS:
         print(f"{p:<36}{res['freed_by'][p]:>10}{100 * res['freed_by'][p] / u:>7.0f}%")
-    write_results(args.out, dict(echomark_version=__version__, model=args.model, clean=not args.no_clean,
+    write_results(args.out, dict(echomark_version=__version__, model=args.model, clean=not args.no_clean, separate=args.separate,
                                  condition=names[0],
                                  seeds=[args.seed, args.seed + args.scenes - 1], **res))
     return 0

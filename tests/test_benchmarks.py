@@ -119,6 +119,21 @@ def test_unproposed_benchmark_names_what_hides_a_dish(tmp_path, capsys):
     assert json.loads(out.read_text())["unproposed"] == 0
 
 
+def test_unproposed_benchmark_with_the_channels_separated(tmp_path):
+    """Robot scene 7021: an R10 on a wall 1.53 m away at -39 deg, beside an echo 17 dB stronger
+    29 deg away at its range (6 mm nearer) and one 22 dB stronger 12 cm nearer; the robot
+    bundle's front end (CLEAN on the envelope) does not propose it, with the strongest echoes
+    subtracted from the channels it does."""
+    out = tmp_path / "u.json"
+    assert _script("unproposed").main(["--scenes", "1", "--seed", "7021", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["unproposed"] >= 1 and res["separate"] is False
+    assert any(r["class_name"] == "R10" and r["mount"] == "wall" for r in res["rows"])
+    assert _script("unproposed").main(["--scenes", "1", "--seed", "7021", "--separate", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["separate"] is True and not any(r["class_name"] == "R10" for r in res["rows"])
+
+
 def test_conditions_benchmark_tells_the_sensor_height_and_runs_clean(tmp_path):
     """`conditions.py --clean --sensor-height` (docs quote both): the flags reach the detector and
     the results say so."""
@@ -128,3 +143,6 @@ def test_conditions_benchmark_tells_the_sensor_height_and_runs_clean(tmp_path):
     res = json.loads(out.read_text())
     assert res["sensor_height_told"] is True and "CleanConfig" in res["front_end"]["clean"]
     assert list(res["conditions"]) == ["robot scenes (1-4 dishes, poles, walls, floor)"]
+    assert _script("conditions").main(["--scenes", "1", "--empty", "0", "--only", "robot", "--separate",
+                                       "--out", str(out)]) == 0
+    assert "SeparateConfig" in json.loads(out.read_text())["front_end"]["separate"]
