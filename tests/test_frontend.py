@@ -518,3 +518,23 @@ def test_separate_config_is_validated():
         FrontEnd(refine=RefineConfig(joint=JointConfig()), separate=SeparateConfig())
     with pytest.raises(InputError, match="no residual"):
         FrontEnd().process(point_reflector_recording([PointReflector(2.0, 0.0)])).steer(0.0, residual=True)
+
+
+def test_separate_with_a_dead_microphone_left_out():
+    """A dead channel left out of beamforming (``exclude_bad_channels``) is silent in the
+    channels the subtraction fits: no division by its zero gain, and the hidden echo is found."""
+    from echomark.dsp.refine import RefineConfig
+    from echomark.dsp.separate import SeparateConfig
+    from echomark.sensor import Recording
+
+    strong, weak = PointReflector(2.0, 0.0, 0.0, 0.2), PointReflector(2.01, 10.0, 0.0, 0.2 * 10 ** (-25 / 20))
+    rec = point_reflector_recording([strong, weak], noise_rms=0.002, seed=4)  # below full scale: no channel clips
+    signals = rec.signals.copy()
+    signals[5] = 0.0
+    dead = Recording(signals, rec.fs_hz, rec.geometry, rec.call, rec.temperature_c)
+    res = FrontEnd(grid="sector:70:40:5", refine=RefineConfig(), exclude_bad_channels=True,
+                   separate=SeparateConfig()).process(dead)
+    assert res.excluded_channels == (5,)
+    assert [e.separated for e in res.echoes] == [False, True]
+    assert abs(res.echoes[1].azimuth_deg - 10.0) < 0.5
+    assert np.all(np.isfinite(res.cochleograms(res.echoes)))

@@ -527,8 +527,9 @@ class FrontEnd:
         full[:, plan.das.bins] = (xr + 1j * xi).T
         # the whole periodic record (not cut to n_used): band spectra -> signals -> band spectra is exact
         signals = sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)
+        live = None if weights is None else np.asarray(weights)[plan.das.channels] > 0  # excluded channels stay silent
         where = dict(positions_m=self.geometry.positions_m[plan.das.channels], fs_hz=self.fs_hz, speed_of_sound_m_s=c,
-                     band_hz=self.band_hz, config=cfg)
+                     band_hz=self.band_hz, config=cfg, live=live)
 
         def remove(x, group, calibration=None):
             u = unit_vectors([e.azimuth_deg for e in group], [e.elevation_deg for e in group])

@@ -109,7 +109,7 @@ def _segment_length(config: SeparateConfig, positions_m: np.ndarray, fs_hz: floa
 
 def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: float, speed_of_sound_m_s: float,
                     band_hz: tuple[float, float], ranges_m, units, config: SeparateConfig = SeparateConfig(),
-                    calibration: tuple | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
+                    calibration: tuple | None = None, live=None) -> tuple[np.ndarray, np.ndarray, tuple]:
     """The channels with the given echoes subtracted, strongest first.
 
     Parameters
@@ -126,6 +126,9 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     calibration : (lag_s (M,), gain (M,)), optional
         The microphones' own lag and gain, e.g. from an earlier call on the same recording;
         default: estimated from the strongest ``config.calibration_echoes`` echoes given.
+    live : (M,) bool, optional
+        The channels to fit and subtract from (default all): one left out of beamforming (dead,
+        clipped) is left as it is.
 
     Returns
     -------
@@ -167,10 +170,12 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     fit = _Fitter(config, pos, fs_hz, speed_of_sound_m_s, band_hz, N)
     if fit.sel.size == 0 or ranges_m.size == 0:
         return x, removed, (fit.lag_cal, fit.gain_cal)
+    fit.live = np.ones(M, bool) if live is None else np.asarray(live, bool)
     if calibration is not None:
         fit.lag_cal, fit.gain_cal = (np.asarray(a, np.float64) for a in calibration)
     else:  # the array's own per-microphone lag and gain (mismatch), the median over the strongest echoes
         fit.calibrate(x, ranges_m[: config.calibration_echoes], units[: config.calibration_echoes])
+    fit.gain_cal = np.where(fit.live, fit.gain_cal, 0.0)
     for k, (r, u) in enumerate(zip(ranges_m, units)):
         idx, seg, model = fit.model(x, r, u)
         if model is None:
@@ -200,6 +205,7 @@ class _Fitter:
         self.design = np.column_stack([np.ones(len(pos)), pos])
         self.lag_cal = np.zeros(len(pos))
         self.gain_cal = np.ones(len(pos))
+        self.live = np.ones(len(pos), bool)
 
     def _segment(self, x, r):
         i0 = int(round(2 * r / self.c * self.fs)) - self.L // 2
@@ -227,12 +233,14 @@ class _Fitter:
         array with a lag plane (common lag + direction error) and one complex gain."""
         cfg, f = self.config, self.f
         lead = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c + self.lag_cal
-        gain = self.gain_cal.astype(np.complex128)
+        gain = np.where(self.live, self.gain_cal, 0.0).astype(np.complex128)
         tp, S = None, None
         for _ in range(cfg.iterations):
             ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
-            # steer: undo each channel's lead and gain, average
-            Y = (X * ph / gain[:, None]).mean(axis=0)
+            # steer: undo each channel's lead and gain, average over the channels that hear anything
+            live = np.abs(gain) > 1e-6 * np.max(np.abs(gain))
+            inverse = np.where(live, 1.0 / np.where(live, gain, 1.0), 0.0)
+            Y = (X * ph * inverse[:, None]).sum(axis=0) / max(int(live.sum()), 1)
             if tp is None:  # the echo's peak, near its nominal time
                 an = np.zeros(self.L, np.complex128)
                 an[self.sel] = Y
@@ -249,13 +257,13 @@ class _Fitter:
             Z = X * np.conj(S)[None, :] * ph  # per channel: cross-spectrum at the modelled lead
             tau = self._channel_lags(Z)
             if not free:  # only the plane of lags: a weaker echo in the window cannot be absorbed
-                coef, *_ = np.linalg.lstsq(self.design, tau, rcond=None)
+                coef, *_ = np.linalg.lstsq(self.design[self.live], tau[self.live], rcond=None)
                 tau = self.design @ coef
             lead = lead + tau
             ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
             z = (X * np.conj(S)[None, :] * ph).sum(axis=1) / power  # per-channel complex gain
             if free:
-                gain = z
+                gain = np.where(self.live, z, 0.0)
             else:
                 cal = self.gain_cal
                 gain = cal * (np.sum(cal * z) / np.sum(cal * cal))
@@ -274,11 +282,13 @@ class _Fitter:
                 continue
             nominal = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c
             extra = lead - nominal
-            coef, *_ = np.linalg.lstsq(self.design, extra, rcond=None)  # its direction error and time
-            lags.append(extra - self.design @ coef)
+            live = self.live
+            coef, *_ = np.linalg.lstsq(self.design[live], extra[live], rcond=None)  # its direction error and time
+            lags.append(np.where(live, extra - self.design @ coef, 0.0))
             mag = np.abs(gain)
-            gains.append(mag / np.mean(mag))
-        if len(lags) >= 3:
+            if np.mean(mag[self.live]) > 0:
+                gains.append(mag / np.mean(mag[self.live]))
+        if len(lags) >= 3 and len(gains) >= 3:
             self.lag_cal = np.median(lags, axis=0)
             self.gain_cal = np.median(gains, axis=0)
 
