@@ -1,6 +1,6 @@
 """End-to-end detector latency: a vendor ``.bin`` measurement in, landmarks out.
 
-    python benchmarks/detect.py [--repeats 40] [--model paper|DIR] [--out benchmarks/results/detect.json]
+    python benchmarks/detect.py [--repeats 40] [--model paper|DIR] [--separate] [--out benchmarks/results/detect.json]
 
 The baseline ("default") is the ``paper`` models on the 2D fan (181 directions), as the
 package's default detector was until session 11; the detector a plain ``Detector()`` runs now is
@@ -29,7 +29,9 @@ the default so that the machine's noise hits them alike:
 * ``3D 1500``: the 1500-direction hemisphere the ``robot`` dataset is built with;
 * ``robot bundle``: ``Detector("robot")`` as it ships: the robot models on their deployed front
   end (a 5-deg sector, refined directions, equalised echoes, CLEAN for hidden echoes), the
-  detector ``echomark localize`` runs.
+  detector ``echomark localize`` runs;
+* ``robot separated`` (``--separate``): the same with the strongest echoes subtracted from the
+  channels and the residual searched again (``separate=SeparateConfig()``, :mod:`echomark.dsp.separate`).
 
 The goal is a median total <= 15 ms for the 2D grid on two cores, i.e. at least twice the rate
 at which the sensor can deliver default 36.4 ms measurements. The machine is noisy: every figure
@@ -103,6 +105,10 @@ def _variants(args) -> dict:
         v["3D 2.5deg"] = (Detector(args.model, grid="sector:70:40:2.5"), "multistage", 0.0)
         v["3D 1500"] = (Detector(args.model, grid="3d:1500"), "multistage", 0.0)
         v["robot bundle"] = (Detector("robot"), "multistage", 0.0)
+        if args.separate:
+            from echomark.dsp.separate import SeparateConfig
+
+            v["robot separated"] = (Detector("robot", separate=SeparateConfig()), "multistage", 0.0)
     return v
 
 
@@ -114,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compare-model", default=None, help="a second model folder, timed as a variant")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "detect.json"))
     ap.add_argument("--no-3d", action="store_true", help="skip the refined and 3D variants")
+    ap.add_argument("--separate", action="store_true",
+                    help="also time the robot bundle with the strongest echoes subtracted from the channels")
     args = ap.parse_args(argv)
     variants = _variants(args)
     with tempfile.TemporaryDirectory() as tmp:

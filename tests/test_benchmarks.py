@@ -57,10 +57,10 @@ def test_conditions_benchmark_runs_and_writes_its_table(tmp_path, capsys):
 
 def test_detector_benchmark_runs_every_variant(tmp_path, capsys):
     out = tmp_path / "d.json"
-    assert _script("detect").main(["--repeats", "1", "--scenes", "1", "--out", str(out)]) == 0
+    assert _script("detect").main(["--repeats", "1", "--scenes", "1", "--separate", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert {"default", "fir511", "serial CNN", "direct PSF", "drifting air", "2D refined", "3D sector", "3D 2.5deg",
-            "3D 1500", "robot bundle"} <= set(res["stages_ms"])
+            "3D 1500", "robot bundle", "robot separated"} <= set(res["stages_ms"])
     assert set(res["candidates"]) == set(res["stages_ms"])
     assert res["ratio_to_default"]["default"] == 1.0
 
