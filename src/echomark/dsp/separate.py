@@ -200,7 +200,8 @@ class _Fitter:
         self.t = np.arange(L) / fs_hz
         n_lag = int(round(config.max_lag_s / LAG_STEP_S))
         self.lags = np.arange(-n_lag, n_lag + 1) * LAG_STEP_S
-        self.lag_phase = np.exp(-2j * np.pi * self.f[:, None] * self.lags[None, :])  # (F, lags)
+        lag_phase = np.exp(-2j * np.pi * self.f[:, None] * self.lags[None, :])  # (F, lags)
+        self.lag_phase_parts = np.ascontiguousarray(lag_phase.real), np.ascontiguousarray(lag_phase.imag)
         # lags linear in the microphone position (a direction error) and a common one: 4 unknowns
         self.design = np.column_stack([np.ones(len(pos)), pos])
         self.lag_cal = np.zeros(len(pos))
@@ -218,7 +219,10 @@ class _Fitter:
         lags = self.lags
         if lags.size < 3:
             return np.zeros(Z.shape[0])
-        C = np.abs(Z @ self.lag_phase)  # (M, lags)
+        # |Z @ lag_phase| as four real products: numpy's complex product of these small arrays is 5x slower
+        Er, Ei = self.lag_phase_parts
+        Zr, Zi = np.ascontiguousarray(Z.real), np.ascontiguousarray(Z.imag)
+        C = np.hypot(Zr @ Er - Zi @ Ei, Zr @ Ei + Zi @ Er)  # (M, lags)
         j = np.clip(np.argmax(C, axis=1), 1, lags.size - 2)
         rows = np.arange(Z.shape[0])
         a, b, e = C[rows, j - 1], C[rows, j], C[rows, j + 1]
