@@ -28,6 +28,13 @@ def test_echoes_json_lists_the_example_reflectors(example, capsys):
         refined = json.loads(capsys.readouterr().out)["echoes"]
         assert sorted((round(e["range_m"], 2), round(e["azimuth_deg"])) for e in refined) == got
         assert all(e["plane_wave_fraction"] > 0.9 for e in refined)
+    # three far-apart reflectors hide nothing: separating the channels adds no echo
+    assert main(["echoes", str(example / "scene.h5"), "--json", "--refine", "--separate"]) == 0
+    separated = json.loads(capsys.readouterr().out)["echoes"]
+    assert sorted((round(e["range_m"], 2), round(e["azimuth_deg"])) for e in separated) == got
+    assert not any(e["separated"] for e in separated)
+    assert main(["echoes", str(example / "scene.h5"), "--joint", "--separate"]) == 2
+    assert "joint and separate" in capsys.readouterr().err
 
 
 def test_vendor_bin_with_a_custom_call_flag_and_3d_grid(tmp_path, capsys):

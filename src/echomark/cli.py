@@ -143,6 +143,9 @@ def _add_sensor_options(p: argparse.ArgumentParser, *, grid_default: str | None 
     p.add_argument("--joint", action="store_true",
                    help="refine, fitting echoes that share a window together and dropping merged lobes "
                         "(resolves close pairs; echomark.dsp.refine.joint_directions)")
+    p.add_argument("--separate", action=argparse.BooleanOptionalAction, default=None,
+                   help="subtract the strongest echoes from the channels and look again for the ones they hid "
+                        "(echomark.dsp.separate; several times the front end's cost; unset: as the model's data was made)")
     p.add_argument("--range-window-m", type=_parse_range_window, default=(0.5, 5.0), metavar="MIN:MAX",
                    help="ranges imaged, in metres")
     p.add_argument("--exclude-bad-channels", action="store_true",
@@ -182,6 +185,10 @@ def _front_end_options(args) -> dict:
         from .dsp.refine import JointConfig, RefineConfig
 
         kw["refine"] = RefineConfig(joint=JointConfig() if getattr(args, "joint", False) else None)
+    if getattr(args, "separate", None) is not None:
+        from .dsp.separate import SeparateConfig
+
+        kw["separate"] = SeparateConfig() if args.separate else None
     return kw
 
 
