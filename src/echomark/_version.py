@@ -3,12 +3,19 @@ every layer may import it, it imports nothing of echomark)."""
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 __version__ = "0.1.0"
 
 
+@lru_cache(maxsize=1)
 def code_version() -> str:
     """The package version, plus the git commit (and ``.dirty``) when run from a checkout: what
     datasets and models record as the code that made them.
+
+    Asked once per process and remembered: a long build or training records the code it loaded,
+    not whatever the checkout holds by the time it finishes (the modules that record it ask at
+    import).
 
     >>> code_version().startswith(__version__)
     True

@@ -53,6 +53,9 @@ from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 PRESETS = ("paper", "small", "ood", "robot", "paper3d")
 #: the config's on/off switches; a file built before one existed had it off
 SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean", "separate")
+#: the code this process runs, asked when it was loaded (a checkout edited during a long build
+#: must not be recorded as what made its chunks)
+LOADED_CODE_VERSION = code_version()
 
 
 @dataclass(frozen=True)
@@ -315,7 +318,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     arrays["missed_scenes"] = np.asarray(missed, np.int32)
     arrays["n_landmarks"] = np.asarray([n_landmarks], np.int64)
     arrays["n_ghosts_dropped"] = np.asarray([n_ghosts], np.int64)
-    arrays["code_version"] = np.array(code_version())  # per chunk: a resumed build may mix code versions
+    arrays["code_version"] = np.array(LOADED_CODE_VERSION)  # per chunk: a resumed build may mix code versions
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
     return str(out)

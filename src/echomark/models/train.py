@@ -31,6 +31,9 @@ from ..features.context import CONTEXT_SETS, context_of_rows, context_set
 from ..schema import EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
 from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
+#: the code this process trains with, asked when it was loaded (not when the run ends)
+LOADED_CODE_VERSION = code_version()
+
 
 def _torch():
     try:
@@ -289,7 +292,7 @@ class _Training:
         self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
                            class_weights=self.weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
                            precision="bf16" if self.use_bf16 else "fp32", torch_version=torch.__version__,
-                           code_version=code_version(), data_code_version=tr.get("code_version"),
+                           code_version=LOADED_CODE_VERSION, data_code_version=tr.get("code_version"),
                            orientation_scale_deg=ORIENTATION_SCALE_DEG, orientation_target=cfg.orientation,
                            fs_hz=450e3, channels=list(cfg.channels),
                            context=list(cfg.context_features) if cfg.context_features else None)
