@@ -521,7 +521,6 @@ class FrontEnd:
 
         cfg, peaks, c = self.separate, self.peaks, plan.speed_of_sound_m_s
         strong = sorted(echoes, key=lambda e: -e.strength)[: cfg.n_echoes]
-        units = unit_vectors([e.azimuth_deg for e in strong], [e.elevation_deg for e in strong])
         xr, xi, scale = band
         full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex128)
         full[:, plan.das.bins] = (xr + 1j * xi).T

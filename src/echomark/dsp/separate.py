@@ -86,8 +86,8 @@ class SeparateConfig:
     def __post_init__(self):
         for name, lo, hi, whole in (("n_echoes", 1, 256, True), ("half_window_s", 2e-5, 5e-3, False),
                                     ("taper_s", 1e-6, 2e-3, False), ("max_lag_s", 0.0, 5e-5, False),
-                                    ("iterations", 1, 10, True),
-                                    ("min_separation_deg", 0.0, 30.0, False), ("calibration_echoes", 0, 64, True), ("passes", 1, 4, True),
+                                    ("iterations", 1, 10, True), ("min_separation_deg", 0.0, 30.0, False),
+                                    ("calibration_echoes", 0, 64, True), ("passes", 1, 4, True),
                                     ("depth_db", 0.0, 80.0, False)):
             object.__setattr__(self, name, _number("SeparateConfig", name, getattr(self, name), lo, hi, whole=whole))
 
