@@ -538,3 +538,26 @@ def test_separate_with_a_dead_microphone_left_out():
     assert [e.separated for e in res.echoes] == [False, True]
     assert abs(res.echoes[1].azimuth_deg - 10.0) < 0.5
     assert np.all(np.isfinite(res.cochleograms(res.echoes)))
+
+
+def test_separate_on_recordings_with_nothing_to_separate_or_much_wrong():
+    """Noise alone, a clipped strong echo, all but three channels dead (left out): the separated
+    front end runs, reports finite echoes and cochleograms, and separates nothing out of noise."""
+    from echomark.dsp.refine import RefineConfig
+    from echomark.dsp.separate import SeparateConfig
+    from echomark.sensor import Recording
+
+    rng = np.random.default_rng(0)
+    kw = dict(grid="sector:70:40:5", refine=RefineConfig(), separate=SeparateConfig())
+    noise = Recording((rng.standard_normal((32, 16384)) * 1e-3).astype(np.float32), 450e3)
+    assert not any(e.separated for e in FrontEnd(**kw).process(noise).echoes)
+    loud = point_reflector_recording([PointReflector(1.5, 20.0, 10.0, 50.0)], noise_rms=1e-3, seed=1)
+    clipped = Recording(np.clip(loud.signals, -1, 1), loud.fs_hz, loud.geometry, loud.call, loud.temperature_c)
+    few = loud.signals.copy() * 0.01
+    few[3:] = 0.0
+    few = Recording(few, loud.fs_hz, loud.geometry, loud.call, loud.temperature_c)
+    for rec, fe in ((clipped, FrontEnd(**kw)), (few, FrontEnd(exclude_bad_channels=True, **kw))):
+        res = fe.process(rec)
+        assert res.echoes and all(np.isfinite([e.range_m, e.azimuth_deg, e.elevation_deg, e.snr_db]).all()
+                                  for e in res.echoes)
+        assert np.all(np.isfinite(res.cochleograms(res.echoes)))
