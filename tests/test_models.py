@@ -356,3 +356,39 @@ def test_a_plane_wave_context_model_needs_the_column_and_refined_echoes(data, tm
                  "--batch-size", "16", "--channels", "4,8,8", "--hidden", "16", "--context", "--quiet"]) == 0
     _, found, _ = Detector(run, orient_model=orient, min_confidence=0.0, refine=RefineConfig()).analyse(rec)
     assert all(lm.orientation_deg is not None for lm in found)
+
+
+def test_a_separated_context_model_learns_from_built_flags_and_is_fed_them(tmp_path):
+    """A dataset built with ``separate`` records which candidates the separation found (a
+    ``separated`` column, 0/1, the same rows the front end gave); ``--context separated`` trains on
+    the six features, the model's data config turns separation on in the detector, and the
+    detector feeds every candidate's flag. A dataset without the column is refused."""
+    from echomark.detect import Detector
+    from echomark.features import SEPARATED_FEATURES, context_of_rows
+    from echomark.simulate import random_scene, render
+    from echomark.simulate.scene import ROBOT_SCENE, SceneConfig
+
+    cfg = DatasetConfig(n_scenes=6, seed=5, empty_per_scene=6, grid="sector:70:40:6", refine=True, separate=True,
+                        scene=dict(json.loads(json.dumps(ROBOT_SCENE))), chunk=3)
+    out = tmp_path / "sep.h5"
+    build_dataset(cfg, out, progress=False)
+    d = load_dataset(out)
+    assert set(np.unique(d["separated"])) <= {0, 1} and d["separated"].sum() > 0
+    assert np.isfinite(d["plane_wave_fraction"]).all()
+    c = context_of_rows(d, SEPARATED_FEATURES)
+    assert c.shape == (len(d["label"]), 6) and np.array_equal(c[:, 5], d["separated"])
+    run = tmp_path / "cls"
+    args = ["train", "--task", "classify", "--out", str(run), "--epochs", "1", "--batch-size", "16",
+            "--channels", "4,8,8", "--hidden", "16", "--context", "separated", "--quiet"]
+    assert main([*args, "--data", str(out)]) == 0
+    model, mcfg = load_model(run)
+    assert mcfg["context"] == list(SEPARATED_FEATURES) and model.n_context == 6
+    det = Detector(run, min_confidence=0.0)
+    rec = render(random_scene(7001, config=SceneConfig(**ROBOT_SCENE)))
+    assert det.front_end_for(rec).separate is not None
+    _, _, extra = det.analyse(rec)
+    assert any(e.separated for e in extra["echoes"]) and extra["probabilities"].shape[0] == len(extra["echoes"])
+    plain = tmp_path / "plain.h5"
+    build_dataset(DatasetConfig(**{**json.loads(json.dumps(cfg.__dict__, default=list)), "separate": False,
+                                   "splits": cfg.splits}), plain, progress=False)
+    assert main([*args, "--data", str(plain)]) == 2

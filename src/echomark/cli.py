@@ -990,9 +990,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "(if it raises the validation accuracy)")
     tr.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                     help="constant lr, or a one-epoch warm-up and a cosine decay to zero at --epochs")
-    tr.add_argument("--context", nargs="?", const="basic", default=False, choices=["basic", "plane-wave"],
+    tr.add_argument("--context", nargs="?", const="basic", default=False, choices=["basic", "plane-wave", "separated"],
                     help="the network also takes each echo's direction, range and SNR (echomark.features.context); "
-                         "--context plane-wave adds each echo's plane-wave fraction (datasets with refined directions)")
+                         "--context plane-wave adds each echo's plane-wave fraction (datasets with refined directions), "
+                         "--context separated that and whether it was separated (datasets built with \"separate\": true)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
 
     cb = command("calibrate", "refit a classifier's decision rule (prior correction) and temperature on a dataset's "

@@ -269,7 +269,8 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
                   refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None,
                   separate=SeparateConfig() if cfg.separate else None)
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
-                snr_db=[], plane_wave_fraction=[], scene=[], temperature_c=[], humidity_pct=[], class_of_scene=[])
+                snr_db=[], plane_wave_fraction=[], separated=[], scene=[], temperature_c=[], humidity_pct=[],
+                class_of_scene=[])
     missed, n_landmarks, n_ghosts = [], 0, 0
     for i in indices:
         s = scene_seed(cfg.seed, i)
@@ -305,13 +306,14 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
             rows["elevation_deg"].append(e.elevation_deg)
             rows["snr_db"].append(e.snr_db)
             rows["plane_wave_fraction"].append(np.nan if e.plane_wave_fraction is None else e.plane_wave_fraction)
+            rows["separated"].append(e.separated)
             rows["scene"].append(i)
             rows["temperature_c"].append(scene.temperature_c)
             rows["humidity_pct"].append(scene.humidity_pct)
             rows["class_of_scene"].append(scene.truth["class_index"])
     out = Path(path)
     tmp = out.with_name(out.name + ".partial.npz")
-    arrays = {k: np.asarray(v, dtype=np.float32 if k not in ("label", "scene", "class_of_scene") else np.int32)
+    arrays = {k: np.asarray(v, dtype=np.float32 if k not in ("label", "scene", "class_of_scene", "separated") else np.int32)
               for k, v in rows.items()}
     if not rows["cochleograms"]:
         arrays["cochleograms"] = np.zeros((0, 40, 106), np.float32)
@@ -430,6 +432,8 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         if "plane_wave_fraction" in data and np.isfinite(data["plane_wave_fraction"]).any():
             # measured where directions are refined (the robot presets); absent otherwise
             f["plane_wave_fraction"] = data["plane_wave_fraction"].astype(np.float32)
+        if config.separate and "separated" in data:  # which candidates the separation found (FrontEnd separate)
+            f["separated"] = data["separated"].astype(np.int8)
         f["scene"] = data["scene"].astype(np.int32)
         f["split"] = split
     os.replace(tmp, out)

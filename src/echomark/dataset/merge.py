@@ -37,7 +37,7 @@ def _shared(cfg: dict, key: str):
 _ROW_KEYS = ("label", "orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "scene", "split",
              "temperature_c", "humidity_pct")
 #: columns only some datasets have (measured by a refined front end): merged where every source has them
-OPTIONAL_ROW_KEYS = ("plane_wave_fraction",)
+OPTIONAL_ROW_KEYS = ("plane_wave_fraction", "separated")
 _BLOCK = 4096  # rows copied at a time: a merge of GB-sized sets stays in a few hundred MB
 
 

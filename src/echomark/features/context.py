@@ -21,8 +21,12 @@ N_CONTEXT = len(CONTEXT_FEATURES)
 #: reflector (measured on robot scenes: 0.01-0.06 unexplained for most dishes, 0.5-0.9 for the
 #: median empty candidate: overlapping clutter, side-lobe residues, diffuse walls).
 PLANE_WAVE_FEATURES = CONTEXT_FEATURES + ("plane_wave_fraction",)
+#: the same and whether the echo was found only once stronger ones were subtracted from the
+#: channels (0 or 1; :mod:`echomark.dsp.separate`): such candidates are mostly clutter the strong
+#: echoes hid (legs, boxes, wall points), and a network told so can demand more of them
+SEPARATED_FEATURES = PLANE_WAVE_FEATURES + ("separated",)
 #: the feature sets a model may name in its config.json, by the name ``echomark train --context`` takes
-CONTEXT_SETS = {"basic": CONTEXT_FEATURES, "plane-wave": PLANE_WAVE_FEATURES}
+CONTEXT_SETS = {"basic": CONTEXT_FEATURES, "plane-wave": PLANE_WAVE_FEATURES, "separated": SEPARATED_FEATURES}
 #: the scales of range and SNR in the context (about the largest ranges and SNRs the sensor gives)
 CONTEXT_RANGE_M, CONTEXT_SNR_DB = 5.0, 60.0
 #: what each echo's context is computed from: the fields of a front-end echo, the columns of a dataset
@@ -40,9 +44,9 @@ def context_set(features) -> tuple:
     return t
 
 
-def echo_context(range_m, azimuth_deg, elevation_deg, snr_db, plane_wave_fraction=None) -> np.ndarray:
+def echo_context(range_m, azimuth_deg, elevation_deg, snr_db, plane_wave_fraction=None, separated=None) -> np.ndarray:
     """The context (N, :data:`N_CONTEXT`) float32 of N echoes, (N, N_CONTEXT + 1) with their
-    plane-wave fractions.
+    plane-wave fractions, (N, N_CONTEXT + 2) with those and whether each was separated.
 
     Parameters
     ----------
@@ -50,12 +54,18 @@ def echo_context(range_m, azimuth_deg, elevation_deg, snr_db, plane_wave_fractio
         Each echo's range, direction (sensor frame) and SNR, as the front end reports them.
     plane_wave_fraction : array_like (N,), optional
         Each echo's plane-wave fraction (0-1), for a ``plane-wave`` context.
+    separated : array_like (N,) of bool, optional
+        Each echo's ``Echo.separated``, for a ``separated`` context (needs the plane-wave fraction).
 
     >>> echo_context([2.5], [30.0], [0.0], [45.0]).round(3).tolist()
     [[0.5, 0.0, 0.5, 0.75]]
     >>> echo_context([2.5], [30.0], [0.0], [45.0], [0.5]).round(3).tolist()
     [[0.5, 0.0, 0.5, 0.75, 0.5]]
+    >>> echo_context([2.5], [30.0], [0.0], [45.0], [0.5], [True]).round(3).tolist()
+    [[0.5, 0.0, 0.5, 0.75, 0.5, 1.0]]
     """
+    if separated is not None and plane_wave_fraction is None:
+        raise InputError("a separated context also takes the plane-wave fraction", "give both, or neither")
     values = (range_m, azimuth_deg, elevation_deg, snr_db) + (() if plane_wave_fraction is None else (plane_wave_fraction,))
     cols = [np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in values]
     n = cols[0].shape
@@ -71,6 +81,11 @@ def echo_context(range_m, azimuth_deg, elevation_deg, snr_db, plane_wave_fractio
         if ((cols[4] < 0) | (cols[4] > 1)).any():
             raise InputError("a plane-wave fraction lies outside 0..1", "give Echo.plane_wave_fraction as measured")
         out.append(cols[4])
+    if separated is not None:
+        flag = np.atleast_1d(np.asarray(separated, dtype=np.float64))
+        if flag.shape != n or not np.isin(flag, (0.0, 1.0)).all():
+            raise InputError("the separated flags must be one 0/1 (or bool) per echo", "give Echo.separated of each echo")
+        out.append(flag)
     return np.stack(out, axis=1).astype(np.float32)
 
 
@@ -79,12 +94,14 @@ def context_of_echoes(echoes, features=CONTEXT_FEATURES) -> np.ndarray:
     ``elevation_deg``, ``snr_db``, and ``plane_wave_fraction`` for the ``plane-wave`` set)."""
     features = context_set(features)
     base = [[getattr(e, k) for e in echoes] for k in ECHO_FIELDS]
-    if features == PLANE_WAVE_FEATURES:
+    if features in (PLANE_WAVE_FEATURES, SEPARATED_FEATURES):
         pw = [getattr(e, "plane_wave_fraction", None) for e in echoes]
         if any(v is None for v in pw):
             raise InputError("this model takes each echo's plane-wave fraction, which only a front end with refined "
                              "directions measures", "run the detector with refine=RefineConfig() (the robot "
                              "bundle's front end does)")
+        if features == SEPARATED_FEATURES:
+            return echo_context(*base, pw, [bool(getattr(e, "separated", False)) for e in echoes])
         return echo_context(*base, pw)
     return echo_context(*base)
 
@@ -94,10 +111,10 @@ def context_of_rows(data: dict, features=CONTEXT_FEATURES) -> np.ndarray:
     ``snr_db`` and, for the ``plane-wave`` set, ``plane_wave_fraction`` columns, as
     :func:`echomark.dataset.load_dataset` gives them)."""
     features = context_set(features)
-    need = ECHO_FIELDS + (("plane_wave_fraction",) if features == PLANE_WAVE_FEATURES else ())
+    need = ECHO_FIELDS + features[len(CONTEXT_FEATURES):]  # plane_wave_fraction, separated: columns of those names
     missing = [k for k in need if k not in data]
     if missing:
         raise InputError(f"the dataset lacks the column(s) {', '.join(missing)} a context model needs",
                          "rebuild it with `echomark dataset build` (plane-wave fractions need a preset with "
-                         "refined directions, e.g. robot)")
+                         "refined directions, e.g. robot; separated flags a config with \"separate\": true)")
     return echo_context(*(data[k] for k in need))
