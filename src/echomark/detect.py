@@ -229,14 +229,12 @@ class Detector:
             from .dsp.refine import RefineConfig
 
             trained["refine"] = RefineConfig()
-        if made.get("clean") is True:
-            from .dsp.clean import CleanConfig
+        # the searches for echoes hidden by stronger ones (echomark.dsp.clean, echomark.dsp.separate)
+        from .dsp.clean import CleanConfig
+        from .dsp.separate import SeparateConfig
 
-            trained["clean"] = CleanConfig()
-        if made.get("separate") is True:
-            from .dsp.separate import SeparateConfig
-
-            trained["separate"] = SeparateConfig()
+        hidden_searches = {"clean": CleanConfig, "separate": SeparateConfig}
+        trained.update({k: make() for k, make in hidden_searches.items() if made.get(k) is True})
         # a model may name the grid it is run on, when a cheaper one than its data's serves as well
         # (measured: the robot bundle finds as many dishes on a 5-deg sector, 1.2x faster)
         deploy = self.classifier.config.get("front_end") or {}
@@ -246,22 +244,13 @@ class Detector:
 
             parse_grid(deploy_grid)  # a bad grid in a model's config fails here, naming it
             trained["grid"] = deploy_grid
-        # ... and whether it looks for echoes hidden by stronger ones (echomark.dsp.clean)
-        if "clean" in deploy:
-            if not isinstance(deploy["clean"], bool):
-                raise InputError(f"the model's front_end.clean must be true or false, got {deploy['clean']!r}",
-                                 "fix config.json", str(self.classifier.path))
-            from .dsp.clean import CleanConfig
-
-            trained["clean"] = CleanConfig() if deploy["clean"] else None
-        # ... and whether it subtracts strong echoes from the channels to hear hidden ones (echomark.dsp.separate)
-        if "separate" in deploy:
-            if not isinstance(deploy["separate"], bool):
-                raise InputError(f"the model's front_end.separate must be true or false, got {deploy['separate']!r}",
-                                 "fix config.json", str(self.classifier.path))
-            from .dsp.separate import SeparateConfig
-
-            trained["separate"] = SeparateConfig() if deploy["separate"] else None
+        # ... and whether it runs those searches (front_end.clean, front_end.separate)
+        for key, make in hidden_searches.items():
+            if key in deploy:
+                if not isinstance(deploy[key], bool):
+                    raise InputError(f"the model's front_end.{key} must be true or false, got {deploy[key]!r}",
+                                     "fix config.json", str(self.classifier.path))
+                trained[key] = make() if deploy[key] else None
         front_end_kwargs = {**trained, **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:

@@ -168,9 +168,10 @@ class FrontEndResult:
             return np.zeros((0, n_win), np.float32)
         starts = self._window_starts(range_m)
         take = starts[:, None] + np.arange(n_win)[None, :]
-        hidden = np.zeros(range_m.size, bool)
-        if echoes is not None:
-            hidden = np.array([bool(getattr(e, "separated", False)) for e in echoes])
+        hidden = np.array([bool(getattr(e, "separated", False)) for e in echoes] if echoes is not None else
+                          np.zeros(range_m.size, bool))
+        if not hidden.any():  # the usual case: every window from the recording's own band
+            return self.steer(azimuth_deg, elevation_deg)[np.arange(range_m.size)[:, None], take]
         out = np.empty((range_m.size, n_win), np.float32)
         for flag in (False, True):  # echoes found in the residual are heard in it (FrontEnd separate)
             rows = np.flatnonzero(hidden == flag)
@@ -521,11 +522,9 @@ class FrontEnd:
 
         cfg, peaks, c = self.separate, self.peaks, plan.speed_of_sound_m_s
         strong = sorted(echoes, key=lambda e: -e.strength)[: cfg.n_echoes]
-        xr, xi, scale = band
-        full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex128)
-        full[:, plan.das.bins] = (xr + 1j * xi).T
+        scale = band[2]
         # the whole periodic record (not cut to n_used): band spectra -> signals -> band spectra is exact
-        signals = sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)
+        signals = self.channel_signals(band, plan, whole=True)
         live = None if weights is None else np.asarray(weights)[plan.das.channels] > 0  # excluded channels stay silent
         where = dict(positions_m=self.geometry.positions_m[plan.das.channels], fs_hz=self.fs_hz, speed_of_sound_m_s=c,
                      band_hz=self.band_hz, config=cfg, live=live)
@@ -565,13 +564,15 @@ class FrontEnd:
         new = [with_(e, separated=True) for e in new]
         return sorted(echoes + new, key=lambda e: -e.strength)[: peaks.max_echoes], rband
 
-    def channel_signals(self, band: tuple, plan: _Plan) -> np.ndarray:
+    def channel_signals(self, band: tuple, plan: _Plan, *, whole: bool = False) -> np.ndarray:
         """The used microphones' matched-filtered, band-limited signals (M, n_used), from the
-        beamformer's input (``matched_band``)."""
+        beamformer's input (``matched_band``). ``whole``: all n_fft samples in float64, the
+        periodic record whose rFFT gives the band back exactly (for :mod:`echomark.dsp.separate`)."""
         xr, xi, _ = band
-        full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex64)
+        full = np.zeros((xr.shape[1], plan.n_fft // 2 + 1), np.complex128 if whole else np.complex64)
         full[:, plan.das.bins] = (xr + 1j * xi).T
-        return sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)[:, : plan.n_used]
+        signals = sfft.irfft(full, plan.n_fft, axis=-1, workers=-1)
+        return signals if whole else signals[:, : plan.n_used]
 
     def _with_hidden(self, echoes: list, smoothed: np.ndarray, plan: _Plan, cand: tuple, noise: float) -> list:
         """``echoes`` and those the strongest of them hid (:mod:`echomark.dsp.clean`), strongest
@@ -606,13 +607,14 @@ class FrontEnd:
         times = np.array([2 * e.range_m / c for e in echoes])
         hidden = np.array([e.separated for e in echoes]) if residual is not None else np.zeros(len(echoes), bool)
         new, fraction = np.empty_like(units), np.empty(len(echoes))
-        for flag, source in ((False, band), (True, residual)):  # echoes found in the residual are refined in it
+        signals = self.channel_signals(band, plan)
+        for flag in (False, True):  # echoes found in the residual are refined in it
             rows = np.flatnonzero(hidden == flag)
             if rows.size:
-                signals = self.channel_signals(source, plan)
                 new[rows], fraction[rows] = refine_directions(
-                    signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times[rows], units=units[rows],
-                    band_hz=self.band_hz, config=self.refine, elevation=self.directions.kind == "3d")
+                    self.channel_signals(residual, plan) if flag else signals, positions, fs_hz=self.fs_hz,
+                    speed_of_sound_m_s=c, times_s=times[rows], units=units[rows], band_hz=self.band_hz,
+                    config=self.refine, elevation=self.directions.kind == "3d")
         if self.refine.joint is not None:  # echoes sharing a window fitted together, merged lobes dropped
             new, phantom = joint_directions(signals, positions, fs_hz=self.fs_hz, speed_of_sound_m_s=c, times_s=times,
                                             units=new, band_hz=self.band_hz, config=self.refine, joint=self.refine.joint,

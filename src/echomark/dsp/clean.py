@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .peaks import _number
+from .peaks import _validate_fields
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,8 @@ class CleanConfig:
     margin_db: float = 0.0
 
     def __post_init__(self):
-        for name, lo, hi, whole in (("n_echoes", 1, 1000, True), ("window_m", 0.01, 1.0, False),
-                                    ("extra_threshold_db", 0.0, 60.0, False), ("margin_db", -20.0, 40.0, False)):
-            object.__setattr__(self, name, _number("CleanConfig", name, getattr(self, name), lo, hi, whole=whole))
+        _validate_fields(self, (("n_echoes", 1, 1000, True), ("window_m", 0.01, 1.0, False),
+                                ("extra_threshold_db", 0.0, 60.0, False), ("margin_db", -20.0, 40.0, False)))
 
 
 def subtract_point_spreads(image: np.ndarray, range_m: np.ndarray, cand_d, cand_r, spread_of, *,

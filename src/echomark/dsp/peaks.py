@@ -38,6 +38,13 @@ def _number(cls_name: str, name: str, value, lo: float, hi: float, *, whole: boo
     return int(value) if whole else float(value)
 
 
+def _validate_fields(config, table) -> None:
+    """Check and normalise a frozen config's numeric fields: ``table`` of ``(name, lo, hi, whole)``
+    (see :func:`_number`; errors name the config's class)."""
+    for name, lo, hi, whole in table:
+        object.__setattr__(config, name, _number(type(config).__name__, name, getattr(config, name), lo, hi, whole=whole))
+
+
 @dataclass(frozen=True)
 class SmoothingConfig:
     """Median + Gaussian smoothing of the energyscape (see :func:`smooth_energyscape`).
@@ -76,10 +83,9 @@ class PeakConfig:
     max_echoes: int = 64
 
     def __post_init__(self):
-        for name, lo, hi, whole in (("threshold_db", 0, 120, False), ("dynamic_range_db", 1, 200, False),
-                                    ("peak_radius_deg", 0.1, 90, False), ("peak_range_m", 0.001, 1.0, False),
-                                    ("max_echoes", 1, 10000, True)):
-            object.__setattr__(self, name, _number("PeakConfig", name, getattr(self, name), lo, hi, whole=whole))
+        _validate_fields(self, (("threshold_db", 0, 120, False), ("dynamic_range_db", 1, 200, False),
+                                ("peak_radius_deg", 0.1, 90, False), ("peak_range_m", 0.001, 1.0, False),
+                                ("max_echoes", 1, 10000, True)))
 
 
 _PEAKS = PeakConfig()

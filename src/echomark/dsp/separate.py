@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import fft as sfft
 
-from .peaks import _number
+from .peaks import _validate_fields
 
 
 @dataclass(frozen=True)
@@ -84,12 +84,11 @@ class SeparateConfig:
     depth_db: float = 40.0
 
     def __post_init__(self):
-        for name, lo, hi, whole in (("n_echoes", 1, 256, True), ("half_window_s", 2e-5, 5e-3, False),
-                                    ("taper_s", 1e-6, 2e-3, False), ("max_lag_s", 0.0, 5e-5, False),
-                                    ("iterations", 1, 10, True), ("min_separation_deg", 0.0, 30.0, False),
-                                    ("calibration_echoes", 0, 64, True), ("passes", 1, 4, True),
-                                    ("depth_db", 0.0, 80.0, False)):
-            object.__setattr__(self, name, _number("SeparateConfig", name, getattr(self, name), lo, hi, whole=whole))
+        _validate_fields(self, (("n_echoes", 1, 256, True), ("half_window_s", 2e-5, 5e-3, False),
+                                ("taper_s", 1e-6, 2e-3, False), ("max_lag_s", 0.0, 5e-5, False),
+                                ("iterations", 1, 10, True), ("min_separation_deg", 0.0, 30.0, False),
+                                ("calibration_echoes", 0, 64, True), ("passes", 1, 4, True),
+                                ("depth_db", 0.0, 80.0, False)))
 
     @property
     def reach_s(self) -> float:
@@ -167,10 +166,9 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
     ranges_m = np.atleast_1d(np.asarray(ranges_m, np.float64))
     units = np.atleast_2d(np.asarray(units, np.float64))
     removed = np.zeros(ranges_m.size)
-    fit = _Fitter(config, pos, fs_hz, speed_of_sound_m_s, band_hz, N)
+    fit = _Fitter(config, pos, fs_hz, speed_of_sound_m_s, band_hz, N, live)
     if fit.sel.size == 0 or ranges_m.size == 0:
         return x, removed, (fit.lag_cal, fit.gain_cal)
-    fit.live = np.ones(M, bool) if live is None else np.asarray(live, bool)
     if calibration is not None:
         fit.lag_cal, fit.gain_cal = (np.asarray(a, np.float64) for a in calibration)
     else:  # the array's own per-microphone lag and gain (mismatch), the median over the strongest echoes
@@ -191,7 +189,7 @@ def subtract_echoes(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: floa
 class _Fitter:
     """One recording's segments, lag search and array calibration (see :func:`subtract_echoes`)."""
 
-    def __init__(self, config: SeparateConfig, pos: np.ndarray, fs_hz: float, c: float, band_hz, n: int):
+    def __init__(self, config: SeparateConfig, pos: np.ndarray, fs_hz: float, c: float, band_hz, n: int, live=None):
         self.config, self.pos, self.fs, self.c, self.N = config, pos, float(fs_hz), float(c), n
         self.L = L = min(_segment_length(config, pos, fs_hz, c), n)
         f_all = sfft.rfftfreq(L, 1.0 / fs_hz)
@@ -206,7 +204,11 @@ class _Fitter:
         self.design = np.column_stack([np.ones(len(pos)), pos])
         self.lag_cal = np.zeros(len(pos))
         self.gain_cal = np.ones(len(pos))
-        self.live = np.ones(len(pos), bool)
+        self.live = np.ones(len(pos), bool) if live is None else np.asarray(live, bool)
+
+    def _nominal_lead(self, r, u):
+        """How much earlier (s) each microphone hears a point at range r, direction u, than the centre."""
+        return (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c
 
     def _segment(self, x, r):
         i0 = int(round(2 * r / self.c * self.fs)) - self.L // 2
@@ -236,11 +238,11 @@ class _Fitter:
         ``free``: every channel's lag and complex gain fitted (calibration); else the calibrated
         array with a lag plane (common lag + direction error) and one complex gain."""
         cfg, f = self.config, self.f
-        lead = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c + self.lag_cal
+        lead = self._nominal_lead(r, u) + self.lag_cal
         gain = np.where(self.live, self.gain_cal, 0.0).astype(np.complex128)
+        ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
         tp, S = None, None
         for _ in range(cfg.iterations):
-            ph = np.exp(-2j * np.pi * f[None, :] * lead[:, None])
             # steer: undo each channel's lead and gain, average over the channels that hear anything
             live = np.abs(gain) > 1e-6 * np.max(np.abs(gain))
             inverse = np.where(live, 1.0 / np.where(live, gain, 1.0), 0.0)
@@ -284,8 +286,7 @@ class _Fitter:
             S, lead, gain = self._fit(X, r, u, free=True)
             if S is None:
                 continue
-            nominal = (r - np.linalg.norm(r * u[None, :] - self.pos, axis=1)) / self.c
-            extra = lead - nominal
+            extra = lead - self._nominal_lead(r, u)
             live = self.live
             coef, *_ = np.linalg.lstsq(self.design[live], extra[live], rcond=None)  # its direction error and time
             lags.append(np.where(live, extra - self.design @ coef, 0.0))
