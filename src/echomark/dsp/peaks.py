@@ -245,14 +245,24 @@ def _candidates(img, thr, neighbours, w):
     return d.astype(np.int64), r.astype(np.int64)
 
 
+@numba.njit(cache=True)
+def _subsample_median(flat, step):  # pragma: no cover - compiled
+    # numba's median is a quickselect, O(n) and the same value as np.median (the mean of the two
+    # middle values for an even count). Measured on 181 x 1174 energyscapes: np.sort 1.2-1.3 ms
+    # on an AMD EPYC whose numpy does not dispatch its SIMD sort, this 0.2-0.4 ms; np.median
+    # (introselect) 0.3 ms there but 4x slower than the SIMD sort on the development machine.
+    return np.median(flat[::step])
+
+
 def noise_floor_of(image: np.ndarray) -> float:
-    """Median of the image, from a regular subsample of at most ~40k values (fast, unbiased enough)."""
-    flat = image.ravel()
+    """Median of the image, from a regular subsample of at most ~40k values (fast, unbiased enough).
+
+    >>> noise_floor_of(np.arange(12, dtype=np.float32).reshape(3, 4))
+    5.5
+    """
+    flat = np.ascontiguousarray(image, dtype=np.float32).ravel()
     step = max(1, flat.size // 40000)
-    # np.sort (SIMD) then the middle: the same value as np.median, whose partition is 4x slower here
-    s = np.sort(flat[::step])
-    k = s.size // 2
-    return float(s[k]) if s.size % 2 else float(np.mean(s[k - 1:k + 1]))
+    return float(_subsample_median(flat, step))
 
 
 @numba.njit(cache=True)
