@@ -181,7 +181,8 @@ def test_cli_detect_json_on_a_vendor_bin_and_a_bad_file(tmp_path, scenes, capsys
     assert len(lines) == 2 and "error" in lines[1] and lines[1]["landmarks"] == []
     lms = lines[0]["landmarks"]
     keys = {"class_name", "radius_mm", "range_m", "azimuth_deg", "elevation_deg", "orientation_deg", "confidence",
-            "snr_db", "low_confidence", "position_m", "covariance_m2", "timestamp_s", "ghost", "hypotheses"}
+            "snr_db", "low_confidence", "position_m", "covariance_m2", "timestamp_s", "ghost", "hypotheses",
+            "plane_wave_fraction"}
     assert all(set(lm) == keys for lm in lms)
     assert _match([Landmark(**lm) for lm in lms], scenes[0].truth)
     assert (tmp_path / "det_000.png").read_bytes()[:4] == b"\x89PNG"
@@ -339,3 +340,49 @@ def test_a_model_s_config_turns_the_separation_of_hidden_echoes_on_and_says_when
     cfg_path.write_text(json.dumps(cfg))
     with pytest.raises(InputError, match="front_end.separate must be true or false"):
         Detector(bundle)
+
+
+def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path):
+    """Robot scene 7061: an R40 on a wall (found, 97 % of its echo one plane wave) and three
+    false R40s (11-33 %: one 99 % confident below the floor, one its late echo, one in the
+    clutter; no confidence threshold removes the first). ``min_plane_wave_fraction=0.5``
+    reports the dish alone and lists the other three as diffuse; a model's config sets the
+    default and a bad value names what is wrong."""
+    import shutil
+
+    from echomark.dsp.grids import same_place
+    from echomark.simulate import SceneConfig
+    from echomark.simulate.scene import ROBOT_SCENE, truth_landmarks
+
+    scene = random_scene(7061, config=SceneConfig(**ROBOT_SCENE))
+    truth = next(t for t in truth_landmarks(scene.truth) if t["class_name"] == "R40")
+    rec = render(scene)
+    everything = Detector(min_plane_wave_fraction=0.0, ghosts="keep")
+    _, kept_all, extra_all = everything.analyse(rec)
+    assert extra_all["diffuse"] == []
+    fractions = sorted(lm.plane_wave_fraction for lm in kept_all)
+    assert len(kept_all) == 4 and fractions[-1] > 0.9 and fractions[-2] < 0.4
+    strict = Detector(min_plane_wave_fraction=0.5, ghosts="keep")
+    _, kept, extra = strict.analyse(rec)
+    assert len(kept) == 1 and same_place(kept[0], truth) and kept[0].class_name == truth["class_name"] == "R40"
+    assert len(extra["diffuse"]) == 3 and all(lm.plane_wave_fraction < 0.5 for lm in extra["diffuse"])
+    assert max(lm.confidence for lm in extra["diffuse"]) > 0.95
+    # the echo's own fraction, as the front end measured it
+    (echo,) = [e for e in extra["echoes"] if e.range_m == kept[0].range_m and e.azimuth_deg == kept[0].azimuth_deg]
+    assert kept[0].plane_wave_fraction == pytest.approx(echo.plane_wave_fraction)
+    # the model's config gives the default; the caller's value wins
+    bundle = tmp_path / "bundle"
+    shutil.copytree(bundled_model_dir("robot"), bundle)
+    cfg_path = bundle / "classify" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["detector"] = {"min_plane_wave_fraction": 0.5}
+    cfg_path.write_text(json.dumps(cfg))
+    assert Detector(bundle).min_plane_wave_fraction == 0.5
+    assert Detector(bundle, min_plane_wave_fraction=0.0).min_plane_wave_fraction == 0.0
+    cfg["detector"] = {"min_plane_wave_fraction": 1.5}
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(InputError, match="detector.min_plane_wave_fraction must be a fraction"):
+        Detector(bundle)
+    for bad in (-0.1, 2, True, "0.5"):
+        with pytest.raises(InputError, match="min_plane_wave_fraction must be a fraction"):
+            Detector(min_plane_wave_fraction=bad)

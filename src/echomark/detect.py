@@ -126,6 +126,10 @@ class Landmark:
     #: the most probable classes and their calibrated probabilities, most probable first
     #: (:data:`N_HYPOTHESES` of them; "empty" may be among them)
     hypotheses: tuple = ()
+    #: the share (0-1) of the echo's energy across the microphones that one plane wave from its
+    #: direction explains (:attr:`echomark.dsp.peaks.Echo.plane_wave_fraction`): near 1 for a dish
+    #: heard alone, low where other echoes overlap it; ``None`` when directions are not refined
+    plane_wave_fraction: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -156,6 +160,13 @@ class Detector:
     sensor_height_m : float, optional
         The floor's distance below the array centre, if known: then any detection under the
         floor is a ghost too.
+    min_plane_wave_fraction : float, optional
+        Detections whose echo one plane wave explains less of (``Landmark.plane_wave_fraction``)
+        are not reported: a dish is one compact reflector, and most false detections in cluttered
+        rooms are echoes of several things at once (:meth:`analyse` lists them as ``"diffuse"``).
+        ``None`` (the default): the model's own (``detector.min_plane_wave_fraction`` in its
+        config.json), else 0 (off). Echoes without a measured fraction (unrefined directions)
+        are kept.
     sensor_pitch_deg, sensor_roll_deg : float, default 0
         The sensor's attitude against the floor (an IMU's; pitch up and roll left side up
         positive, as :func:`echomark.dsp.grids.sensor_rotation`): the floor test works in
@@ -184,6 +195,7 @@ class Detector:
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5, ghosts: str = "drop",
                  sensor_height_m: float | None = None, sensor_pitch_deg: float = 0.0, sensor_roll_deg: float = 0.0,
+                 min_plane_wave_fraction: float | None = None,
                  front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
         tune_openmp_spin()
@@ -214,6 +226,7 @@ class Detector:
                              str(self.classifier.path))
         self.radii_mm = [radius_mm(n) for n in self.class_names[:EMPTY]]
         self.min_confidence = float(min_confidence)
+        self.min_plane_wave_fraction = self._plane_wave_gate(min_plane_wave_fraction)
         orienting = self.orienter or (self.classifier if self.classifier.task == "multitask" else None)
         self.orientation_target = orienting.orientation_target if orienting is not None else None
         self._front_end = front_end
@@ -258,6 +271,21 @@ class Detector:
         self._front_ends: dict = {}
 
     # -- the pipeline --------------------------------------------------------------------------
+    def _plane_wave_gate(self, given) -> float:
+        """The plane-wave fraction below which detections are not reported: given, else the model's."""
+        where, source = given, "min_plane_wave_fraction"
+        if given is None:
+            deploy = self.classifier.config.get("detector") or {}
+            if not isinstance(deploy, dict):
+                raise InputError(f"the model's detector section must be an object, got {deploy!r}", "fix config.json",
+                                 str(self.classifier.path))
+            where, source = deploy.get("min_plane_wave_fraction", 0.0), "the model's detector.min_plane_wave_fraction"
+        if isinstance(where, bool) or not isinstance(where, (int, float)) or not 0 <= where <= 1:
+            raise InputError(f"{source} must be a fraction within 0..1, got {where!r}",
+                             "e.g. 0.5 (keep detections one plane wave explains half of), or 0 to keep every one",
+                             None if given is not None else str(self.classifier.path))
+        return float(where)
+
     def front_end_for(self, rec: Recording) -> FrontEnd:
         """The front end used for this recording (built once per geometry / call / rate)."""
         if self._front_end is not None:
@@ -284,7 +312,8 @@ class Detector:
     def analyse(self, recording, *, fs_hz: float | None = None, geometry=None, timings: dict | None = None
                 ) -> tuple[FrontEndResult, list[Landmark], dict]:
         """Like :meth:`detect`, also returning the front end's result and every candidate's
-        class probabilities (``{"echoes": [...], "probabilities": (n, N_CLASSES)}``).
+        class probabilities (``{"echoes": [...], "probabilities": (n, N_CLASSES), "diffuse": [...]}``;
+        ``diffuse``: the detections set aside by ``min_plane_wave_fraction``).
 
         ``timings``, if given, receives the seconds spent in ``front_end``, ``cochleograms`` and
         ``cnn`` (for ``benchmarks/detect.py``).
@@ -303,7 +332,7 @@ class Detector:
         ok = res.can_window(np.array([e.range_m for e in res.echoes]))
         echoes = [e for e, keep in zip(res.echoes, ok) if keep]
         if not echoes:
-            return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32))
+            return res, [], dict(echoes=[], probabilities=np.zeros((0, N_CLASSES), np.float32), diffuse=[])
         x = np.ascontiguousarray(res.cochleograms(echoes), dtype=np.float32)
         lap("cochleograms")
         ctx = {m.context: context_of_echoes(echoes, m.context)  # each model's own feature set
@@ -336,15 +365,22 @@ class Detector:
                                   covariance_m2=tuple(tuple(float(v) for v in row) for row in cov),
                                   timestamp_s=rec.timestamp_s,
                                   hypotheses=tuple((self.class_names[j], float(prob[i, j]))
-                                                   for j in np.argsort(-prob[i])[:N_HYPOTHESES])))
+                                                   for j in np.argsort(-prob[i])[:N_HYPOTHESES]),
+                                  plane_wave_fraction=None if e.plane_wave_fraction is None else float(e.plane_wave_fraction)))
         found = _suppress_duplicates(found)
+        # ghosts are judged against every detection, diffuse ones too (a dish's floor echo may
+        # be diffuse while the dish is not), and only then the diffuse ones set aside
+        diffuse = [lm.plane_wave_fraction is not None and lm.plane_wave_fraction < self.min_plane_wave_fraction
+                   for lm in found]
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m, sensor_pitch_deg=self.sensor_pitch_deg,
                              sensor_roll_deg=self.sensor_roll_deg)
         flags = [f or t for f, t in zip(flags, late_echoes(found))]
         found = [replace(lm, ghost=True) if g else lm for lm, g in zip(found, flags)]
+        set_aside = [lm for lm, d in zip(found, diffuse) if d]
+        found = [lm for lm, d in zip(found, diffuse) if not d]
         if self.ghosts == "drop":
             found = [lm for lm in found if not lm.ghost]
-        return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32))
+        return res, found, dict(echoes=echoes, probabilities=prob.astype(np.float32), diffuse=set_aside)
 
     def detect(self, recording, *, fs_hz: float | None = None, geometry=None) -> list[Landmark]:
         """Landmarks in one recording, most confident first.
