@@ -392,3 +392,37 @@ def test_a_separated_context_model_learns_from_built_flags_and_is_fed_them(tmp_p
     build_dataset(DatasetConfig(**{**json.loads(json.dumps(cfg.__dict__, default=list)), "separate": False,
                                    "splits": cfg.splits}), plain, progress=False)
     assert main([*args, "--data", str(plain)]) == 2
+
+
+def test_shift_augmentation_is_seeded_resumable_and_recorded(data, tmp_path):
+    """``--shift-frames``: the same seed gives the same weights, a resumed run those of an
+    uninterrupted one, 0 is the plain run's training exactly, and the run records it."""
+    from safetensors.numpy import load_file
+
+    from echomark.errors import InputError
+    from echomark.models.train import TrainConfig, shifted_frames
+
+    opts = ["--data", str(data), "--task", "classify", "--channels", "4,8,8", "--hidden", "16", "--batch-size", "16",
+            "--precision", "fp32", "--quiet"]
+    assert main(["train", *opts, "--out", str(tmp_path / "plain"), "--epochs", "2"]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "zero"), "--epochs", "2", "--shift-frames", "0"]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "whole"), "--epochs", "3", "--shift-frames", "3"]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--epochs", "1", "--shift-frames", "3"]) == 0
+    assert main(["train", *opts, "--out", str(tmp_path / "cut"), "--epochs", "3", "--shift-frames", "3"]) == 0
+    w = {run: load_file(str(tmp_path / run / "last.safetensors")) for run in ("plain", "zero", "whole", "cut")}
+    for k in w["plain"]:
+        np.testing.assert_array_equal(w["plain"][k], w["zero"][k], err_msg=k)
+        np.testing.assert_allclose(w["whole"][k], w["cut"][k], rtol=0, atol=1e-6, err_msg=k)
+    assert json.loads((tmp_path / "whole" / "config.json").read_text())["shift_frames"] == 3
+    # a run with another shift is another run, not a resume
+    assert main(["train", *opts, "--out", str(tmp_path / "whole"), "--epochs", "4", "--shift-frames", "2"]) == 2
+    # the shift moves the image and repeats its edge; out-of-range values are refused
+    x = np.random.default_rng(0).random((3, 40, 106)).astype(np.float32)
+    y = shifted_frames(x, np.array([0, 2, -5]))
+    np.testing.assert_array_equal(y[0], x[0])
+    np.testing.assert_array_equal(y[1, :, 2:], x[1, :, :-2])
+    np.testing.assert_array_equal(y[1, :, :2], x[1, :, :1].repeat(2, axis=1))
+    np.testing.assert_array_equal(y[2, :, :-5], x[2, :, 5:])
+    for bad in (-1, 21, 1.5, True):
+        with pytest.raises(InputError, match="shift_frames"):
+            TrainConfig(task="classify", shift_frames=bad)

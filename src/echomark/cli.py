@@ -428,7 +428,8 @@ def cmd_train(args) -> int:
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
               orientation=args.orientation, channels=args.channels, hidden=args.hidden,
               prior_correction=args.prior_correction, orientation_weight=args.orientation_weight,
-              context=args.context, lr_schedule=args.lr_schedule, progress=not args.quiet)
+              context=args.context, lr_schedule=args.lr_schedule, shift_frames=args.shift_frames,
+              progress=not args.quiet)
     ran = (f"{r['epochs_this_call']} epoch(s) this call" if r["epochs_this_call"]
            else "no epoch left to run (raise --epochs to train on)")
     print(f"trained {args.task} in {args.out}: best epoch {r['best_epoch']} of {r['epochs_run']} "
@@ -989,6 +990,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
                          "(if it raises the validation accuracy)")
+    tr.add_argument("--shift-frames", type=_number(0, 20, whole=True), default=0,
+                    help="augmentation: shift each training cochleogram by up to this many frames, drawn per epoch")
     tr.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                     help="constant lr, or a one-epoch warm-up and a cosine decay to zero at --epochs")
     tr.add_argument("--context", nargs="?", const="basic", default=False, choices=["basic", "plane-wave", "separated"],

@@ -101,6 +101,12 @@ class TrainConfig:
     ends training at a minimum instead of on a noisy step.
     ``time_limit_s``: stop after the epoch that passes this wall time (this call's), keeping the
     best checkpoint; ``config.json`` says why training stopped (``stopped_by``).
+    ``shift_frames``: augmentation; each training cochleogram of each epoch is shifted in time by
+    a whole number of frames drawn from -shift_frames..shift_frames (from the run's seed and the
+    epoch), the edge frame repeated into the gap. A candidate's window starts at its measured
+    range, uncertain by a frame or more (one frame is 9 samples, 3.4 mm of range), and the echo
+    itself lies anywhere in the window's first third; the class is in the spectrum, not the onset.
+    0 (the default): none.
     """
 
     task: str
@@ -118,6 +124,7 @@ class TrainConfig:
     orientation_weight: float = 1.0
     context: bool | str = False
     lr_schedule: str = "constant"
+    shift_frames: int = 0
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -127,6 +134,10 @@ class TrainConfig:
         _whole("batch_size", self.batch_size, 2)
         _whole("seed", self.seed, 0)
         _whole("hidden", self.hidden, 1)
+        _whole("shift_frames", self.shift_frames, 0)
+        if self.shift_frames > 20:
+            raise InputError(f"shift_frames must be at most 20 (of the cochleogram's 106), got {self.shift_frames}",
+                             "e.g. --shift-frames 3")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not (0 < self.lr < 1):
             raise InputError(f"lr must be a learning rate within (0, 1), got {self.lr!r}", "the paper uses 1e-3")
         if self.orientation not in ("signed", "unsigned"):
@@ -167,6 +178,19 @@ class TrainConfig:
         if self.context is False:
             return None
         return context_set("basic" if self.context is True else self.context)
+
+
+def shifted_frames(x: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """Each image of ``x`` (B, F, T) moved ``shifts[b]`` frames later (earlier if negative) along T,
+    its first (last) frame repeated into the gap.
+
+    >>> shifted_frames(np.arange(8.0).reshape(2, 1, 4), np.array([1, -2]))[:, 0]
+    array([[0., 0., 1., 2.],
+           [6., 7., 7., 7.]])
+    """
+    t = x.shape[-1]
+    cols = np.clip(np.arange(t)[None, :] - np.asarray(shifts, np.int64)[:, None], 0, t - 1)
+    return np.ascontiguousarray(np.take_along_axis(x, cols[:, None, :], axis=-1))
 
 
 def _arrays(data: dict, task: str, orientation: str = "signed", context: tuple | None = None):
@@ -310,7 +334,7 @@ class _Training:
                 prev = json.loads(f.metadata()["meta"])
             # the run's identity: another value of any of these is another run, not a resume
             for key in ("task", "channels", "hidden", "orientation_target", "data_config", "lr", "batch_size", "seed",
-                        "precision", "orientation_weight", "context", "lr_schedule") + \
+                        "precision", "orientation_weight", "context", "lr_schedule", "shift_frames") + \
                     (("epochs",) if self.cfg.lr_schedule != "constant" else ()):  # the schedule's length
                 if key in prev and prev[key] != self.config[key]:
                     shown = lambda v: json.dumps(v)[:80]  # noqa: E731
@@ -374,7 +398,8 @@ class _Training:
         self.model.train()
         # each epoch's batch order and dropout masks come from (seed, epoch) alone, so a run resumed
         # after epoch k trains epoch k + 1 exactly as an uninterrupted run would
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(self.yt))
+        rng = np.random.default_rng([cfg.seed, epoch])
+        order = rng.permutation(len(self.yt))
         torch.manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, 1]).generate_state(1)[0]))
         total = 0.0
         steps = -(-len(order) // cfg.batch_size)
@@ -385,8 +410,11 @@ class _Training:
             for group in self.opt.param_groups:
                 group["lr"] = scheduled_lr(cfg.lr, cfg.lr_schedule, epoch * steps + k, steps, cfg.epochs)
             self.opt.zero_grad()
+            xb = self.xt[idx]
+            if cfg.shift_frames:
+                xb = shifted_frames(xb, rng.integers(-cfg.shift_frames, cfg.shift_frames + 1, len(idx)))
             with self._autocast():
-                outs = self._forward(self.xt[idx], None if self.ct is None else self.ct[idx])
+                outs = self._forward(xb, None if self.ct is None else self.ct[idx])
             outs = outs.float() if cfg.task != "multitask" else tuple(o.float() for o in outs)
             loss = self._loss(outs, torch.from_numpy(self.yt[idx]), torch.from_numpy(self.ot[idx]))
             if not torch.isfinite(loss):
