@@ -5,7 +5,8 @@ classifier sees them).
 
     python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
                                     [--separate | --no-separate]
-                                    [--sensor-height] [--min-plane-wave-fraction F] [--by-class] [--operating-points]
+                                    [--sensor-height] [--min-plane-wave-fraction F]
+                                    [--diffuse-min-confidence C] [--by-class] [--operating-points]
                                     [--only NAME] [--plot found.png] [--out benchmarks/results/conditions.json]
 
 Each condition draws fresh scenes with ``random_scene`` and only the named fields of
@@ -228,6 +229,8 @@ def main(argv=None) -> int:
     ap.add_argument("--only", action="append", default=None, help="run only conditions starting with this")
     ap.add_argument("--min-plane-wave-fraction", type=float, default=None,
                     help="set aside detections one plane wave explains less of (unset: the model's; 0: keep all)")
+    ap.add_argument("--diffuse-min-confidence", type=float, default=None,
+                    help="keep diffuse detections at least this confident (unset: the model's)")
     ap.add_argument("--by-class", action="store_true", help="also print where each true class's misses are")
     ap.add_argument("--operating-points", action="store_true",
                     help="also print found / false against the confidence demanded of a detection")
@@ -249,7 +252,8 @@ def main(argv=None) -> int:
         from echomark.dsp.separate import SeparateConfig
 
         kw["separate"] = SeparateConfig() if args.separate else None
-    det = Detector(args.model, min_plane_wave_fraction=args.min_plane_wave_fraction, **kw)
+    det = Detector(args.model, min_plane_wave_fraction=args.min_plane_wave_fraction,
+                   diffuse_min_confidence=args.diffuse_min_confidence, **kw)
     seeds = np.arange(args.seed, args.seed + args.scenes)
     n_empty = args.scenes // 4 if args.empty is None else args.empty
     empty_seeds = np.arange(args.seed + 100000, args.seed + 100000 + n_empty)
@@ -260,7 +264,8 @@ def main(argv=None) -> int:
                                    tell_height=args.sensor_height)
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
           f"{', refined' if args.refine else ''}{', sensor height told' if args.sensor_height else ''}"
-          f", min plane-wave fraction {det.min_plane_wave_fraction:g}; {args.scenes} landmark + {n_empty} empty scenes per condition "
+          f", min plane-wave fraction {det.min_plane_wave_fraction:g} (diffuse kept from confidence "
+          f"{det.diffuse_min_confidence}); {args.scenes} landmark + {n_empty} empty scenes per condition "
           f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
     print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'unprop.':>8}{'false/meas.':>12}{'false/empty':>12}"
           f"{'range sd':>10}{'az sd':>7}{'el sd':>7}")
@@ -292,7 +297,8 @@ def main(argv=None) -> int:
         plot_found(rows, args.plot)
     write_results(args.out, dict(echomark_version=__version__, model=args.model or "bundled",
                                  sensor_height_told=args.sensor_height,
-                                 min_plane_wave_fraction=det.min_plane_wave_fraction, front_end=
+                                 min_plane_wave_fraction=det.min_plane_wave_fraction,
+                                 diffuse_min_confidence=det.diffuse_min_confidence, front_end=
                                  {k: str(v) for k, v in det._front_end_kwargs.items()}, seeds=[int(seeds[0]), int(seeds[-1])],
                                  conditions={k: dict(v, overrides={a: (list(b) if isinstance(b, tuple) else b)
                                                                    for a, b in CONDITIONS[k].items()})

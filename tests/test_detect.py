@@ -367,6 +367,11 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path)
     assert len(kept) == 1 and same_place(kept[0], truth) and kept[0].class_name == truth["class_name"] == "R40"
     assert len(extra["diffuse"]) == 3 and all(lm.plane_wave_fraction < 0.5 for lm in extra["diffuse"])
     assert max(lm.confidence for lm in extra["diffuse"]) > 0.95
+    # a diffuse detection confident enough is reported all the same
+    lenient = Detector(min_plane_wave_fraction=0.5, diffuse_min_confidence=0.9, ghosts="keep")
+    _, kept_lenient, extra_lenient = lenient.analyse(rec)
+    assert len(kept_lenient) == 2 and len(extra_lenient["diffuse"]) == 2
+    assert min(lm.confidence for lm in kept_lenient) > 0.95 > max(lm.confidence for lm in extra_lenient["diffuse"])
     # the echo's own fraction, as the front end measured it
     (echo,) = [e for e in extra["echoes"] if e.range_m == kept[0].range_m and e.azimuth_deg == kept[0].azimuth_deg]
     assert kept[0].plane_wave_fraction == pytest.approx(echo.plane_wave_fraction)
@@ -375,9 +380,9 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path)
     shutil.copytree(bundled_model_dir("robot"), bundle)
     cfg_path = bundle / "classify" / "config.json"
     cfg = json.loads(cfg_path.read_text())
-    cfg["detector"] = {"min_plane_wave_fraction": 0.5}
+    cfg["detector"] = {"min_plane_wave_fraction": 0.5, "diffuse_min_confidence": 0.9}
     cfg_path.write_text(json.dumps(cfg))
-    assert Detector(bundle).min_plane_wave_fraction == 0.5
+    assert Detector(bundle).min_plane_wave_fraction == 0.5 and Detector(bundle).diffuse_min_confidence == 0.9
     assert Detector(bundle, min_plane_wave_fraction=0.0).min_plane_wave_fraction == 0.0
     cfg["detector"] = {"min_plane_wave_fraction": 1.5}
     cfg_path.write_text(json.dumps(cfg))
@@ -386,3 +391,5 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path)
     for bad in (-0.1, 2, True, "0.5"):
         with pytest.raises(InputError, match="min_plane_wave_fraction must be a fraction"):
             Detector(min_plane_wave_fraction=bad)
+        with pytest.raises(InputError, match="diffuse_min_confidence must be a fraction"):
+            Detector(diffuse_min_confidence=bad)

@@ -490,6 +490,7 @@ def _detector(args, front_end_options: dict | None = None, *, ghosts: str | None
                     sensor_pitch_deg=getattr(args, "sensor_pitch_deg", None) or 0.0,
                     sensor_roll_deg=getattr(args, "sensor_roll_deg", None) or 0.0,
                     min_plane_wave_fraction=getattr(args, "min_plane_wave_fraction", None),
+                    diffuse_min_confidence=getattr(args, "diffuse_min_confidence", None),
                     **(front_end_options or {}))
 
 
@@ -1028,6 +1029,8 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
     dt.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
                     help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
+    dt.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
+                    help="...but keep those at least this confident (unset: the model's)")
     _add_sensor_options(dt, grid_default=None)
     dt.add_argument("--keep-ghosts", action="store_true",
                     help="keep detections that are a landmark's image in the floor, marked (unset: dropped)")
@@ -1082,6 +1085,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="below it a detection is marked low confidence")
     st.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
                     help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
+    st.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
+                    help="...but keep those at least this confident (unset: the model's)")
     st.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
     st.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), help="air temperature in degC (unset: 20)")
     st.add_argument("--grid", type=_grid, help="directions (unset: the model's training grid)")
@@ -1161,6 +1166,8 @@ def build_parser() -> argparse.ArgumentParser:
     lz.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="detections below it are not used")
     lz.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
                     help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
+    lz.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
+                    help="...but keep those at least this confident (unset: the model's)")
     lz.add_argument("--json", action="store_true", help="one JSON object with the errors and counts")
     lz.add_argument("--plot", help="figure (PNG): floor plan, landmarks, truth, odometry, estimate")
 
@@ -1175,6 +1182,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
     dm.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
                     help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
+    dm.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
+                    help="...but keep those at least this confident (unset: the model's)")
 
     x = command("example", "write an example recording of three point reflectors (.h5, .bin or .npy)", cmd_example)
     x.add_argument("out", help="output file: .h5, .bin or .npy")

@@ -167,6 +167,10 @@ class Detector:
         ``None`` (the default): the model's own (``detector.min_plane_wave_fraction`` in its
         config.json), else 0 (off). Echoes without a measured fraction (unrefined directions)
         are kept.
+    diffuse_min_confidence : float, optional
+        Diffuse detections at least this confident are reported all the same (a dish whose echo
+        overlaps its mount's is still recognisable). ``None`` (the default): the model's own
+        (``detector.diffuse_min_confidence``), else none is.
     sensor_pitch_deg, sensor_roll_deg : float, default 0
         The sensor's attitude against the floor (an IMU's; pitch up and roll left side up
         positive, as :func:`echomark.dsp.grids.sensor_rotation`): the floor test works in
@@ -195,7 +199,7 @@ class Detector:
 
     def __init__(self, model=None, *, orient_model=None, min_confidence: float = 0.5, ghosts: str = "drop",
                  sensor_height_m: float | None = None, sensor_pitch_deg: float = 0.0, sensor_roll_deg: float = 0.0,
-                 min_plane_wave_fraction: float | None = None,
+                 min_plane_wave_fraction: float | None = None, diffuse_min_confidence: float | None = None,
                  front_end: FrontEnd | None = None, onnx_threads: int = ONNX_THREADS, cnn_parallel: int = CNN_PARALLEL,
                  **front_end_kwargs):
         tune_openmp_spin()
@@ -226,7 +230,8 @@ class Detector:
                              str(self.classifier.path))
         self.radii_mm = [radius_mm(n) for n in self.class_names[:EMPTY]]
         self.min_confidence = float(min_confidence)
-        self.min_plane_wave_fraction = self._plane_wave_gate(min_plane_wave_fraction)
+        self.min_plane_wave_fraction = self._from_model("min_plane_wave_fraction", min_plane_wave_fraction, 0.0)
+        self.diffuse_min_confidence = self._from_model("diffuse_min_confidence", diffuse_min_confidence, None)
         orienting = self.orienter or (self.classifier if self.classifier.task == "multitask" else None)
         self.orientation_target = orienting.orientation_target if orienting is not None else None
         self._front_end = front_end
@@ -271,18 +276,21 @@ class Detector:
         self._front_ends: dict = {}
 
     # -- the pipeline --------------------------------------------------------------------------
-    def _plane_wave_gate(self, given) -> float:
-        """The plane-wave fraction below which detections are not reported: given, else the model's."""
-        where, source = given, "min_plane_wave_fraction"
+    def _from_model(self, name: str, given, default):
+        """A fraction (0..1) of the detector's rule: given, else the model's ``detector.<name>``, else ``default``."""
+        where, source = given, name
         if given is None:
             deploy = self.classifier.config.get("detector") or {}
             if not isinstance(deploy, dict):
                 raise InputError(f"the model's detector section must be an object, got {deploy!r}", "fix config.json",
                                  str(self.classifier.path))
-            where, source = deploy.get("min_plane_wave_fraction", 0.0), "the model's detector.min_plane_wave_fraction"
+            where, source = deploy.get(name, default), f"the model's detector.{name}"
+            if where is None:
+                return None
         if isinstance(where, bool) or not isinstance(where, (int, float)) or not 0 <= where <= 1:
             raise InputError(f"{source} must be a fraction within 0..1, got {where!r}",
-                             "e.g. 0.5 (keep detections one plane wave explains half of), or 0 to keep every one",
+                             {"min_plane_wave_fraction": "e.g. 0.5 (keep detections one plane wave explains half of), "
+                                                         "or 0 to keep every one"}.get(name, "e.g. 0.9"),
                              None if given is not None else str(self.classifier.path))
         return float(where)
 
@@ -370,8 +378,9 @@ class Detector:
         found = _suppress_duplicates(found)
         # ghosts are judged against every detection, diffuse ones too (a dish's floor echo may
         # be diffuse while the dish is not), and only then the diffuse ones set aside
+        exempt = 2.0 if self.diffuse_min_confidence is None else self.diffuse_min_confidence
         diffuse = [lm.plane_wave_fraction is not None and lm.plane_wave_fraction < self.min_plane_wave_fraction
-                   for lm in found]
+                   and lm.confidence < exempt for lm in found]
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m, sensor_pitch_deg=self.sensor_pitch_deg,
                              sensor_roll_deg=self.sensor_roll_deg)
         flags = [f or t for f, t in zip(flags, late_echoes(found))]
