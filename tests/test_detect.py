@@ -342,8 +342,10 @@ def test_a_model_s_config_turns_the_separation_of_hidden_echoes_on_and_says_when
         Detector(bundle)
 
 
-def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path):
-    """Robot scene 7061: an R40 on a wall (found, 97 % of its echo one plane wave) and three
+def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, paper, tmp_path):
+    """The robot bundle sets aside detections one plane wave explains less than half of, unless
+    they are at least 90 % confident (chosen on robot, target and paper-geometry scenes 9000-9199).
+    Robot scene 7061: an R40 on a wall (found, 97 % of its echo one plane wave) and three
     false R40s (11-33 %: one 99 % confident below the floor, one its late echo, one in the
     clutter; no confidence threshold removes the first). ``min_plane_wave_fraction=0.5``
     reports the dish alone and lists the other three as diffuse; a model's config sets the
@@ -352,17 +354,19 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path)
 
     from echomark.dsp.grids import same_place
     from echomark.simulate import SceneConfig
+
+    assert (det.min_plane_wave_fraction, det.diffuse_min_confidence) == (0.5, 0.9)
     from echomark.simulate.scene import ROBOT_SCENE, truth_landmarks
 
     scene = random_scene(7061, config=SceneConfig(**ROBOT_SCENE))
     truth = next(t for t in truth_landmarks(scene.truth) if t["class_name"] == "R40")
     rec = render(scene)
-    everything = Detector(min_plane_wave_fraction=0.0, ghosts="keep")
+    everything = Detector(min_plane_wave_fraction=0.0, diffuse_min_confidence=1.0, ghosts="keep")
     _, kept_all, extra_all = everything.analyse(rec)
     assert extra_all["diffuse"] == []
     fractions = sorted(lm.plane_wave_fraction for lm in kept_all)
     assert len(kept_all) == 4 and fractions[-1] > 0.9 and fractions[-2] < 0.4
-    strict = Detector(min_plane_wave_fraction=0.5, ghosts="keep")
+    strict = Detector(min_plane_wave_fraction=0.5, diffuse_min_confidence=1.0, ghosts="keep")
     _, kept, extra = strict.analyse(rec)
     assert len(kept) == 1 and same_place(kept[0], truth) and kept[0].class_name == truth["class_name"] == "R40"
     assert len(extra["diffuse"]) == 3 and all(lm.plane_wave_fraction < 0.5 for lm in extra["diffuse"])
@@ -375,14 +379,19 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, tmp_path)
     # the echo's own fraction, as the front end measured it
     (echo,) = [e for e in extra["echoes"] if e.range_m == kept[0].range_m and e.azimuth_deg == kept[0].azimuth_deg]
     assert kept[0].plane_wave_fraction == pytest.approx(echo.plane_wave_fraction)
+    # the paper models' 2D front end does not refine directions: nothing to judge, nothing set aside
+    assert paper.min_plane_wave_fraction == 0.0
     # the model's config gives the default; the caller's value wins
     bundle = tmp_path / "bundle"
     shutil.copytree(bundled_model_dir("robot"), bundle)
     cfg_path = bundle / "classify" / "config.json"
     cfg = json.loads(cfg_path.read_text())
-    cfg["detector"] = {"min_plane_wave_fraction": 0.5, "diffuse_min_confidence": 0.9}
+    del cfg["detector"]
     cfg_path.write_text(json.dumps(cfg))
-    assert Detector(bundle).min_plane_wave_fraction == 0.5 and Detector(bundle).diffuse_min_confidence == 0.9
+    assert Detector(bundle).min_plane_wave_fraction == 0.0 and Detector(bundle).diffuse_min_confidence is None
+    cfg["detector"] = {"min_plane_wave_fraction": 0.4, "diffuse_min_confidence": 0.8}
+    cfg_path.write_text(json.dumps(cfg))
+    assert Detector(bundle).min_plane_wave_fraction == 0.4 and Detector(bundle).diffuse_min_confidence == 0.8
     assert Detector(bundle, min_plane_wave_fraction=0.0).min_plane_wave_fraction == 0.0
     cfg["detector"] = {"min_plane_wave_fraction": 1.5}
     cfg_path.write_text(json.dumps(cfg))

@@ -169,8 +169,8 @@ class Detector:
         are kept.
     diffuse_min_confidence : float, optional
         Diffuse detections at least this confident are reported all the same (a dish whose echo
-        overlaps its mount's is still recognisable). ``None`` (the default): the model's own
-        (``detector.diffuse_min_confidence``), else none is.
+        overlaps its mount's is still recognisable); 1: none is. ``None`` (the default): the
+        model's own (``detector.diffuse_min_confidence``), else none is.
     sensor_pitch_deg, sensor_roll_deg : float, default 0
         The sensor's attitude against the floor (an IMU's; pitch up and roll left side up
         positive, as :func:`echomark.dsp.grids.sensor_rotation`): the floor test works in
@@ -378,7 +378,8 @@ class Detector:
         found = _suppress_duplicates(found)
         # ghosts are judged against every detection, diffuse ones too (a dish's floor echo may
         # be diffuse while the dish is not), and only then the diffuse ones set aside
-        exempt = 2.0 if self.diffuse_min_confidence is None else self.diffuse_min_confidence
+        exempt = self.diffuse_min_confidence
+        exempt = np.inf if exempt is None or exempt >= 1 else exempt  # 1: none exempt, not even the certain
         diffuse = [lm.plane_wave_fraction is not None and lm.plane_wave_fraction < self.min_plane_wave_fraction
                    and lm.confidence < exempt for lm in found]
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m, sensor_pitch_deg=self.sensor_pitch_deg,
