@@ -402,3 +402,29 @@ def test_detections_one_plane_wave_does_not_explain_are_set_aside(det, paper, tm
             Detector(min_plane_wave_fraction=bad)
         with pytest.raises(InputError, match="diffuse_min_confidence must be a fraction"):
             Detector(diffuse_min_confidence=bad)
+
+
+def test_bundle_models_script_writes_the_front_end_and_detector_rule(tmp_path, monkeypatch, capsys):
+    """``scripts/bundle_models.py RUNS robot GRID clean --min-plane-wave-fraction F
+    --diffuse-min-confidence C --into DIR``: a bundle a Detector loads with that grid, CLEAN and
+    rule; a fraction outside 0..1 is refused."""
+    import runpy
+    from pathlib import Path
+
+    script = str(Path(__file__).resolve().parents[1] / "scripts" / "bundle_models.py")
+    runs, out = bundled_model_dir("robot"), tmp_path / "bundle"
+    argv = ["bundle_models.py", str(runs), "robot", "sector:70:40:6", "clean", "--min-plane-wave-fraction", "0.4",
+            "--diffuse-min-confidence", "0.8", "--into", str(out)]
+    monkeypatch.setattr("sys.argv", argv)
+    runpy.run_path(script, run_name="__main__")
+    cfg = json.loads((out / "classify" / "config.json").read_text())
+    assert cfg["front_end"]["grid"] == "sector:70:40:6" and cfg["front_end"]["clean"] is True
+    assert cfg["detector"]["min_plane_wave_fraction"] == 0.4 and cfg["detector"]["diffuse_min_confidence"] == 0.8
+    d = Detector(out)
+    assert (d.min_plane_wave_fraction, d.diffuse_min_confidence) == (0.4, 0.8)
+    assert d._front_end_kwargs["grid"] == "sector:70:40:6"
+    assert (out / "orient" / "model.onnx").read_bytes() == (runs / "orient" / "model.onnx").read_bytes()
+    monkeypatch.setattr("sys.argv", argv[:5] + ["--min-plane-wave-fraction", "1.5", "--into", str(tmp_path / "x")])
+    with pytest.raises(SystemExit):
+        runpy.run_path(script, run_name="__main__")
+    assert "must be within 0..1" in capsys.readouterr().err
