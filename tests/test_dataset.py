@@ -257,3 +257,20 @@ def test_every_preset_loads_and_the_robot_models_presets_share_a_front_end():
     assert {"paper", "small", "ood", "robot", "paper3d"} <= set(cfgs)
     assert all(_shared(cfgs["robot"], k) == _shared(cfgs["paper3d"], k) for k in SHARED_KEYS)
     assert cfgs["paper3d"]["scene"] == {} and cfgs["paper3d"]["n_scenes"] == 4000 and cfgs["paper3d"]["seed"] != cfgs["robot"]["seed"]
+
+
+def test_a_copy_of_the_robot_preset_may_name_its_scenes(tmp_path):
+    """The robot preset says ``"scene": "ROBOT_SCENE"``; a copy of it with another seed (more
+    data from the same distribution) loads to the same scenes, and another name is refused."""
+    from importlib import resources
+
+    raw = json.loads(resources.files("echomark.dataset.presets").joinpath("robot.json").read_text())
+    assert raw["scene"] == "ROBOT_SCENE"
+    path = tmp_path / "robot-seed4.json"
+    path.write_text(json.dumps(dict(raw, seed=4, n_scenes=10)))
+    mine, preset = DatasetConfig.from_file(path), DatasetConfig.from_file("robot")
+    assert mine.scene == preset.scene and mine.scene_config() == preset.scene_config()
+    assert (mine.seed, mine.n_scenes, mine.grid) == (4, 10, preset.grid)
+    path.write_text(json.dumps(dict(raw, scene="ROBOT")))
+    with pytest.raises(InputError, match="ROBOT_SCENE"):
+        DatasetConfig.from_file(path)

@@ -58,6 +58,17 @@ SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean", "separate")
 LOADED_CODE_VERSION = code_version()
 
 
+def _named_scene(raw: dict) -> dict:
+    """``"scene": "ROBOT_SCENE"`` (as the robot preset says, and a copy of it with another seed)
+    resolved to :data:`echomark.simulate.scene.ROBOT_SCENE`: one definition of the robot's scenes,
+    in the simulator."""
+    if isinstance(raw, dict) and raw.get("scene") == "ROBOT_SCENE":
+        from ..simulate.scene import ROBOT_SCENE
+
+        raw = dict(raw, scene=json.loads(json.dumps(ROBOT_SCENE)))
+    return raw
+
+
 @dataclass(frozen=True)
 class DatasetConfig:
     """What to simulate and how to label it (JSON-serialisable)."""
@@ -126,8 +137,8 @@ class DatasetConfig:
                 raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
                                  f"e.g. \"{name}\": true")
         if not isinstance(self.scene, dict):
-            raise InputError(f"scene must be an object of SceneConfig fields, got {self.scene!r}",
-                             "e.g. \"scene\": {\"classes_mm\": [10, 15]}")
+            raise InputError(f"scene must be an object of SceneConfig fields or \"ROBOT_SCENE\", got {self.scene!r}",
+                             "e.g. \"scene\": {\"classes_mm\": [10, 15]}, or \"scene\": \"ROBOT_SCENE\" (the robot preset's)")
         self.scene_config()  # every scene override checked now, not in a worker
 
     @classmethod
@@ -136,11 +147,7 @@ class DatasetConfig:
         if str(path) in PRESETS:
             from importlib import resources
 
-            raw = json.loads(resources.files("echomark.dataset.presets").joinpath(f"{path}.json").read_text())
-            if raw.get("scene") == "ROBOT_SCENE":  # one definition of the robot's scenes, in the simulator
-                from ..simulate.scene import ROBOT_SCENE
-
-                raw["scene"] = json.loads(json.dumps(ROBOT_SCENE))
+            raw = _named_scene(json.loads(resources.files("echomark.dataset.presets").joinpath(f"{path}.json").read_text()))
             raw["splits"] = tuple(raw.get("splits", (0.64, 0.16, 0.20)))
             return cls(**raw)
         path = Path(path)
@@ -158,7 +165,7 @@ class DatasetConfig:
             raise InputError(f"unknown config keys {sorted(unknown)}",
                              f"the keys are {', '.join(cls.__dataclass_fields__)}", str(path))
         try:
-            return cls(**raw)
+            return cls(**_named_scene(raw))
         except InputError as exc:
             raise InputError(exc.problem, exc.fix, str(path)) from None
 
