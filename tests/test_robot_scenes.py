@@ -188,7 +188,8 @@ def test_the_dish_s_floor_echo_from_its_own_direction_is_dropped_in_the_rendered
     dish = next(t for t in scene.truth["landmarks"] if t["range_m"] < 3)
     assert dish["class_name"] == "R30" and dish["range_m"] == pytest.approx(2.18, abs=0.01)
     rec = render(scene)
-    kept = Detector("robot", sensor_height_m=0.5, ghosts="keep").detect(rec)
+    # every detection, the diffuse ones too (the floor paths' echoes are; the bundle sets them aside)
+    kept = Detector("robot", sensor_height_m=0.5, ghosts="keep", min_plane_wave_fraction=0.0).detect(rec)
     at_dish = [lm for lm in kept if abs(lm.azimuth_deg - dish["azimuth_deg"]) < 4 and lm.class_name == "R30"]
     direct = min(at_dish, key=lambda lm: abs(lm.range_m - dish["range_m"]))
     late = next(lm for lm in at_dish if 0.1 < lm.range_m - direct.range_m < 0.25 and lm.elevation_deg > direct.elevation_deg)

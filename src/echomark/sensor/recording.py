@@ -67,17 +67,21 @@ class ChannelHealth:
 
 @numba.njit(fastmath=True, cache=True)
 def _channel_sums(x):  # pragma: no cover - compiled
-    # Sum and sum of squares per channel, in one SIMD pass (a max() reduction in the same loop
-    # keeps numba from vectorising it: the peaks come from numpy instead).
+    # Sum and sum of squares per channel of the samples less the channel's first one, in one SIMD
+    # pass (a max() reduction in the same loop keeps numba from vectorising it: the peaks come from
+    # numpy instead). The shift leaves the variance as it is and keeps float32 sums from losing it
+    # under a DC offset: a channel stuck at a constant is exactly 0, not rounding noise that
+    # passed for a live channel (and gave phantom echoes).
     C, N = x.shape
     s = np.empty(C)
     s2 = np.empty(C)
     for c in range(C):
         row = x[c]
+        x0 = row[0]
         a = np.float32(0.0)
         b = np.float32(0.0)
         for t in range(N):
-            v = row[t]
+            v = row[t] - x0
             a += v
             b += v * v
         s[c] = a
