@@ -106,3 +106,17 @@ def test_a_recording_keeps_its_timestamp_through_hdf5(tmp_path):
     assert load_recording(tmp_path / "u.h5").timestamp_s is None
     with pytest.raises(InputError, match="timestamp"):
         Recording(rec.signals, rec.fs_hz, timestamp_s=float("nan"))
+
+
+def test_a_channel_stuck_at_a_constant_is_dead_whatever_its_offset():
+    """The RMS about the mean under a DC offset: a channel held at 0.3 is dead (RMS exactly 0),
+    a live one riding on the same offset keeps its RMS to float64's (float32 sums of raw squares
+    lost it: rounding noise that passed for a live channel)."""
+    rng = np.random.default_rng(3)
+    x = (0.3 + 1e-3 * rng.standard_normal((32, 16384))).astype(np.float32)
+    x[7] = 0.3
+    h = check_channels(x)
+    assert h.dead == (7,) and h.rms[7] == 0.0
+    live = np.delete(np.arange(32), 7)
+    np.testing.assert_allclose(h.rms[live], np.std(x[live].astype(np.float64), axis=1), rtol=1e-5)
+    assert check_channels(np.full((32, 16384), 0.3, np.float32)).dead == tuple(range(32))
