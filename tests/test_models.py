@@ -426,3 +426,11 @@ def test_shift_augmentation_is_seeded_resumable_and_recorded(data, tmp_path):
     for bad in (-1, 21, 1.5, True):
         with pytest.raises(InputError, match="shift_frames"):
             TrainConfig(task="classify", shift_frames=bad)
+    with pytest.raises(InputError, match="shift_rows"):
+        TrainConfig(task="classify", shift_frames=2, shift_rows="dishes")
+    # shifting the empty rows only is another training than shifting all
+    assert main(["train", *opts, "--out", str(tmp_path / "empty"), "--epochs", "3", "--shift-frames", "3",
+                 "--shift-rows", "empty"]) == 0
+    e = load_file(str(tmp_path / "empty" / "last.safetensors"))
+    assert any(not np.array_equal(e[k], w["whole"][k]) for k in e)
+    assert json.loads((tmp_path / "empty" / "config.json").read_text())["shift_rows"] == "empty"

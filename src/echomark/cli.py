@@ -429,6 +429,7 @@ def cmd_train(args) -> int:
               orientation=args.orientation, channels=args.channels, hidden=args.hidden,
               prior_correction=args.prior_correction, orientation_weight=args.orientation_weight,
               context=args.context, lr_schedule=args.lr_schedule, shift_frames=args.shift_frames,
+              shift_rows=args.shift_rows,
               progress=not args.quiet)
     ran = (f"{r['epochs_this_call']} epoch(s) this call" if r["epochs_this_call"]
            else "no epoch left to run (raise --epochs to train on)")
@@ -993,6 +994,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(if it raises the validation accuracy)")
     tr.add_argument("--shift-frames", type=_number(0, 20, whole=True), default=0,
                     help="augmentation: shift each training cochleogram by up to this many frames, drawn per epoch")
+    tr.add_argument("--shift-rows", choices=["all", "empty"], default="all",
+                    help="which training cochleograms --shift-frames moves: all, or the empty ones only")
     tr.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                     help="constant lr, or a one-epoch warm-up and a cosine decay to zero at --epochs")
     tr.add_argument("--context", nargs="?", const="basic", default=False, choices=["basic", "plane-wave", "separated"],

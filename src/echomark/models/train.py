@@ -125,6 +125,7 @@ class TrainConfig:
     context: bool | str = False
     lr_schedule: str = "constant"
     shift_frames: int = 0
+    shift_rows: str = "all"
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -135,6 +136,8 @@ class TrainConfig:
         _whole("seed", self.seed, 0)
         _whole("hidden", self.hidden, 1)
         _whole("shift_frames", self.shift_frames, 0)
+        if self.shift_rows not in ("all", "empty"):
+            raise InputError(f"shift_rows must be all or empty, got {self.shift_rows!r}", "e.g. --shift-rows empty")
         if self.shift_frames > 20:
             raise InputError(f"shift_frames must be at most 20 (of the cochleogram's 106), got {self.shift_frames}",
                              "e.g. --shift-frames 3")
@@ -334,7 +337,7 @@ class _Training:
                 prev = json.loads(f.metadata()["meta"])
             # the run's identity: another value of any of these is another run, not a resume
             for key in ("task", "channels", "hidden", "orientation_target", "data_config", "lr", "batch_size", "seed",
-                        "precision", "orientation_weight", "context", "lr_schedule", "shift_frames") + \
+                        "precision", "orientation_weight", "context", "lr_schedule", "shift_frames", "shift_rows") + \
                     (("epochs",) if self.cfg.lr_schedule != "constant" else ()):  # the schedule's length
                 if key in prev and prev[key] != self.config[key]:
                     shown = lambda v: json.dumps(v)[:80]  # noqa: E731
@@ -412,7 +415,10 @@ class _Training:
             self.opt.zero_grad()
             xb = self.xt[idx]
             if cfg.shift_frames:
-                xb = shifted_frames(xb, rng.integers(-cfg.shift_frames, cfg.shift_frames + 1, len(idx)))
+                shifts = rng.integers(-cfg.shift_frames, cfg.shift_frames + 1, len(idx))
+                if cfg.shift_rows == "empty":
+                    shifts[self.yt[idx] != EMPTY] = 0
+                xb = shifted_frames(xb, shifts)
             with self._autocast():
                 outs = self._forward(xb, None if self.ct is None else self.ct[idx])
             outs = outs.float() if cfg.task != "multitask" else tuple(o.float() for o in outs)
