@@ -15,9 +15,10 @@ of the training data's (the robot bundle: 5 deg apart instead of 4, as many dish
 ``clean`` (fourth argument) sets ``front_end.clean``: the detector also proposes echoes hidden by
 stronger ones (``echomark.dsp.clean``). ``--min-plane-wave-fraction`` sets
 ``detector.min_plane_wave_fraction``: detections one plane wave explains less of are set aside
-(``echomark.Detector``), unless at least ``--diffuse-min-confidence`` confident. ``--into`` writes the bundle to a folder (``Detector(folder)`` loads it)
-instead of the package. The configs name their training data by file name only (a run records the
-path it was given, which may be a local absolute one).
+(``echomark.Detector``), unless at least ``--diffuse-min-confidence`` confident. ``--into``
+writes the bundle to a folder (``Detector(folder)`` loads it) instead of the package. The configs
+name their training data by file name only (a run records the path it was given, which may be a
+local absolute one).
 """
 
 import argparse

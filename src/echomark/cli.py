@@ -479,6 +479,15 @@ def cmd_baseline(args) -> int:
     return 0
 
 
+def _add_detector_rule_options(p) -> None:
+    """The detector's rule for diffuse detections (``Detector(min_plane_wave_fraction=...,
+    diffuse_min_confidence=...)``), on every command that detects."""
+    p.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
+                   help="set aside detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
+    p.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
+                   help="...but keep those at least this confident (unset: the model's)")
+
+
 def _detector(args, front_end_options: dict | None = None, *, ghosts: str | None = None,
               sensor_height_m: float | None = None):
     from .detect import Detector
@@ -1030,10 +1039,7 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--model", help="a run folder or a bundle with classify/ and orient/ (unset: the bundled models)")
     dt.add_argument("--orient-model", help="a separate orientation run for a classify --model")
     dt.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
-    dt.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
-                    help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
-    dt.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
-                    help="...but keep those at least this confident (unset: the model's)")
+    _add_detector_rule_options(dt)
     _add_sensor_options(dt, grid_default=None)
     dt.add_argument("--keep-ghosts", action="store_true",
                     help="keep detections that are a landmark's image in the floor, marked (unset: dropped)")
@@ -1086,10 +1092,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--model", help="a run folder, a bundle, or a bundled name (paper, robot)")
     st.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5,
                     help="below it a detection is marked low confidence")
-    st.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
-                    help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
-    st.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
-                    help="...but keep those at least this confident (unset: the model's)")
+    _add_detector_rule_options(st)
     st.add_argument("--layout", default=None, help="microphone layout: ertis-v3d1 (the default when unset) or a CSV")
     st.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), help="air temperature in degC (unset: 20)")
     st.add_argument("--grid", type=_grid, help="directions (unset: the model's training grid)")
@@ -1167,10 +1170,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="detector models: a bundle name or folder (default: robot, the 3D models for dishes at any "
                          "bearing and height; paper for the paper's 2D ones)")
     lz.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="detections below it are not used")
-    lz.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
-                    help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
-    lz.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
-                    help="...but keep those at least this confident (unset: the model's)")
+    _add_detector_rule_options(lz)
     lz.add_argument("--json", action="store_true", help="one JSON object with the errors and counts")
     lz.add_argument("--plot", help="figure (PNG): floor plan, landmarks, truth, odometry, estimate")
 
@@ -1183,10 +1183,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "at any bearing, height and range, as a robot meets them")
     dm.add_argument("--model", help="a bundle name (robot, the default; paper) or a model folder")
     dm.add_argument("--min-confidence", type=_number(0.0, 1.0), default=0.5, help="below it a detection is marked low confidence")
-    dm.add_argument("--min-plane-wave-fraction", type=_number(0.0, 1.0), default=None,
-                    help="drop detections one plane wave explains less of than this (unset: the model's; 0: keep all)")
-    dm.add_argument("--diffuse-min-confidence", type=_number(0.0, 1.0), default=None,
-                    help="...but keep those at least this confident (unset: the model's)")
+    _add_detector_rule_options(dm)
 
     x = command("example", "write an example recording of three point reflectors (.h5, .bin or .npy)", cmd_example)
     x.add_argument("out", help="output file: .h5, .bin or .npy")

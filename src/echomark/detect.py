@@ -230,8 +230,10 @@ class Detector:
                              str(self.classifier.path))
         self.radii_mm = [radius_mm(n) for n in self.class_names[:EMPTY]]
         self.min_confidence = float(min_confidence)
-        self.min_plane_wave_fraction = self._from_model("min_plane_wave_fraction", min_plane_wave_fraction, 0.0)
-        self.diffuse_min_confidence = self._from_model("diffuse_min_confidence", diffuse_min_confidence, None)
+        self.min_plane_wave_fraction = self._from_model(
+            "min_plane_wave_fraction", min_plane_wave_fraction, 0.0,
+            "e.g. 0.5 (keep detections one plane wave explains half of), or 0 to keep every one")
+        self.diffuse_min_confidence = self._from_model("diffuse_min_confidence", diffuse_min_confidence, None, "e.g. 0.9")
         orienting = self.orienter or (self.classifier if self.classifier.task == "multitask" else None)
         self.orientation_target = orienting.orientation_target if orienting is not None else None
         self._front_end = front_end
@@ -276,7 +278,7 @@ class Detector:
         self._front_ends: dict = {}
 
     # -- the pipeline --------------------------------------------------------------------------
-    def _from_model(self, name: str, given, default):
+    def _from_model(self, name: str, given, default, hint: str):
         """A fraction (0..1) of the detector's rule: given, else the model's ``detector.<name>``, else ``default``."""
         where, source = given, name
         if given is None:
@@ -288,9 +290,7 @@ class Detector:
             if where is None:
                 return None
         if isinstance(where, bool) or not isinstance(where, (int, float)) or not 0 <= where <= 1:
-            raise InputError(f"{source} must be a fraction within 0..1, got {where!r}",
-                             {"min_plane_wave_fraction": "e.g. 0.5 (keep detections one plane wave explains half of), "
-                                                         "or 0 to keep every one"}.get(name, "e.g. 0.9"),
+            raise InputError(f"{source} must be a fraction within 0..1, got {where!r}", hint,
                              None if given is not None else str(self.classifier.path))
         return float(where)
 
@@ -378,10 +378,9 @@ class Detector:
         found = _suppress_duplicates(found)
         # ghosts are judged against every detection, diffuse ones too (a dish's floor echo may
         # be diffuse while the dish is not), and only then the diffuse ones set aside
-        exempt = self.diffuse_min_confidence
-        exempt = np.inf if exempt is None or exempt >= 1 else exempt  # 1: none exempt, not even the certain
+        exempt = self.diffuse_min_confidence  # None or 1: none exempt, not even the certain
         diffuse = [lm.plane_wave_fraction is not None and lm.plane_wave_fraction < self.min_plane_wave_fraction
-                   and lm.confidence < exempt for lm in found]
+                   and (exempt is None or exempt >= 1 or lm.confidence < exempt) for lm in found]
         flags = floor_ghosts(found, sensor_height_m=self.sensor_height_m, sensor_pitch_deg=self.sensor_pitch_deg,
                              sensor_roll_deg=self.sensor_roll_deg)
         flags = [f or t for f, t in zip(flags, late_echoes(found))]

@@ -104,9 +104,12 @@ class TrainConfig:
     ``shift_frames``: augmentation; each training cochleogram of each epoch is shifted in time by
     a whole number of frames drawn from -shift_frames..shift_frames (from the run's seed and the
     epoch), the edge frame repeated into the gap. A candidate's window starts at its measured
-    range, uncertain by a frame or more (one frame is 9 samples, 3.4 mm of range), and the echo
-    itself lies anywhere in the window's first third; the class is in the spectrum, not the onset.
-    0 (the default): none.
+    range, uncertain by a frame or more (one frame is 9 samples, 3.4 mm of range). 0 (the
+    default): none. ``shift_rows``: ``"all"`` shifts every training image, ``"empty"`` only the
+    empty ones. Measured on the robot models' data (docs/robot.md): the shift lowers the validation
+    loss and the false detections on empty scenes but costs the dishes' classes (the window's
+    place likely carries the bowl's depth); shifting only the empty rows doubles the false
+    detections. The bundled models are trained without it.
     """
 
     task: str
