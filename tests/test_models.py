@@ -9,6 +9,7 @@ import torch  # noqa: E402  (the [test] extra installs torch==2.13.0, CPU)
 
 from echomark.cli import main  # noqa: E402
 from echomark.dataset import DatasetConfig, build_dataset, load_dataset  # noqa: E402
+from echomark.features.context import context_of_rows  # noqa: E402
 from echomark.inference import OnnxModel  # noqa: E402
 from echomark.models.calibrate import fit_temperature, reliability  # noqa: E402
 from echomark.models.train import load_model  # noqa: E402
@@ -434,3 +435,49 @@ def test_shift_augmentation_is_seeded_resumable_and_recorded(data, tmp_path):
     e = load_file(str(tmp_path / "empty" / "last.safetensors"))
     assert any(not np.array_equal(e[k], w["whole"][k]) for k in e)
     assert json.loads((tmp_path / "empty" / "config.json").read_text())["shift_rows"] == "empty"
+
+
+def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_path, capsys):
+    small = ["--epochs", "2", "--channels", "4,8,12", "--hidden", "24", "--quiet"]
+    runs = [tmp_path / f"s{seed}" for seed in (0, 1)]
+    for seed, run in zip((0, 1), runs):
+        assert main(["train", "--data", str(data), "--task", "classify", "--out", str(run), "--seed", str(seed),
+                     "--context", *small]) == 0
+    ens = tmp_path / "x2"
+    assert main(["ensemble", "--out", str(ens), "--data", str(data), *map(str, runs)]) == 0
+    assert "ensemble of 2 runs (seeds 0, 1)" in capsys.readouterr().out
+    te = load_dataset(data, split=2)
+    members = [OnnxModel(r).predict_rows(te)["logits"] for r in runs]
+    assert not np.allclose(members[0], members[1], atol=1e-2)  # two seeds, two networks
+    model = OnnxModel(ens)
+    z = model.predict_rows(te)["logits"]
+    assert z.shape == members[0].shape and np.allclose(z, np.mean(members, axis=0), atol=1e-4)
+    cfg = model.config
+    assert cfg["seed"] == [0, 1] and [m["run"] for m in cfg["ensemble"]["members"]] == ["s0", "s1"]
+    assert cfg["context"] == json.loads((runs[0] / "config.json").read_text())["context"]
+    # its own decision rule and temperature, fitted on the validation split's ensemble logits
+    va = load_dataset(data, split=1)
+    zv = model.predict_rows(va)["logits"] + model.offsets
+    assert cfg["temperature"] == pytest.approx(fit_temperature(zv, va["label"]), rel=1e-6)
+    assert cfg["calibrated_on"]["n"] == len(va["label"])
+    # the safetensors weights rebuild the same network in torch
+    net, _ = load_model(ens)
+    ctx = torch.from_numpy(context_of_rows(te, model.context)[:4].astype(np.float32))
+    with torch.no_grad():
+        zt = net(torch.from_numpy(te["cochleograms"][:4]), ctx).numpy()
+    assert np.allclose(zt, z[:4], atol=1e-4)
+
+
+def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys):
+    small = ["--epochs", "1", "--channels", "4,8,12", "--hidden", "24", "--quiet"]
+    a, b, o = tmp_path / "a", tmp_path / "b", tmp_path / "o"
+    assert main(["train", "--data", str(data), "--task", "classify", "--out", str(a), *small]) == 0
+    assert main(["train", "--data", str(data), "--task", "classify", "--out", str(b), "--context", *small]) == 0
+    assert main(["train", "--data", str(data), "--task", "orient", "--out", str(o), *small]) == 0
+    capsys.readouterr()
+    for members, needle in (([a, b], "differ in 'context'"), ([a, o], "differ in 'task'"),
+                            ([a], "at least two member runs"), ([a, a], "the same run is given twice")):
+        assert main(["ensemble", "--out", str(tmp_path / "x"), *map(str, members)]) == 2
+        assert needle in capsys.readouterr().err
+    assert main(["ensemble", "--out", str(a), str(a), str(tmp_path / "a2")]) == 2
+    assert not (tmp_path / "x").exists()

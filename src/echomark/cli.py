@@ -453,6 +453,18 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_ensemble(args) -> int:
+    from .models.ensemble import make_ensemble
+
+    _writable(args.out, folder=True)
+    cfg = make_ensemble(args.members, args.out, data_path=args.data, prior_correction=args.prior_correction)
+    seeds = ", ".join(str(s) for s in cfg["seed"])
+    rule = (f"decision rule and temperature {cfg['temperature']:.3f} fitted on {args.data}" if args.data
+            else "decision rule copied from the first member: run `echomark calibrate` on the training data")
+    print(f"{args.out}: a {cfg['task']} ensemble of {len(args.members)} runs (seeds {seeds}); {rule}")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from .models.evaluate import evaluate
 
@@ -1021,6 +1033,16 @@ def build_parser() -> argparse.ArgumentParser:
     cb.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="undo the class weights at decision time: on, off (the paper's plain argmax), or auto "
                          "(if it raises the accuracy on the split)")
+
+    en = command("ensemble", "average several runs of one recipe (other seeds) into one model folder: one ONNX graph "
+                             "whose output is the mean of the members' logits", cmd_ensemble)
+    en.add_argument("members", nargs="+", help="run folders from `echomark train` (same task, data and context)")
+    en.add_argument("--out", required=True, help="the ensemble's run folder")
+    en.add_argument("--data", default=None,
+                    help="refit the ensemble's decision rule and temperature on this dataset's validation split "
+                         "(the members' training data); without it, run `echomark calibrate` afterwards")
+    en.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
+                    help="as for `echomark calibrate`")
 
     ev = command("evaluate", "evaluate a trained model (ONNX) on a dataset split: report.json/md, figures", cmd_evaluate)
     ev.add_argument("--data", required=True, help="a dataset from `echomark dataset build`")

@@ -515,14 +515,31 @@ def export_onnx(model, path) -> None:
                           opset_version=17, dynamo=False)
 
 
-def load_model(run_dir):
-    """A trained model from its safetensors and JSON config (no unpickling)."""
+def _network(task: str, arch: dict, context) -> "LandmarkCNN":  # noqa: F821
     from .cnn import LandmarkCNN
 
+    return LandmarkCNN(task, channels=tuple(arch.get("channels", (16, 32, 64))), hidden=int(arch.get("hidden", 128)),
+                       context=len(context or ()))
+
+
+def _read_run_model(run: Path, cfg: dict):
+    """The network of one training run (its best weights), in eval mode."""
+    model = _network(cfg["task"], cfg, cfg.get("context"))
+    _load_state(Path(run) / "model.safetensors", model)
+    model.eval()
+    return model
+
+
+def load_model(run_dir):
+    """A trained model from its safetensors and JSON config (no unpickling); an ensemble
+    (``echomark ensemble``) as the module that averages its members."""
     run = Path(run_dir)
     cfg = json.loads((run / "config.json").read_text())
-    model = LandmarkCNN(cfg["task"], channels=tuple(cfg.get("channels", (16, 32, 64))), hidden=int(cfg.get("hidden", 128)),
-                        context=len(cfg.get("context") or ()))
+    if not cfg.get("ensemble"):
+        return _read_run_model(run, cfg), cfg
+    from .ensemble import build_ensemble_module
+
+    model = build_ensemble_module([_network(cfg["task"], m, cfg.get("context")) for m in cfg["ensemble"]["members"]])
     _load_state(run / "model.safetensors", model)
     model.eval()
     return model, cfg

@@ -1,0 +1,127 @@
+"""Several trained runs of one recipe as one model: their logits (or orientations) averaged.
+
+Networks trained alike from different seeds make different mistakes, the more so where the
+training data leave them free (this classifier fits its training split far better than its
+validation split). The mean of their logits is the classical deep ensemble (Lakshminarayanan et
+al. 2017) in its simplest, exportable form: one ONNX graph that runs every member on the same
+batch and averages, so :class:`echomark.inference.OnnxModel`, the detector, ``echomark evaluate``
+and ``echomark calibrate`` treat it as any other run. Its decision rule and temperature are its
+own (the mean of calibrated members is not calibrated): :func:`make_ensemble` refits them on the
+validation split when given the data, else ``echomark calibrate`` must.
+
+    echomark ensemble --out runs/classify-x3 runs/classify-s0 runs/classify-s1 runs/classify-s2 --data robot+paper.h5
+
+The members must have been trained for the same task on the same front end's data (grid,
+equaliser, refinement, labelling), with the same classes, context features and class weights:
+otherwise their logits mean different things and averaging them is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .._runs import atomic_path, atomic_write_text
+from ..errors import InputError
+from ..inference import _read_config
+
+__all__ = ["MUST_AGREE", "make_ensemble"]
+
+#: config.json fields every member must share (what the logits mean, and what they are fed)
+MUST_AGREE = ("task", "class_names", "class_weights", "context", "data_config", "fs_hz", "input_shape",
+              "orientation_target", "orientation_scale_deg")
+
+
+def _torch_modules():
+    from torch import nn
+
+    from .train import _torch
+
+    torch = _torch()
+
+    class EnsembleCNN(nn.Module):
+        """The members' outputs averaged (a tuple of means for multitask members)."""
+
+        def __init__(self, members):
+            super().__init__()
+            self.members = nn.ModuleList(members)
+            self.task = members[0].task
+            self.n_context = members[0].n_context
+
+        def forward(self, x, context=None):
+            outs = [m(x, context) for m in self.members]
+            if self.task == "multitask":
+                return tuple(torch.stack(parts).mean(0) for parts in zip(*outs))
+            return torch.stack(outs).mean(0)
+
+    return EnsembleCNN
+
+
+def build_ensemble_module(member_models):
+    """An ``nn.Module`` averaging the given :class:`~echomark.models.cnn.LandmarkCNN` members."""
+    return _torch_modules()(list(member_models))
+
+
+def _member_record(run: Path, cfg: dict) -> dict:
+    keep = ("seed", "channels", "hidden", "best_epoch", "best_val_loss", "epochs_run", "stopped_by", "code_version",
+            "shift_frames", "shift_rows", "lr_schedule", "lr", "epochs")
+    return dict(run=run.name, **{k: cfg[k] for k in keep if k in cfg})
+
+
+def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
+    """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json``) whose network
+    averages the members' outputs; with ``data_path``, refit its decision rule and temperature on
+    that dataset's validation split (:func:`echomark.models.calibrate.recalibrate`).
+
+    Returns the ensemble's config. Raises :class:`~echomark.errors.InputError` when the members
+    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`).
+    """
+    from safetensors.torch import save_file
+
+    from .train import _read_run_model, export_onnx
+
+    members = [Path(m) for m in member_dirs]
+    if len(members) < 2:
+        raise InputError(f"an ensemble needs at least two member runs, got {len(members)}",
+                         "give two or more folders written by `echomark train`")
+    if len({m.resolve() for m in members}) != len(members):
+        raise InputError("the same run is given twice", "give each member run once")
+    out = Path(out_dir)
+    if out.resolve() in {m.resolve() for m in members}:
+        raise InputError("the ensemble would overwrite one of its members", "give another --out folder", str(out))
+    configs = [_read_config(m) for m in members]
+    for m, cfg in zip(members, configs):
+        if cfg.get("ensemble"):
+            raise InputError("a member is itself an ensemble", "give the ensemble's own member runs", str(m))
+        if cfg.get("task") not in ("classify", "orient", "multitask"):
+            raise InputError(f"config.json has no training task ({cfg.get('task')!r})",
+                             "give folders written by `echomark train`", str(m))
+    for key in MUST_AGREE:
+        values = [json.dumps(c.get(key), sort_keys=True) for c in configs]
+        if len(set(values)) > 1:
+            odd = next(m for m, v in zip(members, values) if v != values[0])
+            raise InputError(f"the members differ in {key!r}: {odd.name} has {configs[members.index(odd)].get(key)!r}, "
+                             f"{members[0].name} {configs[0].get(key)!r}",
+                             "ensemble only runs trained for the same task on the same data (other seeds)", str(odd))
+    models = [_read_run_model(m, c) for m, c in zip(members, configs)]
+    ensemble = build_ensemble_module(models)
+    ensemble.eval()
+    out.mkdir(parents=True, exist_ok=True)
+    first = configs[0]
+    record = [_member_record(m, c) for m, c in zip(members, configs)]
+    cfg = {k: v for k, v in first.items() if k not in ("seed", "best_epoch", "best_val_loss", "epochs_run", "stopped_by",
+                                                       "calibrated_on", "front_end", "detector")}
+    cfg.update(seed=[r.get("seed") for r in record],
+               ensemble=dict(members=record, combine="mean of the members' raw outputs (logits, orientation)"))
+    meta = json.dumps(cfg)
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
+    with atomic_path(out / "model.safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata={"meta": meta})
+    with atomic_path(out / "model.onnx") as tmp:
+        export_onnx(ensemble, tmp)
+    atomic_write_text(out / "config.json", json.dumps(cfg, indent=1))
+    if data_path is not None and cfg["task"] != "orient":
+        from .calibrate import recalibrate
+
+        cfg.update(recalibrate(out, data_path, prior_correction=prior_correction))
+    return cfg
