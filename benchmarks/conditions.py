@@ -264,8 +264,9 @@ def main(argv=None) -> int:
                                    tell_height=args.sensor_height)
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
           f"{', refined' if args.refine else ''}{', sensor height told' if args.sensor_height else ''}"
-          f", min plane-wave fraction {det.min_plane_wave_fraction:g} (diffuse kept from confidence "
-          f"{det.diffuse_min_confidence}); {args.scenes} landmark + {n_empty} empty scenes per condition "
+          f", min plane-wave fraction {det.min_plane_wave_fraction:g} ("
+          f"{'none kept' if det.diffuse_min_confidence is None else f'diffuse kept from confidence {det.diffuse_min_confidence:g}'}"
+          f"); {args.scenes} landmark + {n_empty} empty scenes per condition "
           f"(seeds {seeds[0]}-{seeds[-1]}), {time.perf_counter() - t0:.0f} s")
     print(f"{'condition':<50}{'landmarks':>10}{'found':>7}{'wrong':>7}{'missed':>7}{'unprop.':>8}{'false/meas.':>12}{'false/empty':>12}"
           f"{'range sd':>10}{'az sd':>7}{'el sd':>7}")

@@ -475,9 +475,30 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     assert main(["train", "--data", str(data), "--task", "classify", "--out", str(b), "--context", *small]) == 0
     assert main(["train", "--data", str(data), "--task", "orient", "--out", str(o), *small]) == 0
     capsys.readouterr()
+    import shutil
+
+    def altered(name, **changes):  # a copy of run a whose config.json says something else
+        run = shutil.copytree(a, tmp_path / name)
+        cfg = json.loads((run / "config.json").read_text())
+        for key, value in changes.items():
+            where, _, sub = key.partition(".")
+            (cfg[where].__setitem__(sub, value) if sub else cfg.__setitem__(key, value))
+        (run / "config.json").write_text(json.dumps(cfg))
+        return run
+
+    w = json.loads((a / "config.json").read_text())["class_weights"]
+    other_grid = altered("grid", **{"data_config.grid": "sector:70:40:4"})
+    other_weights = altered("weights", class_weights=[1.5 * v for v in w])
+    new_code = altered("code", **{"data_config.code_version": "0.0.1", "data_config.n_scenes": 99})
     for members, needle in (([a, b], "differ in 'context'"), ([a, o], "differ in 'task'"),
+                            ([a, other_grid], "differ in 'data_config.grid'"),
+                            ([a, other_weights], "class weights differ by more than 10%"),
                             ([a], "at least two member runs"), ([a, a], "the same run is given twice")):
         assert main(["ensemble", "--out", str(tmp_path / "x"), *map(str, members)]) == 2
         assert needle in capsys.readouterr().err
-    assert main(["ensemble", "--out", str(a), str(a), str(tmp_path / "a2")]) == 2
+    assert main(["ensemble", "--out", str(a), str(a), str(new_code)]) == 2
+    assert "would overwrite one of its members" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+    # other scenes through the same front end (another build, another code version) may be averaged
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(new_code)]) == 0
+    assert "run `echomark calibrate`" in capsys.readouterr().out

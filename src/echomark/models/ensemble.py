@@ -11,9 +11,10 @@ validation split when given the data, else ``echomark calibrate`` must.
 
     echomark ensemble --out runs/classify-x3 runs/classify-s0 runs/classify-s1 runs/classify-s2 --data robot+paper.h5
 
-The members must have been trained for the same task on the same front end's data (grid,
-equaliser, refinement, labelling), with the same classes, context features and class weights:
-otherwise their logits mean different things and averaging them is wrong.
+The members must have been trained for the same task on data from the same front end (grid,
+equaliser, refinement, labelling: :data:`FRONT_END_KEYS`), with the same classes and context
+features and (within 10 %) the same class weights: otherwise their logits mean different things
+and averaging them is wrong. The scenes may differ (runs on other builds of a preset: bagging).
 """
 
 from __future__ import annotations
@@ -21,15 +22,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from .._runs import atomic_path, atomic_write_text
 from ..errors import InputError
 from ..inference import _read_config
 
-__all__ = ["MUST_AGREE", "make_ensemble"]
+__all__ = ["CLASS_WEIGHT_RTOL", "FRONT_END_KEYS", "MUST_AGREE", "build_ensemble_module", "make_ensemble"]
 
 #: config.json fields every member must share (what the logits mean, and what they are fed)
-MUST_AGREE = ("task", "class_names", "class_weights", "context", "data_config", "fs_hz", "input_shape",
-              "orientation_target", "orientation_scale_deg")
+MUST_AGREE = ("task", "class_names", "context", "fs_hz", "input_shape", "orientation_target", "orientation_scale_deg")
+#: the training data's front end and labelling (``data_config``), which every member must share
+#: (a key a member's data does not record has this value); the scenes themselves may differ
+FRONT_END_KEYS = {"grid": None, "equaliser": False, "refine": False, "clean": False, "separate": False,
+                  "label_range_m": None, "label_angle_deg": None, "drop_floor_ghosts": False}
+#: the members' class weights (what the prior correction undoes) may differ by this much (relative)
+CLASS_WEIGHT_RTOL = 0.1
 
 
 def _torch_modules():
@@ -63,9 +71,12 @@ def build_ensemble_module(member_models):
 
 
 def _member_record(run: Path, cfg: dict) -> dict:
-    keep = ("seed", "channels", "hidden", "best_epoch", "best_val_loss", "epochs_run", "stopped_by", "code_version",
+    keep = ("seed", "data", "channels", "hidden", "best_epoch", "best_val_loss", "epochs_run", "stopped_by", "code_version",
             "shift_frames", "shift_rows", "lr_schedule", "lr", "epochs")
-    return dict(run=run.name, **{k: cfg[k] for k in keep if k in cfg})
+    rec = dict(run=run.name, **{k: cfg[k] for k in keep if k in cfg})
+    if isinstance(rec.get("data"), str):  # a file name, not a local path
+        rec["data"] = Path(rec["data"]).name
+    return rec
 
 
 def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
@@ -96,13 +107,25 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
         if cfg.get("task") not in ("classify", "orient", "multitask"):
             raise InputError(f"config.json has no training task ({cfg.get('task')!r})",
                              "give folders written by `echomark train`", str(m))
-    for key in MUST_AGREE:
-        values = [json.dumps(c.get(key), sort_keys=True) for c in configs]
-        if len(set(values)) > 1:
-            odd = next(m for m, v in zip(members, values) if v != values[0])
-            raise InputError(f"the members differ in {key!r}: {odd.name} has {configs[members.index(odd)].get(key)!r}, "
-                             f"{members[0].name} {configs[0].get(key)!r}",
-                             "ensemble only runs trained for the same task on the same data (other seeds)", str(odd))
+    def front_end(cfg):
+        made = cfg.get("data_config") or {}
+        return {k: made.get(k, default) for k, default in FRONT_END_KEYS.items()}
+
+    fields = [{**{k: c.get(k) for k in MUST_AGREE}, **{f"data_config.{k}": v for k, v in front_end(c).items()}}
+              for c in configs]
+    for m, f in zip(members[1:], fields[1:]):
+        differ = [k for k in f if json.dumps(f[k], sort_keys=True) != json.dumps(fields[0][k], sort_keys=True)]
+        if differ:
+            k = differ[0]
+            raise InputError(f"the members differ in {k!r}: {m.name} has {f[k]!r}, {members[0].name} {fields[0][k]!r}",
+                             "ensemble only runs trained for the same task on data from the same front end "
+                             "(e.g. other seeds)", str(m))
+    weights = [np.asarray(c.get("class_weights") or [], dtype=np.float64) for c in configs]
+    for m, w in zip(members[1:], weights[1:]):
+        if w.shape != weights[0].shape or not np.allclose(w, weights[0], rtol=CLASS_WEIGHT_RTOL, atol=0):
+            raise InputError(f"the members' class weights differ by more than {CLASS_WEIGHT_RTOL:.0%} ({m.name} against "
+                             f"{members[0].name}): their logits are biased differently",
+                             "ensemble runs trained on data with the same class frequencies (e.g. other seeds)", str(m))
     models = [_read_run_model(m, c) for m, c in zip(members, configs)]
     ensemble = build_ensemble_module(models)
     ensemble.eval()
