@@ -1,6 +1,7 @@
 """End-to-end detector latency: a vendor ``.bin`` measurement in, landmarks out.
 
-    python benchmarks/detect.py [--repeats 40] [--model paper|DIR] [--separate] [--out benchmarks/results/detect.json]
+    python benchmarks/detect.py [--repeats 40] [--model paper|DIR] [--compare-model DIR ...] [--separate]
+                               [--only NAME ...] [--out benchmarks/results/detect.json]
 
 The baseline ("default") is the ``paper`` models on the 2D fan (181 directions), as the
 package's default detector was until session 11; the detector a plain ``Detector()`` runs now is
@@ -21,7 +22,8 @@ the default so that the machine's noise hits them alike:
 * ``drifting air``: the default detector, the recording's temperature 0.1 degC higher at every
   call (a robot with a live thermometer): every call needs a new beamformer plan for its speed
   of sound. The goal is at most twice the steady default.
-* ``--compare-model DIR``: another classifier (e.g. the wider network), same everything else;
+* ``--compare-model DIR`` (repeatable): another classifier or bundle (e.g. the wider network, an
+  ensemble), each on its own deployed front end, named ``compare DIRNAME``;
 * ``2D refined``: the 2D fan with each echo's direction refined (``refine=RefineConfig()``);
 * ``3D sector``: the real-time 3D front end, a +/-70 x +/-40 deg sector 4 deg apart with every
   echo's direction refined on a 1-deg local grid (issue 12: at most 30 ms);
@@ -95,8 +97,8 @@ def _variants(args) -> dict:
          "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage", 0.0),
          "direct PSF": (Detector(args.model, psf_table=False), "multistage", 0.0),
          "drifting air": (Detector(args.model), "multistage", 0.1)}
-    if args.compare_model:
-        v["compare model"] = (Detector(args.compare_model), "multistage", 0.0)
+    for folder in args.compare_model or ():
+        v[f"compare {Path(folder).name}"] = (Detector(folder), "multistage", 0.0)
     if not args.no_3d:
         from echomark.dsp.refine import RefineConfig
 
@@ -117,13 +119,18 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=40, help="runs per variant (spread over the scenes)")
     ap.add_argument("--scenes", type=int, default=5)
     ap.add_argument("--model", default="paper", help="the baseline's models (default: paper, the 2D ones)")
-    ap.add_argument("--compare-model", default=None, help="a second model folder, timed as a variant")
+    ap.add_argument("--compare-model", action="append", default=None,
+                    help="another model folder or bundle (on its own front end), timed as a variant; may be repeated")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "detect.json"))
     ap.add_argument("--no-3d", action="store_true", help="skip the refined and 3D variants")
     ap.add_argument("--separate", action="store_true",
                     help="also time the robot bundle with the strongest echoes subtracted from the channels")
+    ap.add_argument("--only", action="append", default=None,
+                    help="time only the variants whose name starts with this (and the default, the baseline); repeatable")
     args = ap.parse_args(argv)
     variants = _variants(args)
+    if args.only:
+        variants = {k: v for k, v in variants.items() if k == "default" or any(k.startswith(o) for o in args.only)}
     with tempfile.TemporaryDirectory() as tmp:
         bins = make_bins(Path(tmp), args.scenes)
         for det, method, _ in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels
@@ -157,8 +164,9 @@ def main(argv=None) -> int:
     print(f"{'candidates':<14}" + "".join(f"{np.median(cand[name]):>14.0f}" for name in rows))
     print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
-    print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "
-          "(goal <= 2)")
+    if "drifting air" in rows:
+        print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "
+              "(goal <= 2)")
     write_results(args.out, dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
                                    runs=len(api), candidates={n: float(np.median(c)) for n, c in cand.items()}, detect_api_ms=api_ms,
