@@ -54,9 +54,14 @@ def test_the_default_bundle_is_the_robot_one_and_the_paper_one_stays_by_name():
 @pytest.mark.parametrize("name", ["robot", "paper"])
 def test_bundled_models_are_there_and_small(name):
     root = bundled_model_dir(name)
+    total = 0
     for run in ("classify", "orient"):
+        members = len((json.loads((root / run / "config.json").read_text()).get("ensemble") or {}).get("members", [0]))
         for f in ("model.onnx", "model.safetensors", "config.json"):
-            assert (root / run / f).stat().st_size < 4e6
+            size = (root / run / f).stat().st_size
+            assert size / members < 4e6  # each network small (an ensemble is several)
+            total += size
+    assert total < 16e6  # what the package carries for one bundle
     cfg = json.loads((root / "classify" / "config.json").read_text())
     assert cfg["task"] == "classify" and cfg["data_config"]["n_scenes"] >= 1000
     # the decision rule it ships is the prior correction of its own training's class weights
@@ -197,12 +202,12 @@ def test_demo_prints_truth_and_detection(tmp_path, capsys):
 
 def test_the_robot_demo_names_every_landmark(tmp_path, capsys):
     """`demo --scene robot`: every true landmark on its own line, a verdict for each (seed 7:
-    four dishes, all found with the right class, one false detection), the rerun command."""
+    four dishes, all found with the right class, no false detection), the rerun command."""
     assert main(["demo", "--seed", "7", "--scene", "robot", "--out", str(tmp_path / "demo.png")]) == 0
     out = capsys.readouterr().out
     truth = out[out.index("truth:"):out.index("detected:")].strip().splitlines()
     assert [next(w for w in line.split() if w[0] == "R" and w[1:].isdigit()) for line in truth] == ["R50", "R55", "R55", "R40"]
-    assert "R50 correct; R55 correct; R55 correct; R40 correct, and 1 other detection(s) elsewhere" in out
+    assert "R50 correct; R55 correct; R55 correct; R40 correct; 23 echo candidates" in out
     assert "rerun with --seed 7 --scene robot" in out and (tmp_path / "demo.png").stat().st_size > 10_000
     assert main(["demo", "--scene", "maze"]) == 2
 

@@ -460,6 +460,9 @@ def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_pat
     zv = model.predict_rows(va)["logits"] + model.offsets
     assert cfg["temperature"] == pytest.approx(fit_temperature(zv, va["label"]), rel=1e-6)
     assert cfg["calibrated_on"]["n"] == len(va["label"])
+    log = (ens / "log.csv").read_text().splitlines()
+    assert log[0].startswith("member,epoch,train_loss") and len(log) == 1 + 2 * 2
+    assert [r.split(",")[0] for r in log[1:]] == ["s0", "s0", "s1", "s1"]
     # the safetensors weights rebuild the same network in torch
     net, _ = load_model(ens)
     ctx = torch.from_numpy(context_of_rows(te, model.context)[:4].astype(np.float32))

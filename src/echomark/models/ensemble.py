@@ -80,7 +80,8 @@ def _member_record(run: Path, cfg: dict) -> dict:
 
 
 def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
-    """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json``) whose network
+    """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json`` and the
+    members' ``log.csv`` with a ``member`` column) whose network
     averages the members' outputs; with ``data_path``, refit its decision rule and temperature on
     that dataset's validation split (:func:`echomark.models.calibrate.recalibrate`).
 
@@ -143,6 +144,11 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     with atomic_path(out / "model.onnx") as tmp:
         export_onnx(ensemble, tmp)
     atomic_write_text(out / "config.json", json.dumps(cfg, indent=1))
+    logs = [m / "log.csv" for m in members]
+    if all(log.is_file() for log in logs):  # the members' training logs, one after another
+        lines = [log.read_text().splitlines() for log in logs]
+        atomic_write_text(out / "log.csv", "\n".join(["member," + lines[0][0]] + [
+            f"{m.name},{row}" for m, rows in zip(members, lines) for row in rows[1:]]) + "\n")
     if data_path is not None and cfg["task"] != "orient":
         from .calibrate import recalibrate
 
