@@ -97,8 +97,9 @@ def _variants(args) -> dict:
          "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage", 0.0),
          "direct PSF": (Detector(args.model, psf_table=False), "multistage", 0.0),
          "drifting air": (Detector(args.model), "multistage", 0.1)}
-    for folder in args.compare_model or ():
-        v[f"compare {Path(folder).name}"] = (Detector(folder), "multistage", 0.0)
+    for i, folder in enumerate(args.compare_model or ()):
+        name = f"compare {Path(folder).name}"
+        v[name if name not in v else f"{name} ({i + 1})"] = (Detector(folder), "multistage", 0.0)
     if not args.no_3d:
         from echomark.dsp.refine import RefineConfig
 

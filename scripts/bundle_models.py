@@ -8,7 +8,7 @@
         --diffuse-min-confidence 0.9
     python scripts/bundle_models.py runs-try/ robot sector:70:40:5 clean --into /tmp/bundle-try  # a folder
 
-Copies ``model.onnx``, ``config.json`` and ``log.csv`` (an ensemble has none), and the weights
+Copies ``model.onnx``, ``config.json`` and ``log.csv`` (where the run has one), and the weights
 without the optimizer state (``export_weights``) as ``model.safetensors``. A grid (third argument) is written to the
 classifier's ``config.json`` as ``front_end.grid``: the ``Detector`` then runs that grid instead
 of the training data's (the robot bundle: 5 deg apart instead of 4, as many dishes found, faster);
@@ -51,7 +51,7 @@ for name in ("classify", "orient"):
     src, dst = runs / name, target / name
     dst.mkdir(parents=True, exist_ok=True)
     for f in ("model.onnx", "config.json", "log.csv"):
-        if f == "log.csv" and not (src / f).exists():  # an ensemble (`echomark ensemble`) has no training log
+        if f == "log.csv" and not (src / f).exists():  # e.g. an ensemble of runs without their logs
             (dst / f).unlink(missing_ok=True)
             continue
         shutil.copy2(src / f, dst / f)

@@ -11,7 +11,7 @@ from echomark.cli import main  # noqa: E402
 from echomark.dataset import DatasetConfig, build_dataset, load_dataset  # noqa: E402
 from echomark.features.context import context_of_rows  # noqa: E402
 from echomark.inference import OnnxModel  # noqa: E402
-from echomark.models.calibrate import fit_temperature, reliability  # noqa: E402
+from echomark.models.calibrate import choose_offsets, fit_temperature, reliability  # noqa: E402
 from echomark.models.train import load_model  # noqa: E402
 from echomark.schema import EMPTY, N_CLASSES  # noqa: E402
 
@@ -438,11 +438,10 @@ def test_shift_augmentation_is_seeded_resumable_and_recorded(data, tmp_path):
 
 
 def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_path, capsys):
-    small = ["--epochs", "2", "--channels", "4,8,12", "--hidden", "24", "--quiet"]
     runs = [tmp_path / f"s{seed}" for seed in (0, 1)]
-    for seed, run in zip((0, 1), runs):
+    for seed, run, channels in zip((0, 1), runs, ("4,8,12", "6,6,8")):  # members of other widths may be averaged
         assert main(["train", "--data", str(data), "--task", "classify", "--out", str(run), "--seed", str(seed),
-                     "--context", *small]) == 0
+                     "--context", "--epochs", "2", "--channels", channels, "--hidden", "24", "--quiet"]) == 0
     ens = tmp_path / "x2"
     assert main(["ensemble", "--out", str(ens), "--data", str(data), *map(str, runs)]) == 0
     assert "ensemble of 2 runs (seeds 0, 1)" in capsys.readouterr().out
@@ -457,9 +456,12 @@ def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_pat
     assert cfg["context"] == json.loads((runs[0] / "config.json").read_text())["context"]
     # its own decision rule and temperature, fitted on the validation split's ensemble logits
     va = load_dataset(data, split=1)
-    zv = model.predict_rows(va)["logits"] + model.offsets
-    assert cfg["temperature"] == pytest.approx(fit_temperature(zv, va["label"]), rel=1e-6)
-    assert cfg["calibrated_on"]["n"] == len(va["label"])
+    zv = model.predict_rows(va)["logits"]
+    offsets, decision = choose_offsets(zv, va["label"], cfg["class_weights"], "auto")
+    assert np.allclose(model.offsets, offsets) and cfg["decision"] == decision
+    assert cfg["temperature"] == pytest.approx(fit_temperature(zv + offsets, va["label"]), rel=1e-6)
+    assert cfg["calibrated_on"] == dict(data=str(data), split=1, n=len(va["label"]))
+    assert not ens.with_name("x2.partial").exists()
     log = (ens / "log.csv").read_text().splitlines()
     assert log[0].startswith("member,epoch,train_loss") and len(log) == 1 + 2 * 2
     assert [r.split(",")[0] for r in log[1:]] == ["s0", "s0", "s1", "s1"]
@@ -469,6 +471,20 @@ def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_pat
     with torch.no_grad():
         zt = net(torch.from_numpy(te["cochleograms"][:4]), ctx).numpy()
     assert np.allclose(zt, z[:4], atol=1e-4)
+    assert [m.trunk[0].out_channels for m in net.members] == [4, 6]
+    # an orientation ensemble: no decision rule to fit; its output is the members' mean too
+    oris = [tmp_path / f"o{seed}" for seed in (0, 1)]
+    for seed, run in zip((0, 1), oris):
+        assert main(["train", "--data", str(data), "--task", "orient", "--out", str(run), "--seed", str(seed),
+                     "--epochs", "1", "--channels", "4,8,12", "--hidden", "24", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["ensemble", "--out", str(tmp_path / "ox"), "--data", str(data), *map(str, oris)]) == 2
+    assert "no decision rule to fit" in capsys.readouterr().err and not (tmp_path / "ox").exists()
+    assert main(["ensemble", "--out", str(tmp_path / "ox"), *map(str, oris)]) == 0
+    assert "no decision rule" in capsys.readouterr().out
+    o = [OnnxModel(r).predict(te["cochleograms"])["orientation_deg"] for r in oris]
+    assert np.allclose(OnnxModel(tmp_path / "ox").predict(te["cochleograms"])["orientation_deg"], np.mean(o, axis=0),
+                       atol=1e-3)
 
 
 def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys):
@@ -492,16 +508,28 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     w = json.loads((a / "config.json").read_text())["class_weights"]
     other_grid = altered("grid", **{"data_config.grid": "sector:70:40:4"})
     other_weights = altered("weights", class_weights=[1.5 * v for v in w])
-    new_code = altered("code", **{"data_config.code_version": "0.0.1", "data_config.n_scenes": 99})
     for members, needle in (([a, b], "differ in 'context'"), ([a, o], "differ in 'task'"),
                             ([a, other_grid], "differ in 'data_config.grid'"),
                             ([a, other_weights], "class weights differ by more than 10%"),
                             ([a], "at least two member runs"), ([a, a], "the same run is given twice")):
         assert main(["ensemble", "--out", str(tmp_path / "x"), *map(str, members)]) == 2
         assert needle in capsys.readouterr().err
-    assert main(["ensemble", "--out", str(a), str(a), str(new_code)]) == 2
+    assert main(["ensemble", "--out", str(a), str(a), str(b)]) == 2
     assert "would overwrite one of its members" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists()
-    # other scenes through the same front end (another build, another code version) may be averaged
-    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(new_code)]) == 0
+    assert main(["ensemble", "--out", str(b), str(a), str(other_grid)]) == 2  # another run is not overwritten
+    assert "holds a training run, not an ensemble" in capsys.readouterr().err
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(tmp_path / "nope")]) == 2
+    assert "cannot read config.json" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "x.partial").exists()
+    # other scenes through the same front end (another build: other scenes and counts, a switch an
+    # older build recorded as None) may be averaged, class weights within 10 % too
+    other_build = altered("build", **{"data_config.n_scenes": 99, "data_config.clean": None},
+                          class_weights=[1.05 * v for v in w])
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build)]) == 0
     assert "run `echomark calibrate`" in capsys.readouterr().out
+    cfg = json.loads((tmp_path / "x" / "config.json").read_text())
+    assert cfg["decision"]["copied_from"] == "a" and cfg["calibrated_on"] is None
+    # an ensemble's folder may be made again; an ensemble is no member
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build)]) == 0
+    assert main(["ensemble", "--out", str(tmp_path / "y"), str(a), str(tmp_path / "x")]) == 2
+    assert "is itself an ensemble" in capsys.readouterr().err

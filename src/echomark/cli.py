@@ -459,8 +459,12 @@ def cmd_ensemble(args) -> int:
     _writable(args.out, folder=True)
     cfg = make_ensemble(args.members, args.out, data_path=args.data, prior_correction=args.prior_correction)
     seeds = ", ".join(str(s) for s in cfg["seed"])
-    rule = (f"decision rule and temperature {cfg['temperature']:.3f} fitted on {args.data}" if args.data
-            else "decision rule copied from the first member: run `echomark calibrate` on the training data")
+    if cfg["task"] == "orient":
+        rule = "no decision rule (an orientation ensemble)"
+    elif args.data:
+        rule = f"decision rule and temperature {cfg['temperature']:.3f} fitted on {args.data}"
+    else:
+        rule = "decision rule copied from the first member: run `echomark calibrate` on the training data"
     print(f"{args.out}: a {cfg['task']} ensemble of {len(args.members)} runs (seeds {seeds}); {rule}")
     return 0
 
@@ -1040,7 +1044,7 @@ def build_parser() -> argparse.ArgumentParser:
     en.add_argument("--out", required=True, help="the ensemble's run folder")
     en.add_argument("--data", default=None,
                     help="refit the ensemble's decision rule and temperature on this dataset's validation split "
-                         "(the members' training data); without it, run `echomark calibrate` afterwards")
+                         "(the members' training data; classifiers); without it, run `echomark calibrate` afterwards")
     en.add_argument("--prior-correction", choices=["auto", "on", "off"], default="auto",
                     help="as for `echomark calibrate`")
 

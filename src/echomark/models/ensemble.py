@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._runs import atomic_path, atomic_write_text
+from .._runs import atomic_write_text
 from ..errors import InputError
 from ..inference import _read_config
 
@@ -70,87 +70,146 @@ def build_ensemble_module(member_models):
     return _torch_modules()(list(member_models))
 
 
-def _member_record(run: Path, cfg: dict) -> dict:
+#: front-end switches a build may record as None (an older build) or leave out (a merged one): off
+_SWITCHES = ("equaliser", "refine", "clean", "separate", "drop_floor_ghosts")
+#: config.json sections a bundle adds (how the detector deploys the run): kept when every member has the same
+_DEPLOYMENT = ("front_end", "detector")
+
+
+def _member_names(members) -> list:
+    """Each member's folder name, with its parent's where two share one (``a/classify``, ``b/classify``)."""
+    names = [m.name for m in members]
+    return [f"{m.parent.name}/{m.name}" if names.count(m.name) > 1 else m.name for m in members]
+
+
+def _member_record(name: str, cfg: dict) -> dict:
     keep = ("seed", "data", "channels", "hidden", "best_epoch", "best_val_loss", "epochs_run", "stopped_by", "code_version",
             "shift_frames", "shift_rows", "lr_schedule", "lr", "epochs")
-    rec = dict(run=run.name, **{k: cfg[k] for k in keep if k in cfg})
+    rec = dict(run=name, **{k: cfg[k] for k in keep if k in cfg})
     if isinstance(rec.get("data"), str):  # a file name, not a local path
         rec["data"] = Path(rec["data"]).name
     return rec
 
 
-def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
-    """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json`` and the
-    members' ``log.csv`` with a ``member`` column) whose network
-    averages the members' outputs; with ``data_path``, refit its decision rule and temperature on
-    that dataset's validation split (:func:`echomark.models.calibrate.recalibrate`).
+def _front_end(cfg: dict) -> dict:
+    made = cfg.get("data_config") or {}
+    fe = {k: made.get(k, default) for k, default in FRONT_END_KEYS.items()}
+    return {k: bool(v) if k in _SWITCHES else v for k, v in fe.items()}
 
-    Returns the ensemble's config. Raises :class:`~echomark.errors.InputError` when the members
-    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`).
-    """
-    from safetensors.torch import save_file
 
-    from .train import _read_run_model, export_onnx
-
-    members = [Path(m) for m in member_dirs]
+def _check_members(members, configs, names) -> None:
     if len(members) < 2:
         raise InputError(f"an ensemble needs at least two member runs, got {len(members)}",
                          "give two or more folders written by `echomark train`")
     if len({m.resolve() for m in members}) != len(members):
         raise InputError("the same run is given twice", "give each member run once")
-    out = Path(out_dir)
-    if out.resolve() in {m.resolve() for m in members}:
-        raise InputError("the ensemble would overwrite one of its members", "give another --out folder", str(out))
-    configs = [_read_config(m) for m in members]
     for m, cfg in zip(members, configs):
         if cfg.get("ensemble"):
             raise InputError("a member is itself an ensemble", "give the ensemble's own member runs", str(m))
         if cfg.get("task") not in ("classify", "orient", "multitask"):
             raise InputError(f"config.json has no training task ({cfg.get('task')!r})",
                              "give folders written by `echomark train`", str(m))
-    def front_end(cfg):
-        made = cfg.get("data_config") or {}
-        return {k: made.get(k, default) for k, default in FRONT_END_KEYS.items()}
-
-    fields = [{**{k: c.get(k) for k in MUST_AGREE}, **{f"data_config.{k}": v for k, v in front_end(c).items()}}
+    fields = [{**{k: c.get(k) for k in MUST_AGREE}, **{f"data_config.{k}": v for k, v in _front_end(c).items()}}
               for c in configs]
-    for m, f in zip(members[1:], fields[1:]):
+    for m, name, f in zip(members[1:], names[1:], fields[1:]):
         differ = [k for k in f if json.dumps(f[k], sort_keys=True) != json.dumps(fields[0][k], sort_keys=True)]
         if differ:
             k = differ[0]
-            raise InputError(f"the members differ in {k!r}: {m.name} has {f[k]!r}, {members[0].name} {fields[0][k]!r}",
+            raise InputError(f"the members differ in {k!r}: {name} has {f[k]!r}, {names[0]} {fields[0][k]!r}",
                              "ensemble only runs trained for the same task on data from the same front end "
                              "(e.g. other seeds)", str(m))
-    weights = [np.asarray(c.get("class_weights") or [], dtype=np.float64) for c in configs]
-    for m, w in zip(members[1:], weights[1:]):
-        if w.shape != weights[0].shape or not np.allclose(w, weights[0], rtol=CLASS_WEIGHT_RTOL, atol=0):
-            raise InputError(f"the members' class weights differ by more than {CLASS_WEIGHT_RTOL:.0%} ({m.name} against "
-                             f"{members[0].name}): their logits are biased differently",
+    if configs[0].get("task") == "orient":
+        return  # no class weights: nothing is undone at decision time
+    weights = [c.get("class_weights") for c in configs]
+    for m, name, w in zip(members, names, weights):
+        if w is None:
+            raise InputError("config.json has no class_weights", "give runs written by `echomark train`", str(m))
+    w0 = np.asarray(weights[0], dtype=np.float64)
+    for m, name, w in zip(members[1:], names[1:], weights[1:]):
+        w = np.asarray(w, dtype=np.float64)
+        if w.shape != w0.shape or not np.allclose(w, w0, rtol=CLASS_WEIGHT_RTOL, atol=0):
+            raise InputError(f"the members' class weights differ by more than {CLASS_WEIGHT_RTOL:.0%} ({name} against "
+                             f"{names[0]}): their logits are biased differently",
                              "ensemble runs trained on data with the same class frequencies (e.g. other seeds)", str(m))
-    models = [_read_run_model(m, c) for m, c in zip(members, configs)]
-    ensemble = build_ensemble_module(models)
+
+
+def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
+    """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json`` and the
+    members' ``log.csv`` with a ``member`` column) whose network averages the members' outputs;
+    with ``data_path``, refit its decision rule and temperature on that dataset's validation split
+    (:func:`echomark.models.calibrate.recalibrate`; a classify or multitask ensemble). Without it
+    the first member's rule is copied (``decision.copied_from``) and ``echomark calibrate`` should
+    refit it. The folder is written whole or not at all (built beside it, then moved in); an
+    existing ``out_dir`` is replaced only if it is empty or an earlier ensemble. A bundle's
+    deployment sections (``front_end``, ``detector``) are kept when every member has the same.
+
+    Returns the ensemble's config. Raises :class:`~echomark.errors.InputError` when the members
+    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`,
+    :data:`FRONT_END_KEYS`, :data:`CLASS_WEIGHT_RTOL`).
+    """
+    import shutil
+
+    from safetensors.torch import save_file
+
+    from .train import _read_run_model, export_onnx
+
+    members = [Path(m) for m in member_dirs]
+    out = Path(out_dir)
+    if out.resolve() in {m.resolve() for m in members}:
+        raise InputError("the ensemble would overwrite one of its members", "give another --out folder", str(out))
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "config.json").is_file())):
+        raise InputError("the output folder exists and holds something else than a model",
+                         "give a new or empty folder, or an earlier ensemble's", str(out))
+    if out.is_dir() and (out / "config.json").is_file() and not _read_config(out).get("ensemble"):
+        raise InputError("the output folder holds a training run, not an ensemble",
+                         "give a new or empty folder, or an earlier ensemble's", str(out))
+    configs = [_read_config(m) for m in members]
+    names = _member_names(members)
+    _check_members(members, configs, names)
+    task = configs[0]["task"]
+    if data_path is not None and task == "orient":
+        raise InputError("an orientation ensemble has no decision rule to fit", "leave out --data")
+    if data_path is not None and not Path(data_path).is_file():
+        raise InputError("no such dataset", "give a file from `echomark dataset build`", str(data_path))
+    ensemble = build_ensemble_module([_read_run_model(m, c) for m, c in zip(members, configs)])
     ensemble.eval()
-    out.mkdir(parents=True, exist_ok=True)
-    first = configs[0]
-    record = [_member_record(m, c) for m, c in zip(members, configs)]
-    cfg = {k: v for k, v in first.items() if k not in ("seed", "best_epoch", "best_val_loss", "epochs_run", "stopped_by",
-                                                       "calibrated_on", "front_end", "detector")}
+
+    record = [_member_record(n, c) for n, c in zip(names, configs)]
+    cfg = {k: v for k, v in configs[0].items() if k not in ("seed", "best_epoch", "best_val_loss", "epochs_run",
+                                                             "stopped_by", "calibrated_on", *_DEPLOYMENT)}
+    for section in _DEPLOYMENT:
+        values = {json.dumps(c.get(section), sort_keys=True) for c in configs}
+        if len(values) == 1 and configs[0].get(section) is not None:
+            cfg[section] = configs[0][section]
     cfg.update(seed=[r.get("seed") for r in record],
                ensemble=dict(members=record, combine="mean of the members' raw outputs (logits, orientation)"))
-    meta = json.dumps(cfg)
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
-    with atomic_path(out / "model.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"meta": meta})
-    with atomic_path(out / "model.onnx") as tmp:
-        export_onnx(ensemble, tmp)
-    atomic_write_text(out / "config.json", json.dumps(cfg, indent=1))
-    logs = [m / "log.csv" for m in members]
-    if all(log.is_file() for log in logs):  # the members' training logs, one after another
-        lines = [log.read_text().splitlines() for log in logs]
-        atomic_write_text(out / "log.csv", "\n".join(["member," + lines[0][0]] + [
-            f"{m.name},{row}" for m, rows in zip(members, lines) for row in rows[1:]]) + "\n")
-    if data_path is not None and cfg["task"] != "orient":
-        from .calibrate import recalibrate
+    if task != "orient":
+        cfg["decision"] = dict(configs[0].get("decision") or {}, copied_from=names[0])
+        cfg["calibrated_on"] = None
 
-        cfg.update(recalibrate(out, data_path, prior_correction=prior_correction))
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        export_onnx(ensemble, tmp / "model.onnx")
+        atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=1))
+        if data_path is not None:
+            from .calibrate import recalibrate
+
+            new = recalibrate(tmp, data_path, prior_correction=prior_correction)
+            cfg.update(new, calibrated_on=dict(new["calibrated_on"], data=str(data_path)))
+            atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=1))
+        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
+        save_file(tensors, str(tmp / "model.safetensors"), metadata={"meta": json.dumps(cfg)})
+        logs = [m / "log.csv" for m in members]
+        if all(log.is_file() for log in logs):  # the members' training logs, one after another
+            lines = [log.read_text().splitlines() for log in logs]
+            atomic_write_text(tmp / "log.csv", "\n".join(["member," + lines[0][0]] + [
+                f"{n},{row}" for n, rows in zip(names, lines) for row in rows[1:]]) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return cfg
