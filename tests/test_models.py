@@ -461,7 +461,7 @@ def test_an_ensemble_averages_its_members_logits_in_one_onnx_graph(data, tmp_pat
     assert np.allclose(model.offsets, offsets) and cfg["decision"] == decision
     assert cfg["temperature"] == pytest.approx(fit_temperature(zv + offsets, va["label"]), rel=1e-6)
     assert cfg["calibrated_on"] == dict(data=str(data), split=1, n=len(va["label"]))
-    assert not ens.with_name("x2.partial").exists()
+    assert not list(tmp_path.glob("*.partial"))
     log = (ens / "log.csv").read_text().splitlines()
     assert log[0].startswith("member,epoch,train_loss") and len(log) == 1 + 2 * 2
     assert [r.split(",")[0] for r in log[1:]] == ["s0", "s0", "s1", "s1"]
@@ -520,7 +520,7 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     assert "holds a training run, not an ensemble" in capsys.readouterr().err
     assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(tmp_path / "nope")]) == 2
     assert "cannot read config.json" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "x.partial").exists()
+    assert not (tmp_path / "x").exists() and not list(tmp_path.glob("*.partial"))
     # other scenes through the same front end (another build: other scenes and counts, a switch an
     # older build recorded as None) may be averaged, class weights within 10 % too
     other_build = altered("build", **{"data_config.n_scenes": 99, "data_config.clean": None},

@@ -147,6 +147,7 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`,
     :data:`FRONT_END_KEYS`, :data:`CLASS_WEIGHT_RTOL`).
     """
+    import os
     import shutil
 
     from safetensors.torch import save_file
@@ -187,7 +188,7 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
         cfg["decision"] = dict(configs[0].get("decision") or {}, copied_from=names[0])
         cfg["calibrated_on"] = None
 
-    tmp = out.with_name(out.name + ".partial")
+    tmp = out.with_name(f"{out.name}.{os.getpid()}.partial")  # one per process: two runs do not collide
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
