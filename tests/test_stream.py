@@ -268,8 +268,12 @@ def test_hangups_reconnect_and_the_gap_is_counted(small_pool):
     stats = run_stream(sim.address, lambda kind, item: events.append(kind) or kind == "frame", frame_words=SMALL,
                        reconnect=True, max_frames=15)
     assert stats.received == 15 and stats.reconnects == 2 and events.count("reconnected") == 2
-    # the simulated sensor went on measuring while the reader reconnected (>= 0.1 s back-off at 100 Hz)
-    assert stats.framing["missing_frames"] >= 2 * 5 and len(stats.framing["gaps"]) == 2
+    # the simulated sensor went on measuring while the reader reconnected (>= 0.1 s back-off at 100 Hz):
+    # two gaps of several frames; on a loaded machine the sensor may also fall a frame or two behind
+    # within a connection (it then skips them, as the real one does), counted as its late frames
+    missing = [b - a - 1 for a, b in stats.framing["gaps"]]
+    assert len([m for m in missing if m >= 5]) == 2 and stats.framing["missing_frames"] >= 2 * 5
+    assert sum(m for m in missing if m < 5) <= sim.stats.late_frames
     assert stats.disconnected_s >= 0.2
 
 
