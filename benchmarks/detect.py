@@ -91,28 +91,30 @@ def time_once(det: Detector, path: Path, temperature_c: float, method: str) -> d
 
 
 def _variants(args) -> dict:
-    """name -> (detector, PDM decode method, degC added per call)."""
+    """name -> (detector, PDM decode method, degC added per call); with ``--only``, the default and
+    the variants named, the others never built."""
+    from echomark.dsp.refine import RefineConfig
+    from echomark.dsp.separate import SeparateConfig
+
     default = Detector(args.model)
-    v = {"default": (default, "multistage", 0.0), "fir511": (default, "fir511", 0.0),
-         "serial CNN": (Detector(args.model, cnn_parallel=1), "multistage", 0.0),
-         "direct PSF": (Detector(args.model, psf_table=False), "multistage", 0.0),
-         "drifting air": (Detector(args.model), "multistage", 0.1)}
+    make = {"default": lambda: (default, "multistage", 0.0), "fir511": lambda: (default, "fir511", 0.0),
+            "serial CNN": lambda: (Detector(args.model, cnn_parallel=1), "multistage", 0.0),
+            "direct PSF": lambda: (Detector(args.model, psf_table=False), "multistage", 0.0),
+            "drifting air": lambda: (Detector(args.model), "multistage", 0.1)}
     for i, folder in enumerate(args.compare_model or ()):
         name = f"compare {Path(folder).name}"
-        v[name if name not in v else f"{name} ({i + 1})"] = (Detector(folder), "multistage", 0.0)
+        make[name if name not in make else f"{name} ({i + 1})"] = lambda f=folder: (Detector(f), "multistage", 0.0)
     if not args.no_3d:
-        from echomark.dsp.refine import RefineConfig
-
-        v["2D refined"] = (Detector(args.model, refine=RefineConfig()), "multistage", 0.0)
-        v["3D sector"] = (Detector(args.model, grid=SECTOR_GRID, refine=RefineConfig()), "multistage", 0.0)
-        v["3D 2.5deg"] = (Detector(args.model, grid="sector:70:40:2.5"), "multistage", 0.0)
-        v["3D 1500"] = (Detector(args.model, grid="3d:1500"), "multistage", 0.0)
-        v["robot bundle"] = (Detector("robot"), "multistage", 0.0)
+        make.update({
+            "2D refined": lambda: (Detector(args.model, refine=RefineConfig()), "multistage", 0.0),
+            "3D sector": lambda: (Detector(args.model, grid=SECTOR_GRID, refine=RefineConfig()), "multistage", 0.0),
+            "3D 2.5deg": lambda: (Detector(args.model, grid="sector:70:40:2.5"), "multistage", 0.0),
+            "3D 1500": lambda: (Detector(args.model, grid="3d:1500"), "multistage", 0.0),
+            "robot bundle": lambda: (Detector("robot"), "multistage", 0.0)})
         if args.separate:
-            from echomark.dsp.separate import SeparateConfig
-
-            v["robot separated"] = (Detector("robot", separate=SeparateConfig()), "multistage", 0.0)
-    return v
+            make["robot separated"] = lambda: (Detector("robot", separate=SeparateConfig()), "multistage", 0.0)
+    wanted = lambda name: not args.only or name == "default" or any(name.startswith(o) for o in args.only)  # noqa: E731
+    return {name: build() for name, build in make.items() if wanted(name)}
 
 
 def main(argv=None) -> int:
@@ -130,8 +132,6 @@ def main(argv=None) -> int:
                     help="time only the variants whose name starts with this (and the default, the baseline); repeatable")
     args = ap.parse_args(argv)
     variants = _variants(args)
-    if args.only:
-        variants = {k: v for k, v in variants.items() if k == "default" or any(k.startswith(o) for o in args.only)}
     with tempfile.TemporaryDirectory() as tmp:
         bins = make_bins(Path(tmp), args.scenes)
         for det, method, _ in variants.values():  # warm-up: front-end plans, PSF tables, compiled kernels

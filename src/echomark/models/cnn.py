@@ -1,4 +1,5 @@
-"""The paper's network: three convolutional layers (batch norm + ReLU) and two fully connected layers.
+"""The paper's network: three convolutional layers (batch norm + ReLU) and two fully connected layers;
+and :class:`EnsembleCNN`, several of them averaged (``echomark ensemble``).
 
 Input: cochleograms (B, 40, 106) in [0, 1]. ``task``: ``classify`` (11 logits: ten dishes and
 "empty"), ``orient`` (1 value: orientation / 60 deg) or ``multitask`` (one trunk, both heads).
@@ -49,3 +50,20 @@ class LandmarkCNN(nn.Module):
         if self.task == "orient":
             return self.orient_head(h).squeeze(1)
         return self.class_head(h), self.orient_head(h).squeeze(1)
+
+
+class EnsembleCNN(nn.Module):
+    """Several :class:`LandmarkCNN` of one task averaged: the mean of their outputs (a tuple of
+    means for multitask members). :mod:`echomark.models.ensemble` makes and checks them."""
+
+    def __init__(self, members):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.task = self.members[0].task
+        self.n_context = self.members[0].n_context
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None):
+        outs = [m(x, context) for m in self.members]
+        if self.task == "multitask":
+            return tuple(torch.stack(parts).mean(0) for parts in zip(*outs))
+        return torch.stack(outs).mean(0)

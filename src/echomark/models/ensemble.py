@@ -12,7 +12,7 @@ validation split when given the data, else ``echomark calibrate`` must.
     echomark ensemble --out runs/classify-x3 runs/classify-s0 runs/classify-s1 runs/classify-s2 --data robot+paper.h5
 
 The members must have been trained for the same task on data from the same front end (grid,
-equaliser, refinement, labelling: :data:`FRONT_END_KEYS`), with the same classes and context
+equaliser, refinement, labelling: the keys a dataset merge checks), with the same classes and context
 features and (within 10 %) the same class weights: otherwise their logits mean different things
 and averaging them is wrong. The scenes may differ (runs on other builds of a preset: bagging).
 """
@@ -24,54 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .._runs import atomic_write_text
+from ..dataset.build import SWITCHES
+from ..dataset.merge import SHARED_KEYS, _shared
 from ..errors import InputError
 from ..inference import _read_config
 
-__all__ = ["CLASS_WEIGHT_RTOL", "FRONT_END_KEYS", "MUST_AGREE", "build_ensemble_module", "make_ensemble"]
+__all__ = ["CLASS_WEIGHT_RTOL", "MUST_AGREE", "make_ensemble"]
 
 #: config.json fields every member must share (what the logits mean, and what they are fed)
 MUST_AGREE = ("task", "class_names", "context", "fs_hz", "input_shape", "orientation_target", "orientation_scale_deg")
-#: the training data's front end and labelling (``data_config``), which every member must share
-#: (a key a member's data does not record has this value); the scenes themselves may differ
-FRONT_END_KEYS = {"grid": None, "equaliser": False, "refine": False, "clean": False, "separate": False,
-                  "label_range_m": None, "label_angle_deg": None, "drop_floor_ghosts": False}
 #: the members' class weights (what the prior correction undoes) may differ by this much (relative)
 CLASS_WEIGHT_RTOL = 0.1
 
 
-def _torch_modules():
-    from torch import nn
-
-    from .train import _torch
-
-    torch = _torch()
-
-    class EnsembleCNN(nn.Module):
-        """The members' outputs averaged (a tuple of means for multitask members)."""
-
-        def __init__(self, members):
-            super().__init__()
-            self.members = nn.ModuleList(members)
-            self.task = members[0].task
-            self.n_context = members[0].n_context
-
-        def forward(self, x, context=None):
-            outs = [m(x, context) for m in self.members]
-            if self.task == "multitask":
-                return tuple(torch.stack(parts).mean(0) for parts in zip(*outs))
-            return torch.stack(outs).mean(0)
-
-    return EnsembleCNN
-
-
-def build_ensemble_module(member_models):
-    """An ``nn.Module`` averaging the given :class:`~echomark.models.cnn.LandmarkCNN` members."""
-    return _torch_modules()(list(member_models))
-
-
-#: front-end switches a build may record as None (an older build) or leave out (a merged one): off
-_SWITCHES = ("equaliser", "refine", "clean", "separate", "drop_floor_ghosts")
 #: config.json sections a bundle adds (how the detector deploys the run): kept when every member has the same
 _DEPLOYMENT = ("front_end", "detector")
 
@@ -92,9 +57,10 @@ def _member_record(name: str, cfg: dict) -> dict:
 
 
 def _front_end(cfg: dict) -> dict:
+    """The training data's front end and labelling: the keys a dataset merge checks too
+    (:data:`echomark.dataset.merge.SHARED_KEYS`); a switch an older build recorded as None was off."""
     made = cfg.get("data_config") or {}
-    fe = {k: made.get(k, default) for k, default in FRONT_END_KEYS.items()}
-    return {k: bool(v) if k in _SWITCHES else v for k, v in fe.items()}
+    return {k: bool(_shared(made, k)) if k in SWITCHES else _shared(made, k) for k in SHARED_KEYS}
 
 
 def _check_members(members, configs, names) -> None:
@@ -144,14 +110,15 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     deployment sections (``front_end``, ``detector``) are kept when every member has the same.
 
     Returns the ensemble's config. Raises :class:`~echomark.errors.InputError` when the members
-    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`,
-    :data:`FRONT_END_KEYS`, :data:`CLASS_WEIGHT_RTOL`).
+    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`, the data's
+    front end, :data:`CLASS_WEIGHT_RTOL`).
     """
     import os
     import shutil
 
     from safetensors.torch import save_file
 
+    from .cnn import EnsembleCNN
     from .train import _read_run_model, export_onnx
 
     members = [Path(m) for m in member_dirs]
@@ -172,8 +139,7 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
         raise InputError("an orientation ensemble has no decision rule to fit", "leave out --data")
     if data_path is not None and not Path(data_path).is_file():
         raise InputError("no such dataset", "give a file from `echomark dataset build`", str(data_path))
-    ensemble = build_ensemble_module([_read_run_model(m, c) for m, c in zip(members, configs)])
-    ensemble.eval()
+    ensemble = EnsembleCNN([_read_run_model(m, c) for m, c in zip(members, configs)]).eval()
 
     record = [_member_record(n, c) for n, c in zip(names, configs)]
     cfg = {k: v for k, v in configs[0].items() if k not in ("seed", "best_epoch", "best_val_loss", "epochs_run",
@@ -193,19 +159,17 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     tmp.mkdir(parents=True)
     try:
         export_onnx(ensemble, tmp / "model.onnx")
-        atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=1))
+        (tmp / "config.json").write_text(json.dumps(cfg, indent=1))
         if data_path is not None:
             from .calibrate import recalibrate
 
-            new = recalibrate(tmp, data_path, prior_correction=prior_correction)
-            cfg.update(new, calibrated_on=dict(new["calibrated_on"], data=str(data_path)))
-            atomic_write_text(tmp / "config.json", json.dumps(cfg, indent=1))
+            cfg.update(recalibrate(tmp, data_path, prior_correction=prior_correction))  # written into config.json
         tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
         save_file(tensors, str(tmp / "model.safetensors"), metadata={"meta": json.dumps(cfg)})
         logs = [m / "log.csv" for m in members]
         if all(log.is_file() for log in logs):  # the members' training logs, one after another
             lines = [log.read_text().splitlines() for log in logs]
-            atomic_write_text(tmp / "log.csv", "\n".join(["member," + lines[0][0]] + [
+            (tmp / "log.csv").write_text("\n".join(["member," + lines[0][0]] + [
                 f"{n},{row}" for n, rows in zip(names, lines) for row in rows[1:]]) + "\n")
         if out.exists():
             shutil.rmtree(out)

@@ -537,9 +537,9 @@ def load_model(run_dir):
     cfg = json.loads((run / "config.json").read_text())
     if not cfg.get("ensemble"):
         return _read_run_model(run, cfg), cfg
-    from .ensemble import build_ensemble_module
+    from .cnn import EnsembleCNN
 
-    model = build_ensemble_module([_network(cfg["task"], m, cfg.get("context")) for m in cfg["ensemble"]["members"]])
+    model = EnsembleCNN([_network(cfg["task"], m, cfg.get("context")) for m in cfg["ensemble"]["members"]])
     _load_state(run / "model.safetensors", model)
     model.eval()
     return model, cfg
