@@ -537,6 +537,14 @@ def test_a_dish_heard_only_by_way_of_the_floor_is_still_that_dish():
     (m,) = run(img, known)
     assert m.path == "image" and abs(m.measured.range_m - 3.0) < 0.005
     assert run(img, unknown)[0].path == "direct"  # without the height the elevation is not used
+    # "empty" or an unknown class is no landmark: nothing to associate (it raised IndexError once)
+    assert run(replace(direct, class_name="empty"), known) == [] and run(replace(direct, class_name="R99"), known) == []
+    # a dish on the floor has no floor path; its direct echo still associates
+    flat = LandmarkMap((MapLandmark("L1", "R30", (3.0, 0.0, 0.0), 180.0),))
+    assert associate(pose, cov, [floor_echo], flat, confusion=default_confusion(), config=known) == []
+    on_floor = replace(direct, elevation_rad=float(np.arctan2(-0.5, 3.0)))
+    (m,) = associate(pose, cov, [on_floor], flat, confusion=default_confusion(), config=known)
+    assert m.path == "direct" and abs(m.measured.range_m - 3.0) < 1e-9
 
 
 @pytest.mark.parametrize("share", [0.5, 0.8])

@@ -14,6 +14,7 @@ whose best two candidates are both plausible is left out rather than guessed.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -22,7 +23,8 @@ from ..dsp.grids import sensor_rotation
 from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .map import LandmarkMap
-from .measurements import PATHS, Detection, default_confusion, direct_range, path_range, predict, turn_deg, wrap_angle
+from .measurements import (PATHS, Detection, _path_range_scalar, default_confusion, direct_range, path_range, predict,
+                           turn_deg, wrap_angle)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,9 @@ def _path_priors(det: Detection, config: LocalizerConfig) -> dict[str, float]:
     return {"direct": 1.0 - config.floor_path_prior, **{p: v * config.floor_path_prior for p, v in floor.items()}}
 
 
+_CLASS_INDEX = {name: i for i, name in enumerate(CLASS_NAMES)}
+
+
 def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *, confusion: np.ndarray,
               config: LocalizerConfig = LocalizerConfig()) -> list[Match]:
     """The detections' mapped landmarks: at most one detection per landmark.
@@ -126,56 +131,79 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
     elevation, its predicted elevation (the dish's or its floor image's) is within the elevation
     gate. A landmark's cost is the negative log of its paths' summed likelihoods.
     """
+    # In plain floats, with what depends on the pose alone computed once per landmark: the
+    # relocaliser runs this for each of its hypotheses (some 150 a measurement), with a few
+    # detections and a dozen landmarks, where numpy's per-call cost on 2 x 2 arrays was most of
+    # the time (np.linalg.solve: 60 % of a kidnapped-robot run).
     infl2 = config.measurement_inflation**2
     el_model2 = np.deg2rad(config.elevation_model_sigma_deg) ** 2
+    n_dishes = confusion.shape[1]  # "empty" (and anything else outside it) has no landmark to be
+    px, py, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+    pose_cov = np.asarray(pose_cov, np.float64)
+    sensor_h = config.sensor_height_m or 0.0
+    lm_class = [_CLASS_INDEX[lm.class_name] for lm in world.landmarks]
+    geometry: dict[int, tuple] = {}  # landmark -> horizontal range, bearing, H P H^T (4 floats)
     pairs = []
     for d_i, det in enumerate(detections):
-        if det.class_name not in CLASS_NAMES:
+        reported = _CLASS_INDEX.get(det.class_name, n_dishes)
+        if reported >= n_dishes:
             continue
         priors = _path_priors(det, config)
         if not priors:
             continue
-        reported = CLASS_NAMES.index(det.class_name)
-        R = det.covariance * infl2
+        (r00, r01), (r10, r11) = (np.asarray(det.covariance, np.float64) * infl2).tolist()
+        el_var = None if det.elevation_rad is None or config.sensor_height_m is None else \
+            det.elevation_sigma_rad**2 * infl2 + el_model2
         costs = []
         for j, lm in enumerate(world.landmarks):
-            p_class = confusion[CLASS_NAMES.index(lm.class_name), reported]
+            p_class = float(confusion[lm_class[j], reported])
             if p_class < config.min_class_probability:
                 continue
-            r, b = predict(pose, lm.position_m)
+            if j not in geometry:
+                dx, dy = lm.position_m[0] - px, lm.position_m[1] - py
+                q = dx * dx + dy * dy
+                r = math.sqrt(q)
+                hph = (0.0, 0.0, 0.0, 0.0)
+                if r >= 0.2:
+                    H = np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
+                    hph = tuple((H @ pose_cov @ H.T).ravel().tolist())
+                geometry[j] = (r, math.atan2(dy, dx) - yaw, *hph)
+            r, b, h00, h01, h10, h11 = geometry[j]
             if r < 0.2:
                 continue
-            if det.turn_deg is not None and abs(det.turn_deg - turn_deg(pose, lm.position_m, lm.facing_deg)) > \
-                    config.turn_gate_deg:
-                continue
-            H = measurement_jacobian(pose, lm.position_m)
-            S = H @ pose_cov @ H.T + R
+            if det.turn_deg is not None:
+                to_sensor = math.atan2(py - lm.position_m[1], px - lm.position_m[0])
+                if abs(det.turn_deg - abs(math.degrees(wrap_angle(math.radians(lm.facing_deg) - to_sensor)))) > \
+                        config.turn_gate_deg:
+                    continue
+            s00, s01, s10, s11 = h00 + r00, h01 + r01, h10 + r10, h11 + r11
             nu_b = wrap_angle(det.bearing_rad - b)
+            dish_h = float(lm.position_m[2])
+            above, below = dish_h - sensor_h, dish_h + sensor_h
             fits = []  # (likelihood weight, path, the dish's horizontal range by that path)
-            heights = dict(dish_height_m=float(lm.position_m[2]), sensor_height_m=config.sensor_height_m or 0.0)
             for path, prior in priors.items():
-                if path != "direct" and heights["dish_height_m"] <= 0:
+                if path != "direct" and dish_h <= 0:
                     continue  # a dish on (or under) the floor has no floor path
-                rho, el = path_range(r, path, **heights)
-                S_p = S.copy()
-                if path != "direct":
-                    S_p[0, 0] += config.floor_path_sigma_m**2
-                nu = np.array([det.range_m - float(rho), nu_b])
-                d2 = float(nu @ np.linalg.solve(S_p, nu))
+                rho, el = _path_range_scalar(r, path, above, below)
+                a = s00 if path == "direct" else s00 + config.floor_path_sigma_m**2
+                det_s = a * s11 - s01 * s10
+                nu_r = det.range_m - rho
+                d2 = (s11 * nu_r * nu_r - (s01 + s10) * nu_r * nu_b + a * nu_b * nu_b) / det_s
                 if d2 > config.gate_chi2:
                     continue
-                if det.elevation_rad is not None and config.sensor_height_m is not None:
-                    e2 = (det.elevation_rad - float(el)) ** 2 / (det.elevation_sigma_rad**2 * infl2 + el_model2)
+                if el_var is not None:
+                    e2 = (det.elevation_rad - el) ** 2 / el_var
                     if e2 > config.elevation_gate_chi2:
                         continue
                     d2 += e2
-                range_m = det.range_m if path == "direct" else direct_range(det.range_m, path, **heights)
-                fits.append((prior * np.exp(-0.5 * d2) / np.sqrt(np.linalg.det(S_p)), path, range_m))
+                range_m = det.range_m if path == "direct" else direct_range(
+                    det.range_m, path, dish_height_m=dish_h, sensor_height_m=sensor_h)
+                fits.append((prior * math.exp(-0.5 * d2) / math.sqrt(det_s), path, range_m))
             if not fits:
                 continue
             total = sum(w for w, _, _ in fits)
-            ref = np.sqrt(np.linalg.det(S))  # a direct fit with prior 1 costs its d2, as without paths
-            cost = -2 * np.log(total * ref) - 2 * np.log(p_class)
+            ref = math.sqrt(s00 * s11 - s01 * s10)  # a direct fit with prior 1 costs its d2, as without paths
+            cost = -2 * math.log(total * ref) - 2 * math.log(p_class)
             w = np.array([f[0] for f in fits]) / total
             ranges = np.array([f[2] for f in fits])
             by_floor = np.array([f[1] != "direct" for f in fits])

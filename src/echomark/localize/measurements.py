@@ -12,6 +12,7 @@ simulator and the real detector).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,6 +109,22 @@ def path_range(horizontal_m, path: str, *, dish_height_m: float, sensor_height_m
     raise ValueError(f"unknown path {path!r}; one of {PATHS}")
 
 
+def _path_range_scalar(d: float, path: str, above: float, below: float) -> tuple[float, float]:
+    """:func:`path_range` for one horizontal distance in plain floats (``above``, ``below``: the
+    dish's height minus and plus the sensor's): the association runs it for every pair of a
+    detection and a mapped dish, where numpy's per-call cost is most of the time."""
+    if path == "direct":
+        return d, math.atan2(above, d)
+    if path == "image":
+        return d, math.atan2(-below, d)
+    r, r_image = math.hypot(d, above), math.hypot(d, below)
+    if path == "floor":
+        return d * (r + r_image) / (2 * r), math.atan2(above, d)
+    if path == "floor-image":
+        return d * (r + r_image) / (2 * r_image), math.atan2(-below, d)
+    raise ValueError(f"unknown path {path!r}; one of {PATHS}")
+
+
 def direct_range(measured_m: float, path: str, *, dish_height_m: float, sensor_height_m: float) -> float:
     """The horizontal distance ``D`` whose echo by ``path`` the detector places at ``measured_m``
     (the inverse of :func:`path_range`; the factor ``path_range / D`` varies slowly with ``D``, so
@@ -118,9 +135,10 @@ def direct_range(measured_m: float, path: str, *, dish_height_m: float, sensor_h
     >>> round(direct_range(measured, "floor", **heights), 9)
     3.0
     """
+    above, below = dish_height_m - sensor_height_m, dish_height_m + sensor_height_m
     d = float(measured_m)
     for _ in range(60):
-        got = float(path_range(d, path, dish_height_m=dish_height_m, sensor_height_m=sensor_height_m)[0])
+        got = _path_range_scalar(d, path, above, below)[0]
         step = measured_m * d / got - d
         d += step
         if abs(step) < 1e-12:
