@@ -163,14 +163,15 @@ def main(argv=None) -> int:
     base = rows["default"]["total"]
     print(f"{'x default':<14}" + "".join(f"{rows[name]['total'] / base:>14.2f}" for name in rows))
     print(f"{'candidates':<14}" + "".join(f"{np.median(cand[name]):>14.0f}" for name in rows))
-    print(f"Detector.detect(path) total: {api_ms:.2f} ms (goal <= 15 ms); a 36.4 ms measurement is processed "
+    print(f"Detector.detect(path) total: {api_ms:.2f} ms (the 2D goal <= 12 ms on the development machine); a 36.4 ms measurement is processed "
           f"{36.4 / api_ms:.1f}x faster than real time")
     if "drifting air" in rows:
         print(f"a new air temperature at every call costs {rows['drifting air']['total'] / base:.2f}x a steady one "
               "(goal <= 2)")
     write_results(args.out, dict(echomark_version=__version__, python=sys.version.split()[0],
                                    machine=platform.machine(), cpu_count=os.cpu_count(), scenes=args.scenes,
-                                   runs=len(api), candidates={n: float(np.median(c)) for n, c in cand.items()}, detect_api_ms=api_ms,
+                                   runs=len(api), only=args.only,  # None: every variant; else the table is partial
+                                   candidates={n: float(np.median(c)) for n, c in cand.items()}, detect_api_ms=api_ms,
                                    stages_ms=rows, ratio_to_default={n: r["total"] / base for n, r in rows.items()}))
     return 0
 

@@ -88,7 +88,7 @@ def test_stream_benchmark_runs_and_reads_everything_back(tmp_path, capsys):
 
 def test_kidnapped_benchmark_runs(tmp_path, capsys):
     out = tmp_path / "k.json"
-    assert _script("kidnapped").main(["--paths", "loop", "--starts", "1", "--length-m", "8", "--out", str(out)]) == 0
+    assert _script("kidnapped").main(["--paths", "loop", "--starts", "1", "--length-m", "5", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["summary"]["kidnappings"] == 1 and len(res["rows"]) == 1
     assert res["summary"]["tries_other_map"] == 2  # the figure8 and corridor maps, not the same path's

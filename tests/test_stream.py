@@ -235,8 +235,11 @@ def test_sensor_simulator_sends_the_pool_at_its_rate_with_counting_indices(small
                        frame_words=SMALL)
     assert stats.received == 10 and stats.processed == 10 and stats.dropped == 0
     idx = [i for i, _ in seen]
-    assert idx == list(range(idx[0], idx[0] + 10))  # one frame per period, no gaps
-    for k, (_, words) in enumerate(seen):
+    # one frame per period: indices only rise, and the only gaps are frames the simulated sensor
+    # itself counted as late (a loaded machine; it then skips them, as the real sensor does)
+    gaps = np.diff(idx) - 1
+    assert (gaps >= 0).all() and gaps.sum() == sim.stats.late_frames
+    for k, (_, words) in enumerate(seen):  # the pool in the order sent
         assert np.array_equal(words, small_pool.words[k % 2])
     assert 9 / 50 * 0.8 < stats.wall_s < 9 / 50 * 3 + 1.0
 

@@ -119,7 +119,7 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     from safetensors.torch import save_file
 
     from .cnn import EnsembleCNN
-    from .train import _read_run_model, export_onnx
+    from .train import _read_run_model, export_onnx, model_tensors
 
     members = [Path(m) for m in member_dirs]
     out = Path(out_dir)
@@ -164,8 +164,7 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
             from .calibrate import recalibrate
 
             cfg.update(recalibrate(tmp, data_path, prior_correction=prior_correction))  # written into config.json
-        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
-        save_file(tensors, str(tmp / "model.safetensors"), metadata={"meta": json.dumps(cfg)})
+        save_file(model_tensors(ensemble), str(tmp / "model.safetensors"), metadata={"meta": json.dumps(cfg)})
         logs = [m / "log.csv" for m in members]
         if all(log.is_file() for log in logs):  # the members' training logs, one after another
             lines = [log.read_text().splitlines() for log in logs]

@@ -224,10 +224,16 @@ def class_weights(labels: np.ndarray) -> np.ndarray:
     return np.where(counts > 0, counts.sum() / (N_CLASSES * np.maximum(counts, 1)), 0.0)
 
 
+def model_tensors(model) -> dict:
+    """The network's weights as safetensors entries, each named ``model.<parameter>``: the one
+    naming that checkpoints, exported weights and ensembles share (and ``load_model`` reads)."""
+    return {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+
+
 def _save_state(path: Path, model, optimizer, meta: dict):
     from safetensors.torch import save_file
 
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors = model_tensors(model)
     steps = {}
     for i, (pid, st) in enumerate(optimizer.state_dict()["state"].items()):
         for k, v in st.items():
