@@ -3,7 +3,7 @@ detections per measurement, per viewing condition (issue 12's table), and how ma
 landmarks the front end never proposed as an echo candidate ("not proposed": missed before any
 classifier sees them).
 
-    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--clean]
+    python benchmarks/conditions.py [--scenes 48] [--seed 7000] [--model DIR] [--grid G] [--refine] [--joint] [--clean]
                                     [--separate | --no-separate]
                                     [--sensor-height] [--min-plane-wave-fraction F]
                                     [--diffuse-min-confidence C] [--by-class] [--operating-points]
@@ -220,6 +220,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="model folder (default: the bundled models)")
     ap.add_argument("--grid", default=None, help="front-end grid (default: the one the model was trained with)")
     ap.add_argument("--refine", action="store_true", help="refine every echo's direction (RefineConfig())")
+    ap.add_argument("--joint", action="store_true",
+                    help="refine echoes that share a window together (RefineConfig(joint=JointConfig()))")
     ap.add_argument("--clean", action="store_true", help="also look for echoes hidden by stronger ones (CleanConfig())")
     ap.add_argument("--separate", action=argparse.BooleanOptionalAction, default=None,
                     help="subtract the strongest echoes from the channels and look again (SeparateConfig()); "
@@ -244,6 +246,10 @@ def main(argv=None) -> int:
         from echomark.dsp.refine import RefineConfig
 
         kw["refine"] = RefineConfig()
+    if args.joint:
+        from echomark.dsp.refine import JointConfig, RefineConfig
+
+        kw["refine"] = RefineConfig(joint=JointConfig())
     if args.clean:
         from echomark.dsp.clean import CleanConfig
 
@@ -263,7 +269,7 @@ def main(argv=None) -> int:
         rows[name] = run_condition(det, dataclasses.replace(SceneConfig(), **overrides), seeds, empty_seeds,
                                    tell_height=args.sensor_height)
     print(f"echomark {__version__}, model {args.model or 'bundled'}, grid {det._front_end_kwargs.get('grid', '2d:181')}"
-          f"{', refined' if args.refine else ''}{', sensor height told' if args.sensor_height else ''}"
+          f"{', refined' if args.refine else ''}{', joint fit' if args.joint else ''}{', sensor height told' if args.sensor_height else ''}"
           f", min plane-wave fraction {det.min_plane_wave_fraction:g} ("
           f"{'none kept' if det.diffuse_min_confidence is None else f'diffuse kept from confidence {det.diffuse_min_confidence:g}'}"
           f"); {args.scenes} landmark + {n_empty} empty scenes per condition "
