@@ -410,6 +410,15 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     # the demo renders its sensor 0.5 m up: another height is refused, not ignored
     assert cli.main(["localize", "--demo", *common, "--sensor-height-m", "1.0"]) == 2
     assert "0.5 m up" in capsys.readouterr().err
+    # the recorded data's options are refused with --demo (it simulates its sensor and air), not ignored
+    assert cli.main(["localize", "--demo", *common, "--layout", "ertis-v3d1", "--temperature-c", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "--layout, --temperature-c describe recorded data" in err and "drop --layout and --temperature-c" in err
+    assert cli.main(["localize", "--demo", *common, "--odometry", str(d / "odometry.csv")]) == 2
+    assert "--odometry describes recorded data" in capsys.readouterr().err
+    assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
+                     str(d / "odometry.csv"), "--save-drive", str(tmp_path / "again")]) == 2
+    assert "--save-drive" in capsys.readouterr().err and not (tmp_path / "again").exists()
 
 
 # -- landmark placement from a floor plan --------------------------------------------------------

@@ -421,7 +421,24 @@ def test_stream_cli_refuses_bad_options(capsys):
     assert "unknown scheme" in capsys.readouterr().err
     assert cli.main(["stream", "--source", "-", "--frame-words", "1000"]) == 2
     assert cli.main(["stream", "--source", "tcp://127.0.0.1:9"]) == 2
-    assert "cannot open the source" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "cannot open the source" in err and "listening there?" in err  # what to check, not only what failed
+
+
+def test_stream_cli_says_when_a_source_holds_no_frame(small_pool, tmp_path, capsys):
+    """A vendor .bin measurement (bare PDM words, no serial framing) or a frame of another
+    --frame-words is no frame: exit 2 with the reason, not a summary of 0 frames and exit 0."""
+    bare = tmp_path / "scene.bin"
+    small_pool.words[0].tofile(bare)
+    assert cli.main(["stream", "--source", str(bare)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith(f"echomark: error: {bare}: no sensor frame in it") and "echomark detect" in err
+    framed = tmp_path / "framed.bin"
+    framed.write_bytes(build_serial_frame(small_pool.words[0], index=0).tobytes() * 2)
+    assert cli.main(["stream", "--source", str(framed)]) == 2  # the default --frame-words is not this pool's
+    assert "--frame-words" in capsys.readouterr().err
+    assert cli.main(["stream", "--source", str(framed), "--frame-words", str(SMALL), "--json"]) == 0
+    assert [json.loads(s)["type"] for s in capsys.readouterr().out.splitlines()].count("frame") == 2
     assert cli.main(["detect", "/no/such/log.mcap"]) == 2
 
 

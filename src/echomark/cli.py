@@ -65,7 +65,8 @@ def _number(lo: float, hi: float, *, whole: bool = False, what: str = "a number"
             v = float("nan")
         if not np.isfinite(v) or not lo <= v <= hi or (whole and not v.is_integer()):
             kind = "a whole number" if whole else what
-            raise argparse.ArgumentTypeError(f"{text!r} is not {kind} within {lo:g}..{hi:g}")
+            bound = lambda b: f"{int(b)}" if float(b).is_integer() and abs(b) < 1e15 else f"{b:g}"  # noqa: E731 (2097152, not 2.09715e+06)
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind} within {bound(lo)}..{bound(hi)}")
         return int(v) if whole else v
     return parse
 
@@ -632,7 +633,8 @@ def cmd_stream(args) -> int:
                             on_result=view)
         if not args.json:
             print(f"echomark: reading {args.source} (Ctrl-C to stop)", file=sys.stderr)
-        stats = live.run(open_source(args.source, baud=args.baud), frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
+        source = open_source(args.source, baud=args.baud)
+        stats = live.run(source, frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
                          reconnect=args.reconnect, max_frames=args.frames, stop=stopping)
     finally:
         if log is not None:
@@ -648,10 +650,26 @@ def cmd_stream(args) -> int:
           f"behind), {s['failed']} failed, {s['missing']} missing (index gaps), {s['framing']['skipped_bytes']} bytes "
           f"skipped, {s['reconnects']} reconnections; latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; "
           f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if args.mcap else ""), file=sys.stderr)
-    if stats.error is not None and stats.received == 0:
-        print(f"echomark: error: {args.source}: {stats.error}", file=sys.stderr)
+    if stats.received == 0 and s["ended_because"] != "interrupted":  # nothing came: say why, not "0 frames"
+        if stats.error is not None:
+            reason, fix = str(stats.error), _SOURCE_FIX.get(source.kind, "check the source")
+        else:
+            reason = (f"no sensor frame in it ({s['framing']['skipped_bytes']} bytes skipped: no header with a footer "
+                      f"--frame-words {args.frame_words} words after it)")
+            fix = ("a frame is the header 0x51534E12, an index, the PDM words and the footer 0x2F418672: check that "
+                   "--frame-words is the sensor's setting; a bare .bin measurement is read by `echomark detect`")
+        print(f"echomark: error: {args.source}: {reason} ({fix})", file=sys.stderr)
         return 2
     return 130 if s["ended_because"] == "interrupted" else 0
+
+
+#: what to check when a stream source gave no frame at all, by its kind
+_SOURCE_FIX = {
+    "tcp": "is the sensor, its bridge or `echomark sensor-sim` listening there? --reconnect keeps trying",
+    "serial": "check the device path (e.g. /dev/ttyACM0), that it is plugged in and that you may open it "
+              "(the dialout group)",
+    "file": "check the path and its permissions",
+}
 
 
 def _on_main_thread() -> bool:
@@ -815,7 +833,18 @@ def cmd_localize(args) -> int:
         raise InputError("give either --demo or --recordings (with --map and --odometry)",
                          "`echomark localize --demo` simulates a drive; `--recordings DIR --map MAP --odometry CSV` "
                          "localises a recorded one")
+    if args.demo:  # the recorded data's options would be ignored by the simulated drive: refuse them
+        given = [opt for opt, value in (("--odometry", args.odometry), ("--truth", args.truth), ("--start", args.start),
+                                        ("--layout", args.layout), ("--temperature-c", args.temperature_c))
+                 if value is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} describe{'s' if len(given) == 1 else ''} recorded data; the demo "
+                             "simulates its drive, sensor (ertis-v3d1) and air itself",
+                             f"drop {' and '.join(given)}, or localise recordings with --recordings")
     if args.recordings:
+        if args.save_drive:
+            raise InputError("--save-drive saves the demo's rendered drive; recorded data is already saved",
+                             "drop --save-drive")
         if args.landmark_height_m is not None:
             raise InputError("--landmark-height-m places the demo's dishes; recorded data has its --map",
                              "drop --landmark-height-m")
