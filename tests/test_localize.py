@@ -419,6 +419,10 @@ def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tm
     assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
                      str(d / "odometry.csv"), "--save-drive", str(tmp_path / "again")]) == 2
     assert "--save-drive" in capsys.readouterr().err and not (tmp_path / "again").exists()
+    # ... and the demo's drive options with recorded data (they would be ignored)
+    assert cli.main(["localize", "--recordings", str(d / "measurements"), "--map", str(d / "map.json"), "--odometry",
+                     str(d / "odometry.csv"), "--path", "loop", "--seed", "3"]) == 2
+    assert "--path, --seed set up the demo's simulated drive" in capsys.readouterr().err
 
 
 # -- landmark placement from a floor plan --------------------------------------------------------

@@ -823,6 +823,11 @@ def _print_localization(s, args, plot, detector_ms):
         print(f"wrote {args.out}")
 
 
+#: the demo's drive, unless its options say otherwise (None in the parser: given or not is known)
+_DEMO_DEFAULTS = {"--path": "figure8", "--building": "hall", "--length-m": 89.0, "--speed-m-s": 0.5, "--rate-hz": 7.1,
+                  "--landmarks": 10, "--seed": 0, "--measurements": "rendered"}
+
+
 def cmd_localize(args) -> int:
     from .localize import (LandmarkMap, LocalizerConfig, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
                            robot_path, run_localization, write_trajectory_csv)
@@ -841,10 +846,17 @@ def cmd_localize(args) -> int:
             raise InputError(f"{', '.join(given)} describe{'s' if len(given) == 1 else ''} recorded data; the demo "
                              "simulates its drive, sensor (ertis-v3d1) and air itself",
                              f"drop {' and '.join(given)}, or localise recordings with --recordings")
+        for opt, value in _DEMO_DEFAULTS.items():
+            if getattr(args, opt[2:].replace("-", "_")) is None:
+                setattr(args, opt[2:].replace("-", "_"), value)
+        args.drive_format = args.drive_format or "h5"
+    else:  # and the demo's own options would be ignored by recorded data
+        given = [opt for opt in ("--save-drive", "--drive-format", *_DEMO_DEFAULTS)
+                 if getattr(args, opt[2:].replace("-", "_")) is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} set{'s' if len(given) == 1 else ''} up the demo's simulated drive; "
+                             "recorded data has its own", f"drop {' and '.join(given)}")
     if args.recordings:
-        if args.save_drive:
-            raise InputError("--save-drive saves the demo's rendered drive; recorded data is already saved",
-                             "drop --save-drive")
         if args.landmark_height_m is not None:
             raise InputError("--landmark-height-m places the demo's dishes; recorded data has its --map",
                              "drop --landmark-height-m")
@@ -1199,27 +1211,31 @@ def build_parser() -> argparse.ArgumentParser:
                          f"the rendered height, {DEMO_SENSOR_HEIGHT_M:g} m)")
     lz.add_argument("--save-drive", metavar="DIR", help="with --demo: save the rendered measurements, map.json, "
                     "odometry.csv and truth.csv, to localise them again as recorded data")
-    lz.add_argument("--drive-format", choices=["h5", "mcap"], default="h5",
-                    help="--save-drive's measurements: .h5 files, or one MCAP log of raw PDM frames")
+    lz.add_argument("--drive-format", choices=["h5", "mcap"], default=None,
+                    help="--save-drive's measurements: .h5 files (the default), or one MCAP log of raw PDM frames")
     lz.add_argument("--out", help="write the estimated trajectory as CSV (timestamp_s,x_m,y_m,yaw_rad)")
-    lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default="figure8", help="the path driven")
-    lz.add_argument("--building", choices=["hall", "aisle", "rooms"], default="hall",
-                    help="with --demo: a hall around the path; a warehouse aisle (shelf rows behind the dishes; "
+    lz.add_argument("--path", choices=["figure8", "loop", "corridor"], default=None,
+                    help="with --demo: the path driven (default figure8)")
+    lz.add_argument("--building", choices=["hall", "aisle", "rooms"], default=None,
+                    help="with --demo: a hall around the path (the default); a warehouse aisle (shelf rows behind the dishes; "
                          "a straight path: --path corridor); or rooms (the hall cut by partitions with doorways "
                          "where the path passes: what is in another room is heard only through a doorway)")
-    lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=89.0, help="path length")
-    lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=0.5, help="driving speed")
-    lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=7.1, help="measurements per second")
-    lz.add_argument("--landmarks", type=_number(1, 200, whole=True), default=10, help="dishes placed along the path")
+    lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=None, help="with --demo: path length (default 89)")
+    lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=None, help="with --demo: driving speed (default 0.5)")
+    lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=None,
+                    help="with --demo: measurements per second (default 7.1)")
+    lz.add_argument("--landmarks", type=_number(1, 200, whole=True), default=None,
+                    help="with --demo: dishes placed along the path (default 10)")
     lz.add_argument("--landmark-height-m", type=_height_range, default=None,
                     help="the placed dishes' centre height: one value (default 0.8, the sensor 0.5 m up) or LOW:HIGH "
                          "to draw each dish's, e.g. 0.3:2.0")
     lz.add_argument("--map", help="a map JSON instead of the placed dishes (see docs/localize.md)")
-    lz.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=0, help="path, map, odometry and noise seed")
+    lz.add_argument("--seed", type=_number(0, 2**31 - 1, whole=True), default=None,
+                    help="with --demo: path, map, odometry and noise seed (default 0)")
     lz.add_argument("--backend", choices=["gtsam", "gtsam3d", "ekf"], default="gtsam",
                     help="factor graph over planar poses (needs gtsam), over 3D poses and landmarks (gtsam3d), or EKF")
-    lz.add_argument("--measurements", choices=["rendered", "simulated"], default="rendered",
-                    help="rendered: every pose simulated and run through the detector; simulated: drawn from "
+    lz.add_argument("--measurements", choices=["rendered", "simulated"], default=None,
+                    help="with --demo: rendered (the default): every pose simulated and run through the detector; simulated: drawn from "
                          "the map with the detector's error model (seconds instead of minutes)")
     lz.add_argument("--model", default="robot",
                     help="detector models: a bundle name or folder (default: robot, the 3D models for dishes at any "
