@@ -408,6 +408,46 @@ def build_corpus(d: Path) -> list[Case]:
         "nomodel")
     add("calibrate_orient", ["calibrate", "--data", d / "notdata.h5", "--model", bundled / "orient"], "orient")
     add("baseline_garbage", ["baseline", "--data", d / "notdata.h5"], "notdata.h5")
+    # datasets damaged or written by something else: refused when loaded, naming what is wrong
+    assert main(["dataset", "build", "--config", "small", "--out", str(d / "small.h5"), "--quiet"]) == 0
+    n = 149  # rows of the small preset's build
+
+    def replace_column(name, data):
+        return lambda f: (f.__delitem__(name), f.create_dataset(name, data=data))
+
+    bad_data = {
+        "ds_no_labels": (lambda f: f.__delitem__("label"), "label"),
+        "ds_label_oob": (lambda f: f["label"].__setitem__(0, 99), "labels"),
+        "ds_label_neg": (lambda f: f["label"].__setitem__(0, -5), "labels"),
+        "ds_split_oob": (lambda f: f["split"].__setitem__(slice(None), 7), "split"),
+        "ds_cochleogram_nan": (lambda f: [f["cochleograms"].__setitem__(int(np.flatnonzero(f["split"][()] == k)[0]), np.nan)
+                                          for k in (0, 1, 2)], "holds NaN"),  # a row in every split
+        "ds_rows_mismatch": (replace_column("range_m", np.zeros(10, np.float32)), "range_m"),
+        "ds_config_json": (lambda f: f.attrs.__setitem__("config", "{broken"), "config"),
+        "ds_class_names": (lambda f: f.attrs.__setitem__("class_names", '"R10,R20"'), "class_names"),
+        "ds_cochleogram_2d": (replace_column("cochleograms", np.zeros((n, 40), np.float32)), "cochleograms"),
+    }
+    for name, (mutate, needle) in bad_data.items():
+        _h5(d / f"{name}.h5", d / "small.h5", mutate)
+        add(f"evaluate_{name}", ["evaluate", "--data", d / f"{name}.h5", "--model", bundled / "classify", "--out",
+                                 d / f"ev_{name}"], needle)
+        add(f"train_{name}", ["train", "--data", d / f"{name}.h5", "--task", "classify", "--epochs", "1", "--out",
+                              d / f"tr_{name}"], needle)
+        add(f"baseline_{name}", ["baseline", "--data", d / f"{name}.h5"], needle)
+    _h5(d / "ds_no_val.h5", d / "small.h5", lambda f: f["split"].__setitem__(slice(None), 0))
+    add("baseline_ds_no_test", ["baseline", "--data", d / "ds_no_val.h5"], ("test split", "ds_no_val.h5"))
+    _h5(d / "ds_cochleogram_shape.h5", d / "small.h5", replace_column("cochleograms", np.zeros((n, 40, 50), np.float32)))
+    add("train_ds_cochleogram_shape", ["train", "--data", d / "ds_cochleogram_shape.h5", "--task", "classify",
+                                       "--epochs", "1", "--out", d / "tr_shape"], "40 x 106")
+    _h5(d / "ds_turn_nan.h5", d / "small.h5", lambda f: f["orientation_deg"].__setitem__(slice(None), np.nan))
+    add("train_ds_turn_nan", ["train", "--data", d / "ds_turn_nan.h5", "--task", "orient", "--epochs", "1", "--out",
+                              d / "tr_turn"], "orientation_deg")
+
+    # logs and stream sources that hold no frame
+    (d / "cut.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(50))  # the magic, then the file ends
+    add("mcap_cut", ["detect", d / "cut.mcap", "--json"], "cut.mcap")
+    add("stream_bare_bin", ["stream", "--source", good_bin], ("no sensor frame", "good.bin"))
+    add("stream_refused_tcp", ["stream", "--source", "tcp://127.0.0.1:9"], "tcp://127.0.0.1:9")
 
     # dish, demo
     for name, opts in {"dish_0": ["--radius-mm", "0"], "dish_nan": ["--radius-mm", "nan"],

@@ -470,6 +470,61 @@ def _chunks_on_dask(scheduler: str, cfg_dict: dict, todo: list, bar) -> None:
                 bar.update()
 
 
+def _json_attr(f, key: str, path, default=None):
+    """A JSON attribute of a dataset file, or an error naming it."""
+    raw = f.attrs.get(key, default)
+    if raw is None:
+        raise InputError(f"the dataset has no {key!r} attribute", "rebuild it with `echomark dataset build`", str(path))
+    try:
+        return json.loads(raw)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"the dataset's {key!r} attribute is not JSON ({exc})", "rebuild it with `echomark dataset build`",
+                         str(path)) from None
+
+
+#: what every row of a dataset has; the other per-row columns are checked for their length
+REQUIRED_COLUMNS = ("cochleograms", "label", "split")
+
+
+def _check_rows(f, class_names, path) -> None:
+    """The rows are whole and in range: the same count in every column, labels within the class
+    list, splits 0..2, cochleograms (rows, bands, frames; :func:`_check_finite` for their values). A file damaged or written by
+    something else fails here with what is wrong, not later inside training or evaluation."""
+    src = str(path)
+    fix = "rebuild it with `echomark dataset build` (or `dataset merge` the sources again)"
+    if not isinstance(class_names, list) or not class_names or not all(isinstance(c, str) for c in class_names):
+        raise InputError(f"the dataset's class_names must be a list of names, got {class_names!r}", fix, src)
+    missing = [k for k in REQUIRED_COLUMNS if k not in f or not hasattr(f[k], "shape")]
+    if missing:
+        raise InputError(f"the dataset has no {', '.join(missing)} column", fix, src)
+    n = f["cochleograms"].shape[0]
+    if n == 0:
+        raise InputError("the dataset has no rows", fix, src)
+    if len(f["cochleograms"].shape) != 3:
+        raise InputError(f"cochleograms must be (rows, bands, frames), got shape {f['cochleograms'].shape}", fix, src)
+    for k in f.keys():
+        if not hasattr(f[k], "shape") or not f[k].shape or f[k].shape[0] != n:
+            raise InputError(f"column {k!r} has {f[k].shape[0] if hasattr(f[k], 'shape') and f[k].shape else 'no'} rows, "
+                             f"the cochleograms {n}", fix, src)
+    label, split = f["label"][()], f["split"][()]
+    if not np.issubdtype(label.dtype, np.integer) or label.min() < 0 or label.max() >= len(class_names):
+        raise InputError(f"labels must be class indices 0..{len(class_names) - 1}, got {label.min()}..{label.max()}",
+                         fix, src)
+    if not np.issubdtype(split.dtype, np.integer) or not np.isin(split, (0, 1, 2)).all():
+        raise InputError("split must be 0 (train), 1 (validation) or 2 (test) in every row", fix, src)
+
+
+def _check_finite(cochleograms: np.ndarray, rows: np.ndarray, path) -> None:
+    """No NaN or infinity in the cochleograms loaded (``rows``: their row numbers in the file)."""
+    block = 4096  # in blocks: no second copy of a few GB of cochleograms
+    for start in range(0, len(cochleograms), block):
+        part = cochleograms[start:start + block]
+        finite = np.isfinite(part).reshape(len(part), -1).all(axis=1)
+        if not finite.all():
+            raise InputError(f"cochleogram row {int(rows[start + np.flatnonzero(~finite)[0]])} holds NaN or infinity",
+                             "rebuild it with `echomark dataset build` (or `dataset merge` the sources again)", str(path))
+
+
 def load_dataset(path, *, split: int | None = None) -> dict:
     """Read a dataset (all rows, or one split: 0 train, 1 validation, 2 test) as numpy arrays."""
     import h5py
@@ -483,11 +538,13 @@ def load_dataset(path, *, split: int | None = None) -> dict:
     with f:
         if f.attrs.get("format") != "echomark-dataset":
             raise InputError("not an echomark dataset", "build one with `echomark dataset build`", str(path))
-        sel = slice(None) if split is None else np.flatnonzero(f["split"][()] == split)
+        meta = {k: _json_attr(f, k, path, default) for k, default in
+                (("config", None), ("class_names", None), ("missed_landmark_scenes", "[]"))}
+        _check_rows(f, meta["class_names"], path)
+        sel = np.arange(f["split"].shape[0]) if split is None else np.flatnonzero(f["split"][()] == split)
         out = {k: f[k][()][sel] for k in f.keys()}
-        out["config"] = json.loads(f.attrs["config"])
-        out["class_names"] = json.loads(f.attrs["class_names"])
-        out["missed_landmark_scenes"] = json.loads(f.attrs.get("missed_landmark_scenes", "[]"))
+        _check_finite(out["cochleograms"], sel, path)
+        out.update(meta)
         out["n_landmark_scenes"] = int(f.attrs.get("n_landmark_scenes", -1))
         out["n_landmarks"] = int(f.attrs.get("n_landmarks", out["n_landmark_scenes"]))
         out["code_version"] = str(f.attrs.get("code_version", f.attrs.get("echomark_version", "")))

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..schema import EMPTY
 
 
@@ -40,6 +41,8 @@ def svm_baseline(data_path, out_dir=None, *, test_data=(), C: float = 10.0, max_
     from ..dataset import load_dataset
 
     tr = load_dataset(data_path, split=0)
+    if len(tr["label"]) == 0:
+        raise InputError("the dataset's train split is empty", "build a larger dataset (more scenes)", str(data_path))
     x, y = spectral_features(tr["cochleograms"]), tr["label"]
     if max_train is not None and len(y) > max_train:
         rng = np.random.default_rng(seed)
@@ -51,6 +54,8 @@ def svm_baseline(data_path, out_dir=None, *, test_data=(), C: float = 10.0, max_
 
     def score(path):
         te = load_dataset(path, split=2)
+        if len(te["label"]) == 0:
+            raise InputError("the dataset's test split is empty", "build a larger dataset (more scenes)", str(path))
         p, yt = clf.predict(spectral_features(te["cochleograms"])), te["label"]
         rec = [float(np.mean(p[yt == c] == c)) for c in np.unique(yt)]
         return dict(data=str(path), n_test=int(len(yt)), accuracy=float(np.mean(p == yt)),

@@ -199,12 +199,17 @@ def shifted_frames(x: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.take_along_axis(x, cols[:, None, :], axis=-1))
 
 
-def _arrays(data: dict, task: str, orientation: str = "signed", context: tuple | None = None):
+def _arrays(data: dict, task: str, orientation: str = "signed", context: tuple | None = None, source=None):
     """Cochleograms, labels, orientation targets (/ 60 deg) and contexts (None without) of one split."""
     x = data["cochleograms"].astype(np.float32)
     c = context_of_rows(data, context) if context else None
     y = data["label"].astype(np.int64)
-    o = np.nan_to_num(data["orientation_deg"].astype(np.float32) / ORIENTATION_SCALE_DEG, nan=0.0)
+    turn = data["orientation_deg"].astype(np.float32)
+    if task in ("orient", "multitask") and not np.isfinite(turn[y != EMPTY]).all():
+        # only the empty rows have no orientation (NaN there, the loss masks them)
+        raise InputError(f"{int((~np.isfinite(turn[y != EMPTY])).sum())} dish rows have no finite orientation_deg",
+                         "rebuild the dataset with `echomark dataset build`", None if source is None else str(source))
+    o = np.nan_to_num(turn / ORIENTATION_SCALE_DEG, nan=0.0)
     if orientation == "unsigned":
         o = np.abs(o)
     if task == "orient":
@@ -307,11 +312,14 @@ class _Training:
         self.cfg, self.data_path, self.progress = cfg, data_path, progress
         self.use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported())
         tr, va = load_dataset(data_path, split=0), load_dataset(data_path, split=1)
-        self.xt, self.yt, self.ot, self.ct = _arrays(tr, cfg.task, cfg.orientation, cfg.context_features)
-        self.xv, self.yv, self.ov, self.cv = _arrays(va, cfg.task, cfg.orientation, cfg.context_features)
+        self.xt, self.yt, self.ot, self.ct = _arrays(tr, cfg.task, cfg.orientation, cfg.context_features, data_path)
+        self.xv, self.yv, self.ov, self.cv = _arrays(va, cfg.task, cfg.orientation, cfg.context_features, data_path)
         if len(self.yt) == 0 or len(self.yv) == 0:
             raise InputError("the dataset has an empty train or validation split for this task",
                              "build a larger dataset (more scenes)", str(data_path))
+        if tuple(self.xt.shape[1:]) != (40, 106):  # the network's input: the paper's cochleogram
+            raise InputError(f"cochleograms of shape {tuple(self.xt.shape[1:])}, the network takes 40 x 106",
+                             "build the dataset with the default cochleogram (40 bands x 106 frames)", str(data_path))
         self.out = Path(out_dir)
         try:
             self.out.mkdir(parents=True, exist_ok=True)

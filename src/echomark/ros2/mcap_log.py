@@ -182,16 +182,24 @@ def read_raw_frames(path):
     A log whose writer was killed has no summary: it is read from the start, and every frame in
     a complete chunk comes back before the error that says where it ends.
     """
+    import struct
+
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
 
+    # a cut file: the mcap reader raises struct.error (or EOFError) where a record's bytes run out
+    damaged = (McapError, struct.error, EOFError)
     store = m.typestore()
     n = 0
 
     def frames(reader):
         nonlocal n
         for schema, channel, message in reader.iter_messages(topics=[TOPICS["raw"]], log_time_order=False):
-            msg = store.deserialize_cdr(message.data, m.RAW_FRAME_TYPE)
+            try:
+                msg = store.deserialize_cdr(message.data, m.RAW_FRAME_TYPE)
+            except Exception as exc:  # noqa: BLE001 - any decoding failure of one message is the file's fault
+                raise InputError(f"raw frame message {n + 1} cannot be decoded ({type(exc).__name__}: {str(exc)[:80]})",
+                                 "re-record the log; the frames before it were read", str(path)) from None
             words = np.frombuffer(msg.words_le.tobytes(), "<u4").copy()
             stamp_s = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
             t = float(msg.temperature_c)
@@ -202,14 +210,14 @@ def read_raw_frames(path):
     try:
         try:
             yield from frames(reader)
-        except McapError as exc:
+        except damaged as exc:
             if n:  # damage after frames were given out: they cannot be taken back
                 raise InputError(f"the log is damaged after {n} raw frames: {exc or type(exc).__name__}",
                                  "re-record it; the frames before the damage were read", str(path)) from None
             fh.seek(0)
             try:
                 yield from frames(NonSeekingReader(fh))
-            except McapError as exc2:
+            except damaged as exc2:
                 raise InputError(f"the log ends early (damaged or its writer was killed) after {n} raw frames: "
                                  f"{exc2 or type(exc2).__name__}", "the frames before the damage were read",
                                  str(path)) from None
