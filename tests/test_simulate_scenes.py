@@ -276,3 +276,12 @@ def test_a_doorway_in_a_room_plane_reflects_nothing():
     wall_m = 2 * (lx - 2.0)
     assert level_at(render(dataclasses.replace(scene, openings=[door]), noise_seed=1), wall_m) < \
         0.5 * level_at(render(scene, noise_seed=1), wall_m)
+
+
+def test_a_scene_seed_must_be_a_whole_number():
+    """random_scene is the simulator's entry point: a negative or fractional seed is refused with
+    what to give, not numpy's SeedSequence error."""
+    for bad in (-1, 1.5, "7", True, None):
+        with pytest.raises(InputError, match="whole number >= 0"):
+            random_scene(bad)
+    assert random_scene(np.int64(7)).truth == random_scene(7).truth

@@ -205,7 +205,7 @@ class Detector:
         tune_openmp_spin()
         if isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float)) or \
                 not 0 <= min_confidence <= 1:
-            raise InputError(f"min_confidence must be within 0..1, got {min_confidence}", "e.g. 0.5 (the default)")
+            raise InputError(f"min_confidence must be a number within 0..1, got {min_confidence!r}", "e.g. 0.5 (the default)")
         if ghosts not in ("drop", "keep"):
             raise InputError(f"ghosts must be 'drop' or 'keep', got {ghosts!r}", "e.g. ghosts='keep' to see them flagged")
         if sensor_height_m is not None and (isinstance(sensor_height_m, bool) or not isinstance(sensor_height_m, (int, float))

@@ -193,9 +193,11 @@ def parse_grid(spec: str) -> Directions:
         n = int(n)
     except ValueError:
         raise InputError(f"grid {spec!r} is not understood",
-                         "use --grid 2d:N (azimuth fan, e.g. 2d:181) or 3d:N (hemisphere, e.g. 3d:1000)") from None
+                         "use --grid 2d:N (azimuth fan, e.g. 2d:181), 3d:N (hemisphere, e.g. 3d:1000) or "
+                         "sector:AZ:EL:STEP (e.g. sector:70:40:5)") from None
     if kind not in MAX_DIRECTIONS:
-        raise InputError(f"grid kind {kind!r} is not understood", "use --grid 2d:N or 3d:N, e.g. 2d:181")
+        raise InputError(f"grid kind {kind!r} is not understood",
+                         "use --grid 2d:N, 3d:N or sector:AZ:EL:STEP, e.g. 2d:181 or sector:70:40:5")
     if n > MAX_DIRECTIONS[kind]:
         raise InputError(f"grid {spec!r} has more than {MAX_DIRECTIONS[kind]} directions",
                          f"use --grid {kind}:N with N <= {MAX_DIRECTIONS[kind]}")

@@ -310,6 +310,8 @@ def random_scene(seed: int, *, empty: bool = False, config: SceneConfig = SceneC
     """
     from ..dsp.grids import unit_vectors
 
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"a scene seed is a whole number >= 0, got {seed!r}", "e.g. random_scene(7)")
     rng = np.random.default_rng(seed)
     extra = np.random.default_rng([int(seed), 0x5EC0])  # the robot fields' own stream
     u = lambda r: float(rng.uniform(*r))  # noqa: E731
