@@ -828,6 +828,11 @@ _DEMO_DEFAULTS = {"--path": "figure8", "--building": "hall", "--length-m": 89.0,
                   "--landmarks": 10, "--seed": 0, "--measurements": "rendered"}
 
 
+def _dest(option: str) -> str:
+    """The namespace attribute of a long option (argparse's own rule: --speed-m-s -> speed_m_s)."""
+    return option.lstrip("-").replace("-", "_")
+
+
 def cmd_localize(args) -> int:
     from .localize import (LandmarkMap, LocalizerConfig, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
                            robot_path, run_localization, write_trajectory_csv)
@@ -847,12 +852,12 @@ def cmd_localize(args) -> int:
                              "simulates its drive, sensor (ertis-v3d1) and air itself",
                              f"drop {' and '.join(given)}, or localise recordings with --recordings")
         for opt, value in _DEMO_DEFAULTS.items():
-            if getattr(args, opt[2:].replace("-", "_")) is None:
-                setattr(args, opt[2:].replace("-", "_"), value)
+            if getattr(args, _dest(opt)) is None:
+                setattr(args, _dest(opt), value)
         args.drive_format = args.drive_format or "h5"
     else:  # and the demo's own options would be ignored by recorded data
         given = [opt for opt in ("--save-drive", "--drive-format", *_DEMO_DEFAULTS)
-                 if getattr(args, opt[2:].replace("-", "_")) is not None]
+                 if getattr(args, _dest(opt)) is not None]
         if given:
             raise InputError(f"{', '.join(given)} set{'s' if len(given) == 1 else ''} up the demo's simulated drive; "
                              "recorded data has its own", f"drop {' and '.join(given)}")

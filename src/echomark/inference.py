@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import InputError
 from .features.context import CONTEXT_SETS, context_of_rows
-from .schema import CLASS_NAMES, ORIENTATION_SCALE_DEG, TASKS, check_class_names
+from .schema import CLASS_NAMES, COCHLEOGRAM_SHAPE, ORIENTATION_SCALE_DEG, TASKS, check_class_names
 
 #: ONNX Runtime intra-op threads per session
 ONNX_THREADS = 1
@@ -209,8 +209,8 @@ class OnnxModel:
 
     def _feeds(self, cochleograms, context) -> dict:
         x = np.ascontiguousarray(cochleograms, dtype=np.float32)
-        if x.ndim != 3 or x.shape[1:] != (40, 106):
-            raise InputError(f"cochleograms must have shape (N, 40, 106), got {x.shape}",
+        if x.ndim != 3 or x.shape[1:] != COCHLEOGRAM_SHAPE:
+            raise InputError(f"cochleograms must have shape (N, {COCHLEOGRAM_SHAPE[0]}, {COCHLEOGRAM_SHAPE[1]}), got {x.shape}",
                              "make them with FrontEndResult.cochleograms")
         if self.context is None:
             if context is not None:

@@ -20,6 +20,8 @@ N_CLASSES = len(CLASS_NAMES)
 EMPTY = N_CLASSES - 1
 #: the networks regress orientation / this (the dish is turned within +/- 60 deg)
 ORIENTATION_SCALE_DEG = 60.0
+#: the networks' input: one cochleogram, 40 gammatone bands x 106 frames (the paper's)
+COCHLEOGRAM_SHAPE: tuple[int, int] = (40, 106)
 #: the labelling rule: a candidate is the landmark when it lies within this range (the echo
 #: forms inside the bowl and on the plate, up to ~4 cm behind the rim plane the truth refers
 #: to) ...

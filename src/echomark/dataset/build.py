@@ -486,10 +486,11 @@ def _json_attr(f, key: str, path, default=None):
 REQUIRED_COLUMNS = ("cochleograms", "label", "split")
 
 
-def _check_rows(f, class_names, path) -> None:
+def _check_rows(f, class_names, path) -> np.ndarray:
     """The rows are whole and in range: the same count in every column, labels within the class
     list, splits 0..2, cochleograms (rows, bands, frames; :func:`_check_finite` for their values). A file damaged or written by
-    something else fails here with what is wrong, not later inside training or evaluation."""
+    something else fails here with what is wrong, not later inside training or evaluation.
+    Returns the split column."""
     src = str(path)
     fix = "rebuild it with `echomark dataset build` (or `dataset merge` the sources again)"
     if not isinstance(class_names, list) or not class_names or not all(isinstance(c, str) for c in class_names):
@@ -512,6 +513,7 @@ def _check_rows(f, class_names, path) -> None:
                          fix, src)
     if not np.issubdtype(split.dtype, np.integer) or not np.isin(split, (0, 1, 2)).all():
         raise InputError("split must be 0 (train), 1 (validation) or 2 (test) in every row", fix, src)
+    return split
 
 
 def _check_finite(cochleograms: np.ndarray, rows: np.ndarray, path) -> None:
@@ -540,8 +542,8 @@ def load_dataset(path, *, split: int | None = None) -> dict:
             raise InputError("not an echomark dataset", "build one with `echomark dataset build`", str(path))
         meta = {k: _json_attr(f, k, path, default) for k, default in
                 (("config", None), ("class_names", None), ("missed_landmark_scenes", "[]"))}
-        _check_rows(f, meta["class_names"], path)
-        sel = np.arange(f["split"].shape[0]) if split is None else np.flatnonzero(f["split"][()] == split)
+        splits = _check_rows(f, meta["class_names"], path)  # the split column, read once
+        sel = np.arange(len(splits)) if split is None else np.flatnonzero(splits == split)
         out = {k: f[k][()][sel] for k in f.keys()}
         _check_finite(out["cochleograms"], sel, path)
         out.update(meta)

@@ -138,7 +138,6 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
     infl2 = config.measurement_inflation**2
     el_model2 = np.deg2rad(config.elevation_model_sigma_deg) ** 2
     n_dishes = confusion.shape[1]  # "empty" (and anything else outside it) has no landmark to be
-    px, py, yaw = float(pose[0]), float(pose[1]), float(pose[2])
     pose_cov = np.asarray(pose_cov, np.float64)
     sensor_h = config.sensor_height_m or 0.0
     lm_class = [_CLASS_INDEX[lm.class_name] for lm in world.landmarks]
@@ -160,22 +159,18 @@ def associate(pose, pose_cov, detections: list[Detection], world: LandmarkMap, *
             if p_class < config.min_class_probability:
                 continue
             if j not in geometry:
-                dx, dy = lm.position_m[0] - px, lm.position_m[1] - py
-                q = dx * dx + dy * dy
-                r = math.sqrt(q)
+                r, b = predict(pose, lm.position_m)
                 hph = (0.0, 0.0, 0.0, 0.0)
                 if r >= 0.2:
-                    H = np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
+                    H = measurement_jacobian(pose, lm.position_m)
                     hph = tuple((H @ pose_cov @ H.T).ravel().tolist())
-                geometry[j] = (r, math.atan2(dy, dx) - yaw, *hph)
+                geometry[j] = (r, b, *hph)
             r, b, h00, h01, h10, h11 = geometry[j]
             if r < 0.2:
                 continue
-            if det.turn_deg is not None:
-                to_sensor = math.atan2(py - lm.position_m[1], px - lm.position_m[0])
-                if abs(det.turn_deg - abs(math.degrees(wrap_angle(math.radians(lm.facing_deg) - to_sensor)))) > \
-                        config.turn_gate_deg:
-                    continue
+            if det.turn_deg is not None and abs(det.turn_deg - turn_deg(pose, lm.position_m, lm.facing_deg)) > \
+                    config.turn_gate_deg:
+                continue
             s00, s01, s10, s11 = h00 + r00, h01 + r01, h10 + r10, h11 + r11
             nu_b = wrap_angle(det.bearing_rad - b)
             dish_h = float(lm.position_m[2])

@@ -161,14 +161,14 @@ def wrap_angle(a):
 
 def predict(pose, position_m) -> tuple[float, float]:
     """Horizontal range and bearing of a world point from a pose (x, y, yaw)."""
-    dx, dy = position_m[0] - pose[0], position_m[1] - pose[1]
-    return float(np.hypot(dx, dy)), float(np.arctan2(dy, dx) - pose[2])
+    dx, dy = float(position_m[0] - pose[0]), float(position_m[1] - pose[1])
+    return math.hypot(dx, dy), math.atan2(dy, dx) - float(pose[2])  # plain floats: the association's inner loop
 
 
 def turn_deg(pose, position_m, facing_deg) -> float:
     """|turn| of a dish seen from a pose: the angle between its axis and the line to the sensor."""
-    to_sensor = np.arctan2(pose[1] - position_m[1], pose[0] - position_m[0])
-    return float(abs(np.rad2deg(wrap_angle(np.deg2rad(facing_deg) - to_sensor))))
+    to_sensor = math.atan2(float(pose[1] - position_m[1]), float(pose[0] - position_m[0]))
+    return abs(math.degrees(wrap_angle(math.radians(facing_deg) - to_sensor)))
 
 
 def default_confusion(p_correct: float = 0.9) -> np.ndarray:

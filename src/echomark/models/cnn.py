@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
-from ..schema import N_CLASSES, ORIENTATION_SCALE_DEG  # noqa: F401 (the scale documents the orient head)
+from ..schema import COCHLEOGRAM_SHAPE, N_CLASSES, ORIENTATION_SCALE_DEG  # noqa: F401 (the scale documents the orient head)
 
 
 class LandmarkCNN(nn.Module):
@@ -28,7 +28,7 @@ class LandmarkCNN(nn.Module):
             layers += [nn.Conv2d(c_in, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
             c_in = c
         self.trunk = nn.Sequential(*layers, nn.Flatten())
-        n_flat = channels[-1] * (40 // 8) * (106 // 8)
+        n_flat = channels[-1] * (COCHLEOGRAM_SHAPE[0] // 8) * (COCHLEOGRAM_SHAPE[1] // 8)
         self.n_context = int(context)
         self.context_net = None
         if self.n_context:

@@ -28,7 +28,7 @@ from .._version import __version__, code_version
 from ..dataset import load_dataset
 from ..errors import InputError
 from ..features.context import CONTEXT_SETS, context_of_rows, context_set
-from ..schema import EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
+from ..schema import COCHLEOGRAM_SHAPE, EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
 from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
 #: the code this process trains with, asked when it was loaded (not when the run ends)
@@ -317,8 +317,9 @@ class _Training:
         if len(self.yt) == 0 or len(self.yv) == 0:
             raise InputError("the dataset has an empty train or validation split for this task",
                              "build a larger dataset (more scenes)", str(data_path))
-        if tuple(self.xt.shape[1:]) != (40, 106):  # the network's input: the paper's cochleogram
-            raise InputError(f"cochleograms of shape {tuple(self.xt.shape[1:])}, the network takes 40 x 106",
+        if tuple(self.xt.shape[1:]) != COCHLEOGRAM_SHAPE:
+            raise InputError(f"cochleograms of shape {tuple(self.xt.shape[1:])}, the network takes "
+                             f"{COCHLEOGRAM_SHAPE[0]} x {COCHLEOGRAM_SHAPE[1]}",
                              "build the dataset with the default cochleogram (40 bands x 106 frames)", str(data_path))
         self.out = Path(out_dir)
         try:
@@ -334,7 +335,7 @@ class _Training:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(self.weights, dtype=torch.float32))
         self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
-                           class_weights=self.weights.tolist(), echomark_version=__version__, input_shape=[40, 106],
+                           class_weights=self.weights.tolist(), echomark_version=__version__, input_shape=list(COCHLEOGRAM_SHAPE),
                            precision="bf16" if self.use_bf16 else "fp32", torch_version=torch.__version__,
                            code_version=LOADED_CODE_VERSION, data_code_version=tr.get("code_version"),
                            orientation_scale_deg=ORIENTATION_SCALE_DEG, orientation_target=cfg.orientation,
@@ -521,7 +522,7 @@ def export_onnx(model, path) -> None:
     # nothing the user can act on, so it is silenced here.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        inputs, in_names = (torch.zeros(1, 40, 106),), ["cochleogram"]
+        inputs, in_names = (torch.zeros(1, *COCHLEOGRAM_SHAPE),), ["cochleogram"]
         if model.n_context:
             inputs, in_names = inputs + (torch.zeros(1, model.n_context),), in_names + ["context"]
         torch.onnx.export(model, inputs, str(path), input_names=in_names, output_names=names,
