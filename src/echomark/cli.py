@@ -81,8 +81,25 @@ def _grid(text: str) -> str:
     return text
 
 
-#: hosts a Dask scheduler may be on without --allow-remote-scheduler
-LOOPBACK = ("localhost", "127.", "::1", "[::1]")
+def _is_loopback_host(host: str) -> bool:
+    """Whether ``host`` is this machine: a loopback IP literal, or ``localhost`` resolving only to
+    loopback addresses. Any other name is refused, whatever it resolves to now: DNS can point a name
+    at 127.0.0.1 for this check and elsewhere for Dask's own lookup later (rebinding)."""
+    import ipaddress
+    import socket
+
+    host = host.strip("[]")
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    if host.lower() != "localhost":
+        return False
+    try:
+        addresses = {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except OSError:
+        return False
+    return bool(addresses) and all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in addresses)
 
 
 def _scheduler(text: str) -> str:
@@ -99,8 +116,8 @@ def _check_scheduler(args) -> None:
     s = args.scheduler
     if s is None or s.startswith("local:"):
         return
-    host = s.split("://", 1)[-1].rsplit(":", 1)[0]
-    if not host.startswith(LOOPBACK) and not args.allow_remote_scheduler:
+    host = s.split("://", 1)[-1].rsplit(":", 1)[0].split("/", 1)[0]
+    if not _is_loopback_host(host) and not args.allow_remote_scheduler:
         raise InputError(f"the scheduler {s!r} is not on this machine, and Dask exchanges pickled code with it",
                          "use a scheduler you control and pass --allow-remote-scheduler, or local:K")
 
@@ -210,10 +227,14 @@ def _writable(out, *, folder: bool = False) -> Path:
     import os
 
     out = Path(out)
+    if folder and out.exists() and not out.is_dir():
+        raise InputError("is a file, not a folder", "give a folder to write into; it is created if missing", str(out))
     parent = out if folder else out.parent
     while folder and not parent.exists() and parent != parent.parent:
         parent = parent.parent
-    if not parent.exists() or not parent.is_dir():
+    if parent.exists() and not parent.is_dir():
+        raise InputError("is a file, not a folder", "give a path inside a folder", str(parent))
+    if not parent.exists():
         raise InputError("the folder to write into does not exist", "create it, or give another path", str(parent))
     if not os.access(parent, os.W_OK):
         raise InputError("cannot write into this folder (permission denied)", "give a writable path", str(parent))
@@ -222,14 +243,68 @@ def _writable(out, *, folder: bool = False) -> Path:
     return out
 
 
-def _png_path(out) -> Path:
-    """The path a PNG figure is written to (matplotlib adds .png to a name without a suffix)."""
-    out = _writable(out)
-    if out.suffix == "":
-        return out.with_suffix(".png")
-    if out.suffix.lower() != ".png":
-        raise InputError(f"figures are PNG, not {out.suffix!r}", "give a .png path", str(out))
+#: the options that name what a command writes (never taken for inputs)
+_OUTPUT_DESTS = frozenset({"out", "plot", "mcap", "view_save", "save_drive", "pool_file"})
+
+
+def _inputs(args) -> list[Path]:
+    """Every existing file or folder named by the command's options and arguments, outputs aside."""
+    found = []
+    for dest, value in vars(args).items():
+        if dest in _OUTPUT_DESTS or dest == "func":
+            continue
+        for v in value if isinstance(value, (list, tuple)) else (value,):
+            if isinstance(v, (str, Path)) and v not in ("", "-"):
+                try:
+                    if Path(v).exists():
+                        found.append(Path(v))
+                except (OSError, ValueError):  # a name the OS cannot even look up is no file of ours
+                    pass
+    return found
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    import os
+
+    try:
+        return os.path.samefile(a, b) if a.exists() and b.exists() else a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _output(args, path, *, folder: bool = False, files: tuple = (), resumable: bool = False) -> Path:
+    """The one rule for everything a command writes, checked before any work is done.
+
+    The folder must exist and be writable; an output is never one of the command's inputs (even
+    with ``--force``: writing it would destroy what is being read); an existing file, or for a
+    ``folder`` one of the ``files`` it would write, is replaced only with ``--force``. A
+    ``resumable`` output (a run folder, a dataset being built) is continued, not replaced.
+    Writers put their files in place only when complete (``atomic_path``), or, for logs, keep
+    them readable at every moment.
+    """
+    out = _writable(path, folder=folder)
+    for src in _inputs(args):
+        if any(_same_file(o, src) for o in ([out / f for f in files] if folder else [out])):
+            raise InputError("is also an input of this command: writing it would destroy what is read",
+                             "give another output path", str(out))
+    if resumable or getattr(args, "force", False):
+        return out
+    existing = [out / f for f in files if (out / f).exists()] if folder else [out] if out.exists() else []
+    if existing:
+        raise InputError(f"{'holds ' + existing[0].name + ', which ' if folder else ''}exists already "
+                         "(nothing is overwritten)", ("pass --force to replace it, or " if hasattr(args, "force")
+                                                      else "") + "give another path", str(out))
     return out
+
+
+def _png_path(args, out) -> Path:
+    """The path a PNG figure is written to (matplotlib adds .png to a name without a suffix)."""
+    out = Path(out)
+    if out.suffix == "":
+        out = out.with_suffix(".png")
+    elif out.suffix.lower() != ".png":
+        raise InputError(f"figures are PNG, not {out.suffix!r}", "give a .png path", str(out))
+    return _output(args, out)
 
 
 def cmd_echoes(args) -> int:
@@ -249,7 +324,7 @@ def cmd_echoes(args) -> int:
 def cmd_image(args) -> int:
     from .plotting import plot_energyscape
 
-    out = _png_path(args.out)
+    out = _png_path(args, args.out)
     _, result = _process(args)
     plot_energyscape(result, out)
     print(f"wrote {out}")
@@ -257,13 +332,16 @@ def cmd_image(args) -> int:
 
 
 def cmd_cochleogram(args) -> int:
-    out = _writable(args.out)
+    out = _output(args, args.out)
     if out.suffix.lower() not in (".npy", ".png"):
         raise InputError(f"unknown output type {out.suffix!r}", "use .png or .npy", str(out))
     _, result = _process(args)
     coch = result.cochleogram(range_m=args.range_m_echo, azimuth_deg=args.azimuth_deg, elevation_deg=args.elevation_deg)
     if out.suffix.lower() == ".npy":
-        np.save(out, coch)
+        from ._runs import atomic_path
+
+        with atomic_path(out) as tmp:
+            np.save(tmp, coch)
     elif out.suffix.lower() == ".png":
         from .plotting import plot_cochleogram
 
@@ -283,19 +361,20 @@ def cmd_example(args) -> int:
 
     reflectors = [PointReflector(1.20, -30.0, 0.0, 0.02), PointReflector(2.00, 10.0, 0.0, 0.01),
                   PointReflector(3.10, 35.0, 0.0, 0.006)]
-    out = _writable(args.out)
+    out = _output(args, args.out)
     ext = out.suffix.lower()
     if ext not in (".h5", ".bin", ".npy"):
         raise InputError(f"unknown output type {ext!r}", "use .h5, .bin or .npy", str(out))
     rec = point_reflector_recording(reflectors, noise_rms=0.005, seed=args.seed)
-    if ext == ".h5":
-        save_recording(out, rec)
-    elif ext == ".bin":
-        write_pdm_file(out, pcm_to_pdm(rec.signals))
-    elif ext == ".npy":
-        np.save(out, rec.signals)
-    else:
-        raise InputError(f"unknown output type {ext!r}", "use .h5, .bin or .npy", str(out))
+    from ._runs import atomic_path
+
+    with atomic_path(out) as tmp:
+        if ext == ".h5":
+            save_recording(tmp, rec)
+        elif ext == ".bin":
+            write_pdm_file(tmp, pcm_to_pdm(rec.signals))
+        else:
+            np.save(tmp, rec.signals)
     print(f"wrote {out}: point reflectors at")
     for r in reflectors:
         print(f"  range {r.range_m:.3f} m, azimuth {r.azimuth_deg:+.1f} deg, elevation {r.elevation_deg:+.1f} deg")
@@ -334,7 +413,7 @@ def cmd_ts(args) -> int:
 def cmd_simulate(args) -> int:
     from .simulate.batch import simulate_dataset
 
-    _writable(args.out, folder=True)
+    _output(args, args.out, folder=True, resumable=True)
     _check_scheduler(args)
     m = simulate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, workers=args.workers, fmt=args.format,
                          empty_fraction=args.empty_fraction, progress=not args.quiet, scheduler=args.scheduler)
@@ -347,7 +426,7 @@ def cmd_dish(args) -> int:
     from .simulate.landmarks import Dish
 
     backplate = None if args.no_backplate else ("square" if args.square_plate else "disk")
-    out = _writable(args.out)
+    out = _output(args, args.out)
     if out.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise InputError(f"unknown mesh type {out.suffix!r}", "use .stl, .obj or .ply", str(out))
     dish = Dish(radius_m=args.radius_mm * 1e-3, cut=args.cut, backplate=backplate)
@@ -365,7 +444,7 @@ def cmd_dataset_build(args) -> int:
     from .dataset import DatasetConfig, build_dataset, load_dataset
 
     cfg = DatasetConfig.from_file(args.config)
-    _writable(args.out)
+    _output(args, args.out, resumable=True)
     _check_scheduler(args)
     out = build_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet, scheduler=args.scheduler)
     d = load_dataset(out)
@@ -389,7 +468,7 @@ def _split_sizes(d: dict) -> list:
 def cmd_dataset_merge(args) -> int:
     from .dataset import load_dataset, merge_datasets
 
-    _writable(args.out)
+    _output(args, args.out)
     out = merge_datasets(args.sources, args.out)
     d = load_dataset(out)
     parts = ", ".join(f"{s['file']} {s['rows']}" for s in d["config"]["sources"])
@@ -423,7 +502,7 @@ def _int_triple(text: str) -> tuple:
 def cmd_train(args) -> int:
     from .models.train import train
 
-    _writable(args.out, folder=True)
+    _output(args, args.out, folder=True, resumable=True)
     r = train(args.data, args.task, args.out, epochs=args.epochs, patience=args.patience, lr=args.lr,
               batch_size=args.batch_size, seed=args.seed, precision=args.precision,
               time_limit_s=None if args.time_limit_min is None else 60 * args.time_limit_min,
@@ -473,7 +552,7 @@ def cmd_ensemble(args) -> int:
 def cmd_evaluate(args) -> int:
     from .models.evaluate import evaluate
 
-    _writable(args.out, folder=True)
+    _output(args, args.out, folder=True, files=("report.json", "report.md"))
     rep = evaluate(args.model, args.data, args.out, split=args.split)
     parts = [f"{rep['n']} cochleograms"]
     if "accuracy" in rep:
@@ -489,6 +568,8 @@ def cmd_evaluate(args) -> int:
 def cmd_baseline(args) -> int:
     from .models.svm import svm_baseline
 
+    if args.out:
+        _output(args, args.out, folder=True, files=("baseline.json",))
     rep = svm_baseline(args.data, args.out, test_data=args.test_data or ())
     for r in [rep] + rep["other_tests"]:
         print(f"SVM baseline: accuracy {100 * r['accuracy']:.1f} % on {r['n_test']} test cochleograms of {r['data']}"
@@ -534,6 +615,11 @@ def _raise(exc):
     raise exc
 
 
+def _warn_damaged_log(text):
+    # a killed or cut log: its complete frames were used; say once where it ends and what was lost
+    print(f"echomark: warning: {text}", file=sys.stderr)
+
+
 def _recordings(files, args, geometry):
     """``(name, load)`` for each recording: a file is one, an MCAP log with raw frames one per frame."""
     from functools import partial
@@ -544,7 +630,8 @@ def _recordings(files, args, geometry):
         if not str(path).lower().endswith(".mcap"):
             yield str(path), partial(_load_one, path, args, geometry)
             continue
-        frames = recordings_from_mcap(path, geometry=geometry, temperature_c=args.temperature_c)
+        frames = recordings_from_mcap(path, geometry=geometry, temperature_c=args.temperature_c,
+                                      on_damage=_warn_damaged_log)
         while True:
             try:
                 rec = next(frames)
@@ -557,7 +644,7 @@ def _recordings(files, args, geometry):
 
 
 def cmd_detect(args) -> int:
-    plot = _png_path(args.plot) if args.plot else None
+    plot = _png_path(args, args.plot) if args.plot else None
     det = _detector(args, _front_end_options(args))
     geometry = _geometry(args)
     unsigned = det.orientation_target == "unsigned"
@@ -603,14 +690,28 @@ def cmd_stream(args) -> int:
 
     from .ros2 import McapLog
     from .stream.live import LiveDetector
-    from .stream.sources import open_source
+    from .stream.sources import SourceError, open_source
 
+    if not args.mcap:  # they shape the MCAP log: without one they would be ignored silently
+        for flag, given in (("--raw", args.raw), ("--image-every", args.image_every)):
+            if given:
+                raise InputError("applies to the MCAP log only", f"add --mcap FILE.mcap, or drop {flag}", flag)
+    if args.reconnect_limit is not None and not args.reconnect:
+        raise InputError("limits --reconnect, which is not given", "add --reconnect, or drop --reconnect-limit",
+                         "--reconnect-limit")
+    source = open_source(args.source, baud=args.baud)  # a bad SOURCE is refused before any work
+    if args.reconnect and not source.reconnectable:
+        raise InputError("a file or standard input cannot be reopened", "drop --reconnect", "--reconnect")
+    for option in ("mcap", "view_save"):  # before the detector loads: nothing replaced, never the source
+        if getattr(args, option):
+            _output(args, getattr(args, option))
     det = _detector(args, _front_end_options(args))
     log = view = None
     if args.view or args.view_save:
         from .stream.view import RerunView
 
-        view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every)
+        view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every,
+                         warn_out=sys.stderr)
     if args.mcap:
         log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding)
     import threading
@@ -630,12 +731,13 @@ def cmd_stream(args) -> int:
         live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
                             temperature_c=20.0 if args.temperature_c is None else args.temperature_c,
                             geometry=_geometry(args), text_out=sys.stderr if not args.json else None,
-                            on_result=view)
+                            on_result=view, warn_out=sys.stderr, source_name=args.source)
         if not args.json:
             print(f"echomark: reading {args.source} (Ctrl-C to stop)", file=sys.stderr)
-        source = open_source(args.source, baud=args.baud)
         stats = live.run(source, frame_words=args.frame_words, drop=args.drop, queue_frames=args.queue_frames,
-                         reconnect=args.reconnect, max_frames=args.frames, stop=stopping)
+                         reconnect=args.reconnect, max_frames=args.frames, stop=stopping,
+                         stall_timeout_s=args.stall_timeout_s, stall_bytes=args.stall_bytes,
+                         reconnect_limit=args.reconnect_limit)
     finally:
         if log is not None:
             log.close()
@@ -650,14 +752,25 @@ def cmd_stream(args) -> int:
           f"behind), {s['failed']} failed, {s['missing']} missing (index gaps), {s['framing']['skipped_bytes']} bytes "
           f"skipped, {s['reconnects']} reconnections; latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; "
           f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if args.mcap else ""), file=sys.stderr)
-    if stats.received == 0 and s["ended_because"] != "interrupted":  # nothing came: say why, not "0 frames"
-        if stats.error is not None:
-            reason, fix = str(stats.error), _SOURCE_FIX.get(source.kind, "check the source")
+    print(f"echomark: {100 * s['dropped_fraction']:.1f} % dropped, {s['stalls']} stall(s), "
+          f"{s['failed_attempts']} failed connection attempt(s); channel health: {s['health']['latest']} "
+          f"({s['health']['frames_with_bad_channels']} frame(s) with bad channels, {s['health']['blank_frames']} "
+          f"blank)" + (f"; {s['behind_hint']}" if s["behind_hint"] else ""), file=sys.stderr)
+    err = stats.error
+    if err is not None and s["ended_because"] != "interrupted":  # a watchdog, or the source failed: say why
+        if isinstance(err, EchomarkError):
+            line = str(err) if getattr(err, "source", None) else f"{args.source}: {err}"
         else:
-            reason = (f"no sensor frame in it ({s['framing']['skipped_bytes']} bytes skipped: no header with a footer "
-                      f"--frame-words {args.frame_words} words after it)")
-            fix = ("a frame is the header 0x51534E12, an index, the PDM words and the footer 0x2F418672: check that "
-                   "--frame-words is the sensor's setting; a bare .bin measurement is read by `echomark detect`")
+            reason, fix = ((err.problem, err.fix) if isinstance(err, SourceError)
+                           else (f"{type(err).__name__}: {err}", _SOURCE_FIX.get(source.kind, "check the source")))
+            line = f"{args.source}: {reason} ({fix})"
+        print(f"echomark: error: {line}", file=sys.stderr)
+        return 2
+    if stats.received == 0 and s["ended_because"] != "interrupted":  # nothing came: say why, not "0 frames"
+        reason = (f"no sensor frame in it ({s['framing']['skipped_bytes']} bytes skipped: no header with a footer "
+                  f"--frame-words {args.frame_words} words after it)")
+        fix = ("a frame is the header 0x51534E12, an index, the PDM words and the footer 0x2F418672: check that "
+               "--frame-words is the sensor's setting; a bare .bin measurement is read by `echomark detect`")
         print(f"echomark: error: {args.source}: {reason} ({fix})", file=sys.stderr)
         return 2
     return 130 if s["ended_because"] == "interrupted" else 0
@@ -678,12 +791,41 @@ def _on_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
+def cmd_mcap_repair(args) -> int:
+    from .ros2 import repair_mcap
+
+    r = repair_mcap(args.log, args.out, overwrite=getattr(args, "force", False))
+    if args.json:
+        print(json.dumps(r))
+    else:
+        for topic, n in sorted(r["messages"].items()):
+            print(f"{topic}: {n} message(s)")
+        ends = "closed by its writer" if r["complete"] else f"ends early: {r['problem']}"
+        print(f"recovered {r['messages_total']} message(s) from {r['bytes_read']:,} of {r['size']:,} bytes "
+              f"({r['bytes_lost']:,} lost at the end; the log {ends}); wrote {r['out']}")
+    return 0
+
+
 def cmd_sensor_sim(args) -> int:
     from .stream.sensor_sim import FaultPlan, FramePool, SensorSimulator, render_pool
 
+    import socket
+
+    socket.create_server((args.host, args.port)).close()  # a busy port or a bad host: said before rendering
     if args.pool_file and Path(args.pool_file).exists():
         pool = FramePool.load(args.pool_file)
+        asked = (dict(seed=args.seed, path=args.path, rate_hz=float(args.rate_hz)) if args.path else
+                 dict(seed=args.seed, scene=args.scene, n_frames=args.pool))
+        if args.path and "pool" in pool.config:
+            asked["pool"] = args.pool
+        wrong = pool.mismatch(asked)
+        if wrong:
+            raise InputError(f"the pool in it was made with {wrong}, which the options do not ask for",
+                             "give the options it was made with, another --pool-file, or delete it to render anew",
+                             str(args.pool_file))
     else:
+        if args.pool_file:
+            _output(args, args.pool_file)
         if args.path:
             from .stream.sensor_sim import render_path_pool
 
@@ -713,7 +855,7 @@ def cmd_sensor_sim(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import plot_demo, run_demo
 
-    out = _png_path(args.out)
+    out = _png_path(args, args.out)
     det = _detector(args)
     d = run_demo(args.seed, detector=det, scene=args.scene)
     scene = d.scene
@@ -765,6 +907,8 @@ def _save_drive(args, truth, world):
     from .sensor.recording import save_recording
 
     (out / "measurements").mkdir(exist_ok=True)
+    for old in (out / "measurements").glob("m[0-9][0-9][0-9][0-9][0-9].h5"):  # --force: no stale measurement mixes in
+        old.unlink()
 
     def save(i, rec):
         save_recording(out / "measurements" / f"m{i:05d}.h5",
@@ -779,7 +923,8 @@ def _drive_recordings(path, geometry, temperature_c):
 
     path = Path(path)
     if path.suffix.lower() == ".mcap":
-        yield from recordings_from_mcap(path, geometry=geometry, temperature_c=temperature_c)
+        yield from recordings_from_mcap(path, geometry=geometry, temperature_c=temperature_c,
+                                        on_damage=_warn_damaged_log)
         return
     if not path.is_dir():
         raise InputError("not a folder of recordings or an .mcap log", "give the folder `--save-drive` wrote "
@@ -837,7 +982,12 @@ def cmd_localize(args) -> int:
     from .localize import (LandmarkMap, LocalizerConfig, localize_recorded, place_landmarks, plot_localization, read_trajectory_csv,
                            robot_path, run_localization, write_trajectory_csv)
 
-    plot = _png_path(args.plot) if args.plot else None
+    plot = _png_path(args, args.plot) if args.plot else None
+    if args.out:
+        _output(args, args.out)
+    if args.save_drive:
+        _output(args, args.save_drive, folder=True, files=("map.json", "odometry.csv", "truth.csv", "measurements",
+                                                           "measurements.mcap"))
     walls = ()  # a building's partitions, for the floor plan
     if args.demo == bool(args.recordings):
         raise InputError("give either --demo or --recordings (with --map and --odometry)",
@@ -918,9 +1068,15 @@ def cmd_localize(args) -> int:
 
             walls = partition_segments(building_scene(truth, world, seed=args.seed, layout="rooms"))
     if args.out:
-        write_trajectory_csv(args.out, t_out, r.estimate)
+        from ._runs import atomic_path
+
+        with atomic_path(args.out) as tmp:
+            write_trajectory_csv(tmp, t_out, r.estimate)
     if plot is not None:
-        plot_localization(r, plot, walls=walls)
+        from ._runs import atomic_path
+
+        with atomic_path(plot) as tmp:
+            plot_localization(r, tmp, walls=walls)
     _print_localization(s, args, plot, detector_ms)
     return 0
 
@@ -928,11 +1084,14 @@ def cmd_localize(args) -> int:
 def cmd_place(args) -> int:
     from .localize.placement import confusion_from_report, place, read_floor_plan
 
+    out = _output(args, args.out)
     plan = read_floor_plan(args.plan)
     conf = confusion_from_report(args.confusion) if args.confusion else None
     world, p = place(plan, conf, together_m=args.together_m, seed=args.seed)
-    out = _writable(args.out)
-    world.to_json(out)
+    from ._runs import atomic_path
+
+    with atomic_path(out) as tmp:
+        world.to_json(tmp)
     report = dict(p.to_dict(), map=str(out), landmarks=len(world),
                   confusion_from=str(args.confusion) if args.confusion else "default (90 % right, neighbours 5 mm apart)")
     if args.json:
@@ -946,6 +1105,12 @@ def cmd_place(args) -> int:
     return 0
 
 
+#: the commands whose outputs an existing file may be replaced by, with --force (the others'
+#: outputs are resumable run folders, or must not exist)
+_REPLACES = frozenset({"image", "cochleogram", "dish", "evaluate", "baseline", "detect", "place", "stream",
+                       "localize", "demo", "example"})
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="echomark", description=__doc__, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"echomark {__version__}")
@@ -954,6 +1119,9 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name, help_text, func):
         c = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Help)
         c.set_defaults(func=func)
+        if name in _REPLACES:
+            c.add_argument("--force", action="store_true", help="replace output files that exist already "
+                           "(unset: an existing file is refused; an input is never overwritten)")
         return c
 
     e = command("echoes", "echo candidates of a recording, strongest first", cmd_echoes)
@@ -1155,7 +1323,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="PDM words per frame, as the sensor is set (a multiple of 32768)")
     st.add_argument("--frames", type=_number(1, 10**9, whole=True), help="stop after this many frames")
     st.add_argument("--reconnect", action="store_true",
-                    help="when a TCP or serial source closes, reconnect with back-off (the gap is counted)")
+                    help="when a TCP or serial source closes or stalls, reconnect with back-off (the gap is counted)")
+    st.add_argument("--reconnect-limit", type=_number(1, 10**9, whole=True), metavar="N",
+                    help="with --reconnect: end (exit 2) after N failed connection attempts in a row (unset: never)")
+    st.add_argument("--stall-timeout-s", type=_number(0.0, 86400.0), default=10.0,
+                    help="no frame for this long: the source has stalled (a warning, then --reconnect or exit 2); "
+                         "0: never")
+    st.add_argument("--stall-bytes", type=_number(0, 2**50, whole=True), metavar="N",
+                    help="this many bytes without a frame: the source sends no frames (as a stall; unset: 4 frames' "
+                         "worth; 0: never)")
     st.add_argument("--drop", choices=["oldest", "none"],
                     help="when processing falls behind: drop the oldest frame (unset: so for live sources), or "
                          "wait (unset: so for files)")
@@ -1178,6 +1354,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the sensor's pitch against the floor (up positive; default 0, level)")
     st.add_argument("--sensor-roll-deg", type=_number(-60.0, 60.0), default=0.0,
                     help="the sensor's roll against the floor (left side up positive; default 0)")
+
+    mr = command("mcap-repair", "rewrite a killed or cut MCAP log (no summary) as a whole one: every complete "
+                                "record, with the summary and indexes that mcap's seeking reader and rosbags need",
+                 cmd_mcap_repair)
+    mr.add_argument("log", help="the damaged .mcap (never written to)")
+    mr.add_argument("--out", required=True, help="the repaired .mcap (a new file; it appears only when complete)")
+    mr.add_argument("--json", action="store_true",
+                    help="one JSON object: messages per topic, bytes read and lost, why the log ends early")
 
     ss = command("sensor-sim", "a simulated eRTIS on a TCP port: pre-rendered scenes sent as the sensor's serial "
                                "frames at its rate", cmd_sensor_sim)
@@ -1298,10 +1482,31 @@ def main(argv=None) -> int:
     except EchomarkError as exc:
         print(f"echomark: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:  # a file the user named could not be read or written
-        where = exc.filename or "?"
-        print(f"echomark: error: {where}: {exc.strerror or exc} (check the path and its permissions)", file=sys.stderr)
+    except OSError as exc:  # a file, address or port the user named could not be used
+        print(f"echomark: error: {_os_error_message(exc, args)}", file=sys.stderr)
         return 2
+
+
+def _os_error_message(exc: OSError, args) -> str:
+    """``WHERE: what (how to fix it)`` for an operating-system error, by its cause."""
+    import errno
+    import socket
+
+    address = ":".join(str(getattr(args, k)) for k in ("host", "port") if getattr(args, k, None) is not None)
+    if isinstance(exc, socket.gaierror) or exc.errno in (socket.EAI_NONAME, socket.EAI_AGAIN, socket.EAI_FAIL):
+        return f"{address or '?'}: cannot resolve the host name ({exc.strerror or exc}) (check --host, or give an IP address)"
+    fixes = {errno.EADDRINUSE: (address, "another program listens on that port: stop it, or choose another --port; "
+                                "0 picks a free one"),
+             errno.EADDRNOTAVAIL: (address, "that address is not one of this machine's: check --host"),
+             errno.ECONNREFUSED: (address, "nothing listens there: start the sensor or its simulator first"),
+             errno.ENOSPC: (exc.filename, "the disk is full: free space, or write to another disk"),
+             errno.EDQUOT: (exc.filename, "the disk quota is used up: free space, or write elsewhere"),
+             errno.EROFS: (exc.filename, "the file system is read-only: write elsewhere"),
+             errno.EACCES: (exc.filename, "permission denied: check the path and its permissions"),
+             errno.EPIPE: (exc.filename, "the reader of the output went away")}
+    where, fix = fixes.get(exc.errno, (exc.filename, "check the path and its permissions"))
+    where = where or exc.filename or address or getattr(args, "command", None) or "?"
+    return f"{where}: {exc.strerror or exc} ({fix})"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,6 +18,7 @@ import json
 import socket
 import threading
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -86,12 +87,35 @@ class FramePool:
     @classmethod
     def load(cls, path) -> "FramePool":
         path = Path(path)
+        fix = "make one with `echomark sensor-sim --pool-file NEW.npz`: it is written on the first run"
         try:
-            with np.load(path, allow_pickle=False) as z:
-                return cls(z["words"], json.loads(str(z["truths"])), json.loads(str(z["config"])))
-        except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"not a frame pool: {exc}", "make one with `echomark sensor-sim --pool-file` "
-                             "(it is written on the first run)", str(path)) from None
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # numpy's own text suggests unpickling: never
+            raise InputError("not a frame pool: not an .npz archive of arrays", fix, str(path)) from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise InputError("a plain array, not a frame pool: an .npz with words, truths and config", fix,
+                             str(path))
+        try:
+            with z:
+                missing = sorted({"words", "truths", "config"} - set(z.files))
+                if missing:
+                    raise InputError(f"not a frame pool: no {', '.join(missing)} in it", fix, str(path))
+                truths, config = json.loads(str(z["truths"])), json.loads(str(z["config"]))
+                if not isinstance(truths, list) or not isinstance(config, dict):
+                    raise InputError("not a frame pool: its truths or config are not a list and a dict", fix,
+                                     str(path))
+                return cls(z["words"], truths, config)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"the frame pool is damaged ({type(exc).__name__})", fix, str(path)) from None
+
+    def mismatch(self, asked: dict) -> str | None:
+        """The first setting in ``asked`` this pool was not made with (``"seed 0, not 5"``), or None."""
+        for key, value in asked.items():
+            if self.config.get(key) != value:
+                return f"{key} {self.config.get(key)!r}, not {value!r}"
+        return None
 
 
 def _check_pool_size(n_frames) -> None:
@@ -158,7 +182,7 @@ def render_path_pool(n_frames: int = 64, *, path: str = "figure8", seed: int = 0
         truths.append(dict(pose=list(pose), t_s=float(truth.t_s[i]), landmarks=truth_landmarks(sc.truth)))
     return FramePool(np.stack(words).astype(np.uint32), json.loads(json.dumps(truths, default=float)),
                      dict(seed=int(seed), path=path, rate_hz=float(rate_hz), length_m=float(length_m),
-                          speed_m_s=float(speed_m_s), n_frames=n, map=world.to_dict()))
+                          speed_m_s=float(speed_m_s), n_frames=n, pool=int(n_frames), map=world.to_dict()))
 
 
 @dataclass
