@@ -41,6 +41,8 @@ TOPICS = {"landmarks": "/echomark/landmarks", "echoes": "/echomark/echoes",
 TOPIC_TYPES = {"landmarks": m.DETECTIONS_TYPE, "echoes": m.ECHOES_TYPE, "energyscape": m.ENERGYSCAPE_TYPE,
                "raw": m.RAW_FRAME_TYPE, "tf_static": m.TF_TYPE}
 PDM_RATE_HZ = 4.5e6
+#: seconds between flushes of a log being written (see :class:`McapLog`)
+FLUSH_EVERY_S = 1.0
 
 
 class McapLog:
@@ -57,10 +59,22 @@ class McapLog:
     image_encoding : "float32" or "uint8"
         See :func:`echomark.ros2.messages.energyscape_message`.
     compression : "zstd", "lz4" or "none"
+    flush_every_s : float, default 1.0
+        The longest a message waits in memory: the chunk in progress is closed and written, and the
+        file flushed, this often (and whenever a chunk reaches 1 MB), so that a killed writer loses
+        at most the last ``flush_every_s`` of the log. 0 writes every message as it comes
+        (one chunk each: larger, slower logs).
+
+    Notes
+    -----
+    A log is an MCAP file from its first moment (the header is flushed when it opens). Until
+    :meth:`close` writes the summary, the seeking readers (``mcap.reader.make_reader`` on a
+    file, rosbags) cannot open it; :func:`read_raw_frames` reads it from the start, and
+    :func:`echomark.ros2.repair_mcap` rewrites what is complete of it as a whole log.
     """
 
     def __init__(self, path, *, raw: bool = False, image_every: int = 0, image_encoding: str = "float32",
-                 compression: str = "zstd"):
+                 compression: str = "zstd", flush_every_s: float = FLUSH_EVERY_S):
         from mcap.writer import CompressionType
         from mcap_ros2.writer import Writer
 
@@ -73,6 +87,10 @@ class McapLog:
         kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in kinds:
             raise InputError(f"compression {compression!r} is not one of {sorted(kinds)}", "use zstd (the default)")
+        if (not isinstance(flush_every_s, (int, float)) or isinstance(flush_every_s, bool)
+                or not 0 <= flush_every_s <= 3600):
+            raise InputError(f"flush_every_s must be a number of seconds in 0..3600, got {flush_every_s!r}",
+                             "1 (the default) loses at most the last second of a killed log")
         self.path = Path(path)
         try:
             self._file = open(self.path, "wb")
@@ -80,7 +98,16 @@ class McapLog:
             raise InputError(f"cannot write the log: {exc.strerror}", "check the folder exists and is writable",
                              str(self.path)) from None
         self._writer = Writer(self._file, compression=kinds[compression])
+        # mcap's own Writer.flush() (mcap >= 1.2) closes the chunk in progress, writes it with its
+        # message index and flushes the file: a flushed log is a valid MCAP up to that point with no
+        # summary, so nothing written before a flush is lost if the process is killed. The ROS 2
+        # writer keeps the mcap writer in ``_writer`` and has no flush of its own.
+        self._mcap = self._writer._writer
         self._schemas = {k: self._writer.register_msgdef(t, m.message_definition(t)) for k, t in TOPIC_TYPES.items()}
+        self.flush_every_s = float(flush_every_s)
+        self._file.flush()  # the header: the file is an MCAP (with no message yet) from now on
+        self._unflushed = 0
+        self._flushed_at = time.monotonic()
         self.raw, self.image_every, self.image_encoding = raw, image_every, image_encoding
         self.counts = {k: 0 for k in TOPICS}
         #: seconds spent building and encoding: detections + echoes, the image, raw frames
@@ -89,6 +116,35 @@ class McapLog:
         self._tf_written = False
         self._lock = threading.Lock()
         self.closed = False
+        #: chunks written by a flush (rather than by reaching 1 MB or by close)
+        self.flushes = 0
+        # a timer thread flushes a quiet log too (a source that stalls must not hold the last
+        # results in memory); writes flush when they find the interval over
+        self._stop = threading.Event()
+        self._flusher = None
+        if self.flush_every_s > 0:
+            self._flusher = threading.Thread(target=self._flush_loop, name="echomark-mcap-flush", daemon=True)
+            self._flusher.start()
+
+    def _flush_locked(self) -> None:
+        self._mcap.flush()
+        self._unflushed = 0
+        self._flushed_at = time.monotonic()
+        self.flushes += 1
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(min(self.flush_every_s / 4, 0.25)):
+            with self._lock:
+                if self.closed:
+                    return
+                if self._unflushed and time.monotonic() - self._flushed_at >= self.flush_every_s:
+                    self._flush_locked()
+
+    def flush(self) -> None:
+        """Write the chunk in progress and flush the file now (the log stays open)."""
+        with self._lock:
+            if not self.closed and self._unflushed:
+                self._flush_locked()
 
     def _write(self, kind: str, message: dict, stamp_s: float) -> None:
         with self._lock:  # raw frames are logged from the reading thread, results from the processing one
@@ -97,6 +153,9 @@ class McapLog:
             self._writer.write_message(TOPICS[kind], self._schemas[kind], message, log_time=m.nanoseconds(stamp_s),
                                        publish_time=m.nanoseconds(stamp_s), sequence=self.counts[kind])
             self.counts[kind] += 1
+            self._unflushed += 1
+            if time.monotonic() - self._flushed_at >= self.flush_every_s:
+                self._flush_locked()
 
     def _check_open(self):
         if self.closed:
@@ -134,6 +193,7 @@ class McapLog:
 
     def close(self) -> None:
         """Write the summary and close the file (idempotent)."""
+        self._stop.set()
         with self._lock:
             if self.closed:
                 return
@@ -161,82 +221,88 @@ class RawFrame:
     layout: str
 
 
-def _open_reader(path):
-    from mcap.reader import make_reader
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", "give an .mcap log written by `echomark stream --mcap`", str(path))
-    fh = open(path, "rb")
-    head = fh.read(8)
-    fh.seek(0)
-    if head != b"\x89MCAP0\r\n":
-        fh.close()
-        raise InputError("not an MCAP file (no MCAP magic at its start)", "give an .mcap log", str(path))
-    return fh, make_reader(fh)
+class DamagedLogWarning(UserWarning):
+    """A log ends early or holds a damaged record: the frames before it were read."""
 
 
-def read_raw_frames(path):
+def read_raw_frames(path, *, on_damage=None):
     """The raw frames of a log, in the order they were written (a generator).
 
-    A log whose writer was killed has no summary: it is read from the start, and every frame in
-    a complete chunk comes back before the error that says where it ends.
+    The log is read from its start, chunk by chunk, so a log whose writer was killed (no
+    summary) or whose file was cut or damaged gives back every frame of its complete chunks.
+    Where it ends early, ``on_damage`` is called once, after the last frame, with a sentence
+    saying where and how much was lost (default: a :class:`DamagedLogWarning`).
+
+    Raises
+    ------
+    InputError
+        The file is not an MCAP log, or it holds no raw frame (none logged, or the damage comes
+        before the first).
     """
-    import struct
+    import warnings
 
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
+    from .repair import ScanState, open_log, scan_records
+    from mcap.records import Channel, Message
 
-    # a cut file: the mcap reader raises struct.error (or EOFError) where a record's bytes run out
-    damaged = (McapError, struct.error, EOFError)
     store = m.typestore()
-    n = 0
-
-    def frames(reader):
-        nonlocal n
-        for schema, channel, message in reader.iter_messages(topics=[TOPICS["raw"]], log_time_order=False):
+    fh, size = open_log(path)
+    state = ScanState(size=size)
+    n, undecodable, raw_channels = 0, 0, set()
+    try:
+        for r in scan_records(fh, state):
+            if isinstance(r, Channel) and r.topic == TOPICS["raw"]:
+                raw_channels.add(r.id)
+            if not (isinstance(r, Message) and r.channel_id in raw_channels):
+                continue
             try:
-                msg = store.deserialize_cdr(message.data, m.RAW_FRAME_TYPE)
-            except Exception as exc:  # noqa: BLE001 - any decoding failure of one message is the file's fault
-                raise InputError(f"raw frame message {n + 1} cannot be decoded ({type(exc).__name__}: {str(exc)[:80]})",
-                                 "re-record the log; the frames before it were read", str(path)) from None
-            words = np.frombuffer(msg.words_le.tobytes(), "<u4").copy()
+                msg = store.deserialize_cdr(r.data, m.RAW_FRAME_TYPE)
+                words = np.frombuffer(msg.words_le.tobytes(), "<u4").copy()
+            except Exception:  # noqa: BLE001 - a message that checks but does not decode: skip it, count it
+                undecodable += 1
+                continue
             stamp_s = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
             t = float(msg.temperature_c)
             n += 1
             yield RawFrame(int(msg.index), stamp_s, words, None if np.isnan(t) else t, msg.layout)
-
-    fh, reader = _open_reader(path)
-    try:
-        try:
-            yield from frames(reader)
-        except damaged as exc:
-            if n:  # damage after frames were given out: they cannot be taken back
-                raise InputError(f"the log is damaged after {n} raw frames: {exc or type(exc).__name__}",
-                                 "re-record it; the frames before the damage were read", str(path)) from None
-            fh.seek(0)
-            try:
-                yield from frames(NonSeekingReader(fh))
-            except damaged as exc2:
-                raise InputError(f"the log ends early (damaged or its writer was killed) after {n} raw frames: "
-                                 f"{exc2 or type(exc2).__name__}", "the frames before the damage were read",
-                                 str(path)) from None
-        if n == 0:
-            raise InputError(f"the log has no raw frames (topic {TOPICS['raw']})",
-                             "record with `echomark stream --mcap LOG --raw` to replay a log", str(path))
     finally:
         fh.close()
+    if n == 0:
+        if state.problem:
+            raise InputError(f"the log ends early before any raw frame: {state.problem}",
+                             "nothing in it can be replayed; re-record it", str(path))
+        raise InputError(f"the log has no raw frames (topic {TOPICS['raw']})",
+                         "record with `echomark stream --mcap LOG --raw` to replay a log", str(path))
+    if state.problem or undecodable:
+        parts = []
+        if state.problem and not state.lost_bytes:
+            parts.append(f"the log was not closed by its writer (killed?), so it has no summary: {n} raw frame(s) "
+                         "read, all it holds (what came after its last flush is lost)")
+        elif state.problem:
+            # bytes per frame of what was read: how many frames the lost bytes were, about
+            per_frame = state.end / n
+            about = round(state.lost_bytes / per_frame) if per_frame else 0
+            parts.append(f"the log ends early at byte {state.end:,} of {size:,}: {state.problem}; "
+                         f"{n} raw frame(s) read, the last {state.lost_bytes:,} bytes lost "
+                         f"({f'about {about} frame(s)' if about else 'less than a frame'})")
+        if undecodable:
+            parts.append(f"{undecodable} raw frame message(s) do not decode and were skipped")
+        text = f"{path}: " + "; ".join(parts) + f" (`echomark mcap-repair {path} --out FIXED.mcap` rewrites it whole)"
+        if on_damage is None:
+            warnings.warn(text, DamagedLogWarning, stacklevel=2)
+        else:
+            on_damage(text)
 
 
-def recordings_from_mcap(path, *, geometry=None, temperature_c: float | None = None):
+def recordings_from_mcap(path, *, geometry=None, temperature_c: float | None = None, on_damage=None):
     """Each raw frame of a log decoded into a :class:`~echomark.sensor.recording.Recording`
-    (timestamped with its arrival; the temperature logged with it unless ``temperature_c`` is given)."""
+    (timestamped with its arrival; the temperature logged with it unless ``temperature_c`` is given).
+    A damaged log is read as :func:`read_raw_frames` does (``on_damage`` is passed on)."""
     from ..sensor.geometry import ertis_v3d1
     from ..sensor.pdm import PCM_FS_HZ, decode_pdm
     from ..sensor.recording import Recording
 
     geometry = geometry or ertis_v3d1()
-    for f in read_raw_frames(path):
+    for f in read_raw_frames(path, on_damage=on_damage):
         temp = temperature_c if temperature_c is not None else (f.temperature_c if f.temperature_c is not None else 20.0)
         src = f"{path}#{f.index}"
         yield Recording(decode_pdm(f.words, n_channels=geometry.n_channels, source=src), PCM_FS_HZ, geometry=geometry,
