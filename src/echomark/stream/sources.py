@@ -9,13 +9,17 @@
 - any other path: a file of frames as they came off the link.
 
 Each source has ``read() -> bytes`` (``b""`` once it has ended, ``None`` when nothing arrived
-within its poll interval) and ``close()``. Only TCP and serial sources can be reopened
-(``reconnectable``).
+within its poll interval) and ``close()``; no read waits longer than :data:`POLL_S`, so that a
+stalled source is noticed. Only TCP and serial sources can be reopened (``reconnectable``). A
+source that cannot be opened or read raises :class:`SourceError`, which says what went wrong and
+what to check.
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import select
 import socket
 import stat
 import sys
@@ -29,6 +33,49 @@ from ..errors import InputError
 CHUNK_BYTES = 1 << 20
 #: how long a read waits before giving control back (so that a stop request is seen)
 POLL_S = 0.2
+#: TCP keepalive: probe after this many idle seconds, every ``INTVL`` s, give up after ``CNT``
+#: probes, so that a peer that vanished (power cut, cable pulled) ends the connection in ~11 s
+KEEPALIVE = dict(TCP_KEEPIDLE=5, TCP_KEEPINTVL=2, TCP_KEEPCNT=3)
+
+
+class SourceError(ConnectionError):
+    """A source could not be opened or read: ``problem`` (what) and ``fix`` (what to check).
+
+    A ``ConnectionError``, so that a reconnectable source is retried (``--reconnect``).
+    """
+
+    def __init__(self, problem: str, fix: str):
+        self.problem, self.fix = problem, fix
+        super().__init__(problem)
+
+
+def _connect_error(exc: OSError, host: str, port: int) -> SourceError:
+    """What a failed TCP connection means, in words, with what to check."""
+    listening = ("is the sensor, its bridge or `echomark sensor-sim` listening there? --reconnect keeps trying")
+    if isinstance(exc, socket.gaierror):
+        return SourceError(f"cannot resolve host {host!r}: {exc.strerror or exc}",
+                           "check the host name and the network's name service, or give an IP address")
+    if isinstance(exc, ConnectionRefusedError):
+        return SourceError(f"connection refused by {host}:{port}", listening)
+    if isinstance(exc, (socket.timeout, TimeoutError)):
+        return SourceError(f"no answer from {host}:{port} within the connect timeout",
+                           "check the address, that the host is up and that no firewall drops the connection")
+    if exc.errno in (errno.ENETUNREACH, errno.EHOSTUNREACH, errno.EADDRNOTAVAIL):
+        return SourceError(f"cannot reach {host}:{port}: {exc.strerror or exc}",
+                           "check the address and the network route to it")
+    return SourceError(f"cannot connect to {host}:{port}: {exc.strerror or exc}", listening)
+
+
+def _keepalive(sock: socket.socket) -> None:
+    """Keepalive probes where the platform has them (a silent dead peer otherwise keeps the
+    connection open for hours)."""
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in KEEPALIVE.items():
+        if hasattr(socket, name):
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+            except OSError:  # the platform names it but refuses it: the OS defaults stand
+                pass
 
 
 class Source:
@@ -38,6 +85,7 @@ class Source:
     def __init__(self, spec: str):
         self.spec = spec
         self._handle = None  # the open socket, port or file
+        self._fd = None  # a file's or standard input's descriptor
 
     def open(self) -> None:  # pragma: no cover - every source overrides it
         raise NotImplementedError
@@ -66,17 +114,28 @@ class TcpSource(Source):
         try:
             self._handle = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
         except OSError as exc:
-            raise ConnectionError(f"cannot connect to {self.spec}: {exc.strerror or exc}") from None
+            raise _connect_error(exc, self.host, self.port) from None
         self._handle.settimeout(POLL_S)
         self._handle.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        _keepalive(self._handle)
 
     def read(self) -> bytes | None:
         try:
             return self._handle.recv(CHUNK_BYTES)
         except socket.timeout:
             return None
-        except OSError as exc:  # reset by the peer: the connection has ended
-            raise ConnectionError(f"{self.spec}: {exc.strerror or exc}") from None
+        except ConnectionResetError:
+            raise SourceError(f"connection reset by the peer {self.host}:{self.port}",
+                              "the sender closed the connection abruptly: check it (its log, whether it "
+                              "restarted); --reconnect reconnects") from None
+        except OSError as exc:  # a keepalive timeout or a broken link: the connection has ended
+            raise SourceError(f"connection to {self.host}:{self.port} lost: {exc.strerror or exc}",
+                              "check the sender and the network; --reconnect reconnects") from None
+
+
+SERIAL_FIX = ("check the device path (e.g. /dev/ttyACM0), that it is plugged in and that you may open it "
+              "(the dialout group)")
+STDIN_FIX = "pipe the frames in (e.g. nc HOST PORT | echomark stream --source -) or give tcp://HOST:PORT or a file"
 
 
 class SerialSource(Source):
@@ -95,7 +154,7 @@ class SerialSource(Source):
         try:
             self._handle = serial.serial_for_url(self.url, baudrate=self.baud, timeout=POLL_S)
         except (serial.SerialException, ValueError) as exc:
-            raise ConnectionError(f"cannot open {self.url}: {exc}") from None
+            raise SourceError(f"cannot open {self.url}: {exc}", SERIAL_FIX) from None
 
     def read(self) -> bytes | None:
         import serial
@@ -103,7 +162,8 @@ class SerialSource(Source):
         try:  # what has arrived (at least a byte, waiting up to POLL_S for it): never a frame's tail late
             data = self._handle.read(max(1, min(self._handle.in_waiting, CHUNK_BYTES)))
         except (serial.SerialException, OSError) as exc:
-            raise ConnectionError(f"{self.url}: {exc}") from None
+            raise SourceError(f"{self.url}: {exc}", "check the cable and the device; --reconnect reopens it") \
+                from None
         return data or None
 
 
@@ -118,17 +178,39 @@ class FileSource(Source):
 
     def open(self) -> None:
         if self.path is None:  # standard input: not ours to open or close
+            self._fd = self._stdin_fd()
             return
         try:
             self._handle = open(self.path, "rb", buffering=0)
         except OSError as exc:
             raise InputError(f"cannot read: {exc.strerror}", "check the path and its permissions", str(self.path)) \
                 from None
+        self._fd = self._handle.fileno()
 
-    def read(self) -> bytes:
-        if self.path is None:  # stdin: whatever is there, without waiting for a whole chunk
-            return os.read(sys.stdin.buffer.fileno(), CHUNK_BYTES)
-        return self._handle.read(CHUNK_BYTES)
+    @staticmethod
+    def _stdin_fd() -> int:
+        """Standard input's descriptor, or why there is none (closed: ``python -c ... <&-``)."""
+        stdin = sys.stdin
+        try:
+            fd = (stdin.buffer if hasattr(stdin, "buffer") else stdin).fileno()
+            os.fstat(fd)
+        except (AttributeError, ValueError, OSError):  # no stdin, a detached or closed one, a closed fd
+            raise SourceError("standard input is closed", STDIN_FIX) from None
+        return fd
+
+    def read(self) -> bytes | None:
+        # stdin and FIFOs can block forever: wait at most POLL_S (a regular file is always ready)
+        try:
+            if self.live and not select.select([self._fd], [], [], POLL_S)[0]:
+                return None
+            return os.read(self._fd, CHUNK_BYTES)
+        except (OSError, ValueError) as exc:  # ValueError: a descriptor closed under us
+            if self.path is None:
+                closed = isinstance(exc, ValueError) or exc.errno == errno.EBADF
+                raise SourceError("standard input is closed" if closed else f"cannot read standard input: "
+                                  f"{exc.strerror or exc}", STDIN_FIX) from None
+            raise SourceError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
+                              "check the path and its permissions") from None
 
 
 def open_source(spec: str, *, baud: int = 12_000_000) -> Source:
