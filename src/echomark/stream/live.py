@@ -18,6 +18,65 @@ from ..sensor.recording import Recording
 from .runner import StreamStats, run_stream
 
 
+def stuck_channels(words, n_channels: int) -> tuple[int, ...]:
+    """Channels whose PDM bit never changes over the frame (bit ``c`` of each word is microphone
+    ``c``): a live microphone's sigma-delta bit toggles all the time, a stuck one is a dead or
+    disconnected microphone, or a link sending a constant."""
+    import numpy as np
+
+    if words.size == 0:
+        return tuple(range(n_channels))
+    varying = int(np.bitwise_or.reduce(words)) ^ int(np.bitwise_and.reduce(words))
+    return tuple(c for c in range(n_channels) if not varying >> c & 1)
+
+
+class HealthTracker:
+    """Channel health over a stream: what changed (to report once, not every frame) and totals."""
+
+    def __init__(self):
+        self.state = None  # (blank, stuck, dead, clipped) of the latest frame; None: healthy
+        self.frames_bad = self.blank_frames = self.changes = 0
+        self.dead: set[int] = set()
+        self.clipped: set[int] = set()
+        self.stuck: set[int] = set()
+        self.latest = "all channels healthy"
+
+    def update(self, *, blank: bool, stuck=(), dead=(), clipped=()) -> bool:
+        """Record one frame; True when its health differs from the frame before."""
+        state = (blank, tuple(stuck), tuple(dead), tuple(clipped))
+        bad = blank or any(state[1:])
+        self.blank_frames += blank
+        self.frames_bad += bad and not blank
+        self.stuck.update(stuck)
+        self.dead.update(dead)
+        self.clipped.update(clipped)
+        state = state if bad else None
+        changed, self.state = state != self.state, state
+        if changed:
+            self.changes += 1
+            self.latest = self.describe()
+        return changed
+
+    def describe(self) -> str:
+        if self.state is None:
+            return "all channels healthy"
+        blank, stuck, dead, clipped = self.state
+        if blank:
+            return "a blank frame: every microphone's PDM bit is constant (no signal: microphones off or " \
+                   "unpowered, or a link sending a constant)"
+        parts = [f"dead channels {list(dead)}"] if dead else []
+        if clipped:
+            parts.append(f"clipped channels {list(clipped)}")
+        if stuck:
+            parts.append(f"stuck channels {list(stuck)} (PDM bit constant)")
+        return ", ".join(parts)
+
+    def to_dict(self) -> dict:
+        return dict(frames_with_bad_channels=self.frames_bad, blank_frames=self.blank_frames, changes=self.changes,
+                    dead_channels=sorted(self.dead), clipped_channels=sorted(self.clipped),
+                    stuck_channels=sorted(self.stuck), latest=self.latest)
+
+
 def frame_record(*, index, stamp_s, missing_before, latency_ms, landmarks, n_candidates,
                  previous_index_damaged: bool = False) -> dict:
     """The JSON line of a processed frame."""
@@ -41,16 +100,38 @@ class LiveDetector:
         :mod:`echomark.ros2.node`).
     temperature_c : air temperature for the speed of sound
     geometry : the array's layout (default eRTIS v3D1)
+    text_out : text stream or None
+        A line per processed frame (when there is no ``json_out``) and per failed frame.
+    warn_out : text stream or None
+        ``echomark: warning:`` lines for what the user must know whatever the output: a change
+        of channel health, a blank frame, a stalled source, each reconnection attempt.
+    source_name : named in the warning lines
     """
 
     def __init__(self, detector, *, json_out=None, mcap=None, temperature_c: float = 20.0, geometry=None,
-                 text_out=None, on_result=None):
+                 text_out=None, on_result=None, warn_out=None, source_name: str = "source"):
         from ..sensor.geometry import ertis_v3d1
 
         self.detector, self.json_out, self.mcap, self.text_out = detector, json_out, mcap, text_out
         self.on_result = on_result
         self.temperature_c = temperature_c
         self.geometry = geometry or ertis_v3d1()
+        self.warn_out, self.source_name = warn_out, source_name
+        self.health = HealthTracker()
+
+    def _warn(self, what: str) -> None:
+        if self.warn_out is not None:
+            print(f"echomark: warning: {self.source_name}: {what}", file=self.warn_out, flush=True)
+
+    def _health(self, item, **state) -> None:
+        if self.health.update(**state):
+            bad = self.health.state is not None
+            self._emit({"type": "health", "index": item.index, "timestamp_s": item.stamp_s, "ok": not bad,
+                        "blank": state.get("blank", False), "dead": list(state.get("dead", ())),
+                        "clipped": list(state.get("clipped", ())), "stuck": list(state.get("stuck", ())),
+                        "describe": self.health.describe()})
+            self._warn(f"frame {item.index}: {self.health.describe()}" + (
+                " (reported again when it changes)" if bad else " again"))
 
     def _emit(self, record: dict) -> None:
         if self.json_out is not None:
@@ -72,6 +153,22 @@ class LiveDetector:
             return False
         if kind == "reconnected":
             self._emit({"type": "reconnected", "disconnected_s": round(item, 3)})
+            self._warn(f"reconnected after {item:.1f} s")
+            return False
+        if kind == "reconnecting":
+            self._emit({"type": "reconnecting", **item})
+            of = f" of {item['limit']}" if item.get("limit") is not None else ""
+            self._warn(f"{item['reason']}; reconnecting in {item['delay_s']:g} s (attempt {item['attempt']}{of})")
+            return False
+        if kind == "stalled":
+            self._emit({"type": "stalled", **item})
+            self._warn(f"{item['reason']}; {item['action']}")
+            return False
+        stuck = stuck_channels(item.words, self.geometry.n_channels)
+        if len(stuck) == self.geometry.n_channels:  # nothing to detect in: not a valid frame
+            self._health(item, blank=True, stuck=stuck)
+            self._emit({"type": "blank", "index": item.index, "timestamp_s": item.stamp_s,
+                        "missing_before": item.missing_before, "reason": self.health.describe()})
             return False
         try:
             src = f"frame {item.index}"
@@ -80,6 +177,7 @@ class LiveDetector:
                             timestamp_s=item.stamp_s)
             res, found, _ = self.detector.analyse(rec)
             latency_ms = (time.monotonic() - item.arrived_s) * 1e3
+            self._health(item, blank=False, stuck=stuck, dead=res.health.dead, clipped=res.health.clipped)
             if self.mcap is not None:
                 self.mcap.write_result(stamp_s=item.stamp_s, landmarks=found, result=res, index=item.index)
             if self.on_result is not None:
@@ -123,7 +221,7 @@ class LiveDetector:
         if warm_up:
             self.warm_up(kw.get("frame_words", DEFAULT_WORDS))
         stats = run_stream(source, self.handle, on_frame=self.on_frame, **kw)
-        summary = {"type": "summary", **stats.to_dict()}
+        summary = {"type": "summary", **stats.to_dict(), "health": self.health.to_dict()}
         if self.mcap is not None:
             summary["mcap"] = {"path": str(self.mcap.path), "messages": dict(self.mcap.counts),
                                "ms_per_frame": {k: round(v / max(stats.processed, 1) * 1e3, 3)

@@ -10,10 +10,15 @@ Per processed frame, on the timelines ``frame`` (the sensor's index) and ``time`
 - ``latency_ms``, ``candidates``: scalars.
 
 ``rerun-sdk`` (about 200 MB with pyarrow) is an optional extra: ``pip install "echomark[view]"``.
+
+A viewer that cannot be started (no display) or that goes away is not the run's failure: a
+warning says so and the run goes on without it (a ``--view-save`` file is still written).
 """
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 
 import numpy as np
@@ -30,6 +35,18 @@ def _rerun():
     return rr
 
 
+#: seconds the final flush may take (a viewer that went away must not hold the run's end)
+FLUSH_TIMEOUT_S = 5.0
+
+
+def has_display() -> bool:
+    """Whether a local viewer can open a window: always on macOS and Windows, with X11 or
+    Wayland elsewhere."""
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+
+
 class RerunView:
     """An ``on_result`` hook of :class:`~echomark.stream.live.LiveDetector` that logs to rerun.
 
@@ -38,24 +55,51 @@ class RerunView:
     spawn : start a local viewer (needs a display)
     save_path : also (or instead) write the recording to an ``.rrd`` file, for ``rerun FILE.rrd``
     image_every : log the energyscape every this many frames (0: never)
+    warn_out : where the warnings go (default: standard error)
+
+    ``active`` is False when there is nothing to log to (no display and no file): every call is
+    then a no-op.
     """
 
-    def __init__(self, *, spawn: bool = True, save_path=None, image_every: int = 1):
+    def __init__(self, *, spawn: bool = True, save_path=None, image_every: int = 1, warn_out=None):
         if not spawn and save_path is None:
             raise InputError("a view needs somewhere to go", "spawn a viewer (--view) or save to a file (--view-save)")
         if not isinstance(image_every, int) or image_every < 0:
             raise InputError(f"image_every must be a whole number >= 0, got {image_every!r}", "e.g. 1 or 10")
+        self.warn_out = warn_out
         rr = self.rr = _rerun()
         self.recording = rr.RecordingStream("echomark")
+        if spawn and not has_display():
+            self._warn("no display to open the rerun viewer on (DISPLAY and WAYLAND_DISPLAY unset); going on "
+                       "without it (--view-save FILE.rrd keeps the view for `rerun FILE.rrd`)")
+            spawn = False
         if spawn:
-            self.recording.spawn()
+            try:
+                self.recording.spawn()
+            except Exception as exc:  # no viewer binary, a port in use: the run matters more than the view
+                self._warn(f"cannot start the rerun viewer ({type(exc).__name__}: {exc}); going on without it")
+                spawn = False
         if save_path is not None:
             self.recording.save(str(save_path))
+        self.active = spawn or save_path is not None
         self.image_every = image_every
         self.frames = 0
-        rr.log("ertis", rr.ViewCoordinates.FLU, static=True, recording=self.recording)  # x forward, y left, z up
+        if self.active:
+            rr.log("ertis", rr.ViewCoordinates.FLU, static=True, recording=self.recording)  # x forward, y left, z up
+
+    def _warn(self, what: str) -> None:
+        print(f"echomark: warning: --view: {what}", file=self.warn_out or sys.stderr, flush=True)
 
     def __call__(self, arrival, res, found) -> None:
+        if not self.active:
+            return
+        try:
+            self._log(arrival, res, found)
+        except Exception as exc:  # the viewer went away: say so once, keep detecting
+            self._warn(f"the view failed ({type(exc).__name__}: {exc}); going on without it")
+            self.active = False
+
+    def _log(self, arrival, res, found) -> None:
         rr, rec = self.rr, self.recording
         rr.set_time("frame", sequence=int(arrival.index), recording=rec)
         rr.set_time("time", timestamp=float(arrival.stamp_s), recording=rec)
@@ -78,5 +122,8 @@ class RerunView:
         self.frames += 1
 
     def close(self) -> None:
-        self.recording.flush()
-        self.recording.disconnect()
+        try:
+            self.recording.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            self.recording.disconnect()
+        except Exception as exc:  # a viewer that went away: the run's results are not lost with it
+            self._warn(f"could not hand the last of the view to the viewer ({type(exc).__name__}: {exc})")
