@@ -115,8 +115,9 @@ class ArrayGeometry:
 
         * the vendor's board layout ``channel,col0_mm,col1_mm``: col0 maps to +y, col1 to +z,
           the columns are centred on their means (the vendor's own convention);
-        * explicit coordinates ``channel,x_mm,y_mm,z_mm`` (any of the three may be missing and
-          then reads as 0), taken as they are.
+        * explicit coordinates ``channel,x_mm,y_mm,z_mm`` (any of the three columns may be
+          missing and then reads as 0), taken as they are. A blank cell in a column that is there
+          is refused (naming its row and column), as is any cell that is not a number.
 
         An optional ``enabled`` column (1/0 or true/false) disables microphones.
         """
@@ -138,7 +139,9 @@ class ArrayGeometry:
 
     @classmethod
     def _parse_csv(cls, text: str, *, source: str, name: str) -> "ArrayGeometry":
-        lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        kept = [(k, ln) for k, ln in enumerate(text.splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+        lines = [ln for _, ln in kept]
         if len(lines) < 2:
             raise InputError("layout CSV has no data rows", "expected a header line and one row per microphone", source)
         reader = csv.DictReader(io.StringIO("\n".join(lines)))
@@ -155,19 +158,17 @@ class ArrayGeometry:
                 "use channel,col0_mm,col1_mm (vendor board layout) or channel,x_mm,y_mm,z_mm",
                 source,
             )
+        coords = ("col0_mm", "col1_mm") if vendor else tuple(k for k in ("x_mm", "y_mm", "z_mm") if k in cols)
         rows = []
-        try:
-            for row in reader:
-                ch = int(row["channel"])
-                if vendor:
-                    xyz = (0.0, float(row["col0_mm"]), float(row["col1_mm"]))
-                else:
-                    xyz = tuple(float(row.get(k) or 0.0) for k in ("x_mm", "y_mm", "z_mm"))
-                en = str(row.get("enabled", "1")).strip().lower() not in ("0", "false", "no")
-                rows.append((ch, xyz, en))
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"layout CSV has a malformed row: {exc}", "every row needs a channel number and "
-                             "its coordinates in mm", source) from None
+        for row in reader:
+            line = kept[reader.line_num - 1][0]  # the file's own line number (comments and blanks counted)
+            ch = _cell(row, "channel", line, source, kind=int)
+            vals = {k: _cell(row, k, line, source) for k in coords}
+            # a column left out reads as 0; a cell left blank in a column that is there is a mistake
+            xyz = (0.0, vals["col0_mm"], vals["col1_mm"]) if vendor else \
+                tuple(vals.get(k, 0.0) for k in ("x_mm", "y_mm", "z_mm"))
+            en = str(row.get("enabled", "1")).strip().lower() not in ("0", "false", "no")
+            rows.append((ch, xyz, en))
         channels = sorted(r[0] for r in rows)
         if channels != list(range(len(rows))):
             raise InputError(
@@ -187,6 +188,22 @@ class ArrayGeometry:
             fh.write("channel,x_mm,y_mm,z_mm,enabled\n")
             for k, (p, en) in enumerate(zip(self.positions_m * 1e3, self.enabled)):
                 fh.write(f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{int(en)}\n")
+
+
+def _cell(row: dict, key: str, line: int, source: str, *, kind=float):
+    """One cell of a layout row as a number, or an error naming the line and column."""
+    raw = row.get(key)
+    text = "" if raw is None else str(raw).strip()
+    if not text:
+        raise InputError(f"layout CSV line {line}: column {key!r} is blank",
+                         "give every microphone its channel number and coordinates in mm (leave out a "
+                         "whole column, not a cell, for a coordinate that is 0)", source)
+    try:
+        return kind(text)
+    except ValueError:
+        what = "a whole channel number" if kind is int else "a number of mm"
+        raise InputError(f"layout CSV line {line}: column {key!r} is {text[:20]!r}, not {what}",
+                         "give every microphone its channel number and coordinates in mm", source) from None
 
 
 def ertis_v3d1() -> ArrayGeometry:
