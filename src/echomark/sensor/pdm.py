@@ -287,6 +287,20 @@ def _stage2_kernel_taps() -> np.ndarray:
     return _readonly((compensation_filter().astype(np.float64) / _CIC_SUM).astype(np.float32))
 
 
+def stuck_bits(words) -> np.ndarray:
+    """The bits (channels) of PDM words that never change: bool (32,), ``True`` where every word
+    has the same value in that bit. A live modulator toggles its bit constantly (about half the
+    ticks are 1 even in silence); one that holds it is a dead link, an unpowered microphone or a
+    stuck modulator.
+
+    >>> stuck_bits(np.full(32768, 0b101, np.uint32))[:4].tolist()
+    [True, True, True, True]
+    """
+    w = np.asarray(words, dtype="<u4")
+    changed = np.bitwise_or.reduce(w) ^ np.bitwise_and.reduce(w)  # 1 where some word differs in that bit
+    return ((int(changed) >> np.arange(N_BITS)) & 1) == 0
+
+
 def decode_pdm(words, *, n_channels: int = N_BITS, method: str = "multistage", source: str | None = None) -> np.ndarray:
     """Decode PDM words to PCM at 450 kHz.
 
@@ -314,6 +328,11 @@ def decode_pdm(words, *, n_channels: int = N_BITS, method: str = "multistage", s
 
     The two agree to ~60 dB where both are flat (20-75 kHz); above ~78 kHz they differ by
     the reference's roll-off.
+
+    A channel whose bit never changes (:func:`stuck_bits`: a dead link or a stuck modulator)
+    decodes to 0: it carries no signal. Its constant +/-1 would otherwise meet the zero taken
+    beyond the record's ends in a full-scale step at either end, which the matched filter turns
+    into a strong phantom echo; as 0 it is a dead channel to :func:`~echomark.sensor.recording.check_channels`.
 
     Parameters
     ----------
@@ -351,12 +370,14 @@ def decode_pdm(words, *, n_channels: int = N_BITS, method: str = "multistage", s
         raise InputError(f"n_channels must be within 1..32, got {n_channels}",
                          "a PDM word carries 32 microphones: give a layout of at most 32", source)
     if method == "multistage":
-        return _cic_fir_decimate_words(np.ascontiguousarray(words), n_channels, _stage2_kernel_taps())
-    bits = unpack_bits(words, n_channels)
-    h = decimation_filter()
-    hcum = np.concatenate([[0.0], np.cumsum(h, dtype=np.float64)]).astype(np.float32)
-    n_out = -(-words.size // DECIMATION)
-    pcm = _fir_decimate_bits(bits, (2 * h).astype(np.float32), hcum, DECIMATION, n_out)
-    return np.ascontiguousarray(pcm.T)
+        pcm = _cic_fir_decimate_words(np.ascontiguousarray(words), n_channels, _stage2_kernel_taps())
+    else:
+        bits = unpack_bits(words, n_channels)
+        h = decimation_filter()
+        hcum = np.concatenate([[0.0], np.cumsum(h, dtype=np.float64)]).astype(np.float32)
+        n_out = -(-words.size // DECIMATION)
+        pcm = np.ascontiguousarray(_fir_decimate_bits(bits, (2 * h).astype(np.float32), hcum, DECIMATION, n_out).T)
+    pcm[stuck_bits(words)[:n_channels]] = 0.0
+    return pcm
 
 

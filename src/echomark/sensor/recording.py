@@ -23,11 +23,12 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from ._hdf5 import check_self_contained
 from ..errors import InputError
 from ..schema import FS_RANGE_HZ, same_rate
 from .call import AIR_TEMPERATURE_C, DEFAULT_CALL, Call, speed_of_sound
 from .geometry import ArrayGeometry, ertis_v3d1
-from .pdm import PCM_FS_HZ, decode_pdm, read_pdm_file
+from .pdm import N_BITS, PCM_FS_HZ, decode_pdm, read_pdm_file, stuck_bits
 
 FORMAT_NAME = "echomark-recording"
 FORMAT_VERSION = 1
@@ -41,12 +42,19 @@ class ChannelHealth:
     """Per-channel diagnosis of a recording.
 
     ``dead``: channels with (near) zero variance or far below the others (-40 dB re median RMS);
-    ``clipped``: channels with more than ``clip_fraction`` of samples at full scale.
+    ``clipped``: channels with more than ``clip_fraction`` of samples at full scale;
+    ``peak``: each channel's largest |sample| (all 0: the recording is all zeros), if measured.
     """
 
     rms: np.ndarray
     dead: tuple[int, ...]
     clipped: tuple[int, ...]
+    peak: np.ndarray | None = None
+
+    @property
+    def all_zero(self) -> bool:
+        """Whether every sample of every channel is 0 (known only where ``peak`` was measured)."""
+        return self.peak is not None and not np.any(self.peak)
 
     @property
     def bad(self) -> tuple[int, ...]:
@@ -135,7 +143,7 @@ def check_channels(
         n_near = np.sum(np.abs(x) >= 0.999 * peak[:, None], axis=1)
     at_rail = n_near / x.shape[1]
     clipped = tuple(int(k) for k in np.flatnonzero((at_rail > clip_fraction) & (peak > 0)) if int(k) not in dead)
-    return ChannelHealth(rms=rms, dead=dead, clipped=clipped)
+    return ChannelHealth(rms=rms, dead=dead, clipped=clipped, peak=peak)
 
 
 @dataclass(frozen=True)
@@ -345,6 +353,8 @@ def _read_h5(path: Path) -> Recording:
             if f.attrs.get("format") != FORMAT_NAME:
                 raise InputError("HDF5 file is not an echomark recording (no format attribute)",
                                  "write recordings with echomark.sensor.save_recording", src)
+            # before anything is read: a link or external storage would read another file
+            check_self_contained(f, src, fix="re-save the recording with echomark.sensor.save_recording")
             version = _h5_number(f.attrs, "format_version", src, 0)
             if version > FORMAT_VERSION:
                 raise InputError(f"recording format version {version:g} is newer than this echomark",
@@ -463,10 +473,20 @@ def load_recording(
         if fs_hz is not None and not same_rate(fs_hz, PCM_FS_HZ):
             raise InputError(f"a .bin decodes to {PCM_FS_HZ:.0f} Hz; --fs-hz {fs_hz} does not apply",
                              "leave --fs-hz out for .bin files", src)
-        words, index = read_pdm_file(path)
         geometry = geometry or ertis_v3d1()
+        if geometry.n_channels != N_BITS:
+            # every PDM word carries 32 microphones: a shorter layout would silently drop the last
+            # bits, a mis-wired layout would beamform with the wrong positions
+            raise InputError(f"a .bin holds {N_BITS} channels (one per bit of each PDM word) but the layout "
+                             f"{geometry.name!r} has {geometry.n_channels} microphones",
+                             f"pass a layout with one row per PDM bit ({N_BITS} rows; mark unused ones enabled=0)",
+                             src)
+        words, index = read_pdm_file(path)
         pcm = decode_pdm(words, n_channels=geometry.n_channels, source=src)
         prov = {"source_format": "pdm-bin", "n_words": int(words.size)}
+        stuck = np.flatnonzero(stuck_bits(words)[: geometry.n_channels])
+        if stuck.size:  # decoded as silence (decode_pdm): reported as dead by check_channels
+            prov["stuck_channels"] = stuck.tolist()
         if index is not None:
             prov["frame_index"] = index
         return Recording(pcm, PCM_FS_HZ, geometry, call, 20.0 if temperature_c is None else temperature_c, prov, src,
