@@ -105,22 +105,72 @@ class Surface:
 
     @classmethod
     def load(cls, path, *, scale: float = 1e-3) -> "Surface":
-        """Read a mesh file through trimesh; coordinates are multiplied by ``scale`` (default mm -> m)."""
+        """Read a mesh file through trimesh; coordinates are multiplied by ``scale`` (default mm -> m).
+
+        Refused with an :class:`~echomark.errors.InputError` naming the file: a file trimesh cannot
+        read, one with no triangles, non-finite coordinates, or no area (every triangle collapsed
+        to a line or a point: nothing to scatter from).
+        """
         import trimesh
 
         path = Path(path)
+        src = str(path)
         if not path.exists():
-            raise InputError("mesh file not found", "check the path; give an existing STL, OBJ or PLY file",
-                             source=str(path))
+            raise InputError("mesh file not found", "check the path; give an existing STL, OBJ or PLY file", src)
+        if not path.is_file():
+            raise InputError("not a regular file", "give an STL, OBJ or PLY file", src)
+        fix = "give a valid STL, OBJ or PLY file"
         try:
-            mesh = trimesh.load(str(path), force="mesh")
-        except Exception as exc:  # trimesh raises many kinds on bad files
-            raise InputError(f"unreadable mesh ({type(exc).__name__}: {exc})", "is it a valid STL/OBJ/PLY?",
-                             str(path)) from None
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise InputError(f"cannot read the mesh file ({exc.strerror})", "check the path and its permissions",
+                             src) from None
+        ext = path.suffix.lower().lstrip(".")
+        problem = _not_a_mesh(raw, ext)
+        if problem:
+            raise InputError(f"not a readable mesh: {problem}", fix, src)
+        try:
+            mesh = trimesh.load(trimesh.util.wrap_as_stream(raw), file_type=ext or None, force="mesh")
+        except Exception as exc:  # trimesh raises many kinds on bad files  # noqa: BLE001
+            raise InputError(f"not a readable mesh ({type(exc).__name__}: {str(exc)[:120]})", fix, src) from None
         if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
             raise InputError("the mesh has no triangles", "export a triangulated surface (not a point cloud or lines)",
-                             source=str(path))
-        return cls(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces))
+                             source=src)
+        vertices = np.asarray(mesh.vertices, dtype=np.float64) * scale
+        if not np.all(np.isfinite(vertices)):
+            raise InputError("the mesh has vertices at NaN or infinity", "repair or re-export the mesh", src)
+        surf = cls(vertices, np.asarray(mesh.faces))
+        area = float(surf.areas.sum())
+        if not area > 0:
+            raise InputError(f"the mesh has no area: its {surf.n_elements} triangle(s) are collapsed to lines or "
+                             "points", "export the solid's surface (check the export's units and scale)", src)
+        return surf
+
+
+#: text mesh formats: trimesh decodes them as UTF-8, and for anything else falls back on a
+#: charset detector that may not be installed (hiding that the file is simply not a mesh)
+_TEXT_FORMATS = ("obj", "off", "stl")
+
+
+def _not_a_mesh(raw: bytes, ext: str) -> str | None:
+    """Why ``raw`` cannot be a mesh of type ``ext``, for what can be told before parsing; else None."""
+    if not raw:
+        return "the file is empty"
+    if ext == "stl":
+        # binary STL: an 80-byte header, a uint32 triangle count, 50 bytes per triangle
+        if len(raw) >= 84:
+            n = int.from_bytes(raw[80:84], "little")
+            if len(raw) == 84 + 50 * n:
+                return None
+        if not raw.lstrip()[:5].lower() == b"solid":
+            return (f"neither a binary STL ({len(raw)} bytes do not match the triangle count of its header) "
+                    "nor an ASCII STL (which starts with 'solid')")
+    if ext in _TEXT_FORMATS:
+        try:
+            raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            return f"a text {ext.upper()} must be UTF-8 (or ASCII) text, byte {exc.start} is not"
+    return None
 
 
 def revolve(profile_x, profile_rho, n_phi: int, *, part: int = 0) -> Surface:
