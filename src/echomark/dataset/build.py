@@ -28,6 +28,8 @@ import json
 import math
 import os
 import shutil
+import warnings
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,6 +45,8 @@ from ..dsp.refine import RefineConfig
 from ..dsp.separate import SeparateConfig
 from ..sensor.directivity import Directivity
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
+from ..sensor._hdf5 import check_self_contained
+from ..sensor.call import AIR_TEMPERATURE_C
 from ..simulate.batch import _is_empty, scene_seed
 from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
@@ -56,6 +60,61 @@ SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean", "separate")
 #: the code this process runs, asked when it was loaded (a checkout edited during a long build
 #: must not be recorded as what made its chunks)
 LOADED_CODE_VERSION = code_version()
+
+
+def _finite(v) -> bool:
+    """A real number, not NaN or infinite; False for a JSON integer too large for a float (whose
+    ``math.isfinite`` raises ``OverflowError``)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _show(v) -> str:
+    """``repr(v)``, cut short: a config value in an error message (a 400-digit number stays readable)."""
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+#: bounds of the numeric scene overrides, each value (or both ends of a range): ``(low, high,
+#: whole)``. Counts are drawn with ``Generator.integers(low, high)``: ``high`` is exclusive and
+#: must exceed ``low``. Keys not named here are checked by :class:`SceneConfig` itself.
+SCENE_BOUNDS = {
+    "room_x_m": (1.0, 100.0, False), "room_y_m": (1.0, 100.0, False), "room_z_m": (1.0, 30.0, False),
+    "wall_reflection": (0.0, 1.0, False), "sensor_height_m": (0.0, 30.0, False), "range_m": (0.0, 50.0, False),
+    "orientation_deg": (-180.0, 180.0, False), "bearing_deg": (-90.0, 90.0, False),
+    "elevation_deg": (-90.0, 90.0, False), "temperature_c": (*AIR_TEMPERATURE_C, False),
+    "humidity_pct": (0.0, 100.0, False), "source_level_db": (0.0, 200.0, False), "tolerance_mm": (0.0, 10.0, False),
+    "n_legs": (0, 10000, True), "n_boxes": (0, 10000, True), "n_points": (0, 10000, True),
+    "n_wall_points": (0, 10000, True), "classes_mm": (0.0, 1000.0, False), "n_landmarks": (1, 8, True),
+    "cluster_fraction": (0.0, 1.0, False), "pole_fraction": (0.0, 1.0, False), "wall_fraction": (0.0, 1.0, False),
+    "sensor_pitch_deg": (-45.0, 45.0, False), "sensor_roll_deg": (-45.0, 45.0, False),
+    "tilt_deg": (-45.0, 45.0, False), "noise_excess_db": (-20.0, 60.0, False),
+    "direct_path_gain": (0.0, 10.0, False), "gain_mismatch_db": (0.0, 20.0, False),
+    "delay_mismatch_us": (0.0, 100.0, False), "emitter_slope_db": (-40.0, 40.0, False),
+}
+#: the counts drawn with ``integers(low, high)`` (high exclusive)
+_DRAWN_COUNTS = ("n_legs", "n_boxes", "n_points", "n_wall_points")
+
+
+def _check_scene_value(k: str, v, default) -> None:
+    """A scene override within :data:`SCENE_BOUNDS` (InputError naming ``scene.k``)."""
+    if k not in SCENE_BOUNDS:
+        return
+    lo, hi, whole = SCENE_BOUNDS[k]
+    vals = list(v) if isinstance(v, (list, tuple)) else [v]
+    kind = "whole numbers" if whole else "numbers"
+    eg = json.dumps(list(default)) if isinstance(default, tuple) else json.dumps(default)
+    for x in vals:
+        if not lo <= x <= hi or (whole and not float(x).is_integer()):
+            raise InputError(f"scene.{k} must hold {kind} within {lo:g}..{hi:g}, got {_show(v)}",
+                             f"e.g. \"{k}\": {eg}")
+    if k in _DRAWN_COUNTS and not vals[0] < vals[1]:
+        raise InputError(f"scene.{k} is a range [low, high) of counts with low < high (high exclusive), got {_show(v)}",
+                         f"e.g. \"{k}\": {eg} (0 to {default[1] - 1} {k[2:].replace('_', ' ')})")
 
 
 def _named_scene(raw: dict) -> dict:
@@ -102,16 +161,15 @@ class DatasetConfig:
         def whole(name, lo, hi):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-                raise InputError(f"{name} must be a whole number within {lo}..{hi}, got {v!r}",
+                raise InputError(f"{name} must be a whole number within {lo}..{hi}, got {_show(v)}",
                                  f"set \"{name}\" in the config to e.g. {getattr(DatasetConfig, name)}")
 
         def number(name, lo, hi, *, open_lo=False):
             v = getattr(self, name)
-            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and \
-                (lo < v if open_lo else lo <= v) and v <= hi
+            ok = _finite(v) and (lo < v if open_lo else lo <= v) and v <= hi
             if not ok:
                 raise InputError(f"{name} must be a number within {lo:g}{' (exclusive)' if open_lo else ''}..{hi:g}, "
-                                 f"got {v!r}", f"set \"{name}\" in the config to e.g. {getattr(DatasetConfig, name)}")
+                                 f"got {_show(v)}", f"set \"{name}\" in the config to e.g. {getattr(DatasetConfig, name)}")
 
         whole("n_scenes", 1, 10**7)
         whole("seed", 0, 2**32 - 1)
@@ -122,9 +180,9 @@ class DatasetConfig:
         number("label_angle_deg", 0.0, 45.0, open_lo=True)
         sp = self.splits
         if not isinstance(sp, (tuple, list)) or len(sp) != 3 or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in sp) \
+                _finite(v) and v >= 0 for v in sp) \
                 or abs(sum(sp) - 1) > 1e-9:
-            raise InputError(f"splits must be three non-negative fractions summing to 1, got {sp!r}",
+            raise InputError(f"splits must be three non-negative fractions summing to 1, got {_show(sp)}",
                              "e.g. \"splits\": [0.64, 0.16, 0.2] (train, validation, test)")
         object.__setattr__(self, "splits", tuple(float(v) for v in sp))
         if not isinstance(self.grid, str):
@@ -180,20 +238,21 @@ class DatasetConfig:
             default = getattr(SceneConfig, k, None)
             if isinstance(default, bool):
                 if not isinstance(v, bool):
-                    raise InputError(f"scene.{k} must be true or false, got {v!r}", f"e.g. \"{k}\": {str(default).lower()}")
+                    raise InputError(f"scene.{k} must be true or false, got {_show(v)}", f"e.g. \"{k}\": {str(default).lower()}")
                 kw[k] = v
             elif isinstance(default, tuple):
-                ok = isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                          and math.isfinite(x) for x in v)
+                ok = isinstance(v, (list, tuple)) and all(_finite(x) for x in v)
                 if not ok or (len(default) == 2 and len(v) != 2) or not v:
-                    raise InputError(f"scene.{k} must be a list of numbers like {list(default)}, got {v!r}",
+                    raise InputError(f"scene.{k} must be a list of numbers like {list(default)}, got {_show(v)}",
                                      f"e.g. \"{k}\": {json.dumps(list(default))}")
                 if len(default) == 2 and v[0] > v[1]:
-                    raise InputError(f"scene.{k} is a range [low, high], got {v!r}", f"e.g. {json.dumps(list(default))}")
+                    raise InputError(f"scene.{k} is a range [low, high], got {_show(v)}", f"e.g. {json.dumps(list(default))}")
+                _check_scene_value(k, v, default)
                 kw[k] = tuple(v)
             else:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise InputError(f"scene.{k} must be a number, got {v!r}", f"e.g. \"{k}\": {default}")
+                if not _finite(v):
+                    raise InputError(f"scene.{k} must be a number, got {_show(v)}", f"e.g. \"{k}\": {default}")
+                _check_scene_value(k, v, default)
                 kw[k] = v
         try:
             return SceneConfig(**kw)
@@ -375,6 +434,25 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
     return out
 
 
+#: what every chunk file holds (written by :func:`_process_chunk`)
+CHUNK_KEYS = ("cochleograms", "label", "scene", "class_of_scene", "missed_scenes", "n_landmarks")
+
+
+def _damaged_chunk(path: Path) -> str | None:
+    """Why a chunk file cannot be used (not a zip, a member whose CRC fails, a key missing), else None.
+    Reads the whole file: a chunk is a few MB, and it is read again when the dataset is assembled."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()  # every member's CRC
+            if bad is not None:
+                return f"{bad} fails its checksum"
+            names = {n[:-4] for n in z.namelist() if n.endswith(".npy")}
+    except (OSError, zipfile.BadZipFile, EOFError, ValueError) as exc:
+        return f"{type(exc).__name__}: {str(exc)[:100]}"
+    missing = [k for k in CHUNK_KEYS if k not in names]
+    return f"no {', '.join(missing)}" if missing else None
+
+
 def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, *, workers: int, progress: bool,
                  scheduler: str | None = None):
     import h5py
@@ -383,6 +461,11 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         stale.unlink()
     chunks = [list(range(a, min(a + config.chunk, config.n_scenes))) for a in range(0, config.n_scenes, config.chunk)]
     paths = [parts / f"chunk_{k:05d}.npz" for k in range(len(chunks))]
+    for p in paths:  # a chunk damaged since it was written (disk, copy, hand) is rebuilt, not trusted
+        why = _damaged_chunk(p) if p.exists() else None
+        if why:
+            warnings.warn(f"{p}: damaged chunk ({why}): rebuilding it", stacklevel=2)
+            p.unlink()
     todo = [(c, p) for c, p in zip(chunks, paths) if not p.exists()]
     bar = None
     if progress:
@@ -408,12 +491,16 @@ def _build_parts(config: DatasetConfig, cfg_dict: dict, out: Path, parts: Path, 
         bar.close()
     data, versions = {}, set()
     for p in paths:
-        with np.load(p, allow_pickle=False) as z:
-            for k in z.files:
-                if k == "code_version":
-                    versions.add(str(z[k]))
-                else:
-                    data.setdefault(k, []).append(z[k])
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                for k in z.files:
+                    if k == "code_version":
+                        versions.add(str(z[k]))
+                    else:
+                        data.setdefault(k, []).append(z[k])
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # damaged after it was checked
+            raise InputError(f"chunk {p.name} cannot be read ({type(exc).__name__}: {str(exc)[:100]})",
+                             "run the same build again: damaged chunks are rebuilt", str(p)) from None
     data = {k: np.concatenate(v) if len(v) else v for k, v in data.items()}
     missed = data.pop("missed_scenes", np.zeros(0, np.int32))
     n_landmarks = int(data.pop("n_landmarks", np.zeros(1, np.int64)).sum())
@@ -540,6 +627,8 @@ def load_dataset(path, *, split: int | None = None) -> dict:
     with f:
         if f.attrs.get("format") != "echomark-dataset":
             raise InputError("not an echomark dataset", "build one with `echomark dataset build`", str(path))
+        # before any column is read: a link or external storage would read another file
+        check_self_contained(f, str(path), fix="rebuild it with `echomark dataset build` (or `dataset merge`)")
         meta = {k: _json_attr(f, k, path, default) for k, default in
                 (("config", None), ("class_names", None), ("missed_landmark_scenes", "[]"))}
         splits = _check_rows(f, meta["class_names"], path)  # the split column, read once

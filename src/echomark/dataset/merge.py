@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sensor._hdf5 import check_self_contained
 from ..errors import InputError
 from .build import SWITCHES, write_header
 
@@ -52,6 +53,11 @@ def _open_source(path: Path):
     if f.attrs.get("format") != "echomark-dataset":
         f.close()
         raise InputError("not an echomark dataset", "give files written by `echomark dataset build`", str(path))
+    try:  # before any row is copied: a link or external storage would read another file
+        check_self_contained(f, str(path), fix="rebuild it with `echomark dataset build`")
+    except InputError:
+        f.close()
+        raise
     return f
 
 
