@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ._runs import atomic_path
@@ -16,11 +18,33 @@ def _plt():
     return plt
 
 
+def _blank_reason(result) -> str | None:
+    """Why an energyscape has nothing to show (all zeros, or every channel dead), else None."""
+    peak = float(np.max(result.smoothed)) if result.smoothed.size else 0.0
+    if result.health.all_zero:
+        return "the recording is all zeros"
+    if np.all(result.health.rms == 0):
+        return "every channel is constant (no signal)"
+    if not (np.isfinite(peak) and peak > 0):
+        return "the energyscape is all zeros"
+    return result.no_echoes_because
+
+
 def plot_energyscape(result, out, *, dynamic_range_db: float = 40.0) -> None:
-    """Energyscape in dB re its maximum: range vs azimuth (2D grid) or azimuth vs elevation (3D)."""
+    """Energyscape in dB re its maximum: range vs azimuth (2D grid) or azimuth vs elevation (3D).
+
+    A recording with nothing to image (all zeros, or every channel dead) gives a blank image at
+    the bottom of the scale, titled with the reason, and a warning: dividing by its maximum would
+    fill the image with NaN.
+    """
     plt = _plt()
     img = result.smoothed
-    db = 20 * np.log10(np.maximum(img / img.max(), 10 ** (-dynamic_range_db / 20)))
+    blank = _blank_reason(result)
+    if blank:
+        warnings.warn(f"{blank}: the energyscape image is blank", stacklevel=2)
+        db = np.full(img.shape, -float(dynamic_range_db))
+    else:
+        db = 20 * np.log10(np.maximum(img / img.max(), 10 ** (-dynamic_range_db / 20)))
     d = result.directions
     fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
     if d.kind == "2d":
@@ -41,7 +65,7 @@ def plot_energyscape(result, out, *, dynamic_range_db: float = 40.0) -> None:
             ax.annotate(f"{k}: {e.range_m:.2f} m", (e.azimuth_deg, e.elevation_deg), color="c", xytext=(4, 4),
                         textcoords="offset points", fontsize=8)
     fig.colorbar(m, ax=ax, label="dB re max")
-    ax.set_title(f"energyscape, {len(result.echoes)} echo candidates")
+    ax.set_title(f"energyscape: no signal ({blank})" if blank else f"energyscape, {len(result.echoes)} echo candidates")
     fig.tight_layout()
     with atomic_path(out) as tmp:
         fig.savefig(tmp)
