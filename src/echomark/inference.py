@@ -105,6 +105,14 @@ def _read_config(run: Path) -> dict:
     return cfg
 
 
+def _n_logits(session) -> int | None:
+    """The number of class outputs (the last dimension of ``logits``) a session declares, if fixed."""
+    for o in session.get_outputs():
+        if o.name == "logits" and o.shape and isinstance(o.shape[-1], int):
+            return int(o.shape[-1])
+    return None
+
+
 class OnnxModel:
     """One exported run: its ONNX Runtime session and validated config.
 
@@ -154,10 +162,6 @@ class OnnxModel:
         self.offsets = None
         if self.task != "orient":
             self.class_names = check_class_names(cfg.get("class_names", list(CLASS_NAMES)), source=src)
-            try:
-                self.offsets = logit_offsets(cfg, len(self.class_names))
-            except ValueError as exc:
-                raise InputError(str(exc), "retrain, or rerun `echomark calibrate`", src) from None
         t = cfg.get("temperature", 1.0)
         # a temperature far below fitting's 0.5 bound makes every confidence 1, far above it 1/K
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.05 <= t <= 100:
@@ -205,6 +209,18 @@ class OnnxModel:
         if set(self.outputs) != expected:
             raise InputError(f"model.onnx has outputs {self.outputs}, a {self.task} model has {sorted(expected)}",
                              "the config.json and model.onnx are from different runs", str(run))
+        if self.task != "orient":
+            # the config's class list must match the network it describes: a mismatch is the
+            # config's fault (edited, or copied from another run), whatever dataset it meets later
+            n_out = _n_logits(self.session)
+            if n_out is not None and n_out != len(self.class_names):
+                raise InputError(f"config.json names {len(self.class_names)} classes but model.onnx has {n_out} "
+                                 "class outputs", "restore the class_names written by `echomark train` with this "
+                                 "model.onnx (or retrain)", src)
+            try:
+                self.offsets = logit_offsets(cfg, len(self.class_names))
+            except ValueError as exc:
+                raise InputError(str(exc), "retrain, or rerun `echomark calibrate`", src) from None
         self.parallel = max(1, int(parallel))
 
     def _feeds(self, cochleograms, context) -> dict:
