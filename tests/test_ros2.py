@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from echomark import Detector
 from echomark.errors import InputError
-from echomark.ros2 import McapLog, read_raw_frames, recordings_from_mcap
+from echomark.ros2 import DamagedLogWarning, McapLog, read_raw_frames, recordings_from_mcap
 from echomark.ros2 import messages as m
 from echomark.simulate import random_scene, render
 
@@ -129,7 +129,7 @@ def test_cut_log_is_read_up_to_the_damage(tmp_path):
     data = path.read_bytes()
     (tmp_path / "cut2.mcap").write_bytes(data[: len(data) * 2 // 3])  # the writer was killed: no summary
     got = []
-    with pytest.raises(InputError, match="ends early"):
+    with pytest.warns(DamagedLogWarning, match="ends early"):  # read to the damage, then said where it ends
         for f in read_raw_frames(tmp_path / "cut2.mcap"):
             got.append(f.index)
     assert got == list(range(len(got))) and 8 <= len(got) < 24  # the complete chunks, in order

@@ -794,7 +794,8 @@ def _on_main_thread() -> bool:
 def cmd_mcap_repair(args) -> int:
     from .ros2 import repair_mcap
 
-    r = repair_mcap(args.log, args.out, overwrite=getattr(args, "force", False))
+    _output(args, args.out)
+    r = repair_mcap(args.log, args.out, overwrite=args.force)
     if args.json:
         print(json.dumps(r))
     else:
@@ -1108,7 +1109,7 @@ def cmd_place(args) -> int:
 #: the commands whose outputs an existing file may be replaced by, with --force (the others'
 #: outputs are resumable run folders, or must not exist)
 _REPLACES = frozenset({"image", "cochleogram", "dish", "evaluate", "baseline", "detect", "place", "stream",
-                       "localize", "demo", "example"})
+                       "localize", "demo", "example", "mcap-repair"})
 
 
 def build_parser() -> argparse.ArgumentParser:
