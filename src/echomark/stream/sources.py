@@ -55,6 +55,10 @@ def _connect_error(exc: OSError, host: str, port: int) -> SourceError:
     if isinstance(exc, socket.gaierror):
         return SourceError(f"cannot resolve host {host!r}: {exc.strerror or exc}",
                            "check the host name and the network's name service, or give an IP address")
+    if isinstance(exc, ConnectionResetError):  # the peer accepted and reset before the connect returned
+        return SourceError(f"connection reset by the peer {host}:{port} as it opened",
+                           "the sender closed the connection abruptly: check it (its log, whether it takes one "
+                           "client only); --reconnect retries")
     if isinstance(exc, ConnectionRefusedError):
         return SourceError(f"connection refused by {host}:{port}", listening)
     if isinstance(exc, (socket.timeout, TimeoutError)):
@@ -112,12 +116,17 @@ class TcpSource(Source):
 
     def open(self) -> None:
         try:
-            self._handle = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+            sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
         except OSError as exc:
             raise _connect_error(exc, self.host, self.port) from None
-        self._handle.settimeout(POLL_S)
-        self._handle.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        _keepalive(self._handle)
+        try:
+            sock.settimeout(POLL_S)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            _keepalive(sock)
+        except OSError as exc:  # reset already
+            sock.close()
+            raise _connect_error(exc, self.host, self.port) from None
+        self._handle = sock
 
     def read(self) -> bytes | None:
         try:
