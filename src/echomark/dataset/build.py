@@ -434,8 +434,9 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
     return out
 
 
-#: what every chunk file holds (written by :func:`_process_chunk`)
-CHUNK_KEYS = ("cochleograms", "label", "scene", "class_of_scene", "missed_scenes", "n_landmarks")
+#: what the assembly needs from every chunk file (written by :func:`_process_chunk`; the counts
+#: added since are optional)
+CHUNK_KEYS = ("cochleograms", "label", "scene", "class_of_scene")
 
 
 def _damaged_chunk(path: Path) -> str | None:
