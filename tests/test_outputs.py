@@ -187,3 +187,15 @@ def test_a_busy_port_is_named_with_its_cause(capsys):
     assert rc == 2
     line = one_error(err, f"127.0.0.1:{port}")
     assert "another program listens on that port" in line and "?" not in line.split(":")[2]
+
+
+def test_a_source_that_gives_nothing_leaves_no_empty_log(tmp_path, capsys, monkeypatch):
+    from echomark.stream.live import LiveDetector
+
+    monkeypatch.setattr(LiveDetector, "warm_up", lambda self, *a, **k: None)  # latency only; not what is tested
+    with socket.create_server(("127.0.0.1", 0)) as s:
+        port = s.getsockname()[1]  # closed below: nothing listens there when the stream connects
+    log = tmp_path / "run.mcap"
+    rc, _, err = run(["stream", "--source", f"tcp://127.0.0.1:{port}", "--mcap", log], capsys)
+    assert rc == 2 and "connection refused" in one_error(err, f"127.0.0.1:{port}")
+    assert "no log written" in err and not log.exists()

@@ -713,7 +713,8 @@ def cmd_stream(args) -> int:
         view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every,
                          warn_out=sys.stderr)
     if args.mcap:
-        log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding)
+        log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding,
+                      flush_every_s=args.flush_every_s)
     import threading
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -741,6 +742,9 @@ def cmd_stream(args) -> int:
     finally:
         if log is not None:
             log.close()
+            if not any(log.counts.values()):  # nothing came to log (a bad source): leave no empty file behind
+                log.path.unlink(missing_ok=True)
+                log = None
         if view is not None:
             view.close()
         if _on_main_thread():
@@ -751,7 +755,8 @@ def cmd_stream(args) -> int:
     print(f"echomark: {s['received']} frames received, {s['processed']} processed, {s['dropped']} dropped (processing "
           f"behind), {s['failed']} failed, {s['missing']} missing (index gaps), {s['framing']['skipped_bytes']} bytes "
           f"skipped, {s['reconnects']} reconnections; latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; "
-          f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if args.mcap else ""), file=sys.stderr)
+          f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if log is not None else
+                                            "; nothing to log, no log written" if args.mcap else ""), file=sys.stderr)
     print(f"echomark: {100 * s['dropped_fraction']:.1f} % dropped, {s['stalls']} stall(s), "
           f"{s['failed_attempts']} failed connection attempt(s); channel health: {s['health']['latest']} "
           f"({s['health']['frames_with_bad_channels']} frame(s) with bad channels, {s['health']['blank_frames']} "
@@ -1314,6 +1319,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--raw", action="store_true", help="log the raw frames too (echomark_msgs/PdmFrame), for replay")
     st.add_argument("--image-every", type=_number(0, 10**6, whole=True), default=0,
                     help="log the energyscape (marine_acoustic_msgs/ProjectedSonarImage) every N frames; 0: never")
+    st.add_argument("--flush-every-s", type=_number(0.0, 3600.0), default=1.0,
+                    help="the MCAP log reaches the disk at least this often: what a kill can lose (docs/logs.md); "
+                         "0: every message")
     st.add_argument("--image-encoding", choices=["float32", "uint8"], default="float32",
                     help="the energyscape's pixels: the envelope as is, or dB above the noise floor")
     st.add_argument("--view", action="store_true", help="a live view in the rerun viewer (the [view] extra)")
