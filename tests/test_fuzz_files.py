@@ -200,11 +200,10 @@ def test_a_resumed_build_rebuilds_a_damaged_chunk_and_says_so(d, capsys):
     shutil.copy(good, parts / "chunk_00001.npz")
     raw = good.read_bytes()
     (parts / "chunk_00001.npz").write_bytes(raw[: len(raw) // 2])  # cut: BadZipFile
-    with pytest.warns(UserWarning) as said:  # a warning, shown on stderr by the command line
-        rc, out, err = outcome(["dataset", "build", "--config", d / "resume.json", "--out", d / "resume.h5",
-                                "--quiet"], capsys)
+    rc, out, err = outcome(["dataset", "build", "--config", d / "resume.json", "--out", d / "resume.h5",
+                            "--quiet"], capsys)
     assert rc == 0, err[-600:]
-    texts = [str(w.message) for w in said]
+    texts = [ln for ln in err.splitlines() if ln.startswith("echomark: warning:")]  # one line each, on stderr
     assert any("chunk_00001.npz: damaged chunk (BadZipFile" in t and "rebuilding it" in t for t in texts), texts
     assert not any("chunk_00000.npz" in t for t in texts)  # the sound chunk is kept
     with h5py.File(d / "resume.h5", "r") as f:
@@ -232,9 +231,9 @@ def test_image_of_an_all_zero_recording_is_a_defined_blank_image_with_a_warning(
         return plt
 
     monkeypatch.setattr(plotting, "_plt", spy)
-    with pytest.warns(UserWarning, match="the recording is all zeros"):
-        rc, out, err = outcome(["image", d / "zeros.npy", "--fs-hz", "450000", "--out", d / "zeros.png"], capsys)
+    rc, out, err = outcome(["image", d / "zeros.npy", "--fs-hz", "450000", "--out", d / "zeros.png"], capsys)
     assert rc == 0 and (d / "zeros.png").stat().st_size > 0
+    assert "echomark: warning: " in err and "the recording is all zeros" in err and "UserWarning" not in err
     assert "dead channels" in err
     assert drawn and np.all(np.isfinite(drawn[0])) and np.all(drawn[0] == -40.0)
 

@@ -300,7 +300,8 @@ def test_a_stuck_microphone_is_reported_once_and_in_the_summary(capsys, tmp_path
     check(rc, out, err, kind)
     s = summary(out)
     assert s["processed"] == 3 and s["health"]["frames_with_bad_channels"] == 3
-    assert 5 in s["health"]["dead_channels"] and s["health"]["stuck_channels"] == [5]
+    # a stuck bit decodes to silence (dead to the front end): reported once, as the stuck channel it is
+    assert s["health"]["dead_channels"] == [] and s["health"]["stuck_channels"] == [5]
     assert len(records(out, "health")) == 1 and err.count("stuck channels [5]") == 2  # the warning, the summary
 
 

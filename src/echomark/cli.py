@@ -953,6 +953,8 @@ def _parse_pose(text: str):
 
 
 def _print_localization(s, args, plot, detector_ms):
+    for text in s.get("warnings", ()):  # inputs that leave the run odometry alone, or wrong
+        print(f"echomark: warning: {text}", file=sys.stderr)
     if args.json:
         print(json.dumps(s))
         return
@@ -1473,6 +1475,11 @@ def _kernels_cached() -> bool:
     return any(root.rglob("*_das_band*.nbi"))
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as the command line's other messages: one ``echomark: warning:`` line, no source line."""
+    print(f"echomark: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
@@ -1487,6 +1494,7 @@ def main(argv=None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
+            warnings.showwarning = _show_warning
             return args.func(args)
     except EchomarkError as exc:
         print(f"echomark: error: {exc}", file=sys.stderr)

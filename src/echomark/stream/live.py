@@ -11,23 +11,21 @@ import json
 import sys
 import time
 
+import numpy as np
+
 from ..errors import EchomarkError
-from ..sensor.pdm import DECIMATION, PCM_FS_HZ, decode_pdm
+from ..sensor.pdm import DECIMATION, PCM_FS_HZ, decode_pdm, stuck_bits
 from ..sensor.pdm_file import DEFAULT_WORDS
 from ..sensor.recording import Recording
 from .runner import StreamStats, run_stream
 
 
 def stuck_channels(words, n_channels: int) -> tuple[int, ...]:
-    """Channels whose PDM bit never changes over the frame (bit ``c`` of each word is microphone
-    ``c``): a live microphone's sigma-delta bit toggles all the time, a stuck one is a dead or
-    disconnected microphone, or a link sending a constant."""
-    import numpy as np
-
+    """Channels whose PDM bit never changes over the frame (:func:`echomark.sensor.pdm.stuck_bits`):
+    a dead or disconnected microphone, or a link sending a constant."""
     if words.size == 0:
         return tuple(range(n_channels))
-    varying = int(np.bitwise_or.reduce(words)) ^ int(np.bitwise_and.reduce(words))
-    return tuple(c for c in range(n_channels) if not varying >> c & 1)
+    return tuple(int(c) for c in np.flatnonzero(stuck_bits(words)[:n_channels]))
 
 
 class HealthTracker:
@@ -177,7 +175,9 @@ class LiveDetector:
                             timestamp_s=item.stamp_s)
             res, found, _ = self.detector.analyse(rec)
             latency_ms = (time.monotonic() - item.arrived_s) * 1e3
-            self._health(item, blank=False, stuck=stuck, dead=res.health.dead, clipped=res.health.clipped)
+            # a stuck bit decodes to silence, which the front end calls dead: report it once, as stuck
+            dead = tuple(c for c in res.health.dead if c not in stuck)
+            self._health(item, blank=False, stuck=stuck, dead=dead, clipped=res.health.clipped)
             if self.mcap is not None:
                 self.mcap.write_result(stamp_s=item.stamp_s, landmarks=found, result=res, index=item.index)
             if self.on_result is not None:
