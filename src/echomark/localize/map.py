@@ -27,6 +27,28 @@ from ..errors import InputError
 from ..schema import CLASS_NAMES, EMPTY
 
 
+#: how far from the map's origin a landmark may stand (metres): farther is a unit or typing error
+MAX_COORDINATE_M = 100_000.0
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def json_number(value, field: str, lo: float, hi: float, source, fix: str) -> float:
+    """A number read from JSON as a float within ``lo..hi``, else :class:`InputError` naming
+    ``field`` (JSON integers have no size limit: a huge one cannot become a float at all)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    try:
+        x = float(value) if ok else math.nan
+    except OverflowError:
+        x = math.nan
+    if not (math.isfinite(x) and lo <= x <= hi):
+        raise InputError(f"{field} must be a number within {lo:g}..{hi:g}, got {_short(value)}", fix, source)
+    return x
+
+
 @dataclass(frozen=True)
 class MapLandmark:
     """One mapped dish: an id, its class (``R10`` .. ``R55``), its rim-plane centre and facing."""
@@ -89,15 +111,14 @@ class LandmarkMap:
             if name not in dishes:
                 raise InputError(f"{where}: class {name!r} is not a dish class", f"use one of {', '.join(dishes)}", source)
             pos = item.get("position_m")
-            if not (isinstance(pos, (list, tuple)) and len(pos) in (2, 3) and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pos)):
-                raise InputError(f"{where}: position_m must be [x, y] or [x, y, z] in metres, got {pos!r}",
+            if not (isinstance(pos, (list, tuple)) and len(pos) in (2, 3)):
+                raise InputError(f"{where}: position_m must be [x, y] or [x, y, z] in metres, got {_short(pos)}",
                                  "e.g. \"position_m\": [2.0, 1.5, 0.8]", source)
-            facing = item.get("facing_deg", 0.0)
-            if isinstance(facing, bool) or not isinstance(facing, (int, float)) or not math.isfinite(facing):
-                raise InputError(f"{where}: facing_deg must be a number, got {facing!r}", "e.g. \"facing_deg\": 90", source)
-            xyz = tuple(float(v) for v in pos) + ((0.0,) if len(pos) == 2 else ())
-            out.append(MapLandmark(ident, name, xyz, float(facing)))
+            xyz = tuple(json_number(v, f"{where}: position_m", -MAX_COORDINATE_M, MAX_COORDINATE_M, source,
+                                    'e.g. "position_m": [2.0, 1.5, 0.8]') for v in pos) + ((0.0,) if len(pos) == 2 else ())
+            facing = json_number(item.get("facing_deg", 0.0), f"{where}: facing_deg", -360.0, 360.0, source,
+                                 'e.g. "facing_deg": 90, in degrees counter-clockwise from +x')
+            out.append(MapLandmark(ident, name, xyz, facing))
         return cls(tuple(out))
 
     @classmethod
