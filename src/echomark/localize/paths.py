@@ -129,3 +129,19 @@ def dead_reckon(increments: np.ndarray, start: tuple) -> Trajectory:
         yaw.append(yaw[-1] + t)
     n = len(x)
     return Trajectory(np.arange(n, dtype=float), np.array(x), np.array(y), np.array(yaw))
+
+
+def yaw_unit_warning(traj: Trajectory, *, name: str = "odometry") -> str | None:
+    """A warning when a pose log's yaw looks like degrees, else None.
+
+    Radians stay within +-pi (wrapped) or change by small steps (unwrapped); a yaw in degrees
+    goes beyond 2 pi *and* turns faster than pi rad/s, or jumps by about 360 where it wraps."""
+    yaw = np.asarray(traj.yaw, float)
+    if yaw.size < 2 or np.max(np.abs(yaw)) <= 2 * np.pi + 0.1:
+        return None
+    step = np.abs(np.diff(yaw))
+    rate = step / np.maximum(np.diff(np.asarray(traj.t_s, float)), 1e-9)
+    if step.max() <= np.pi and np.percentile(rate, 99) <= np.pi:
+        return None
+    return (f"{name}: yaw_rad reaches {np.max(np.abs(yaw)):.1f} and turns by up to {step.max():.1f} per row "
+            f"({np.percentile(rate, 99):.1f} rad/s): it looks like degrees (write radians: yaw_rad = yaw_deg * pi / 180)")

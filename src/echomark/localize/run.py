@@ -97,10 +97,26 @@ def localize_sequence(world: LandmarkMap, start, start_cov, increments, detectio
 
         bar = tqdm(total=len(detections), unit="meas", desc=f"localize ({backend})")
     t0 = time.perf_counter()
+    last_fix = 0  # the last measurement with an association
     for i in range(len(detections)):
-        pose, pairs = loc.step(None if i == 0 else increments[i - 1], detections[i])
+        try:
+            pose, pairs = loc.step(None if i == 0 else increments[i - 1], detections[i])
+        except RuntimeError as exc:  # GTSAM: the linear system is (nearly) singular
+            if "ndeterminate" not in str(exc):
+                raise
+            if bar:
+                bar.close()
+            travelled = float(np.hypot(*np.asarray(increments[last_fix:i], float)[:, :2].T).sum()) if i else 0.0
+            sd = float(np.sqrt(max(np.trace(np.asarray(loc.cov)[:2, :2]), 0.0)))
+            raise InputError(f"the pose at measurement {i} cannot be estimated: {travelled:.0f} m of odometry "
+                             f"without a landmark association left it uncertain by {sd:.0f} m, and the factor "
+                             "graph became singular",
+                             "place the dishes closer along the drive, a few tens of metres apart at most (the "
+                             "demo: more --landmarks or a shorter --length-m), or use --backend ekf") from None
         filtered.append(pose)
         pairs_all.append(pairs)
+        if pairs:
+            last_fix = i
         if bar:
             bar.update()
     ms = 1e3 * (time.perf_counter() - t0) / max(len(detections), 1)
@@ -168,6 +184,7 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
                    reacquired=int(getattr(loc, "reacquired", 0)), widened=int(getattr(loc, "widened", 0)),
                    **path_counts(pairs_all))
     summary.update(attitude_summary(loc))
+    summary["warnings"] = [w for w in (reach_warning(world, odo.xy), association_warning(summary)) if w]
     return LocalizationResult(truth, odo, est, world, pairs_all, summary)
 
 
@@ -216,3 +233,38 @@ def plot_localization(result: LocalizationResult, path, *, walls=()) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+#: a drive that never comes this near (m) any mapped dish cannot see one (the sensor hears to ~5 m)
+REACH_M = 15.0
+#: fewer associations than this share of the detections is worth a warning (a few dozen detections on)
+FEW_ASSOCIATIONS = 0.05
+
+
+def reach_warning(world: LandmarkMap, xy, *, what: str = "the drive") -> str | None:
+    """A warning when the positions ``xy`` (n, 2; the odometry placed at the start) never come
+    within :data:`REACH_M` of a mapped dish, else None."""
+    from scipy.spatial import cKDTree
+
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    if not len(xy) or not len(world):
+        return None
+    d, _ = cKDTree(world.positions_m[:, :2]).query(xy)
+    if float(d.min()) <= REACH_M:
+        return None
+    return (f"{what} never comes within {REACH_M:g} m of a mapped dish (nearest {float(d.min()):.0f} m): the map, "
+            "the start (--start) or the odometry's frame is probably wrong (give the first measurement's pose in "
+            "the map's frame)")
+
+
+def association_warning(summary: dict) -> str | None:
+    """A warning when a run associated none or very few of its detections, else None."""
+    n_det, n_ass = summary.get("detections", 0), summary.get("associations", 0)
+    if n_ass == 0:
+        why = "no detection at all" if n_det == 0 else f"none of its {n_det} detections"
+        return (f"no association in {summary.get('measurements', 0)} measurements ({why}): the estimate is "
+                "odometry alone (check the map, the start and the recordings)")
+    if n_det >= 20 and n_ass < FEW_ASSOCIATIONS * n_det:
+        return (f"only {n_ass} of {n_det} detections associated with a mapped dish: the map, the start or the "
+                "odometry's units may be wrong (check them)")
+    return None
