@@ -37,6 +37,9 @@ MUST_AGREE = ("task", "class_names", "context", "fs_hz", "input_shape", "orienta
 CLASS_WEIGHT_RTOL = 0.1
 
 
+#: the files an ensemble folder holds: on a rebuild these are replaced, anything else is kept
+OWN_FILES = ("model.onnx", "model.onnx.data", "model.safetensors", "config.json", "log.csv")
+
 #: config.json sections a bundle adds (how the detector deploys the run): kept when every member has the same
 _DEPLOYMENT = ("front_end", "detector")
 
@@ -105,13 +108,15 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     with ``data_path``, refit its decision rule and temperature on that dataset's validation split
     (:func:`echomark.models.calibrate.recalibrate`; a classify or multitask ensemble). Without it
     the first member's rule is copied (``decision.copied_from``) and ``echomark calibrate`` should
-    refit it. The folder is written whole or not at all (built beside it, then moved in); an
-    existing ``out_dir`` is replaced only if it is empty or an earlier ensemble. A bundle's
+    refit it. The folder is built beside ``out_dir``, then moved in; an existing ``out_dir`` is
+    used only if it is empty or an earlier ensemble, and then only the ensemble's own files
+    (:data:`OWN_FILES`) are replaced: anything else in it is kept. A bundle's
     deployment sections (``front_end``, ``detector``) are kept when every member has the same.
 
     Returns the ensemble's config. Raises :class:`~echomark.errors.InputError` when the members
-    are fewer than two, not training runs, or trained differently (:data:`MUST_AGREE`, the data's
-    front end, :data:`CLASS_WEIGHT_RTOL`).
+    are fewer than two, not training runs, copies of one run (byte-identical weights), damaged
+    (a ``model.safetensors`` that cannot be read), or trained differently (:data:`MUST_AGREE`,
+    the data's front end, :data:`CLASS_WEIGHT_RTOL`).
     """
     import os
     import shutil
@@ -139,7 +144,8 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
         raise InputError("an orientation ensemble has no decision rule to fit", "leave out --data")
     if data_path is not None and not Path(data_path).is_file():
         raise InputError("no such dataset", "give a file from `echomark dataset build`", str(data_path))
-    ensemble = EnsembleCNN([_read_run_model(m, c) for m, c in zip(members, configs)]).eval()
+    _check_distinct(members, names)
+    ensemble = EnsembleCNN([_member_model(m, n, c, _read_run_model) for m, n, c in zip(members, names, configs)]).eval()
 
     record = [_member_record(n, c) for n, c in zip(names, configs)]
     cfg = {k: v for k, v in configs[0].items() if k not in ("seed", "best_epoch", "best_val_loss", "epochs_run",
@@ -171,9 +177,59 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
             (tmp / "log.csv").write_text("\n".join(["member," + lines[0][0]] + [
                 f"{n},{row}" for n, rows in zip(names, lines) for row in rows[1:]]) + "\n")
         if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+            _replace_own_files(tmp, out)
+        else:
+            tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return cfg
+
+
+def _member_model(run: Path, name: str, cfg: dict, read):
+    """A member's network from its ``model.safetensors``; a damaged or missing file (whatever the
+    safetensors or torch reader raises) is an :class:`InputError` naming the member and file."""
+    weights = run / "model.safetensors"
+    try:
+        return read(run, cfg)
+    except Exception as exc:  # noqa: BLE001 - the reader's errors are many (format, header, shapes)
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {str(exc)[:100]}"
+        raise InputError(f"member {name}: cannot read its weights ({why})",
+                         "restore model.safetensors from `echomark train`, or leave that member out",
+                         str(weights)) from None
+
+
+def _check_distinct(members, names) -> None:
+    """Refuse members whose weights are the same file content (a copied run averages with itself)."""
+    import hashlib
+
+    seen: dict = {}
+    for m, name in zip(members, names):
+        h = hashlib.sha256()
+        try:
+            with open(m / "model.safetensors", "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        except OSError:
+            continue  # reported as a damaged member when its weights are read
+        key = h.hexdigest()
+        if key in seen:
+            raise InputError(f"members {seen[key]} and {name} have byte-identical weights (model.safetensors, "
+                             f"sha256 {key[:12]}...): a copy averaged with itself is no ensemble",
+                             "give runs trained separately, e.g. with other seeds", str(m / "model.safetensors"))
+        seen[key] = name
+
+
+def _replace_own_files(built: Path, out: Path) -> None:
+    """Move the ensemble's files from ``built`` into the earlier ensemble folder ``out``, each
+    replacing its namesake; an earlier ensemble's own file not made this time (:data:`OWN_FILES`)
+    is removed, and anything else a user left there is kept."""
+    import os
+
+    made = {p.name for p in built.iterdir()}
+    for name in sorted(made):
+        os.replace(built / name, out / name)
+    for name in OWN_FILES:
+        if name not in made and (out / name).is_file():
+            (out / name).unlink()
+    built.rmdir()
