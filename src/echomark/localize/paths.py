@@ -18,6 +18,8 @@ from ..errors import InputError
 DEMO_SENSOR_HEIGHT_M = 0.5
 
 PATHS = ("figure8", "loop", "corridor")
+#: the most poses a drive may have (the factor graph takes about 20 ms a measurement at 14,000)
+MAX_POSES = 20_000
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,10 @@ def robot_path(kind: str = "figure8", *, length_m: float = 89.0, speed_m_s: floa
     pts = pts * (length_m / arc[-1])
     arc = arc * (length_m / arc[-1])
     n = int(np.floor(length_m / speed_m_s * rate_hz + 1e-9)) + 1
+    if not 2 <= n <= MAX_POSES:
+        raise InputError(f"a drive of {length_m:g} m at {speed_m_s:g} m/s and {rate_hz:g} Hz is {n:,} measurement(s); "
+                         f"2..{MAX_POSES:,} can be localised",
+                         "change --length-m, --speed-m-s or --rate-hz: measurements = length / speed * rate + 1")
     d = np.linspace(0.0, (n - 1) * speed_m_s / rate_hz, n)
     x = np.interp(d, arc, pts[:, 0]) + origin_m[0]
     y = np.interp(d, arc, pts[:, 1]) + origin_m[1]

@@ -21,6 +21,8 @@ from .measurements import DetectorModel, default_confusion, distances_to_landmar
 from .metrics import ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 
+#: the demo's dishes stand at least this far apart along the path (metres)
+MIN_SPACING_M = 1.0
 #: the factor graph over planar poses, over 3D poses (``Pose3``, 3D landmarks), and the EKF
 BACKENDS = ("gtsam", "gtsam3d", "ekf")
 
@@ -31,6 +33,13 @@ def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1
     classes allow (neighbouring radii are what the classifier confuses). ``height_m``: every
     dish's centre height, or ``(low, high)`` to draw each one's uniformly (from a stream of its
     own: the dishes' places and classes stay those of the same seed at one height)."""
+    d = truth.distance_m
+    # closer than 1 m apart the dishes stand in each other's spots and every pose hears dozens
+    # (the association's work grows with detections x dishes: tens of ms per measurement)
+    most = max(1, int(d[-1] / MIN_SPACING_M + 0.05))  # the last pose falls a few mm short of the length
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= most:
+        raise InputError(f"{n!r} dishes along a {d[-1]:.0f} m drive; 1..{most} fit (one per {MIN_SPACING_M:g} m)",
+                         "place fewer dishes (--landmarks) or drive farther (--length-m)")
     if isinstance(height_m, (tuple, list)):
         lo, hi = (float(v) for v in height_m)
         if not 0.05 <= lo <= hi <= 20:
@@ -39,13 +48,12 @@ def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1
     else:
         heights = np.full(n, float(height_m))
     rng = np.random.default_rng(seed)
-    d = truth.distance_m
     at = (np.arange(n) + 0.5) / n * d[-1]
     marks = []
     for k, s in enumerate(at):
         i = min(int(np.searchsorted(d, s)), len(truth) - 1)
         side = 1 if k % 2 == 0 else -1
-        for _ in range(len(truth)):  # where the path passes a spot twice, take the other side
+        for _ in range(min(len(truth), 200)):  # where the path passes a spot twice, take the other side
             nx, ny = -np.sin(truth.yaw[i]) * side, np.cos(truth.yaw[i]) * side
             spot = (truth.x[i] + offset_m * nx, truth.y[i] + offset_m * ny)
             if all(np.hypot(spot[0] - q[0][0], spot[1] - q[0][1]) > 2.0 for q in marks):
