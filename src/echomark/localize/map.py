@@ -126,7 +126,7 @@ class LandmarkMap:
         path = Path(path)
         try:
             raw = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:  # RecursionError: arrays nested thousands deep
             why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)[:120]
             raise InputError(f"cannot read the map ({why})", "give a JSON file like docs/localize.md shows",
                              str(path)) from None

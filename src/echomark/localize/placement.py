@@ -68,7 +68,7 @@ def confusion_from_report(path) -> np.ndarray:
     try:
         raw = json.loads(Path(path).read_text())
         cm = np.asarray(raw["confusion"], dtype=float)
-    except (OSError, ValueError, KeyError, TypeError, OverflowError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
         why = "a count too large for a number" if isinstance(exc, OverflowError) else type(exc).__name__
         raise InputError(f"no confusion matrix in it ({why})",
                          "give the report.json `echomark evaluate` wrote (it has a \"confusion\" list)", src) from None
@@ -240,8 +240,8 @@ def read_floor_plan(path) -> LandmarkMap:
     src = str(path)
     try:
         raw = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read the floor plan ({exc})", 'give JSON like {"landmarks": [{"id": "L1", '
+    except (OSError, ValueError, RecursionError) as exc:  # RecursionError: arrays nested thousands deep
+        raise InputError(f"cannot read the floor plan ({str(exc)[:120]})", 'give JSON like {"landmarks": [{"id": "L1", '
                          '"position_m": [2, 1.5, 0.8], "facing_deg": 180}]}', src) from None
     if isinstance(raw, dict) and isinstance(raw.get("landmarks"), list):
         raw = dict(raw, landmarks=[dict(item, class_name=CLASS_NAMES[0]) if isinstance(item, dict) else item
