@@ -124,6 +124,7 @@ def test_place_cases(tmp_path, capsys):
     big_int = _plan(tmp_path / "big.json", [], '{"landmarks": [{"id": "a", "position_m": [1, %s]}]}' % BIG)
     inf_face = _plan(tmp_path / "inf.json", [], '{"landmarks": [{"id": "a", "position_m": [1, 2], "facing_deg": 1e400}]}')
     far = _plan(tmp_path / "far.json", [], '{"landmarks": [{"id": "a", "position_m": [1e9, 2]}]}')
+    deep = _plan(tmp_path / "deep.json", [], "[" * 100_000 + "]" * 100_000)
     conf_big = tmp_path / "report.json"
     conf_big.write_text('{"confusion": [[%s]]}' % BIG)
     dense = _plan(tmp_path / "dense.json", rng.uniform(0, 3, (400, 2)))  # every mount sees every other
@@ -133,6 +134,8 @@ def test_place_cases(tmp_path, capsys):
         ("infinite facing", ["--plan", inf_face], "facing_deg", None),
         ("a mount 10^9 m out", ["--plan", far], "position_m", None),
         ("400-digit confusion count", ["--plan", dense, "--confusion", conf_big], "report.json", None),
+        ("a plan nested 100,000 deep", ["--plan", deep], "deep.json", None),
+        ("a confusion nested 100,000 deep", ["--plan", dense, "--confusion", deep], "deep.json", None),
         ("too many pairs", ["--plan", crowded], "--together-m", None),
         ("400 mounts in 3 x 3 m", ["--plan", dense, "--json"], None, _per_dish_is_a_probability),
     ]
@@ -212,6 +215,8 @@ def test_localize_cases(tmp_path, capsys):
     demo = ["localize", "--demo", "--measurements", "simulated", "--length-m", "15", "--backend", "ekf", "--json"]
     big = tmp_path / "big.json"
     big.write_text('{"landmarks": [{"id": "a", "class_name": "R30", "position_m": [%s, 1, 0.5]}]}' % BIG)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
     far = tmp_path / "far.json"  # a map 50 m off the drive
     far.write_text(json.dumps({"landmarks": [{"id": "a", "class_name": "R30", "position_m": [60, 30, 0.8]},
                                              {"id": "b", "class_name": "R45", "position_m": [70, 30, 0.8]}]}))
@@ -230,6 +235,11 @@ def test_localize_cases(tmp_path, capsys):
         ("map 50 m away", [*demo, "--map", far], None, warns_far),
         ("a good drive", demo, None, quiet),
         ("beyond --length-m's bound", [*demo[:-3], "--length-m", "10000"], "--length-m", None),
+        ("one measurement", [*demo, "--length-m", "1", "--speed-m-s", "10", "--rate-hz", "0.1"], "--length-m", None),
+        ("ten million measurements", [*demo, "--length-m", "1000", "--speed-m-s", "0.01", "--rate-hz", "100"],
+         "--length-m", None),
+        ("200 dishes on 2 m", [*demo, "--length-m", "2", "--landmarks", "200"], "--landmarks", None),
+        ("a map nested 100,000 deep", [*demo, "--map", deep], "deep.json", None),
     ]
     failures = []
     for name, argv, needle, ok in cases:
