@@ -596,7 +596,8 @@ class GtsamLocalizer3D(GtsamLocalizer):
     constrains only the horizontal range and bearing, as in :class:`GtsamLocalizer`. Odometry is
     planar (forward, left, turn, corrected by the same estimated biases) with a random walk of
     ``floor_slope_sigma_deg`` in roll and pitch and ``floor_step_sigma_m`` in height per
-    measurement: the floor as the sensor rides on it. The start's height is
+    ``floor_step_m`` driven (a shorter step counts as one; a longer one by the square root of
+    its length over it): the floor as the sensor rides on it. The start's height is
     ``config.sensor_height_m`` (1 cm); when that is unknown, 0.5 m with a 1 m sigma, and the
     dishes' elevations estimate it. The association and the re-acquisition work on the planar
     part of the pose, as in the planar back end.
@@ -608,6 +609,8 @@ class GtsamLocalizer3D(GtsamLocalizer):
     #: the floor as the robot sees it between two measurements: slope change (deg) and step (m)
     floor_slope_sigma_deg: float = 0.05
     floor_step_sigma_m: float = 0.0005
+    #: ... over a step of this length (the demo's 0.5 m/s at 7.1 Hz); over longer ones, a random walk per metre
+    floor_step_m: float = 0.5 / 7.1
     #: the sensor's roll and pitch at the start (deg): its mounting, unknown to a few degrees
     start_attitude_sigma_deg: float = 5.0
 
@@ -638,8 +641,12 @@ class GtsamLocalizer3D(GtsamLocalizer):
 
     def _odometry_noise(self, increment):
         f, l, t = odometry_sigmas(increment, self.config)
-        slope = np.deg2rad(self.floor_slope_sigma_deg)
-        return self.gtsam.noiseModel.Diagonal.Sigmas(np.array([slope, slope, t, f, l, self.floor_step_sigma_m]))
+        # the floor's random walk is per step of the demo's drive (0.07 m) and grows as the square
+        # root of longer steps: held to one step's sigma over metres, the height and attitude were
+        # so stiff against the pose that iSAM2's system went singular (5 m steps, measured)
+        walk = np.sqrt(max(float(np.hypot(increment[0], increment[1])), self.floor_step_m) / self.floor_step_m)
+        slope = np.deg2rad(self.floor_slope_sigma_deg) * walk
+        return self.gtsam.noiseModel.Diagonal.Sigmas(np.array([slope, slope, t, f, l, self.floor_step_sigma_m * walk]))
 
     def _corrected_increment(self, f: float, l: float, t: float):
         g = self.gtsam
