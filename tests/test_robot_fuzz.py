@@ -259,6 +259,17 @@ def test_a_drive_too_long_between_landmarks_is_an_error_not_a_gtsam_exception():
         run_localization(path="figure8", length_m=10000.0, speed_m_s=10.0, rate_hz=2.0, backend="gtsam", progress=False)
 
 
+def test_the_3d_factor_graph_takes_long_steps():
+    """5 m between measurements (10 m/s at 2 Hz): the floor's random walk, held to one 0.07 m
+    step's sigma, made iSAM2's system singular six measurements in."""
+    pytest.importorskip("gtsam")
+    from echomark.localize import run_localization
+
+    s = run_localization(path="figure8", length_m=300.0, speed_m_s=10.0, rate_hz=2.0, n_landmarks=60,
+                         backend="gtsam3d", progress=False).summary
+    assert s["measurements"] == 61 and s["ate_m"] < 0.1 * s["odometry_ate_m"]  # 0.11 against 25.8 m
+
+
 class _NoDetector:
     def detect(self, rec):
         return []

@@ -116,9 +116,9 @@ def localize_sequence(world: LandmarkMap, start, start_cov, increments, detectio
                 bar.close()
             travelled = float(np.hypot(*np.asarray(increments[last_fix:i], float)[:, :2].T).sum()) if i else 0.0
             sd = float(np.sqrt(max(np.trace(np.asarray(loc.cov)[:2, :2]), 0.0)))
-            raise InputError(f"the pose at measurement {i} cannot be estimated: {travelled:.0f} m of odometry "
-                             f"without a landmark association left it uncertain by {sd:.0f} m, and the factor "
-                             "graph became singular",
+            raise InputError(f"the pose at measurement {i} cannot be estimated: the factor graph became singular "
+                             f"after {travelled:.0f} m of odometry without a landmark association (the pose "
+                             f"uncertain by {sd:.0f} m)",
                              "place the dishes closer along the drive, a few tens of metres apart at most (the "
                              "demo: more --landmarks or a shorter --length-m), or use --backend ekf") from None
         filtered.append(pose)
