@@ -199,3 +199,52 @@ def test_a_source_that_gives_nothing_leaves_no_empty_log(tmp_path, capsys, monke
     rc, _, err = run(["stream", "--source", f"tcp://127.0.0.1:{port}", "--mcap", log], capsys)
     assert rc == 2 and "connection refused" in one_error(err, f"127.0.0.1:{port}")
     assert "no log written" in err and not log.exists()
+
+
+def test_two_outputs_of_one_command_never_share_a_path(recording, tmp_path, capsys):
+    both = tmp_path / "both.out"
+    (tmp_path / "sd").mkdir()  # a drive folder (empty): --out may name a file in it, but not one it writes
+    for argv in (["stream", "--source", recording, "--mcap", both, "--view-save", both],
+                 ["localize", "--demo", "--measurements", "simulated", "--out", tmp_path / "same.png",
+                  "--plot", tmp_path / "same.png"],
+                 ["localize", "--demo", "--measurements", "simulated", "--save-drive", tmp_path / "sd",
+                  "--out", tmp_path / "sd" / "odometry.csv"]):
+        rc, _, err = run(argv, capsys)
+        assert rc == 2 and "two outputs" in one_error(err, str(tmp_path)), argv
+    assert not both.exists() and not (tmp_path / "same.png").exists() and not any((tmp_path / "sd").iterdir())
+
+
+def test_outputs_that_are_no_files(recording, tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)  # opening it to write would wait for a reader for ever
+    rc, _, err = run(["stream", "--source", recording, "--mcap", fifo, "--force"], capsys)
+    assert rc == 2 and "not a regular file" in one_error(err, "fifo")
+    rc, _, err = run(["stream", "--source", recording, "--mcap", "-"], capsys)
+    assert rc == 2 and "names no file" in one_error(err, "-")
+    # a serial: source is the file after the prefix: never the output, even with --force
+    frames = tmp_path / "frames.bin"
+    frames.write_bytes(b"\x00" * 64)
+    rc, _, err = run(["stream", "--source", f"serial:{frames}", "--mcap", frames, "--force"], capsys)
+    assert rc == 2 and "also an input" in one_error(err, "frames.bin")
+    assert frames.read_bytes() == b"\x00" * 64
+
+
+def test_force_keeps_the_old_log_until_a_new_one_has_something(tmp_path, capsys, monkeypatch):
+    from echomark.stream.live import LiveDetector
+
+    monkeypatch.setattr(LiveDetector, "warm_up", lambda self, *a, **k: None)
+    log = tmp_path / "keep.mcap"
+    log.write_bytes(b"a user's earlier log")
+    with socket.create_server(("127.0.0.1", 0)) as s:
+        port = s.getsockname()[1]
+    rc, _, err = run(["stream", "--source", f"tcp://127.0.0.1:{port}", "--mcap", log, "--force"], capsys)
+    assert rc == 2 and log.read_bytes() == b"a user's earlier log"
+    assert not [p for p in tmp_path.iterdir() if p != log]  # no partial log left beside it
+
+
+def test_a_stall_limit_below_one_frame_is_refused(capsys):
+    rc, _, err = run(["stream", "--source", "tcp://127.0.0.1:9", "--frame-words", "32768",
+                      "--stall-bytes", "10"], capsys)
+    assert rc == 2 and "less than one frame (131084 bytes" in one_error(err, "--stall-bytes")

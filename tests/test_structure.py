@@ -15,7 +15,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "echomark"
 #: below its own, or from its own package
 LAYERS = {
     "echomark.errors": 1, "echomark.schema": 1, "echomark._version": 1, "echomark._timing": 1,
-    "echomark._threads": 1, "echomark._runs": 1, "echomark._cluster": 1,
+    "echomark._threads": 1, "echomark._runs": 1, "echomark._cluster": 1, "echomark._json": 1,
     "echomark.sensor": 2,
     "echomark.dsp": 3, "echomark.features": 3,
     "echomark.frontend": 4, "echomark.simulate": 4,

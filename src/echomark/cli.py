@@ -251,15 +251,18 @@ def _inputs(args) -> list[Path]:
     """Every existing file or folder named by the command's options and arguments, outputs aside."""
     found = []
     for dest, value in vars(args).items():
-        if dest in _OUTPUT_DESTS or dest == "func":
+        if dest in _OUTPUT_DESTS or dest in ("func", "_outputs_claimed"):
             continue
         for v in value if isinstance(value, (list, tuple)) else (value,):
             if isinstance(v, (str, Path)) and v not in ("", "-"):
-                try:
-                    if Path(v).exists():
-                        found.append(Path(v))
-                except (OSError, ValueError):  # a name the OS cannot even look up is no file of ours
-                    pass
+                v = str(v)
+                names = (v, v[len("serial:"):]) if v.startswith("serial:") else (v,)  # a stream source's file
+                for name in names:
+                    try:
+                        if Path(name).exists():
+                            found.append(Path(name))
+                    except (OSError, ValueError):  # a name the OS cannot even look up is no file of ours
+                        pass
     return found
 
 
@@ -282,11 +285,23 @@ def _output(args, path, *, folder: bool = False, files: tuple = (), resumable: b
     Writers put their files in place only when complete (``atomic_path``), or, for logs, keep
     them readable at every moment.
     """
+    if str(path) == "-":
+        raise InputError("'-' names no file here (an output is not written to standard output)",
+                         "give a file name", "-")
     out = _writable(path, folder=folder)
+    if not folder and out.exists() and not out.is_file():
+        raise InputError("is not a regular file (a FIFO or a device)", "give the path of a file to write", str(out))
+    written = [out / f for f in files] if folder else [out]
     for src in _inputs(args):
-        if any(_same_file(o, src) for o in ([out / f for f in files] if folder else [out])):
+        if any(_same_file(o, src) for o in written):
             raise InputError("is also an input of this command: writing it would destroy what is read",
                              "give another output path", str(out))
+    claimed = args.__dict__.setdefault("_outputs_claimed", [])  # the outputs already checked for this command
+    for o in written:
+        if any(_same_file(o, c) for c in claimed):
+            raise InputError(f"{o} is given for two outputs of this command: one would overwrite the other",
+                             "give each output its own path", str(out))
+    claimed.extend(written)
     if resumable or getattr(args, "force", False):
         return out
     existing = [out / f for f in files if (out / f).exists()] if folder else [out] if out.exists() else []
@@ -702,6 +717,11 @@ def cmd_stream(args) -> int:
     source = open_source(args.source, baud=args.baud)  # a bad SOURCE is refused before any work
     if args.reconnect and not source.reconnectable:
         raise InputError("a file or standard input cannot be reopened", "drop --reconnect", "--reconnect")
+    frame_bytes = 4 * args.frame_words + 12  # header, index, words, footer
+    if args.stall_bytes and args.stall_bytes < frame_bytes:
+        raise InputError(f"{args.stall_bytes} bytes is less than one frame ({frame_bytes} bytes at --frame-words "
+                         f"{args.frame_words}): every connection would stall", f"give at least {2 * frame_bytes}, "
+                         "or leave it unset (4 frames' worth)", "--stall-bytes")
     for option in ("mcap", "view_save"):  # before the detector loads: nothing replaced, never the source
         if getattr(args, option):
             _output(args, getattr(args, option))
@@ -713,7 +733,13 @@ def cmd_stream(args) -> int:
         view = RerunView(spawn=args.view, save_path=args.view_save, image_every=args.view_image_every,
                          warn_out=sys.stderr)
     if args.mcap:
-        log = McapLog(args.mcap, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding,
+        import os
+
+        final = Path(args.mcap)
+        # replacing a log (--force): the new one is written beside it and takes its name when closed, so a
+        # source that gives nothing, or a kill, leaves the old log as it was
+        target = final.with_name(f".{final.stem}.{os.getpid()}.partial{final.suffix}") if final.exists() else final
+        log = McapLog(target, raw=args.raw, image_every=args.image_every, image_encoding=args.image_encoding,
                       flush_every_s=args.flush_every_s)
     import threading
 
@@ -745,6 +771,8 @@ def cmd_stream(args) -> int:
             if not any(log.counts.values()):  # nothing came to log (a bad source): leave no empty file behind
                 log.path.unlink(missing_ok=True)
                 log = None
+            elif log.path != final:
+                os.replace(log.path, final)
         if view is not None:
             view.close()
         if _on_main_thread():
@@ -754,8 +782,9 @@ def cmd_stream(args) -> int:
     lat = s["latency"]
     print(f"echomark: {s['received']} frames received, {s['processed']} processed, {s['dropped']} dropped (processing "
           f"behind), {s['failed']} failed, {s['missing']} missing (index gaps), {s['framing']['skipped_bytes']} bytes "
-          f"skipped, {s['reconnects']} reconnections; latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; "
-          f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if log is not None else
+          f"skipped, {s['reconnects']} reconnections; "
+          + (f"latency median {lat['median_ms']} ms, p99 {lat['p99_ms']} ms; " if lat["count"] else "")
+          + f"ended: {s['ended_because']}" + (f"; wrote {args.mcap}" if log is not None else
                                             "; nothing to log, no log written" if args.mcap else ""), file=sys.stderr)
     print(f"echomark: {100 * s['dropped_fraction']:.1f} % dropped, {s['stalls']} stall(s), "
           f"{s['failed_attempts']} failed connection attempt(s); channel health: {s['health']['latest']} "
@@ -768,6 +797,8 @@ def cmd_stream(args) -> int:
         else:
             reason, fix = ((err.problem, err.fix) if isinstance(err, SourceError)
                            else (f"{type(err).__name__}: {err}", _SOURCE_FIX.get(source.kind, "check the source")))
+            if args.reconnect:  # it kept trying, and gave up
+                fix = fix.replace("? --reconnect keeps trying", "?")
             line = f"{args.source}: {reason} ({fix})"
         print(f"echomark: error: {line}", file=sys.stderr)
         return 2
@@ -1420,7 +1451,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --demo: a hall around the path (the default); a warehouse aisle (shelf rows behind the dishes; "
                          "a straight path: --path corridor); or rooms (the hall cut by partitions with doorways "
                          "where the path passes: what is in another room is heard only through a doorway)")
-    lz.add_argument("--length-m", type=_number(1.0, 10000.0), default=None, help="with --demo: path length (default 89)")
+    lz.add_argument("--length-m", type=_number(1.0, 1000.0), default=None,
+                    help="with --demo: path length (default 89; at most 1000: iSAM2's updates grow with the drive, "
+                         "1 km is 14,200 measurements and minutes)")
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=None, help="with --demo: driving speed (default 0.5)")
     lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=None,
                     help="with --demo: measurements per second (default 7.1)")
@@ -1497,11 +1530,24 @@ def main(argv=None) -> int:
             warnings.showwarning = _show_warning
             return args.func(args)
     except EchomarkError as exc:
+        _close_progress_bars()
         print(f"echomark: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a file, address or port the user named could not be used
+        _close_progress_bars()
         print(f"echomark: error: {_os_error_message(exc, args)}", file=sys.stderr)
         return 2
+
+
+def _close_progress_bars() -> None:
+    """End a progress bar an error interrupted, so that the error is a line of its own (a bar on a
+    pipe or file ends in a carriage return, not a newline)."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ()) or ()):
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 - a bar that cannot close must not hide the error
+            pass
 
 
 def _os_error_message(exc: OSError, args) -> str:

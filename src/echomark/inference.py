@@ -20,7 +20,6 @@ detector's class probabilities::
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 
@@ -90,15 +89,13 @@ def logit_offsets(config: dict, n_classes: int) -> np.ndarray:
 
 
 def _read_config(run: Path) -> dict:
+    from ._json import read_json
+
     cfg_path = run / "config.json"
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except OSError as exc:
-        raise InputError(f"cannot read config.json ({exc.strerror or exc})",
-                         "give a folder written by `echomark train`", str(cfg_path)) from None
-    except ValueError as exc:
-        raise InputError(f"config.json is not JSON ({exc})", "restore the file written by `echomark train`",
-                         str(cfg_path)) from None
+    if not cfg_path.is_file():
+        raise InputError("cannot read config.json (the folder has none)", "give a folder written by `echomark train`",
+                         str(cfg_path))
+    cfg = read_json(cfg_path, fix="restore the file written by `echomark train`")
     if not isinstance(cfg, dict):
         raise InputError(f"config.json holds a {type(cfg).__name__}, not an object",
                          "restore the file written by `echomark train`", str(cfg_path))

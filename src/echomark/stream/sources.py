@@ -176,14 +176,22 @@ class SerialSource(Source):
         return data or None
 
 
+def _stdin_is_regular_file() -> bool:
+    try:
+        return stat.S_ISREG(os.fstat(sys.stdin.fileno()).st_mode)
+    except (AttributeError, OSError, ValueError):  # no stdin, closed, or replaced by an object without a descriptor
+        return False
+
+
 class FileSource(Source):
     kind = "file"
 
     def __init__(self, spec: str, path: Path | None, *, live: bool = False):
         super().__init__(spec)
         self.path = path
-        #: standard input and FIFOs are fed by a live sender; a regular file is not
-        self.live = live or path is None
+        #: standard input and FIFOs are fed by a live sender; a regular file is not, nor is standard
+        #: input redirected from one (``< capture.bin``: nothing is lost by reading it at processing speed)
+        self.live = live or (path is None and not _stdin_is_regular_file())
 
     def open(self) -> None:
         if self.path is None:  # standard input: not ours to open or close
