@@ -493,11 +493,13 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     assert main(["train", "--data", str(data), "--task", "classify", "--out", str(a), *small]) == 0
     assert main(["train", "--data", str(data), "--task", "classify", "--out", str(b), "--context", *small]) == 0
     assert main(["train", "--data", str(data), "--task", "orient", "--out", str(o), *small]) == 0
+    a1 = tmp_path / "a1"  # run a's recipe with another seed: other weights
+    assert main(["train", "--data", str(data), "--task", "classify", "--out", str(a1), "--seed", "1", *small]) == 0
     capsys.readouterr()
     import shutil
 
-    def altered(name, **changes):  # a copy of run a whose config.json says something else
-        run = shutil.copytree(a, tmp_path / name)
+    def altered(name, source=a, **changes):  # a copy of a run whose config.json says something else
+        run = shutil.copytree(source, tmp_path / name)
         cfg = json.loads((run / "config.json").read_text())
         for key, value in changes.items():
             where, _, sub = key.partition(".")
@@ -511,7 +513,8 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     for members, needle in (([a, b], "differ in 'context'"), ([a, o], "differ in 'task'"),
                             ([a, other_grid], "differ in 'data_config.grid'"),
                             ([a, other_weights], "class weights differ by more than 10%"),
-                            ([a], "at least two member runs"), ([a, a], "the same run is given twice")):
+                            ([a], "at least two member runs"), ([a, a], "the same run is given twice"),
+                            ([a, altered("copy")], "byte-identical weights")):
         assert main(["ensemble", "--out", str(tmp_path / "x"), *map(str, members)]) == 2
         assert needle in capsys.readouterr().err
     assert main(["ensemble", "--out", str(a), str(a), str(b)]) == 2
@@ -523,13 +526,15 @@ def test_an_ensemble_refuses_members_trained_differently(data, tmp_path, capsys)
     assert not (tmp_path / "x").exists() and not list(tmp_path.glob("*.partial"))
     # other scenes through the same front end (another build: other scenes and counts, a switch an
     # older build recorded as None) may be averaged, class weights within 10 % too
-    other_build = altered("build", **{"data_config.n_scenes": 99, "data_config.clean": None},
+    other_build = altered("build", a1, **{"data_config.n_scenes": 99, "data_config.clean": None},
                           class_weights=[1.05 * v for v in w])
     assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build)]) == 0
     assert "run `echomark calibrate`" in capsys.readouterr().out
     cfg = json.loads((tmp_path / "x" / "config.json").read_text())
     assert cfg["decision"]["copied_from"] == "a" and cfg["calibrated_on"] is None
-    # an ensemble's folder may be made again; an ensemble is no member
-    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build)]) == 0
+    # an ensemble's folder may be made again, with --force; an ensemble is no member
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build)]) == 2
+    assert "holds an ensemble already" in capsys.readouterr().err
+    assert main(["ensemble", "--out", str(tmp_path / "x"), str(a), str(other_build), "--force"]) == 0
     assert main(["ensemble", "--out", str(tmp_path / "y"), str(a), str(tmp_path / "x")]) == 2
     assert "is itself an ensemble" in capsys.readouterr().err

@@ -551,8 +551,9 @@ def cmd_calibrate(args) -> int:
 def cmd_ensemble(args) -> int:
     from .models.ensemble import make_ensemble
 
-    _writable(args.out, folder=True)
-    cfg = make_ensemble(args.members, args.out, data_path=args.data, prior_correction=args.prior_correction)
+    _output(args, args.out, folder=True, resumable=True)  # make_ensemble refuses an earlier one without --force
+    cfg = make_ensemble(args.members, args.out, data_path=args.data, prior_correction=args.prior_correction,
+                        replace=args.force)
     seeds = ", ".join(str(s) for s in cfg["seed"])
     if cfg["task"] == "orient":
         rule = "no decision rule (an orientation ensemble)"
@@ -1147,7 +1148,7 @@ def cmd_place(args) -> int:
 #: the commands whose outputs an existing file may be replaced by, with --force (the others'
 #: outputs are resumable run folders, or must not exist)
 _REPLACES = frozenset({"image", "cochleogram", "dish", "evaluate", "baseline", "detect", "place", "stream",
-                       "localize", "demo", "example", "mcap-repair"})
+                       "localize", "demo", "example", "mcap-repair", "ensemble"})
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,8 +12,9 @@ column             meaning
 
 (``timestamp``, ``x``, ``y``, ``yaw`` are accepted too.) Odometry may run at any rate: it is
 interpolated at each measurement's timestamp (linearly; the yaw unwrapped). Measurements outside
-the odometry's time span are left out and counted. The odometry is trusted only for the motion
-between measurements; its frame need not be the map's: ``start`` places the first measurement in
+the odometry's time span are left out, counted and warned about (the summary's ``warnings``,
+with a yaw that looks like degrees and a drive that never comes near a mapped dish). The
+odometry is trusted only for the motion between measurements; its frame need not be the map's: ``start`` places the first measurement in
 the map (default: the odometry frame is the map frame).
 
 >>> import io
@@ -35,13 +36,16 @@ from .backend import LocalizerConfig
 from .map import LandmarkMap
 from .measurements import detections_from_landmarks, wrap_angle
 from .metrics import ate, rpe
-from .paths import Trajectory
-from .run import LocalizationResult, attitude_summary, localize_sequence, path_counts, wrong_associations
+from .paths import Trajectory, yaw_unit_warning
+from .run import (LocalizationResult, association_warning, attitude_summary, localize_sequence, path_counts,
+                  reach_warning, wrong_associations)
 
 COLUMNS = ("timestamp_s", "x_m", "y_m", "yaw_rad")
 ALIASES = {"timestamp": "timestamp_s", "time": "timestamp_s", "t": "timestamp_s", "x": "x_m", "y": "y_m",
            "yaw": "yaw_rad"}
 MAX_ROWS = 10_000_000
+#: the largest magnitude of each column that is a pose (seconds up to the year 5000, metres, radians)
+POSE_BOUNDS = (1e11, 1e5, 1e5, 1e5)
 
 
 def read_trajectory_csv(path_or_file) -> Trajectory:
@@ -73,6 +77,11 @@ def read_trajectory_csv(path_or_file) -> Trajectory:
                              src) from None
         if not all(np.isfinite(vals)):
             raise InputError(f"line {k}: a value is not finite ({row!r})", "repair or drop that row", src)
+        far = [c for c, v, hi in zip(COLUMNS, vals, POSE_BOUNDS) if abs(v) > hi]
+        if far:
+            raise InputError(f"line {k}: {far[0]} = {vals[COLUMNS.index(far[0])]:.6g} is beyond "
+                             f"{POSE_BOUNDS[COLUMNS.index(far[0])]:g}",
+                             "seconds since 1970, metres and radians (repair or drop that row)", src)
         rows.append(vals)
         if len(rows) > MAX_ROWS:
             raise InputError(f"more than {MAX_ROWS} rows", "split the log", src)
@@ -187,6 +196,11 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
                        odometry_ate_m=ate(odo.xy, truth_at.xy), odometry_ate_aligned_m=ate(odo.xy, truth_at.xy, align=True),
                        rpe_m=rpe(est, truth_poses))
     summary.update(attitude_summary(loc))
+    outside = (f"{skipped} of {skipped + len(times)} recordings fall outside the odometry's time span "
+               f"({t_lo:.3f}..{t_hi:.3f} s) and were left out (log the odometry over the whole drive)") if skipped else None
+    summary["warnings"] = [w for w in (outside, yaw_unit_warning(odometry),
+                                       None if truth is None else yaw_unit_warning(truth, name="truth"),
+                                       reach_warning(world, odo.xy), association_warning(summary)) if w]
     result = LocalizationResult(truth_at, odo, est, world, pairs_all, summary)
     result.t_s = np.array(times)
     return result

@@ -102,7 +102,8 @@ def _check_members(members, configs, names) -> None:
                              "ensemble runs trained on data with the same class frequencies (e.g. other seeds)", str(m))
 
 
-def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto") -> dict:
+def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str = "auto",
+                  replace: bool = False) -> dict:
     """Write one run folder (``model.onnx``, ``model.safetensors``, ``config.json`` and the
     members' ``log.csv`` with a ``member`` column) whose network averages the members' outputs;
     with ``data_path``, refit its decision rule and temperature on that dataset's validation split
@@ -136,6 +137,9 @@ def make_ensemble(member_dirs, out_dir, *, data_path=None, prior_correction: str
     if out.is_dir() and (out / "config.json").is_file() and not _read_config(out).get("ensemble"):
         raise InputError("the output folder holds a training run, not an ensemble",
                          "give a new or empty folder, or an earlier ensemble's", str(out))
+    if out.is_dir() and (out / "config.json").is_file() and not replace:
+        raise InputError("the output folder holds an ensemble already (nothing is overwritten)",
+                         "pass --force (replace=True) to rebuild it, or give another --out folder", str(out))
     configs = [_read_config(m) for m in members]
     names = _member_names(members)
     _check_members(members, configs, names)
