@@ -16,8 +16,12 @@ The oracle:
   record lies wholly before the cut, in order, bit for bit; never a traceback. A cut log warns;
   the whole log does not; a cut before the first complete frame is an ``InputError``. The
   repaired copy of each cut holds the same frames and opens with the seeking reader.
-- **Damaged in the middle.** A flipped byte in a chunk stops reading there: the frames before it
-  come back, and the warning names the damaged chunk.
+- **Damaged in the middle.** A chunk with 100 flipped bytes, or a chunk length of 2^63, is
+  skipped: the frames before AND after it come back (one warning says what was skipped, where),
+  and the repaired log opens in the seeking reader with exactly those. Where nothing can be
+  recovered (random bytes after the header; the only definition of the channels damaged in a log
+  with no summary) ``repair_mcap`` is an ``InputError``, as for a magic-only file.
+- **Not a file.** A named pipe or a folder is "not a regular file", never opened.
 - **Never overwritten.** ``repair_mcap`` refuses an existing output and its own input, and
   leaves no partial file behind.
 - **Flush.** A log open for ``flush_every_s`` holds what was written before it, on disk, without
@@ -198,7 +202,8 @@ def test_mcap_repair_command(killed, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     before = killed[False].log.read_bytes()
     assert cli.main(["mcap-repair", str(killed[False].log), "--out", str(killed[False].log)]) == 2
-    assert "being repaired" in capsys.readouterr().err and killed[False].log.read_bytes() == before
+    err = capsys.readouterr().err  # refused by the CLI's output check or by repair_mcap itself
+    assert ("being repaired" in err or "also an input" in err) and killed[False].log.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.mcap"]  # no partial file left
 
 
@@ -261,14 +266,107 @@ def test_a_log_cut_anywhere_gives_back_the_frames_before_the_cut(whole, tmp_path
     assert [f.index for f in read_raw_frames(path)] == list(range(N_FRAMES))
 
 
-def test_a_damaged_chunk_stops_reading_there(whole, tmp_path):
+def _first_chunk(data):
+    """The offset of the first chunk: just after the header record."""
+    return 8 + 9 + int.from_bytes(data[9:17], "little")
+
+
+def _one_warning(path):
+    with pytest.warns(DamagedLogWarning) as caught:
+        frames = list(read_raw_frames(path))
+    damaged = [str(w.message) for w in caught if issubclass(w.category, DamagedLogWarning)]
+    assert len(damaged) == 1, damaged
+    return [f.index for f in frames], damaged[0], frames
+
+
+def _seeking_indexes(path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        return [round(m.log_time / 1e9 - 1000) for _, _, m in make_reader(fh).iter_messages()]
+
+
+@pytest.mark.parametrize("closed", [True, False], ids=["closed", "killed"])
+def test_a_damaged_chunk_in_the_middle_is_skipped(whole, tmp_path, closed):
     path, data, ends = whole
-    bad = bytearray(data)
-    bad[ends[5] - 100] ^= 0xFF  # inside frame 5's chunk
+    bad = bytearray(data if closed else data[: ends[-1]])  # killed: no summary
+    for i in range(ends[5] - 200, ends[5] - 100):  # 100 bytes inside frame 5's chunk
+        bad[i] ^= 0xFF
     p = tmp_path / "flipped.mcap"
     p.write_bytes(bytes(bad))
-    with pytest.warns(DamagedLogWarning, match="damaged chunk"):
-        assert [f.index for f in read_raw_frames(p)] == list(range(5))
+    expect = [k for k in range(N_FRAMES) if k != 5]
+    got, text, frames = _one_warning(p)
+    assert got == expect and all(np.array_equal(f.words, _words(f.index)) for f in frames)
+    assert "damaged in the middle" in text and "CRC fails" in text and "about 1 frame(s) lost" in text
+    report = repair_mcap(p, tmp_path / "fixed.mcap")
+    [skip] = report["skipped"]
+    assert ends[4] < skip["start"] < ends[5] < skip["stop"] < ends[6] and "CRC" in skip["why"]
+    assert report["messages"] == {TOPICS["raw"]: N_FRAMES - 1} and not report["complete"]
+    assert report["bytes_read"] + report["bytes_skipped"] + report["bytes_lost"] == len(bad)
+    assert report["bytes_lost"] == 0 and report["bytes_skipped"] == skip["stop"] - skip["start"]
+    assert _seeking_indexes(tmp_path / "fixed.mcap") == expect
+
+
+def test_an_absurd_chunk_length_is_skipped_or_refused(whole, tmp_path):
+    path, data, ends = whole
+    bad = bytearray(data)
+    c0 = _first_chunk(data)
+    bad[c0 + 1:c0 + 9] = (2**63).to_bytes(8, "little")
+    p = tmp_path / "len.mcap"
+    p.write_bytes(bytes(bad))
+    # closed: the summary defines the channels that frame 0's damaged chunk held
+    got, text, _ = _one_warning(p)
+    assert got == list(range(1, N_FRAMES)) and "runs past the end" in text
+    report = repair_mcap(p, tmp_path / "fixed.mcap")
+    assert report["messages"] == {TOPICS["raw"]: N_FRAMES - 1} and report["skipped"][0]["start"] == c0
+    assert _seeking_indexes(tmp_path / "fixed.mcap") == list(range(1, N_FRAMES))
+    # killed: the channels were defined only in that chunk, so not one message can be written
+    k = tmp_path / "killed.mcap"
+    k.write_bytes(bytes(bad[: ends[-1]]))
+    with pytest.raises(InputError, match="nothing in it can be recovered") as exc:
+        repair_mcap(k, tmp_path / "k.mcap")
+    assert f"{N_FRAMES - 1} message(s) of channels defined only in a damaged stretch" in str(exc.value)
+    with pytest.raises(InputError, match="no raw frame"):
+        list(read_raw_frames(k))
+    (tmp_path / "magic.mcap").write_bytes(data[:8])
+    for src in (k, tmp_path / "magic.mcap"):  # the same answer, exit 2, for both
+        assert cli.main(["mcap-repair", str(src), "--out", str(tmp_path / "o.mcap")]) == 2
+    assert not (tmp_path / "k.mcap").exists() and not (tmp_path / "o.mcap").exists()
+
+
+def test_random_bytes_after_the_header(whole, tmp_path):
+    path, data, ends = whole
+    c0 = _first_chunk(data)
+    junk = np.random.default_rng(1).bytes(200_000)
+    p = tmp_path / "random.mcap"
+    p.write_bytes(data[:c0] + junk)
+    with pytest.raises(InputError, match="nothing in it can be recovered"):
+        repair_mcap(p, tmp_path / "fixed.mcap")
+    with pytest.raises(InputError, match="before any raw frame"):
+        list(read_raw_frames(p))
+    # the same junk between two chunks: skipped with frame 3's message index, every frame read
+    q = tmp_path / "between.mcap"
+    q.write_bytes(data[: ends[2]] + junk + data[ends[2]:ends[-1]])
+    got, text, _ = _one_warning(q)
+    assert got == list(range(N_FRAMES)) and "less than a frame" not in text
+    report = repair_mcap(q, tmp_path / "between_fixed.mcap")
+    assert report["messages"] == {TOPICS["raw"]: N_FRAMES} and report["skipped"][0]["start"] == ends[2]
+    assert report["bytes_skipped"] > len(junk) and not (tmp_path / "fixed.mcap").exists()
+
+
+def test_a_pipe_or_folder_is_not_a_log(tmp_path, capsys):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for src in (fifo, tmp_path):
+        with pytest.raises(InputError, match="not a regular file"):
+            repair_mcap(src, tmp_path / "x.mcap")
+        with pytest.raises(InputError, match="not a regular file"):
+            list(read_raw_frames(src))
+        assert cli.main(["mcap-repair", str(src), "--out", str(tmp_path / "x.mcap")]) == 2
+        assert "not a regular file" in capsys.readouterr().err
+    with pytest.raises(InputError, match="no such file"):
+        repair_mcap(tmp_path / "none.mcap", tmp_path / "x.mcap")
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_repair_never_overwrites(whole, tmp_path):

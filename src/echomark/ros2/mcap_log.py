@@ -229,9 +229,11 @@ def read_raw_frames(path, *, on_damage=None):
     """The raw frames of a log, in the order they were written (a generator).
 
     The log is read from its start, chunk by chunk, so a log whose writer was killed (no
-    summary) or whose file was cut or damaged gives back every frame of its complete chunks.
-    Where it ends early, ``on_damage`` is called once, after the last frame, with a sentence
-    saying where and how much was lost (default: a :class:`DamagedLogWarning`).
+    summary) or whose file was cut or damaged gives back every frame of its complete chunks: a
+    damaged chunk is skipped and reading goes on at the next valid one (see
+    :func:`echomark.ros2.repair.scan_records`). Where it ends early or was damaged, ``on_damage``
+    is called once, after the last frame, with a sentence saying where and how much was lost
+    (default: a :class:`DamagedLogWarning`).
 
     Raises
     ------
@@ -267,23 +269,35 @@ def read_raw_frames(path, *, on_damage=None):
     finally:
         fh.close()
     if n == 0:
+        if state.skipped or state.orphans:
+            raise InputError(f"no raw frame of the log can be read: {state.damage()}",
+                             "nothing in it can be replayed; re-record it", str(path))
         if state.problem:
             raise InputError(f"the log ends early before any raw frame: {state.problem}",
                              "nothing in it can be replayed; re-record it", str(path))
         raise InputError(f"the log has no raw frames (topic {TOPICS['raw']})",
                          "record with `echomark stream --mcap LOG --raw` to replay a log", str(path))
-    if state.problem or undecodable:
-        parts = []
+    if state.problem or state.skipped or state.orphans or undecodable:
+        # bytes per frame of what was read: how many frames the lost bytes were, about
+        per_frame = state.read_bytes / n
+
+        def about(nbytes):
+            k = round(nbytes / per_frame) if per_frame else 0
+            return f"about {k} frame(s)" if k else "less than a frame"
+
+        parts = [f"{n} raw frame(s) read"]
+        if state.skipped:
+            parts.append(f"the log is damaged in the middle ({about(state.skipped_bytes)} lost): "
+                         + state.skipped_text())
+        if state.orphans:
+            parts.append(f"{state.orphans} message(s) of channels defined only in a damaged stretch are lost")
         if state.problem and not state.lost_bytes:
-            parts.append(f"the log was not closed by its writer (killed?), so it has no summary: {n} raw frame(s) "
-                         "read, all it holds (what came after its last flush is lost)")
+            parts.append("the log was not closed by its writer (killed?), so it has no summary"
+                         + ("" if state.skipped or state.orphans else ": that is all it holds")
+                         + " (what came after its last flush is lost)")
         elif state.problem:
-            # bytes per frame of what was read: how many frames the lost bytes were, about
-            per_frame = state.end / n
-            about = round(state.lost_bytes / per_frame) if per_frame else 0
             parts.append(f"the log ends early at byte {state.end:,} of {size:,}: {state.problem}; "
-                         f"{n} raw frame(s) read, the last {state.lost_bytes:,} bytes lost "
-                         f"({f'about {about} frame(s)' if about else 'less than a frame'})")
+                         f"the last {state.lost_bytes:,} bytes lost ({about(state.lost_bytes)})")
         if undecodable:
             parts.append(f"{undecodable} raw frame message(s) do not decode and were skipped")
         text = f"{path}: " + "; ".join(parts) + f" (`echomark mcap-repair {path} --out FIXED.mcap` rewrites it whole)"
