@@ -838,9 +838,10 @@ def cmd_mcap_repair(args) -> int:
     else:
         for topic, n in sorted(r["messages"].items()):
             print(f"{topic}: {n} message(s)")
-        ends = "closed by its writer" if r["complete"] else f"ends early: {r['problem']}"
+        state = "the log was closed by its writer" if r["complete"] else r["problem"]
+        skipped = f"{r['bytes_skipped']:,} skipped where damaged, " if r.get("bytes_skipped") else ""
         print(f"recovered {r['messages_total']} message(s) from {r['bytes_read']:,} of {r['size']:,} bytes "
-              f"({r['bytes_lost']:,} lost at the end; the log {ends}); wrote {r['out']}")
+              f"({skipped}{r['bytes_lost']:,} lost at the end; {state}); wrote {r['out']}")
     return 0
 
 
