@@ -87,17 +87,21 @@ def read_back(path: Path) -> dict:
 
 def run_variant(name, det, pool_file, *, frames, rate_hz, workdir, raw=False, image_every=0):
     port = free_port()
+    made = FramePool.load(pool_file).config  # sensor-sim serves a pool file only for the options it was made with
     sim = subprocess.Popen([sys.executable, "-m", "echomark", "sensor-sim", "--port", str(port), "--rate-hz",
-                            str(rate_hz), "--frames", str(frames), "--pool-file", str(pool_file), "--quiet"],
+                            str(rate_hz), "--frames", str(frames), "--pool-file", str(pool_file), "--quiet",
+                            "--seed", str(made["seed"]), "--pool", str(made["n_frames"]), "--scene", made["scene"]],
                            stderr=subprocess.PIPE, text=True)
     try:
         log_path = workdir / f"{name.replace(' ', '_').replace('@', 'at').replace('+', 'and')}.mcap"
         with McapLog(log_path, raw=raw, image_every=image_every) as log:
             live = LiveDetector(det, mcap=log)
             # the simulator needs a moment to start listening: --reconnect retries until it does
-            live.run(f"tcp://127.0.0.1:{port}", reconnect=True, max_frames=frames)
+            live.run(f"tcp://127.0.0.1:{port}", reconnect=True, reconnect_limit=40, max_frames=frames)
         s = live.summary
         sim.wait(timeout=30)
+        if s["received"] == 0:
+            raise RuntimeError(f"the simulated sensor sent nothing: {sim.stderr.read().strip()[-500:]}")
     finally:
         if sim.poll() is None:
             sim.kill()
