@@ -229,11 +229,27 @@ def test_side_lobe_test_gives_the_same_echoes_with_the_table_and_without(fe2d):
         assert len(a) > 5 and a == b
 
 
-def test_a_new_air_temperature_needs_no_new_front_end_and_moves_every_range():
+def test_a_new_air_temperature_needs_no_new_front_end_and_moves_every_range(monkeypatch):
     fe = FrontEnd()
     cold, hot = (point_reflector_recording([PointReflector(2.0, 10.0, 0.0, 1.0)], temperature_c=t, seed=3)
                  for t in (0.0, 35.0))
-    a, b = fe.process(cold), fe.process(hot)
+    a = fe.process(cold)
+    # the hot air's side-lobe test reads the table the cold one built: no point spread computed again
+    psf = fe.point_spread_model
+
+    class Table(tuple):  # the built table, counting its reads
+        reads = 0
+
+        def __iter__(self):
+            Table.reads += 1
+            return super().__iter__()
+
+    table, computed, compute = Table(psf.sine_table), [], psf.of_advances
+    monkeypatch.setitem(psf.__dict__, "sine_table", table)
+    monkeypatch.setattr(psf, "of_advances", lambda *args, **kw: computed.append(1) or compute(*args, **kw))
+    b = fe.process(hot)
+    assert fe.point_spread_model is psf and psf.sine_table is table
+    assert Table.reads > 0 and not computed, (Table.reads, len(computed))
     assert a.speed_of_sound_m_s == pytest.approx(331.3, abs=0.01)
     assert b.speed_of_sound_m_s == pytest.approx(351.89, abs=0.01)  # 331.3 sqrt(1 + 35 / 273.15)
     for res in (a, b):  # each recording's ranges in its own air
@@ -241,7 +257,6 @@ def test_a_new_air_temperature_needs_no_new_front_end_and_moves_every_range():
     # a fixed temperature overrides the recording's: the hot air's echo read at 0 degC is 6 % short
     wrong = FrontEnd(temperature_c=0.0).process(hot)
     assert wrong.echoes[0].range_m == pytest.approx(2.0 * 331.3 / b.speed_of_sound_m_s, abs=0.005)
-    assert fe.point_spread_model is fe.point_spread_model  # one table for both
 
 
 def test_envelope_instants_outside_the_record_wrap_around_it():

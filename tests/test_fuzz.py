@@ -515,7 +515,7 @@ def test_the_corpus_is_large_enough(corpus):
 
 # -- generated inputs (hypothesis): option values and file contents, same oracle -------------
 
-from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+from hypothesis import HealthCheck, assume, example, given, settings, strategies as st  # noqa: E402
 
 _NUMBER_TEXT = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
@@ -587,28 +587,34 @@ _JSON = st.recursive(st.none() | st.booleans() | st.floats() | st.integers() | s
 @given(overrides=st.dictionaries(st.sampled_from(["n_scenes", "seed", "empty_fraction", "empty_per_scene",
                                                   "label_range_m", "label_angle_deg", "splits", "grid", "scene",
                                                   "chunk"]), _JSON, min_size=1, max_size=3))
+@example(overrides={"seed": 3})  # generated overrides are nearly always refused: these two build
+@example(overrides={"n_scenes": 2, "empty_per_scene": 1})
 def test_generated_dataset_configs(tmp_path_factory, capsys, overrides):
     import json as _json
 
     d = tmp_path_factory.mktemp("cfg")
     cfg = {"n_scenes": 1, "chunk": 1, "scene": {"n_legs": [0, 1], "n_boxes": [0, 1], "n_points": [0, 2],
                                                 "n_wall_points": [0, 2]}, **overrides}
-    if isinstance(cfg["n_scenes"], int) and cfg["n_scenes"] > 3 or isinstance(cfg.get("empty_per_scene"), int) and \
-            cfg["empty_per_scene"] > 50:
-        return  # a valid but large build: not what this test is about (and not CI-sized)
-    try:
-        text = _json.dumps(cfg, allow_nan=True)
-    except (TypeError, ValueError):
-        return
-    (d / "c.json").write_text(text)
+    # a valid but large build is not what this test is about (and not CI-sized)
+    assume(not (isinstance(cfg["n_scenes"], int) and cfg["n_scenes"] > 3))
+    assume(not (isinstance(cfg.get("empty_per_scene"), int) and cfg["empty_per_scene"] > 50))
+    (d / "c.json").write_text(_json.dumps(cfg, allow_nan=True))  # _JSON draws only what JSON holds
     argv = ["dataset", "build", "--config", d / "c.json", "--out", d / "out.h5", "--quiet"]
     case = Case("generated", argv, "c.json", expect_error=False)
     rc, out, err, kind = run(argv, capsys)
     assert check(case, rc, out, err, kind) is None, (cfg, err[-400:], kind)
-    if rc == 0:  # a config it accepted built a dataset that loads
+    if rc == 0:  # a config it accepted built the dataset it asked for, and that dataset loads
         from echomark.dataset import load_dataset
+        from echomark.schema import EMPTY
 
-        assert len(load_dataset(d / "out.h5")["label"]) >= 0 and (d / "out.h5").exists()
+        data = load_dataset(d / "out.h5")
+        built, n = data["config"], data["config"]["n_scenes"]
+        assert n == cfg["n_scenes"] and set(data["scene"].tolist()) <= set(range(n)), (cfg, built)
+        # every landmark is one row of its class or listed as missed, never both, never twice
+        landmark_rows = int(np.count_nonzero(data["label"] != EMPTY))
+        assert landmark_rows + len(data["missed_landmark_scenes"]) == data["n_landmarks"], (cfg, built)
+        empties = np.bincount(data["scene"][data["label"] == EMPTY], minlength=n)
+        assert empties.max(initial=0) <= built["empty_per_scene"], (cfg, built)
 
 
 def test_every_bad_input_gets_a_clear_error_or_a_correct_result(corpus, capsys):

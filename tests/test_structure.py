@@ -63,8 +63,9 @@ def _imports(module: str, path: Path):
 
 
 def test_every_module_has_a_layer():
-    for module, _ in _modules():
-        _layer(module)
+    # the bare "echomark" entry is the package face: any other module it is the best match for is unlisted
+    unlisted = [module for module, _ in _modules() if module != "echomark" and _layer(module)[0] == "echomark"]
+    assert not unlisted, f"add these to LAYERS (and to the package docstring's list): {unlisted}"
 
 
 def test_no_module_imports_from_a_layer_above_its_own():

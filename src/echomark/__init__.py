@@ -5,14 +5,19 @@ does not pull in the detector, ONNX Runtime or the simulator.
 
 Layers, each importing only from those before it (``tests/test_structure.py`` checks it):
 
-1. base: ``errors``, ``schema`` (classes, tolerances), ``_version``, ``_timing``, ``_threads``
+1. base: ``errors``, ``schema`` (classes, tolerances), ``_version``, ``_timing``, ``_threads``,
+   ``_runs``, ``_cluster``, ``_json``
 2. ``sensor`` (geometry, call, PDM decoding, recordings)
 3. ``dsp`` and ``features`` (beamforming, envelope, peaks, side lobes; gammatone cochleograms)
 4. ``frontend`` (recording -> echo candidates -> cochleograms) and ``simulate`` (scenes, physics)
 5. ``inference`` (one ONNX model run)
 6. ``detect`` (the detector), ``dataset`` (labelled cochleograms), ``plotting``
-7. ``models`` (training, evaluation, calibration; needs torch for training)
-8. ``cli`` and this package face
+7. ``models`` (training, evaluation, calibration; needs torch for training), ``demo``,
+   ``localize`` (landmark maps, back ends, relocalisation), ``ros2`` (ROS 2 messages, MCAP logs)
+8. ``stream`` (the live sensor: frames off a link, detected in real time)
+9. ``cli``, ``__main__`` and this package face
+
+Packages of one layer do not import each other, except in layers 1 and 9.
 """
 
 from __future__ import annotations
@@ -20,12 +25,8 @@ from __future__ import annotations
 from ._threads import tune_openmp_spin
 from ._version import __version__, code_version
 
-# Why at import: libgomp reads GOMP_SPINCOUNT once, when numba's first parallel kernel loads it,
-# and any echomark stage can be that first one (the simulator, a FrontEnd, the detector). Set only
-# by the detector's entry points, a process that simulates or runs a front end before creating its
-# Detector lost the 2-3 ms this saves (benchmarks/detect.py renders its scenes first: 22.3 ms
-# against 20.2 ms for the release that set it here). A value the user set always wins; see
-# echomark/_threads.py.
+# At import: libgomp reads GOMP_SPINCOUNT once, when numba's first parallel kernel loads it, and
+# any echomark stage (the simulator, a FrontEnd, the detector) may be first; see echomark/_threads.py.
 tune_openmp_spin()
 
 _LAZY = {

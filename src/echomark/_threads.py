@@ -3,8 +3,7 @@
 numba's parallel stages run on GNU OpenMP, whose idle threads spin for 300,000 iterations after
 each parallel region by default. Between the front end's stages that is useful; during the CNN
 step it takes a core away from ONNX Runtime. 20,000 spins bridges the gaps inside a measurement
-and no more: 2-3 ms (12-15 %) off the detector's latency on two cores (``benchmarks/detect.py``;
-2,000 and 100,000 were both slower). Training epochs take the same time either way.
+and no more (``benchmarks/detect.py``; the timings are in the README's Speed section).
 
 libgomp reads ``GOMP_SPINCOUNT`` once, when it loads (numba loads it with its first parallel
 kernel, torch at import), and any of echomark's stages may be the first. So importing echomark

@@ -46,23 +46,20 @@ __all__ = ["CNN_PARALLEL", "Detector", "Landmark", "bundled_model_dir", "floor_g
 
 #: The echo of a dish forms inside its bowl (the reflections between its walls), behind the rim
 #: plane the landmark's position refers to: the reported echo range exceeds the rim's by about
-#: this times the dish's sphere radius. Measured on 146 simulated dishes (seeds 2000-2149, all ten
-#: classes): the offset grows from ~0 for R10 to 49 mm for R55 (least squares through the origin:
-#: 0.73); the residual range error after removing it is 12 mm rms.
+#: this times the dish's sphere radius (least squares through the origin over simulated dishes;
+#: docs/robot.md, "The detections' error model").
 ECHO_DEPTH_PER_RADIUS = 0.73
 #: class hypotheses kept with each landmark (for consumers that weigh confusable classes)
 N_HYPOTHESES = 3
-#: The measurement's one-sigma errors, measured on the same dishes: range (after the bowl offset)
-#: 12 mm rms; azimuth 0.77 deg rms, which does not fall with SNR over 40-80 dB (clutter and the
-#: centroid dominate, not noise). The 2D fan does not measure elevation: a dish is found within
-#: about +/- 5 deg of the fan's plane, which is taken as its one-sigma width.
+#: The measurement's one-sigma errors (rms, on the same dishes; range after the bowl offset). The
+#: azimuth's does not fall with SNR: clutter and the centroid dominate, not noise. The 2D fan does
+#: not measure elevation: a dish is found within about +/- 5 deg of the fan's plane, which is taken
+#: as its one-sigma width.
 RANGE_SIGMA_M = 0.012
 AZIMUTH_SIGMA_DEG = 0.77
 ELEVATION_SIGMA_2D_DEG = 5.0
-#: The same for a 3D front end (the robot bundle: 5-deg sector, refined, CLEAN), measured on 274
-#: dishes found with the right class (paper scenes 2000-2149 and robot scenes 2000-2099; session
-#: 11): azimuth 0.62 deg rms, elevation 0.89 deg rms (0.82 / 1.02 in the paper's small cluttered
-#: rooms, 0.31 / 0.74 in the robot scenes), range 12.8 mm; none of them falls with SNR.
+#: The same for a 3D front end (the robot bundle: 5-deg sector, refined, CLEAN), on dishes of paper
+#: and robot scenes found with the right class; none of them falls with SNR.
 AZIMUTH_SIGMA_3D_DEG = 0.62
 ELEVATION_SIGMA_3D_DEG = 0.89
 
@@ -256,7 +253,7 @@ class Detector:
         hidden_searches = {"clean": CleanConfig, "separate": SeparateConfig}
         trained.update({k: make() for k, make in hidden_searches.items() if made.get(k) is True})
         # a model may name the grid it is run on, when a cheaper one than its data's serves as well
-        # (measured: the robot bundle finds as many dishes on a 5-deg sector, 1.2x faster)
+        # (the robot bundle's 5-deg sector: docs/robot.md, "The 3D front end")
         deploy = self.classifier.config.get("front_end") or {}
         deploy_grid = deploy.get("grid")
         if deploy_grid is not None:
@@ -428,10 +425,9 @@ def late_echoes(found: list[Landmark], *, angle_deg: float = 8.0, min_behind_m: 
     height is not known or the sensor is pitched (:func:`floor_ghosts`), by way of a wall behind
     the sensor and back, through its mount. The classifier rightly calls that echo the dish. A
     second dish of the same class there would sit in the first one's shadow (the beam is 5-10
-    deg wide; dishes stand at least 0.25 m apart). Measured on the 200 robot scenes of
-    ``benchmarks/conditions.py`` with the robot models: 72 of the 232 false detections are
-    such echoes within 5 deg, and no dish found with the right class is, within 5 or 8 deg (8,
-    the default, also takes the localisation hall's late floor echo, 5.3 deg from its dish).
+    deg wide; dishes stand at least 0.25 m apart). ``angle_deg`` is wide enough for the late floor
+    echo of the localisation hall and takes no dish found with the right class (docs/robot.md,
+    "Floor ghosts").
 
     >>> a = Landmark("R30", 30.0, 2.0, 10.0, 5.0, None, 0.9, 50.0, False, position_m=(1.96, 0.35, 0.17))
     >>> b = Landmark("R30", 30.0, 2.2, 11.0, 6.0, None, 0.8, 40.0, False, position_m=(2.14, 0.42, 0.23))
@@ -473,9 +469,7 @@ def floor_ghosts(found: list[Landmark], *, sensor_height_m: float | None = None,
 
     The echo from A's own direction is matched to A's elevation within ``elevation_tol_deg``,
     wider than the azimuth's: A's own floor paths arrive within the envelope's range resolution
-    and pull A's measured elevation toward the floor (in the rendered hall of
-    ``echomark localize --demo``, a sensor 0.5 m up, three such echoes in 100 poses lay 4.4-6.1
-    deg above A; 4 deg missed them).
+    and pull A's measured elevation toward the floor (docs/robot.md, "Floor ghosts").
 
     The geometry is the floor's: detections are turned into the level frame by the sensor's
     ``sensor_pitch_deg`` and ``sensor_roll_deg`` first (default: a level sensor). With

@@ -41,7 +41,7 @@ _POOL_LOCK = threading.Lock()
 #: the default) and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
 BUNDLES = {"paper": "bundled", "robot": "bundled_robot"}
 #: the bundle a plain ``Detector()`` loads: the robot models (landmarks anywhere in view, 3D);
-#: they meet the paper's test-split figures too (97.5 % / 99.3 % empty / |turn| 7.0 deg, README)
+#: they meet the paper's test-split figures too (README)
 DEFAULT_BUNDLE = "robot"
 
 

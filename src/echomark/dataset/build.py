@@ -51,8 +51,8 @@ from ..simulate.batch import _is_empty, scene_seed
 from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: bundled configs: the paper's composition, a CI-sized set, and the out-of-distribution test set
 #: (larger, deader rooms, 3.0-3.6 m, off-axis bearings, hot humid air, more clutter: all outside ``paper``)
-#: and ``robot``: landmarks as a robot meets them (issue 12: ``echomark.simulate.scene.ROBOT_SCENE``), 3D;
-#: ``paper3d``: the paper's set-up (4,000 scenes) through the robot front end, merged into the robot
+#: and ``robot``: landmarks as a robot meets them (``echomark.simulate.scene.ROBOT_SCENE``), 3D;
+#: ``paper3d``: the paper's set-up through the robot front end, merged into the robot
 #: models' training data (``echomark dataset merge``) so that they see dishes head-on at the sensor's height
 PRESETS = ("paper", "small", "ood", "robot", "paper3d")
 #: the config's on/off switches; a file built before one existed had it off

@@ -2,9 +2,8 @@
 
 In a room the delay-and-sum energyscape of a 32-microphone array cannot show a dish 10-30 dB
 below a wall's or a tripod leg's echo at the same range and a few degrees away: the dish sits on
-the stronger echo's main lobe or side lobes and is no peak of its own (docs/robot.md,
-``benchmarks/unproposed.py``: 49 % of the robot scenes' unproposed dishes are hidden by the
-room's reflections, 26 % by mounts). :func:`hidden_echoes` takes the strongest candidates, one
+the stronger echo's main lobe or side lobes and is no peak of its own (how often: docs/robot.md,
+``benchmarks/unproposed.py``). :func:`hidden_echoes` takes the strongest candidates, one
 by one, and subtracts from the energyscape what each puts at every direction (its own range
 profile times its point spread, :class:`~echomark.dsp.sidelobes.PointSpread`), within a range
 window around it; peaks of the residual that are clearly above both the noise floor and what the
@@ -46,9 +45,8 @@ class CleanConfig:
     extra_threshold_db : float, default 12.0
         A hidden echo must rise this much above the noise floor beyond ``PeakConfig.threshold_db``.
     margin_db : float, default 0.0
-        ... and this much above what the subtracted spreads had put at its place (measured on
-        200 robot scenes: 0 dB frees 24 % of the unproposed dishes with 4.5 more candidates a
-        scene; -3 dB 28 % with 9.7 more).
+        ... and this much above what the subtracted spreads had put at its place; lower frees a
+        few more hidden dishes for twice the new candidates (docs/robot.md).
     """
 
     n_echoes: int = 24

@@ -248,9 +248,7 @@ def _candidates(img, thr, neighbours, w):
 @numba.njit(cache=True)
 def _subsample_median(flat, step):  # pragma: no cover - compiled
     # numba's median is a quickselect, O(n) and the same value as np.median (the mean of the two
-    # middle values for an even count). Measured on 181 x 1174 energyscapes: np.sort 1.2-1.3 ms
-    # on an AMD EPYC whose numpy does not dispatch its SIMD sort, this 0.2-0.4 ms; np.median
-    # (introselect) 0.3 ms there but 4x slower than the SIMD sort on the development machine.
+    # middle values for an even count); np.sort and np.median vary with numpy's SIMD dispatch.
     return np.median(flat[::step])
 
 

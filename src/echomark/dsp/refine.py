@@ -412,10 +412,8 @@ def joint_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: flo
     sources in white noise (the SAGE / alternating-projection family; Ziskind & Wax 1988). An
     echo that lies between two others of its group and explains almost nothing the two do not
     (``joint.phantom_ratio``) is their merged lobe, and is dropped. (When CLEAN proposed neither
-    echo of a merged pair, the lobe has no neighbours to be explained by and stays: 2 of 30 pairs
-    in ``benchmarks/bearing.py``'s 3D case. Splitting every echo that one plane wave explains
-    poorly was tried: the two echoes of a resolved pair each share their window with the other
-    and were split again, and diffuse clutter split into two; it made the pairs worse.)
+    echo of a merged pair, the lobe has no neighbours to be explained by and stays; see
+    docs/robot.md, "Echoes fitted together".)
 
     Parameters are those of :func:`refine_directions`; ``units`` are the echoes' refined (or
     coarse) directions, strongest echo first.

@@ -3,7 +3,7 @@
 A steered echo's spectrum is coloured by the emitter's and microphones' directivity, by the air
 over its range and by the noise under it. A network given only the cochleogram must learn those
 from the image; given the echo's direction, range and SNR as well, it can learn the dish's part
-of the spectrum apart from them (issue 12: a dish 25 deg off the axis was called empty). The
+of the spectrum apart from them (without them, off-axis dishes were called empty). The
 features are plain numbers scaled to about -1..1 so that no input dominates the first layer.
 """
 
@@ -18,8 +18,8 @@ CONTEXT_FEATURES = ("sin_azimuth", "sin_elevation", "range_per_5m", "snr_per_60d
 N_CONTEXT = len(CONTEXT_FEATURES)
 #: the same and the echo's plane-wave fraction (:class:`echomark.dsp.peaks.Echo`, 0-1): how much
 #: of its energy over the microphones one direction explains. A dish heard alone is one compact
-#: reflector (measured on robot scenes: 0.01-0.06 unexplained for most dishes, 0.5-0.9 for the
-#: median empty candidate: overlapping clutter, side-lobe residues, diffuse walls).
+#: reflector; most empty candidates are not (overlapping clutter, side-lobe residues, diffuse
+#: walls; the numbers are in docs/robot.md).
 PLANE_WAVE_FEATURES = CONTEXT_FEATURES + ("plane_wave_fraction",)
 #: the same and whether the echo was found only once stronger ones were subtracted from the
 #: channels (0 or 1; :mod:`echomark.dsp.separate`): such candidates are mostly clutter the strong

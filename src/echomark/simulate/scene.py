@@ -218,7 +218,7 @@ class SceneConfig:
                              "give classes_mm as one or more radii > 0, e.g. the paper's PAPER_RADII_MM (10-55 mm)")
 
 
-#: Scenes as a robot meets landmarks (issue 12): any bearing, elevation and range in view, 1-4
+#: Scenes as a robot meets landmarks: any bearing, elevation and range in view, 1-4
 #: landmarks (some close together) on tripods, poles and walls, turned and tilted, the sensor low
 #: or high, pitched and rolled, in rooms and halls up to 14 m, 0-40 degC air, and a sensor whose
 #: noise, direct burst, mismatch and emitter response span the datasheet's and the real sample's.

@@ -126,7 +126,7 @@ def bundled_dir() -> Path:
     return Path(__file__).parent / "data" / "tables"
 
 
-#: tables already read in this process (a scene needs ~6; reading NPZ each time cost ~15 % of a scene)
+#: tables already read in this process (a scene needs several; reading each NPZ again is slow)
 _LOADED: dict = {}
 _SOURCES: dict = {}
 
