@@ -253,10 +253,30 @@ def test_a_drive_too_long_between_landmarks_is_an_error_not_a_gtsam_exception():
     """Ten dishes along 10 km: 1.7 km of odometry alone leave the pose uncertain by ~800 m and
     iSAM2's system singular (it was ``IndeterminateSystemException``)."""
     pytest.importorskip("gtsam")
-    from echomark.localize import run_localization
+    from echomark.localize import OdometryModel, place_landmarks, robot_path, simulate_detections
+    from echomark.localize.run import localize_sequence
 
+    # the back end itself: run_localization refuses such a drive before any work (the next test)
+    truth = robot_path("figure8", length_m=10000.0, speed_m_s=10.0, rate_hz=2.0)
+    world = place_landmarks(truth, 10, seed=0)
+    start = (truth.x[0], truth.y[0], truth.yaw[0])
     with pytest.raises(InputError, match="cannot be estimated"):
-        run_localization(path="figure8", length_m=10000.0, speed_m_s=10.0, rate_hz=2.0, backend="gtsam", progress=False)
+        localize_sequence(world, start, np.diag([0.05**2, 0.05**2, np.deg2rad(2.0) ** 2]),
+                          OdometryModel().increments(truth, seed=1), simulate_detections(truth, world, seed=2),
+                          backend="gtsam", progress=False)
+
+
+def test_demo_drives_the_factor_graph_cannot_finish_are_refused_before_any_work(capsys):
+    """1 km with 10 dishes (one per 100 m) ran for minutes (45 % after 300 s, 7-9 s a measurement):
+    refused at once, as a drive of more measurements than the graph takes; the EKF takes it."""
+    pytest.importorskip("gtsam")
+    demo = ["localize", "--demo", "--measurements", "simulated", "--json"]
+    for argv, needle in (([*demo, "--length-m", "1000"], "--length-m"),
+                         ([*demo, "--length-m", "350", "--landmarks", "9"], "--landmarks"),
+                         ([*demo, "--length-m", "150", "--landmarks", "3", "--backend", "gtsam3d"], "--landmarks")):
+        t0 = time.perf_counter()
+        assert check(*run(argv, capsys), needle=needle) is None, argv
+        assert time.perf_counter() - t0 < 3
 
 
 def test_the_3d_factor_graph_takes_long_steps():
@@ -358,6 +378,8 @@ def test_ensemble_cases(tmp_path, capsys):
     cases = [
         ("byte-identical members", [a, copy], "byte-identical"),
         ("a damaged model.safetensors", [a, damaged], "damaged/model.safetensors"),
+        ("one run twice", [a, copy, tmp_path / "copy" / ".." / "a"], f"{tmp_path / 'copy' / '..' / 'a'}: the same run "
+         f"is given twice: members 1 and 3 (as {a} too)"),
     ]
     failures = []
     for name, members, needle in cases:
@@ -383,3 +405,103 @@ def test_an_ensemble_rebuilt_keeps_what_a_user_left_in_its_folder(tmp_path):
     assert {p.name: p.read_text() for p in out.iterdir()} == {
         "model.onnx": "new", "config.json": "new", "model.safetensors": "new", "notes.md": "mine"}
     assert not built.exists()
+
+
+# -- recorded data: time order, truth coverage, units, encodings -----------------------------------
+
+def _straight_drive():
+    from echomark.localize import LandmarkMap
+
+    world = LandmarkMap.from_dict({"landmarks": [{"id": "a", "class_name": "R30", "position_m": [2, 1, 0.8]}]})
+    t = np.arange(0, 20, 0.1)
+    return world, t, np.stack([t, 0.2 * t, np.zeros_like(t), np.zeros_like(t)], 1)
+
+
+def test_recordings_at_one_time_are_in_order_and_share_a_pose():
+    """Frames that arrive in one read of a stream share a timestamp (``stream --mcap --raw``):
+    they are two measurements at one odometry pose; only a time that goes back is refused."""
+    from echomark.localize import localize_recorded
+    from echomark.localize.paths import Trajectory
+
+    world, t, straight = _straight_drive()
+    times = [1.0, 1.5, 1.5, 1.5, 2.0, 2.5]
+    odo = Trajectory(*straight.T)
+    recs = [SimpleNamespace(timestamp_s=v, source=f"r{k}.h5") for k, v in enumerate(times)]
+    r = localize_recorded(world, recs, odo, _NoDetector(), backend="ekf", progress=False)
+    assert r.summary["measurements"] == 6 and r.t_s.tolist() == times
+    assert np.allclose(r.estimate[1], r.estimate[2]) and np.allclose(r.estimate[2], r.estimate[3])
+    back = [SimpleNamespace(timestamp_s=v, source=f"r{k}.h5") for k, v in enumerate([1.0, 1.5, 1.5, 1.25])]
+    with pytest.raises(InputError, match=r"r3\.h5: recordings out of time order: 1\.25 s comes after 1\.5 s") as e:
+        localize_recorded(world, back, odo, _NoDetector(), backend="ekf", progress=False)
+    assert "0.25 s earlier" in str(e.value)
+
+
+def test_truth_that_covers_part_of_the_drive_scores_that_part_and_says_so():
+    from echomark.localize.paths import Trajectory
+
+    world, t, straight = _straight_drive()
+    times = np.arange(1.0, 10.0)  # 9 measurements over 8 s
+    part = straight[(t >= 0.0) & (t <= 2.05)]  # the truth logged over the first 2 s only
+    s = _recorded(world, straight, times, truth=Trajectory(*part.T, source="truth.csv"))
+    assert s["truth_measurements"] == 2
+    assert any(w.startswith("truth.csv: the truth covers 2 of 9 measurements") and "over those 2 only" in w
+               for w in s["warnings"])
+    assert s["ate_m"] == pytest.approx(0.0, abs=1e-9)  # odometry = truth where both are logged
+    assert s["rpe_m"] is None  # two poses: no motion over 10 steps to compare
+    json.dumps(s, allow_nan=False)
+    covered = _recorded(world, straight, times, truth=Trajectory(*straight.T, source="truth.csv"))
+    assert covered["truth_measurements"] == 9 and not any("covers" in w for w in covered["warnings"])
+    one = straight[t <= 1.05]
+    with pytest.raises(InputError, match=r"truth\.csv: the truth covers 1 of 9 measurements"):
+        _recorded(world, straight, times, truth=Trajectory(*one.T, source="truth.csv"))
+
+
+def test_odometry_in_millimetres_is_warned_about():
+    world, t, straight = _straight_drive()
+    mm = straight.copy()
+    mm[:, 1:3] *= 1000.0
+    s = _recorded(world, mm, t[::5][1:-1])
+    assert any(w.startswith("odometry: x_m, y_m move at 200 m/s") and "millimetres" in w for w in s["warnings"])
+    cm = straight.copy()
+    cm[:, 1:3] *= 100.0
+    assert any("centimetres" in w for w in _recorded(world, cm, t[::5][1:-1])["warnings"])
+    jump = straight.copy()  # metres with one glitch (a row 0.5 m off): no unit warning
+    jump[50, 1] += 0.5
+    assert not any("move at" in w for w in _recorded(world, jump, t[::5][1:-1])["warnings"])
+    parked = straight.copy()  # millimetres, parked 90 % of the time: still warned
+    parked[:, 1] = np.clip(t - 18.0, 0, None) * 200.0
+    assert any("millimetres" in w for w in _recorded(world, parked, t[::5][1:-1])["warnings"])
+
+
+def test_odometry_csv_with_a_byte_order_mark(tmp_path):
+    from echomark.localize import read_trajectory_csv
+
+    csv = tmp_path / "odo.csv"
+    csv.write_text("timestamp_s,x_m,y_m,yaw_rad\n0,0,0,0\n1,1,0,0\n", encoding="utf-8-sig")
+    assert read_trajectory_csv(csv).x.tolist() == [0.0, 1.0]
+    import io
+
+    assert read_trajectory_csv(io.StringIO("\ufefftimestamp_s,x_m,y_m,yaw_rad\n0,0,0,0\n1,1,0,0\n")).x.tolist() == [0, 1]
+
+
+def test_confusion_reports_hold_counts_only(tmp_path, capsys):
+    from echomark.localize.placement import confusion_from_report
+
+    plan = _plan(tmp_path / "plan.json", [(0, 0), (2, 0), (4, 0)])
+    good = np.eye(11, dtype=int) * 9 + 1
+    report = tmp_path / "report.json"
+    for value, why in (("true", "is true, not a count"), ('"3"', 'is "3", not a count'), ("null", "is null"),
+                       ("-1", "is -1"), ("NaN", "NaN"), ("1e400", "1e400")):
+        rows = [[str(v) for v in r] for r in good.tolist()]
+        rows[2][5] = value
+        report.write_text('{"confusion": [%s]}' % ", ".join("[%s]" % ", ".join(r) for r in rows))
+        with pytest.raises(InputError, match=re.escape(why)) as e:
+            confusion_from_report(report)
+        assert "report.json" in str(e.value)
+        assert check(*run(["place", "--plan", plan, "--confusion", report, "--out", tmp_path / "o.json"], capsys),
+                     needle="report.json") is None
+    report.write_text(json.dumps({"confusion": good.tolist()}))
+    assert confusion_from_report(report).shape == (10, 10)
+    report.write_text(json.dumps({"confusion": good.tolist()[:10]}))
+    with pytest.raises(InputError, match="10 rows"):
+        confusion_from_report(report)

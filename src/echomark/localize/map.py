@@ -123,11 +123,34 @@ class LandmarkMap:
 
     @classmethod
     def from_json(cls, path) -> "LandmarkMap":
+        from .._json import read_json
+
         path = Path(path)
         try:
-            raw = json.loads(path.read_text())
-        except (OSError, ValueError, RecursionError) as exc:  # RecursionError: arrays nested thousands deep
-            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)[:120]
-            raise InputError(f"cannot read the map ({why})", "give a JSON file like docs/localize.md shows",
-                             str(path)) from None
+            raw = read_json(path, fix="give a map JSON file like docs/localize.md shows")
+        except InputError as exc:
+            _name_the_field(path)
+            raise InputError(f"cannot read the map ({exc.problem})", exc.fix, exc.source) from None
         return cls.from_dict(raw, source=str(path))
+
+
+def _name_the_field(path: Path) -> None:
+    """Where :func:`~echomark._json.read_json` refused a number (NaN, 1e400, 400 digits), raise the
+    map's own error naming the landmark and field that holds it; else return (the refusal stands).
+
+    The file is parsed again with each refused number kept as its text, which the map's checks
+    refuse by field (such a number in a field that takes text, an id, leaves the refusal as it was)."""
+    from .._json import MAX_ABS_FLOAT, MAX_INT_DIGITS
+
+    def real(token: str):
+        v = float(token)
+        return v if math.isfinite(v) and abs(v) <= MAX_ABS_FLOAT else token
+
+    def whole(token: str):
+        return int(token) if len(token.lstrip("-")) <= MAX_INT_DIGITS else token
+
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8-sig"), parse_int=whole, parse_float=real, parse_constant=str)
+    except (OSError, ValueError, RecursionError):  # not JSON at all, or nested too deeply: the refusal stands
+        return
+    LandmarkMap.from_dict(raw, source=str(path))

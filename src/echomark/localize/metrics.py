@@ -31,13 +31,15 @@ def ate(est_xy, truth_xy, *, align: bool = False) -> float:
     return float(np.sqrt(np.mean(np.sum((est - np.asarray(truth_xy, float)) ** 2, axis=1))))
 
 
-def rpe(est_pose, truth_pose, *, delta: int = 10) -> float:
-    """RMS translation error of the relative motions over ``delta`` steps (poses (n, 3))."""
+def rpe(est_pose, truth_pose, *, delta: int = 10) -> float | None:
+    """RMS translation error of the relative motions over ``delta`` steps (poses (n, 3)); None
+    when there are no more than ``delta`` poses (no motion to compare; None is JSON's null, NaN no
+    JSON at all)."""
     def rel(p):
         p = np.asarray(p, float)
         d = p[delta:, :2] - p[:-delta, :2]
         c, s = np.cos(p[:-delta, 2]), np.sin(p[:-delta, 2])
         return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
     if len(est_pose) <= delta:
-        return float("nan")
+        return None
     return float(np.sqrt(np.mean(np.sum((rel(est_pose) - rel(truth_pose)) ** 2, axis=1))))

@@ -8,7 +8,7 @@ odometry a wheeled robot would report along them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +30,8 @@ class Trajectory:
     x: np.ndarray
     y: np.ndarray
     yaw: np.ndarray
+    #: the file it was read from, for messages (None: simulated or computed)
+    source: str | None = field(default=None, compare=False)
 
     def __len__(self) -> int:
         return self.x.size
@@ -151,3 +153,34 @@ def yaw_unit_warning(traj: Trajectory, *, name: str = "odometry") -> str | None:
         return None
     return (f"{name}: yaw_rad reaches {np.max(np.abs(yaw)):.1f} and turns by up to {step.max():.1f} per row "
             f"({np.percentile(rate, 99):.1f} rad/s): it looks like degrees (write radians: yaw_rad = yaw_deg * pi / 180)")
+
+
+#: faster than this (m/s, between rows) no ground robot drives: the log's positions are in another unit
+MAX_GROUND_SPEED_M_S = 5.0
+
+
+def speed_unit_warning(traj: Trajectory, *, name: str = "odometry") -> str | None:
+    """A warning when a pose log's x_m, y_m move implausibly fast for a ground robot (the
+    positions are probably millimetres or centimetres), else None.
+
+    Both the log's mean speed (distance over duration) and the median speed of the rows that move
+    must exceed :data:`MAX_GROUND_SPEED_M_S`: a log in metres with one jump or one pair of rows
+    stamped a millisecond apart passes, and one in millimetres whose robot stands still most of the
+    time does not."""
+    t = np.asarray(traj.t_s, float)
+    if t.size < 2 or t[-1] <= t[0]:
+        return None
+    step = np.hypot(np.diff(np.asarray(traj.x, float)), np.diff(np.asarray(traj.y, float)))
+    dt = np.diff(t)
+    moving = (step > 0) & (dt > 0)
+    if not moving.any():
+        return None
+    mean = float(step.sum() / (t[-1] - t[0]))
+    median = float(np.median(step[moving] / dt[moving]))
+    if min(mean, median) <= MAX_GROUND_SPEED_M_S:
+        return None
+    # a robot at 0.1..2 m/s logged in millimetres reads 100..2000 "m/s", in centimetres 10..200
+    unit, factor = ("millimetres", 1000) if median >= 100 else ("centimetres", 100)
+    return (f"{name}: x_m, y_m move at {median:.3g} m/s (median between rows; {mean:.3g} on average), faster than "
+            f"any ground robot ({MAX_GROUND_SPEED_M_S:g} m/s): they look like {unit} (write metres: "
+            f"x_m = x / {factor}, y_m = y / {factor})")

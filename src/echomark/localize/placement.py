@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from .._json import read_json
 from ..errors import InputError
 from ..schema import CLASS_NAMES, EMPTY
 from .map import LandmarkMap, MapLandmark
@@ -65,22 +65,28 @@ def confusion_from_report(path) -> np.ndarray:
     """P(reported j | true i) over the ten dishes from an ``echomark evaluate`` ``report.json``
     (its ``confusion`` counts; the empty class left out, rows normalised)."""
     src = str(path)
-    try:
-        raw = json.loads(Path(path).read_text())
-        cm = np.asarray(raw["confusion"], dtype=float)
-    except (OSError, ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
-        why = "a count too large for a number" if isinstance(exc, OverflowError) else type(exc).__name__
-        raise InputError(f"no confusion matrix in it ({why})",
-                         "give the report.json `echomark evaluate` wrote (it has a \"confusion\" list)", src) from None
-    if cm.shape != (len(CLASS_NAMES), len(CLASS_NAMES)) or not np.all(np.isfinite(cm)) or np.any(cm < 0) \
-            or np.any(cm > MAX_COUNT):
-        raise InputError(f"the confusion matrix has shape {cm.shape}, expected {len(CLASS_NAMES)} x {len(CLASS_NAMES)} "
-                         f"non-negative counts (at most {MAX_COUNT:.0e})", "give a classifier's report (11 classes)", src)
-    dishes = cm[:EMPTY, :EMPTY]
-    rows = dishes.sum(axis=1, keepdims=True)
-    if np.any(rows == 0):
+    fix = "give the report.json `echomark evaluate` wrote (it has a \"confusion\" list)"
+    raw = read_json(path, fix=fix)
+    n = len(CLASS_NAMES)
+    rows = raw.get("confusion") if isinstance(raw, dict) else None
+    if not isinstance(rows, list):
+        raise InputError("no confusion matrix in it (no \"confusion\" list)", fix, src)
+    if len(rows) != n or not all(isinstance(r, list) and len(r) == n for r in rows):
+        shape = f"{len(rows)} rows" if len(rows) != n else "rows of other lengths than " + str(n)
+        raise InputError(f"the confusion matrix has {shape}, expected {n} x {n} counts",
+                         "give a classifier's report (11 classes)", src)
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            # a bool is an int to Python: `true` would count as one test example
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= MAX_COUNT:
+                raise InputError(f"confusion[{i}][{j}] is {json.dumps(v)[:40]}, not a count of test examples "
+                                 f"(a number within 0..{MAX_COUNT:.0e})",
+                                 "give a classifier's report (11 x 11 non-negative counts)", src)
+    dishes = np.asarray(rows, dtype=float)[:EMPTY, :EMPTY]
+    totals = dishes.sum(axis=1, keepdims=True)
+    if np.any(totals == 0):
         raise InputError("some dish class has no test examples", "evaluate on a split with every class", src)
-    return dishes / rows
+    return dishes / totals
 
 
 #: the largest plan :func:`assign_classes` takes: mounts, and pairs seen together (memory and time
@@ -238,11 +244,8 @@ def _exposure(cls, indptr, indices, conf) -> list:
 def read_floor_plan(path) -> LandmarkMap:
     """A floor plan: a map whose landmarks need no ``class_name`` (any given is replaced)."""
     src = str(path)
-    try:
-        raw = json.loads(Path(path).read_text())
-    except (OSError, ValueError, RecursionError) as exc:  # RecursionError: arrays nested thousands deep
-        raise InputError(f"cannot read the floor plan ({str(exc)[:120]})", 'give JSON like {"landmarks": [{"id": "L1", '
-                         '"position_m": [2, 1.5, 0.8], "facing_deg": 180}]}', src) from None
+    raw = read_json(path, fix='give JSON like {"landmarks": [{"id": "L1", "position_m": [2, 1.5, 0.8], '
+                    '"facing_deg": 180}]}')
     if isinstance(raw, dict) and isinstance(raw.get("landmarks"), list):
         raw = dict(raw, landmarks=[dict(item, class_name=CLASS_NAMES[0]) if isinstance(item, dict) else item
                                    for item in raw["landmarks"]])

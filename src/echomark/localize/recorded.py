@@ -36,7 +36,7 @@ from .backend import LocalizerConfig
 from .map import LandmarkMap
 from .measurements import detections_from_landmarks, wrap_angle
 from .metrics import ate, rpe
-from .paths import Trajectory, yaw_unit_warning
+from .paths import Trajectory, speed_unit_warning, yaw_unit_warning
 from .run import (LocalizationResult, association_warning, attitude_summary, localize_sequence, path_counts,
                   reach_warning, wrong_associations)
 
@@ -52,9 +52,12 @@ def read_trajectory_csv(path_or_file) -> Trajectory:
     """Read a pose CSV (see the module docstring), validated: finite values, rising timestamps."""
     src = str(path_or_file) if isinstance(path_or_file, (str, Path)) else "odometry CSV"
     try:
-        text = Path(path_or_file).read_text() if isinstance(path_or_file, (str, Path)) else path_or_file.read()
+        # utf-8-sig: a spreadsheet's byte-order mark would otherwise stick to the first column's name
+        text = Path(path_or_file).read_text(encoding="utf-8-sig") if isinstance(path_or_file, (str, Path)) \
+            else path_or_file.read()
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read: {exc}", "give a CSV with columns timestamp_s,x_m,y_m,yaw_rad", src) from None
+    text = text.removeprefix("\ufeff")  # an open file read as text keeps it
     reader = csv.reader(io.StringIO(text))
     try:
         head = [ALIASES.get(h.strip().lower(), h.strip().lower()) for h in next(reader)]
@@ -92,7 +95,7 @@ def read_trajectory_csv(path_or_file) -> Trajectory:
     if bad.size:
         raise InputError(f"timestamps do not rise at line {bad[0] + 3} ({a[bad[0], 0]} then {a[bad[0] + 1, 0]})",
                          "sort the rows by time and drop repeated timestamps", src)
-    return Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
+    return Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3], source=src)
 
 
 def write_trajectory_csv(path, t_s, poses) -> Path:
@@ -138,7 +141,7 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
     """
     import time
 
-    times, dets, skipped, det_ms = [], [], 0, []
+    times, dets, skipped, det_ms, last_t = [], [], 0, [], None
     t_lo, t_hi = float(odometry.t_s[0]), float(odometry.t_s[-1])
     bar = None
     if progress:
@@ -150,9 +153,13 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
             raise InputError("the recording has no timestamp, so it cannot be matched to the odometry",
                              "record with echomark (HDF5 or an MCAP log keep it), or give each file's time",
                              rec.source)
-        if times and rec.timestamp_s <= times[-1]:
-            raise InputError(f"recordings out of time order ({rec.timestamp_s} after {times[-1]})",
+        # equal times are in order: frames that arrive in one read of a stream share a timestamp,
+        # and two measurements at one time are taken at one odometry pose (a zero increment)
+        if last_t is not None and rec.timestamp_s < last_t:
+            raise InputError(f"recordings out of time order: {rec.timestamp_s!r} s comes after {last_t!r} s "
+                             f"({last_t - rec.timestamp_s:.6g} s earlier)",
                              "give the recordings in the order they were made", rec.source)
+        last_t = float(rec.timestamp_s)
         if not t_lo <= rec.timestamp_s <= t_hi:
             skipped += 1
             continue
@@ -184,22 +191,41 @@ def localize_recorded(world: LandmarkMap, recordings, odometry: Trajectory, dete
                    path_m=float(odo.distance_m[-1]), landmarks=len(world), detections=int(sum(len(d) for d in dets)),
                    associations=int(sum(len(p) for p in pairs_all)), wrong_associations=None, ate_m=None,
                    ate_aligned_m=None, odometry_ate_m=None, odometry_ate_aligned_m=None, rpe_m=None,
+                   truth_measurements=None,
                    ms_per_measurement=ms, detector_ms_per_measurement=float(np.median(det_ms)),
                    reacquired=int(getattr(loc, "reacquired", 0)), **path_counts(pairs_all))
-    truth_at = None
+    truth_at, truth_warning = None, None
     if truth is not None:
-        truth_poses = interpolate_poses(truth, times)
-        truth_at = Trajectory(np.array(times), truth_poses[:, 0], truth_poses[:, 1], truth_poses[:, 2])
-        summary.update(path_m=float(truth_at.distance_m[-1]),
-                       wrong_associations=wrong_associations(pairs_all, truth_poses, world),
-                       ate_m=ate(est[:, :2], truth_at.xy), ate_aligned_m=ate(est[:, :2], truth_at.xy, align=True),
-                       odometry_ate_m=ate(odo.xy, truth_at.xy), odometry_ate_aligned_m=ate(odo.xy, truth_at.xy, align=True),
-                       rpe_m=rpe(est, truth_poses))
+        # scored only where the truth was logged: interpolation would hold its first or last pose
+        # still over the rest of the drive and score the estimate against that
+        t = np.array(times)
+        cov = (t >= truth.t_s[0]) & (t <= truth.t_s[-1])
+        n_cov = int(cov.sum())
+        span = f"truth {truth.t_s[0]:.3f}..{truth.t_s[-1]:.3f} s, measurements {t[0]:.3f}..{t[-1]:.3f} s"
+        if n_cov < 2:
+            raise InputError(f"the truth covers {n_cov} of {len(t)} measurements ({span}): nothing to score",
+                             "log the truth over the drive, on the recordings' clock (or drop --truth)",
+                             truth.source or "--truth")
+        if n_cov < len(t):
+            truth_warning = (f"{truth.source or 'truth'}: the truth covers {n_cov} of {len(t)} measurements ({span}): "
+                             f"ATE, RPE and wrong associations are over those {n_cov} only (log the truth over the "
+                             "whole drive)")
+        truth_poses = interpolate_poses(truth, t[cov])
+        truth_at = Trajectory(t[cov], truth_poses[:, 0], truth_poses[:, 1], truth_poses[:, 2], source=truth.source)
+        e, o = est[cov], odo.xy[cov]
+        summary.update(wrong_associations=wrong_associations([p for p, c in zip(pairs_all, cov) if c], truth_poses,
+                                                             world),
+                       ate_m=ate(e[:, :2], truth_at.xy), ate_aligned_m=ate(e[:, :2], truth_at.xy, align=True),
+                       odometry_ate_m=ate(o, truth_at.xy), odometry_ate_aligned_m=ate(o, truth_at.xy, align=True),
+                       rpe_m=rpe(e, truth_poses), truth_measurements=n_cov)
+        if n_cov == len(t):  # the path's length from the truth where it spans the drive, else the odometry's
+            summary["path_m"] = float(truth_at.distance_m[-1])
     summary.update(attitude_summary(loc))
     outside = (f"{skipped} of {skipped + len(times)} recordings fall outside the odometry's time span "
                f"({t_lo:.3f}..{t_hi:.3f} s) and were left out (log the odometry over the whole drive)") if skipped else None
-    summary["warnings"] = [w for w in (outside, yaw_unit_warning(odometry),
+    summary["warnings"] = [w for w in (outside, yaw_unit_warning(odometry), speed_unit_warning(odometry),
                                        None if truth is None else yaw_unit_warning(truth, name="truth"),
+                                       None if truth is None else speed_unit_warning(truth, name="truth"), truth_warning,
                                        reach_warning(world, odo.xy), association_warning(summary)) if w]
     result = LocalizationResult(truth_at, odo, est, world, pairs_all, summary)
     result.t_s = np.array(times)

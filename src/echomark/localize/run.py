@@ -79,6 +79,49 @@ def place_landmarks(truth: Trajectory, n: int, *, seed: int, offset_m: float = 1
                              for k, ((p, f), c) in enumerate(zip(marks, classes))))
 
 
+#: the factor graphs' bounds: iSAM2's updates grow with the drive (each fix after a stretch of odometry
+#: alone relinearises and re-solves the poses back along it, in Python factors), measured on 2 cores:
+#: 250 m with 10 dishes (3,551 measurements) 14 s; 1 km with 10 dishes 45 % after 300 s, 7-9 s a
+#: measurement; 1 km with 40 dishes 60 s a fix by 6,000 measurements
+MAX_GRAPH_MEASUREMENTS = 5000
+#: ... and the longest stretch of the drive (m) that passes no dish within :data:`HEARING_M`
+MAX_BLIND_M = 20.0
+HEARING_M = 5.0
+
+
+def blind_stretch_m(truth: Trajectory, world: LandmarkMap) -> float:
+    """The longest stretch of ``truth`` (metres driven) with no mapped dish within :data:`HEARING_M`."""
+    from scipy.spatial import cKDTree
+
+    d = truth.distance_m
+    if not len(world):
+        return float(d[-1])
+    near = cKDTree(world.positions_m[:, :2]).query(truth.xy)[0] <= HEARING_M
+    marks = np.r_[0.0, d[near], d[-1]]
+    return float(np.diff(marks).max())
+
+
+def check_graph_bounds(truth: Trajectory, world: LandmarkMap, backend: str) -> None:
+    """Refuse (:class:`InputError`) a drive the factor-graph back ends cannot localise in bounded
+    time: more than :data:`MAX_GRAPH_MEASUREMENTS` measurements, or a stretch longer than
+    :data:`MAX_BLIND_M` with no dish in hearing. The EKF's cost per measurement is constant: it
+    takes any drive. For a caller to run before it renders or simulates anything."""
+    if backend == "ekf":
+        return
+    if len(truth) > MAX_GRAPH_MEASUREMENTS:
+        raise InputError(f"{len(truth):,} measurements: the factor graph ({backend}) localises at most "
+                         f"{MAX_GRAPH_MEASUREMENTS:,} in bounded time (its updates grow with the drive)",
+                         "drive less (--length-m; measurements = length / speed * rate + 1), measure less often "
+                         "(--rate-hz), or use --backend ekf")
+    gap = blind_stretch_m(truth, world)
+    if gap > MAX_BLIND_M:
+        raise InputError(f"the drive goes {gap:.0f} m without passing within {HEARING_M:g} m of a dish ({len(world)} "
+                         f"along {truth.distance_m[-1]:.0f} m): the factor graph ({backend}) takes at most "
+                         f"{MAX_BLIND_M:g} m of odometry alone in bounded time",
+                         "place more dishes (--landmarks, one per 25 m or closer), drive less (--length-m), "
+                         "or use --backend ekf")
+
+
 @dataclass
 class LocalizationResult:
     truth: Trajectory
@@ -167,6 +210,7 @@ def run_localization(*, path: str = "figure8", length_m: float = 89.0, speed_m_s
         raise InputError(f"unknown back end {backend!r}", f"use one of {', '.join(BACKENDS)}")
     truth = robot_path(path, length_m=length_m, speed_m_s=speed_m_s, rate_hz=rate_hz)
     world = world or place_landmarks(truth, n_landmarks, seed=seed)
+    check_graph_bounds(truth, world, backend)
     inc = odometry.increments(truth, seed=seed + 1)
     start = (truth.x[0], truth.y[0], truth.yaw[0])
     odo = dead_reckon(inc, start)

@@ -70,8 +70,13 @@ def _check_members(members, configs, names) -> None:
     if len(members) < 2:
         raise InputError(f"an ensemble needs at least two member runs, got {len(members)}",
                          "give two or more folders written by `echomark train`")
-    if len({m.resolve() for m in members}) != len(members):
-        raise InputError("the same run is given twice", "give each member run once")
+    seen: dict = {}
+    for k, m in enumerate(members):
+        first = seen.setdefault(m.resolve(), k)
+        if first != k:  # the second mention named, and the first where it is spelled otherwise
+            also = "" if str(members[first]) == str(m) else f" (as {members[first]} too)"
+            raise InputError(f"the same run is given twice: members {first + 1} and {k + 1}{also}",
+                             "give each member run once", str(m))
     for m, cfg in zip(members, configs):
         if cfg.get("ensemble"):
             raise InputError("a member is itself an ensemble", "give the ensemble's own member runs", str(m))
