@@ -57,9 +57,16 @@ def _load(path: Path):
     return dets
 
 
+def n_dishes(truth) -> int:
+    """Ten dishes, or fewer on a drive too short for them (place_landmarks puts at most one per metre)."""
+    from echomark.localize.run import MIN_SPACING_M
+
+    return max(1, min(10, int(truth.distance_m[-1] / MIN_SPACING_M + 0.05)))
+
+
 def drive_detections(path: str, seed: int, cache: Path | None, detector, length_m: float = 89.0, model: str = "paper"):
     truth = robot_path(path, length_m=length_m)
-    world = place_landmarks(truth, 10, seed=seed)
+    world = place_landmarks(truth, n_dishes(truth), seed=seed)
     f = None if cache is None else cache / f"{path}-{seed}-{length_m:g}m{'' if model == 'paper' else '-' + model}-h{DEMO_SENSOR_HEIGHT_M:g}-ghosts.npz"
     if f is not None and f.exists():
         return truth, world, _load(f)
@@ -136,8 +143,8 @@ def main(argv=None) -> int:
     # against other buildings' maps (other paths': a map of the same path with another seed puts
     # its dishes at the same places, +/- 0.1 m, and is the same building relabelled): never a claim
     false_claims = false_tries = 0
-    others = [(p, place_landmarks(robot_path(p, length_m=args.length_m), 10, seed=s))
-              for p, s in (("loop", 5), ("figure8", 6), ("corridor", 7))]
+    others = [(p, place_landmarks(t, n_dishes(t), seed=s))
+              for p, s in (("loop", 5), ("figure8", 6), ("corridor", 7)) for t in [robot_path(p, length_m=args.length_m)]]
     for (path, seed), (truth, dets) in drives.items():
         inc = OdometryModel().increments(truth, seed=seed + 1)
         for k in range(args.starts):

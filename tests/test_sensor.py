@@ -38,7 +38,7 @@ def test_custom_layout_csv_schemas_and_disabled_channels(tmp_path):
 @pytest.mark.parametrize("text, needle", [
     ("channel,a,b\n0,1,2\n", "not understood"),
     ("channel,x_mm\n0,1\n2,3\n", "0..M-1"),
-    ("channel,y_mm\n0,abc\n", "malformed"),
+    ("channel,y_mm\n0,abc\n", "column 'y_mm' is 'abc', not a number"),
     ("# only a comment\n", "no data rows"),
 ])
 def test_bad_layout_csv_gives_clear_errors(tmp_path, text, needle):

@@ -1079,6 +1079,9 @@ def cmd_localize(args) -> int:
                              "drop one of them")
         world = LandmarkMap.from_json(args.map) if args.map else place_landmarks(
             truth, args.landmarks, seed=args.seed, height_m=0.8 if args.landmark_height_m is None else args.landmark_height_m)
+        from .localize.run import check_graph_bounds
+
+        check_graph_bounds(truth, world, args.backend)  # before rendering: a drive the graph cannot do is said now
         detections, detector_ms, sensor_height_m = None, 0.0, args.sensor_height_m
         if args.save_drive and args.measurements != "rendered":
             raise InputError("--save-drive saves rendered measurements", "drop --measurements simulated")
@@ -1454,8 +1457,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "a straight path: --path corridor); or rooms (the hall cut by partitions with doorways "
                          "where the path passes: what is in another room is heard only through a doorway)")
     lz.add_argument("--length-m", type=_number(1.0, 1000.0), default=None,
-                    help="with --demo: path length (default 89; at most 1000: iSAM2's updates grow with the drive, "
-                         "1 km is 14,200 measurements and minutes)")
+                    help="with --demo: path length (default 89; at most 1000; the factor graphs take at most "
+                         "5,000 measurements and 20 m without a dish in 5 m, the EKF any drive)")
     lz.add_argument("--speed-m-s", type=_number(0.01, 10.0), default=None, help="with --demo: driving speed (default 0.5)")
     lz.add_argument("--rate-hz", type=_number(0.1, 100.0), default=None,
                     help="with --demo: measurements per second (default 7.1)")
