@@ -370,7 +370,7 @@ def _member(src: Path, dest: Path, nudge: float | None) -> Path:
 def test_ensemble_cases(tmp_path, capsys):
     import echomark
 
-    run_dir = Path(echomark.__file__).parent / "models" / "bundled" / "classify"
+    run_dir = Path(echomark.__file__).parent / "bundles" / "paper" / "classify"
     a = _member(run_dir, tmp_path / "a", None)
     copy = _member(run_dir, tmp_path / "copy", None)
     damaged = _member(run_dir, tmp_path / "damaged", 0.01)

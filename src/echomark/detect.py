@@ -15,7 +15,7 @@ is in the evaluation report. Detections below ``min_confidence`` are still retur
 Models are folders written by ``echomark train`` (``model.onnx`` + ``config.json``). The
 detector loads either one folder (a ``classify`` or ``multitask`` run) or a bundle folder holding
 ``classify/`` and ``orient/`` runs; by default the ``robot`` bundle shipped in the package
-(``echomark/models/bundled_robot``: a 3D front end, trained on the ``robot`` and ``paper3d``
+(``echomark/bundles/robot``: a 3D front end, trained on the ``robot`` and ``paper3d``
 simulated datasets); ``Detector("paper")`` loads the paper's 2D models.
 """
 

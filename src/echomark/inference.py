@@ -37,9 +37,11 @@ _POOL = (None, 0)  # (executor, its number of threads)
 _POOL_LOCK = threading.Lock()
 
 
-#: the model bundles shipped in the package, by name: ``paper`` (trained on the ``paper`` dataset,
-#: the default) and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
-BUNDLES = {"paper": "bundled", "robot": "bundled_robot"}
+#: where the shipped bundles live: beside the run-time code, not in ``models/`` (the torch training code)
+BUNDLE_DIR = Path(__file__).parent / "bundles"
+#: the model bundles shipped in the package, by name: ``paper`` (trained on the ``paper`` dataset)
+#: and ``robot`` (the ``robot`` dataset: landmarks anywhere in view, 3D, equalised)
+BUNDLES = {"paper": "paper", "robot": "robot"}
 #: the bundle a plain ``Detector()`` loads: the robot models (landmarks anywhere in view, 3D);
 #: they meet the paper's test-split figures too (README)
 DEFAULT_BUNDLE = "robot"
@@ -49,7 +51,7 @@ def bundled_model_dir(name: str = DEFAULT_BUNDLE) -> Path:
     """A model bundle shipped in the package (``classify/`` + ``orient/``), by name (:data:`BUNDLES`)."""
     if name not in BUNDLES:
         raise InputError(f"no bundled models named {name!r}", f"use one of {', '.join(BUNDLES)}, or a folder")
-    return Path(__file__).parent / "models" / BUNDLES[name]
+    return BUNDLE_DIR / BUNDLES[name]
 
 
 def _pool(workers: int):
