@@ -9,6 +9,8 @@ import pytest
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+#: each runs a benchmark end to end (seconds to a minute): outside the fast subset
+pytestmark = pytest.mark.slow
 
 
 def _script(name):

@@ -128,6 +128,7 @@ def test_ranges_are_measured_in_each_scene_s_own_air(small):
     assert abs(slope) < 0.3, slope  # 1.0 when every scene is processed at 20 degC
 
 
+@pytest.mark.slow
 def test_a_dask_cluster_builds_the_same_dataset(small, tmp_path, capsys):
     from echomark.cli import main
 

@@ -69,11 +69,17 @@ def workdir(tmp_path, monkeypatch, capsys):
     return tmp_path
 
 
-@pytest.mark.parametrize("doc", [d for d in DOCS if d.name != "tutorial.md"], ids=lambda d: d.name)
+#: documents whose snippets run drives or live streams (tens of seconds): outside the fast subset
+SLOW_DOCS = ("localize.md", "stream.md")
+
+
+@pytest.mark.parametrize("doc", [pytest.param(d, marks=pytest.mark.slow) if d.name in SLOW_DOCS else d
+                                 for d in DOCS if d.name != "tutorial.md"], ids=lambda d: d.name)
 def test_every_snippet_of_the_document_runs(doc, workdir, capsys):
     run_document(doc, workdir, capsys)
 
 
+@pytest.mark.slow
 def test_the_tutorial_runs_top_to_bottom_on_the_small_preset(tmp_path, monkeypatch, capsys):
     workdir = tmp_path  # empty, as on a fresh clone: the tutorial makes every file it uses
     monkeypatch.chdir(workdir)
@@ -117,6 +123,7 @@ def test_the_readme_command_synopsis_matches_the_parser():
     assert not mismatches, "\n".join(mismatches)
 
 
+@pytest.mark.slow
 def test_the_api_reference_builds_for_every_public_module(tmp_path):
     import importlib.util
     import warnings

@@ -66,6 +66,7 @@ def test_cochleogram_of_a_tone_burst_lights_its_band_and_frame():
     assert not cochleogram(np.zeros(cfg.window_samples), fs_hz=fs).any()
 
 
+@pytest.mark.slow
 def test_fused_framing_equals_filtering_then_framing():
     from echomark.features.cochleogram import _frame_weights, frame_energy
 

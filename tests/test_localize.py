@@ -116,6 +116,7 @@ def test_localize_command(tmp_path, capsys):
     assert "either --demo or --recordings" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_rendered_measurements_reach_the_back_end():
     """A short rendered loop (16 m, 49 measurements, 3 dishes): the real simulator and detector
     give detections that associate with the mapped dishes, none wrongly, and the landmarks cut
@@ -134,6 +135,7 @@ def test_rendered_measurements_reach_the_back_end():
 
 
 @pytest.mark.parametrize("backend", ["gtsam", "ekf"])
+@pytest.mark.slow
 def test_the_back_ends_reacquire_after_an_unobserved_turn_error(backend):
     """The corridor's turn on the spot comes out 18 deg too large before any turn has shown the
     bias. With no dish seen for 12 m after it, the linearised gate misses the next one; the
@@ -209,6 +211,7 @@ def _pitched(det, pitch_deg):
     return replace(det, range_m=rho, bearing_rad=float(np.arctan2(s[1], s[0])), elevation_rad=float(np.arctan2(s[2], rho)))
 
 
+@pytest.mark.slow
 def test_the_3d_back_end_estimates_the_sensor_height_and_uses_its_attitude():
     """Pose3 + 3D landmarks (dishes at 0.3-2.0 m, a 3D front end's 0.9 deg elevation sigma). Not
     told the sensor's height, the dishes' elevations give it (truth 0.5 m) with a level attitude,
@@ -291,6 +294,7 @@ def test_reacquisition_takes_no_ghost():
 
 
 @pytest.mark.parametrize("path,seed", [("figure8", 0), ("corridor", 2)])
+@pytest.mark.slow
 def test_the_kidnapped_robot_finds_itself(path, seed):
     """Dropped 300-400 measurements into the path with no idea where: the hypotheses seeded on
     the circles around the dishes its detections could be converge to the true pose within a few
@@ -367,6 +371,7 @@ def test_odometry_interpolated_at_the_measurements_gives_back_the_motion():
     assert np.allclose(mid[:, :2], (odo.xy[:-1] + odo.xy[1:]) / 2)
 
 
+@pytest.mark.slow
 def test_a_saved_drive_localises_again_as_recorded_data_from_h5_and_from_mcap(tmp_path, capsys):
     import json
 
@@ -708,6 +713,7 @@ def test_the_next_room_s_far_wall_is_heard_through_the_doorway():
     assert [(w["start_m"], w["end_m"]) for w in across] == [([3.2, -10.0], [3.7, -10.0])]
 
 
+@pytest.mark.slow
 def test_a_rendered_drive_through_rooms_localises(capsys):
     """`localize --demo --building rooms` on a short corridor through two rooms (24 m there and
     back, 2 measurements a second: 97, 4 dishes): the dishes heard through the doorway and in the

@@ -149,6 +149,7 @@ def _rosbags_counts(path):
 
 
 @pytest.mark.parametrize("raw", [False, True], ids=["results", "raw"])
+@pytest.mark.slow
 def test_sigkill_loses_at_most_the_last_second(killed, raw, tmp_path, capsys):
     run = killed[raw]
     must = run.must_survive()
@@ -174,6 +175,7 @@ def test_sigkill_loses_at_most_the_last_second(killed, raw, tmp_path, capsys):
     assert len(times[TOPICS["raw"]]) == len(frames)
 
 
+@pytest.mark.slow
 def test_detect_and_localize_read_every_complete_frame_of_a_killed_log(killed, tmp_path, capsys):
     data = killed[True].log.read_bytes()
     cut = tmp_path / "cut.mcap"

@@ -27,6 +27,7 @@ def _balanced_accuracy(pred, y):
     return np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)])
 
 
+@pytest.mark.slow
 def test_classifier_learns_well_above_chance(data, tmp_path):
     run = tmp_path / "cls"
     assert main(["train", "--data", str(data), "--task", "classify", "--out", str(run), "--epochs", "25", "--batch-size", "16",
@@ -210,6 +211,7 @@ def test_calibrate_refits_the_decision_rule_with_onnx_only(data, tmp_path, capsy
     assert rep["prior_correction"] and rep["plain_argmax"]["accuracy"] == pytest.approx(plain.mean(), abs=1e-12)
 
 
+@pytest.mark.slow
 def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(data, tmp_path):
     from safetensors.numpy import load_file
 
@@ -395,6 +397,7 @@ def test_a_separated_context_model_learns_from_built_flags_and_is_fed_them(tmp_p
     assert main([*args, "--data", str(plain)]) == 2
 
 
+@pytest.mark.slow
 def test_shift_augmentation_is_seeded_resumable_and_recorded(data, tmp_path):
     """``--shift-frames``: the same seed gives the same weights, a resumed run those of an
     uninterrupted one, 0 is the plain run's training exactly, and the run records it."""

@@ -109,7 +109,7 @@ def test_bad_logs_are_refused_with_a_reason(tmp_path):
     (tmp_path / "x.mcap").write_bytes(b"hello")
     with pytest.raises(InputError, match="not an MCAP file"):
         list(read_raw_frames(tmp_path / "x.mcap"))
-    with McapLog(tmp_path / "noraw.mcap") as log:
+    with McapLog(tmp_path / "noraw.mcap"):
         pass
     with pytest.raises(InputError, match="no raw frames"):
         list(read_raw_frames(tmp_path / "noraw.mcap"))

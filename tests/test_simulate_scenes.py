@@ -103,6 +103,7 @@ def test_bad_batch_arguments(tmp_path, kw, needle):
         simulate_dataset(tmp_path, **args)
 
 
+@pytest.mark.slow
 def test_dask_cluster_writes_shards_and_joins_their_manifests(tmp_path):
     local = simulate_dataset(tmp_path / "local", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False)
     dist = simulate_dataset(tmp_path / "dask", n_scenes=4, seed=9, empty_fraction=0.5, config=SMALL, progress=False,

@@ -476,6 +476,7 @@ def test_sensor_sim_along_a_robot_path_serves_the_drive(tmp_path):
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+@pytest.mark.slow
 def test_ctrl_c_or_sigterm_closes_the_log_cleanly(small_pool, tmp_path, sig):
     import signal
     import subprocess

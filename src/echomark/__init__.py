@@ -23,7 +23,7 @@ Packages of one layer do not import each other, except in layers 1 and 9.
 from __future__ import annotations
 
 from ._threads import tune_openmp_spin
-from ._version import __version__, code_version
+from ._version import __version__, code_version  # noqa: F401 (the face's names: __all__)
 
 # At import: libgomp reads GOMP_SPINCOUNT once, when numba's first parallel kernel loads it, and
 # any echomark stage (the simulator, a FrontEnd, the detector) may be first; see echomark/_threads.py.

@@ -171,7 +171,7 @@ def refine_directions(signals: np.ndarray, positions_m: np.ndarray, *, fs_hz: fl
     """
     units = np.atleast_2d(np.asarray(units, np.float64))
     times = np.atleast_1d(np.asarray(times_s, np.float64))
-    C, (M, N) = units.shape[0], signals.shape
+    C, M = units.shape[0], signals.shape[0]
     if C == 0:
         return units.copy(), np.zeros(0)
     W, k0, k1 = _window_bins(config, fs_hz, band_hz)

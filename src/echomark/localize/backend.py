@@ -23,7 +23,7 @@ from ..dsp.grids import sensor_rotation
 from ..errors import InputError
 from ..schema import CLASS_NAMES
 from .map import LandmarkMap
-from .measurements import (PATHS, Detection, _path_range_scalar, default_confusion, direct_range, path_range, predict,
+from .measurements import (PATHS, Detection, _path_range_scalar, default_confusion, direct_range, predict,
                            turn_deg, wrap_angle)
 
 

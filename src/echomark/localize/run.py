@@ -17,7 +17,7 @@ from ..errors import InputError
 from ..schema import DISH_RADII_MM
 from .backend import EkfLocalizer, GtsamLocalizer, GtsamLocalizer3D, LocalizerConfig
 from .map import LandmarkMap, MapLandmark
-from .measurements import DetectorModel, default_confusion, distances_to_landmarks, predict, simulate_detections
+from .measurements import DetectorModel, default_confusion, distances_to_landmarks, simulate_detections
 from .metrics import ate, rpe
 from .paths import OdometryModel, Trajectory, dead_reckon, robot_path
 

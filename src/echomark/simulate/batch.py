@@ -24,7 +24,7 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import InputError
-from .scene import SceneConfig, SensorModel, random_scene, render
+from .scene import SceneConfig, random_scene, render
 
 
 def scene_seed(seed: int, index: int) -> int:
