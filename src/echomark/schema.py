@@ -1,5 +1,5 @@
 """The facts every layer shares: the landmark classes, the orientation scale, the labelling
-tolerance and how sample rates are compared. Defined here once; datasets, models, the detector
+tolerance, the sensor's sample rates (and how rates are compared) and the default air. Defined here once; datasets, models, the detector
 and the demo read them from here.
 
 >>> from echomark.schema import CLASS_NAMES, EMPTY, radius_mm
@@ -29,8 +29,16 @@ LABEL_RANGE_M = 0.10
 #: ... and within this angle (the front end's accuracy plus the main lobe's width) of it; the
 #: same tolerance merges the detector's duplicates and scores the demo
 LABEL_ANGLE_DEG = 5.0
-#: the sample rates a recording (and a front end) may have, Hz (the eRTIS: 450 kHz)
+#: the sample rates a recording (and a front end) may have, Hz (the eRTIS: PCM_FS_HZ)
 FS_RANGE_HZ = (1e3, 1e8)
+#: the eRTIS's microphones: 1-bit PDM at this rate ...
+PDM_FS_HZ = 4.5e6
+#: ... decimated to PCM at this one, the rate of its recordings, the simulator's and the models'
+PCM_FS_HZ = 450e3
+#: the air temperature assumed when a recording does not say (it sets the speed of sound), degC
+DEFAULT_TEMPERATURE_C = 20.0
+#: the air temperatures a recording may state, degC
+AIR_TEMPERATURE_C = (-60.0, 80.0)
 #: two sample rates are the same when they agree to this fraction
 FS_RELATIVE_TOLERANCE = 1e-6
 #: the tasks a model folder can hold

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..catalogue import DishShape
 from ..errors import InputError
 
 MSG_DIR = Path(__file__).parent / "msg"
@@ -127,9 +128,7 @@ def landmark_pose(lm) -> tuple[dict, list]:
 
 
 def _dish_box_size(radius_mm: float) -> dict:
-    from ..simulate.landmarks import Dish
-
-    d = Dish.paper(radius_mm)
+    d = DishShape.paper(radius_mm)
     plate = d.plate_size_m if d.plate_size_m is not None else d.opening_radius_m + 0.010
     return {"x": float(d.depth_m + d.plate_thickness_m), "y": 2.0 * plate, "z": 2.0 * plate}
 

@@ -198,23 +198,35 @@ class LiveDetector:
         return float(latency_ms)
 
     def warm_up(self, frame_words: int = DEFAULT_WORDS) -> None:
-        """Process a few point-reflector recordings (and decode a frame of PDM words) before the
+        """Process a few recordings of point echoes (and decode a frame of PDM words) before the
         first frame, so that it does not pay for the front end's first full run, the kernels'
-        first calls and the networks' first batches (50-80 ms, enough to drop frames)."""
-        import numpy as np
+        first calls and the networks' first batches (50-80 ms, enough to drop frames).
 
-        from ..simulate.points import PointReflector, point_reflector_recording
+        The echoes are the sensor's call delayed along each point's exact two-way path, made
+        here rather than by the simulator, which run time does not import."""
+        from scipy import fft as sfft
+
+        from ..dsp.grids import unit_vectors
+        from ..sensor.call import Call, speed_of_sound
 
         words = np.random.default_rng(0).integers(0, 2**32, frame_words, dtype=np.uint64).astype(np.uint32)
         decode_pdm(words, n_channels=self.geometry.n_channels)
         n_samples = frame_words // DECIMATION
+        g, call, c = self.geometry, Call.default(PCM_FS_HZ), speed_of_sound(self.temperature_c)
+        n_fft = sfft.next_fast_len(n_samples + call.samples.size, real=True)
+        f = sfft.rfftfreq(n_fft, 1 / PCM_FS_HZ)
         for k, n in enumerate((3, 12, 24)):  # candidate batches of several sizes
             rng = np.random.default_rng(k)
-            pts = [PointReflector(float(rng.uniform(0.8, 4.5)), float(rng.uniform(-60, 60)), 0.0,
-                                  float(rng.uniform(0.005, 0.03))) for _ in range(n)]
-            rec = point_reflector_recording(pts, noise_rms=0.005, seed=k, n_samples=n_samples,
-                                            geometry=self.geometry, temperature_c=self.temperature_c)
-            self.detector.analyse(rec)
+            total = np.zeros((g.n_channels, f.size), np.complex128)
+            for _ in range(n):  # a point in view: range, azimuth, echo amplitude at the microphones
+                r, az, amp = rng.uniform(0.8, 4.5), rng.uniform(-60, 60), rng.uniform(0.005, 0.03)
+                p = r * unit_vectors(az, 0.0)
+                delay_s = (np.linalg.norm(p - g.emitter_m) + np.linalg.norm(g.positions_m - p, axis=1)) / c
+                total += amp * np.exp(-2j * np.pi * f[None, :] * delay_s[:, None])
+            x = sfft.irfft(total * sfft.rfft(call.samples, n_fft), n_fft, axis=1)[:, :n_samples]
+            x = x + np.random.default_rng(k).normal(0.0, 0.005, x.shape)
+            self.detector.analyse(Recording(x.astype(np.float32), PCM_FS_HZ, g, call, self.temperature_c,
+                                            {"generator": "warm_up", "seed": k}))
 
     def run(self, source, *, warm_up: bool = True, **kw) -> StreamStats:
         """Run on ``source`` (see :func:`echomark.stream.runner.run_stream` for the options)."""
