@@ -30,10 +30,9 @@ import numpy as np
 from ._threads import tune_openmp_spin
 from .errors import InputError
 from .features.context import context_of_echoes
-from .frontend import FrontEnd, FrontEndResult
+from .frontend import FrontEnd, FrontEndResult, FrontEndSpec
 from .inference import ONNX_THREADS, OnnxModel, bundled_model_dir
 from .schema import EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M, N_CLASSES, radius_mm, same_rate
-from .sensor.directivity import Directivity
 from .sensor.recording import Recording, load_recording
 
 #: a measurement's candidates are split into this many batches that run at once, one per core
@@ -236,39 +235,21 @@ class Detector:
         self._front_end = front_end
         # the front end the classifier's training data was made with (its grid, its equaliser),
         # unless the caller says otherwise
+        where = str(self.classifier.path)
         made = self.classifier.config.get("data_config") or {}
-        trained = {}
-        if isinstance(made.get("grid"), str):
-            trained["grid"] = made["grid"]
-        if made.get("equaliser") is True:
-            trained["equaliser"] = Directivity()
-        if made.get("refine") is True:
-            from .dsp.refine import RefineConfig
-
-            trained["refine"] = RefineConfig()
-        # the searches for echoes hidden by stronger ones (echomark.dsp.clean, echomark.dsp.separate)
-        from .dsp.clean import CleanConfig
-        from .dsp.separate import SeparateConfig
-
-        hidden_searches = {"clean": CleanConfig, "separate": SeparateConfig}
-        trained.update({k: make() for k, make in hidden_searches.items() if made.get(k) is True})
-        # a model may name the grid it is run on, when a cheaper one than its data's serves as well
-        # (the robot bundle's 5-deg sector: docs/robot.md, "The 3D front end")
+        spec = FrontEndSpec.from_dict(made, prefix="the model's data_config.", source=where)
+        named = set(spec.changed()) | ({"grid"} if made.get("grid") is not None else set())
+        # a model may name how it is run where that serves as well and costs less than its data's
+        # recipe (the robot bundle's 5-deg sector and CLEAN: docs/robot.md, "The 3D front end")
         deploy = self.classifier.config.get("front_end") or {}
-        deploy_grid = deploy.get("grid")
-        if deploy_grid is not None:
-            from .dsp.grids import parse_grid
-
-            parse_grid(deploy_grid)  # a bad grid in a model's config fails here, naming it
-            trained["grid"] = deploy_grid
-        # ... and whether it runs those searches (front_end.clean, front_end.separate)
-        for key, make in hidden_searches.items():
-            if key in deploy:
-                if not isinstance(deploy[key], bool):
-                    raise InputError(f"the model's front_end.{key} must be true or false, got {deploy[key]!r}",
-                                     "fix config.json", str(self.classifier.path))
-                trained[key] = make() if deploy[key] else None
-        front_end_kwargs = {**trained, **front_end_kwargs}
+        if not isinstance(deploy, dict):
+            raise InputError(f"the model's front_end section must be an object, got {deploy!r}", "fix config.json",
+                             where)
+        deploy = {k: v for k, v in deploy.items() if k in FrontEndSpec.__dataclass_fields__ and v is not None}
+        if deploy:
+            spec = FrontEndSpec.from_dict({**spec.to_dict(), **deploy}, prefix="the model's front_end.", source=where)
+            named |= set(deploy)
+        front_end_kwargs = {**spec.frontend_kwargs(named), **front_end_kwargs}
         self._front_end_kwargs = front_end_kwargs
         if front_end_kwargs:
             FrontEnd(**front_end_kwargs)  # bad front-end options fail here, not at the first recording

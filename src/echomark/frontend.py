@@ -653,3 +653,125 @@ class FrontEnd:
         """
         return self.point_spread_model.between(source_unit, target_units, speed_of_sound_m_s=self._speed(speed_of_sound_m_s),
                                                weights=weights)
+
+
+#: the recipe's stages that are on or off, and what each is built with when on (a new stage of the
+#: front end is one entry here, one field of :class:`FrontEndSpec` and its keyword in :class:`FrontEnd`)
+SWITCHED_STAGES = {"equaliser": Directivity, "refine": RefineConfig, "clean": CleanConfig, "separate": SeparateConfig}
+#: the recipe's keys every :meth:`FrontEndSpec.to_dict` writes; the others only where they are set
+CORE_KEYS = ("grid", *SWITCHED_STAGES)
+
+
+@dataclass(frozen=True)
+class FrontEndSpec:
+    """The front end's recipe: what a dataset is made with and a model is run with (JSON-serialisable).
+
+    One definition of the keys a dataset's config, a model's ``data_config``, a dataset merge, an
+    ensemble, the :class:`~echomark.detect.Detector` and the CLI share. Validated when made
+    (:class:`InputError` naming the key).
+
+    Parameters
+    ----------
+    grid : str, default ``"2d:181"``
+        The directions (:func:`echomark.dsp.grids.parse_grid`).
+    equaliser, refine, clean, separate : bool, default False
+        The stages of :data:`SWITCHED_STAGES`, on with their default configs.
+    joint : bool, default False
+        Refine echoes that share a window together (``RefineConfig(joint=JointConfig())``);
+        implies ``refine``.
+    range_min_m, range_max_m : float, default 0.5 and 5.0
+        The ranges imaged.
+
+    Examples
+    --------
+    >>> spec = FrontEndSpec.from_dict({"grid": "3d:500", "refine": True, "clean": None})
+    >>> spec.to_dict()
+    {'grid': '3d:500', 'equaliser': False, 'refine': True, 'clean': False, 'separate': False}
+    >>> spec.differences(FrontEndSpec(grid="3d:500"))
+    {'refine': (True, False)}
+    >>> len(spec.build().directions)
+    500
+    """
+
+    grid: str = "2d:181"
+    equaliser: bool = False
+    refine: bool = False
+    joint: bool = False
+    clean: bool = False
+    separate: bool = False
+    range_min_m: float = 0.5
+    range_max_m: float = 5.0
+
+    def __post_init__(self):
+        if not isinstance(self.grid, str):
+            raise InputError(f"grid must be a string like 2d:181, got {self.grid!r}", "e.g. \"grid\": \"2d:181\"")
+        parse_grid(self.grid)
+        for name in (*SWITCHED_STAGES, "joint"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
+                                 f"e.g. \"{name}\": true")
+        if self.joint and not self.refine:  # a joint fit is a refinement: one recipe, one spelling
+            object.__setattr__(self, "refine", True)
+        if self.joint and self.separate:
+            raise InputError("joint and separate cannot be combined yet (the joint fit takes one band)",
+                             "turn joint off with separate on")
+        lo, hi = self.range_min_m, self.range_max_m
+        finite = all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in (lo, hi))
+        if not finite or not 0 <= lo < hi <= 50:
+            raise InputError(f"range_min_m, range_max_m must hold 0 <= min < max <= 50 m, got {lo!r}, {hi!r}",
+                             "e.g. \"range_min_m\": 0.5, \"range_max_m\": 5.0 (the default)")
+        object.__setattr__(self, "range_min_m", float(lo))
+        object.__setattr__(self, "range_max_m", float(hi))
+
+    @classmethod
+    def from_dict(cls, d: dict, *, prefix: str = "", source: str | None = None) -> "FrontEndSpec":
+        """The recipe in a dataset's config, a model's ``data_config`` or its ``front_end`` section.
+
+        Keys that are not the recipe's are ignored (those configs hold more); a key absent or
+        ``None`` takes its default (older files wrote ``None`` for a switch that was off).
+        ``prefix`` and ``source`` go into an error's message (``"the model's front_end."``, a path).
+        """
+        if not isinstance(d, dict):
+            raise InputError(f"{prefix or 'the front end'} must be an object, got {d!r}",
+                             "e.g. {\"grid\": \"2d:181\", \"refine\": true}", source)
+        given = {k: d[k] for k in cls.__dataclass_fields__ if d.get(k) is not None}
+        try:
+            return cls(**given)
+        except InputError as exc:
+            if not prefix and source is None:
+                raise
+            raise InputError(prefix + exc.problem, exc.fix, source or exc.source) from None
+
+    def to_dict(self) -> dict:
+        """The recipe as JSON: :data:`CORE_KEYS` always, the other keys where not at their defaults
+        (a recipe that leaves them alone reads the same whoever wrote it)."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if k in CORE_KEYS or v != getattr(FrontEndSpec, k)}
+
+    def differences(self, other: "FrontEndSpec") -> dict:
+        """``{key: (self's value, other's)}`` for every key in which the two recipes differ."""
+        a, b = asdict(self), asdict(other)
+        return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+
+    def changed(self) -> tuple:
+        """The keys not at their defaults."""
+        return tuple(self.differences(FrontEndSpec()))
+
+    def frontend_kwargs(self, keys=None) -> dict:
+        """What :class:`FrontEnd` takes for this recipe; ``keys``: only for those recipe keys
+        (``joint`` counts as ``refine``), e.g. the ones a caller set."""
+        keys = set(asdict(self) if keys is None else keys)
+        if "joint" in keys:
+            keys.add("refine")
+        kw = dict(grid=self.grid, range_min_m=self.range_min_m, range_max_m=self.range_max_m)
+        for name, make in SWITCHED_STAGES.items():
+            kw[name] = make() if getattr(self, name) else None
+        if self.refine and self.joint:
+            from .dsp.refine import JointConfig
+
+            kw["refine"] = RefineConfig(joint=JointConfig())
+        return {k: v for k, v in kw.items() if k in keys}
+
+    def build(self, **kwargs) -> FrontEnd:
+        """The front end of this recipe; ``kwargs`` (geometry, call, ...) go to :class:`FrontEnd` too."""
+        return FrontEnd(**{**self.frontend_kwargs(), **kwargs})

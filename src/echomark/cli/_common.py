@@ -64,10 +64,10 @@ def _number(lo: float, hi: float, *, whole: bool = False, what: str = "a number"
 
 
 def _grid(text: str) -> str:
-    from ..dsp.grids import parse_grid
+    from ..frontend import FrontEndSpec
 
     try:
-        parse_grid(text)
+        FrontEndSpec(grid=text)
     except EchomarkError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
@@ -187,18 +187,19 @@ def _load_one(path, args, geometry):
 
 
 def _front_end_options(args) -> dict:
+    """The FrontEnd keywords the options set (unset ones are left to the model's recipe)."""
+    from ..frontend import FrontEndSpec
+
     lo, hi = args.range_window_m
-    kw = dict(range_min_m=lo, range_max_m=hi, exclude_bad_channels=args.exclude_bad_channels)
+    given = dict(range_min_m=lo, range_max_m=hi)
     if args.grid:
-        kw["grid"] = args.grid
+        given["grid"] = args.grid
     if args.refine or getattr(args, "joint", False):
-        from ..dsp.refine import JointConfig, RefineConfig
-
-        kw["refine"] = RefineConfig(joint=JointConfig() if getattr(args, "joint", False) else None)
+        given.update(refine=True, joint=bool(getattr(args, "joint", False)))
     if getattr(args, "separate", None) is not None:
-        from ..dsp.separate import SeparateConfig
-
-        kw["separate"] = SeparateConfig() if args.separate else None
+        given["separate"] = args.separate
+    kw = FrontEndSpec.from_dict(given).frontend_kwargs(given)
+    kw["exclude_bad_channels"] = args.exclude_bad_channels
     return kw
 
 

@@ -39,11 +39,7 @@ import numpy as np
 from .._version import __version__, code_version
 from ..dsp.grids import same_place
 from ..errors import InputError
-from ..frontend import FrontEnd
-from ..dsp.clean import CleanConfig
-from ..dsp.refine import RefineConfig
-from ..dsp.separate import SeparateConfig
-from ..sensor.directivity import Directivity
+from ..frontend import CORE_KEYS, FrontEndSpec
 from ..schema import CLASS_NAMES, EMPTY, LABEL_ANGLE_DEG, LABEL_RANGE_M
 from ..sensor._hdf5 import check_self_contained
 from ..sensor.call import AIR_TEMPERATURE_C
@@ -55,8 +51,6 @@ from ..simulate.scene import SceneConfig, random_scene, render, truth_landmarks
 #: ``paper3d``: the paper's set-up through the robot front end, merged into the robot
 #: models' training data (``echomark dataset merge``) so that they see dishes head-on at the sensor's height
 PRESETS = ("paper", "small", "ood", "robot", "paper3d")
-#: the config's on/off switches; a file built before one existed had it off
-SWITCHES = ("equaliser", "drop_floor_ghosts", "refine", "clean", "separate")
 #: the code this process runs, asked when it was loaded (a checkout edited during a long build
 #: must not be recorded as what made its chunks)
 LOADED_CODE_VERSION = code_version()
@@ -185,19 +179,19 @@ class DatasetConfig:
             raise InputError(f"splits must be three non-negative fractions summing to 1, got {_show(sp)}",
                              "e.g. \"splits\": [0.64, 0.16, 0.2] (train, validation, test)")
         object.__setattr__(self, "splits", tuple(float(v) for v in sp))
-        if not isinstance(self.grid, str):
-            raise InputError(f"grid must be a string like 2d:181, got {self.grid!r}", "e.g. \"grid\": \"2d:181\"")
-        from ..dsp.grids import parse_grid
-
-        parse_grid(self.grid)
-        for name in SWITCHES:
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}",
-                                 f"e.g. \"{name}\": true")
+        self.front_end  # noqa: B018 (the recipe's keys checked by the recipe)
+        if not isinstance(self.drop_floor_ghosts, bool):
+            raise InputError(f"drop_floor_ghosts must be true or false, got {self.drop_floor_ghosts!r}",
+                             "e.g. \"drop_floor_ghosts\": true")
         if not isinstance(self.scene, dict):
             raise InputError(f"scene must be an object of SceneConfig fields or \"ROBOT_SCENE\", got {self.scene!r}",
                              "e.g. \"scene\": {\"classes_mm\": [10, 15]}, or \"scene\": \"ROBOT_SCENE\" (the robot preset's)")
         self.scene_config()  # every scene override checked now, not in a worker
+
+    @property
+    def front_end(self) -> FrontEndSpec:
+        """The front end this dataset is made with (and its models are run with)."""
+        return FrontEndSpec(**{k: getattr(self, k) for k in CORE_KEYS})
 
     @classmethod
     def from_file(cls, path) -> "DatasetConfig":
@@ -331,9 +325,7 @@ def _process_chunk(cfg_dict: dict, indices: list, path: str) -> str:
     cfg = DatasetConfig(**{**cfg_dict, "splits": tuple(cfg_dict["splits"])})
     scfg = cfg.scene_config()
     # each scene in its own air, as the detector processes it
-    fe = FrontEnd(grid=cfg.grid, equaliser=Directivity() if cfg.equaliser else None,
-                  refine=RefineConfig() if cfg.refine else None, clean=CleanConfig() if cfg.clean else None,
-                  separate=SeparateConfig() if cfg.separate else None)
+    fe = cfg.front_end.build()
     rows = dict(cochleograms=[], label=[], orientation_deg=[], range_m=[], azimuth_deg=[], elevation_deg=[],
                 snr_db=[], plane_wave_fraction=[], separated=[], scene=[], temperature_c=[], humidity_pct=[],
                 class_of_scene=[])
@@ -411,7 +403,7 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
     from .._runs import RunGuard
 
     out = Path(out)
-    cfg_dict = asdict(config)
+    cfg_dict = {**asdict(config), **config.front_end.to_dict()}
     if out.exists():  # built before: the same config is done, another is refused
         try:
             with h5py.File(out, "r") as f:
@@ -420,10 +412,12 @@ def build_dataset(config: DatasetConfig, out, *, workers: int = 1, progress: boo
             raise InputError("the output exists and is not an echomark dataset", "give another --out, or delete it",
                              str(out)) from None
         wanted = json.loads(json.dumps(cfg_dict, default=list))  # as the file stores it
-        # switches added since (clean, ...) were off in a file that does not name them
-        made = {**{k: False for k in SWITCHES}, **made}
-        if made != wanted:
-            diff = sorted(k for k in set(made) | set(wanted) if made.get(k) != wanted.get(k))
+        rest = lambda d: {k: v for k, v in d.items() if k not in FrontEndSpec.__dataclass_fields__}  # noqa: E731
+        # a labelling switch added since was off in a file that does not name it (the recipe reads its own so)
+        made_rest, wanted_rest = {"drop_floor_ghosts": False, **rest(made)}, rest(wanted)
+        diff = sorted(set(FrontEndSpec.from_dict(made, source=str(out)).differences(config.front_end))
+                      | {k for k in set(made_rest) | set(wanted_rest) if made_rest.get(k) != wanted_rest.get(k)})
+        if diff:
             raise InputError(f"the output holds a dataset built with another config (differs in {diff})",
                              "give another --out, or the same config", str(out))
         return out

@@ -6,7 +6,7 @@ and the merged file records every source, so a model trained on it names what it
 
 Rules:
 
-- The front end must be the same in every source (``grid``, ``equaliser``, ``refine``, ``clean``, ``separate``) and so
+- The front end must be the same in every source (its recipe, :class:`echomark.frontend.FrontEndSpec`) and so
   must the labelling rule (``label_range_m``, ``label_angle_deg``, ``drop_floor_ghosts``) and the
   class names: a network trained on a mixture of front ends would be run on only one of them.
 - Rows keep their split (every source is split by scene already). Scene numbers are offset by
@@ -21,20 +21,39 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from ..sensor._hdf5 import check_self_contained
 from ..errors import InputError
-from .build import SWITCHES, write_header
+from ..frontend import CORE_KEYS, FrontEndSpec
+from .build import write_header
 
+#: the labelling rule's config keys, which merged sources share besides the front end's recipe
+LABEL_KEYS = ("label_range_m", "label_angle_deg", "drop_floor_ghosts")
 #: config keys that must agree between merged sources (the front end and the labelling rule)
-SHARED_KEYS = ("grid", "equaliser", "refine", "clean", "separate", "label_range_m", "label_angle_deg", "drop_floor_ghosts")
+SHARED_KEYS = (*CORE_KEYS, *LABEL_KEYS)
+
+
+def recipe_of(cfg: dict, source: str | None = None) -> tuple[FrontEndSpec, dict]:
+    """A dataset config's front-end recipe and labelling rule (a switch it does not name was off)."""
+    labels = {k: cfg.get(k) for k in LABEL_KEYS}
+    labels["drop_floor_ghosts"] = bool(labels["drop_floor_ghosts"])
+    return FrontEndSpec.from_dict(cfg, source=source), labels
+
+
+def recipe_differences(a: dict, b: dict, *, sources=(None, None)) -> dict:
+    """``{key: (a's value, b's)}`` where two configs' front ends or labelling rules differ
+    (``sources``: where each came from, for an error's message)."""
+    (spec_a, lab_a), (spec_b, lab_b) = recipe_of(a, sources[0]), recipe_of(b, sources[1])
+    return {**spec_a.differences(spec_b), **{k: (lab_a[k], lab_b[k]) for k in LABEL_KEYS if lab_a[k] != lab_b[k]}}
 
 
 def _shared(cfg: dict, key: str):
-    return cfg.get(key, False) if key in SWITCHES else cfg.get(key)  # a switch a file does not name was off
+    spec, labels = recipe_of(cfg)
+    return {**asdict(spec), **labels}[key]
 _ROW_KEYS = ("label", "orientation_deg", "range_m", "azimuth_deg", "elevation_deg", "snr_db", "scene", "split",
              "temperature_c", "humidity_pct")
 #: columns only some datasets have (measured by a refined front end): merged where every source has them
@@ -113,9 +132,9 @@ def merge_datasets(paths, out) -> Path:
             if cn != names[0]:
                 raise InputError(f"its classes {cn} differ from {paths[0].name}'s {names[0]}",
                                  "merge datasets with the same classes", str(p))
-            differ = [k for k in SHARED_KEYS if _shared(cfg, k) != _shared(configs[0], k)]
+            differ = recipe_differences(cfg, configs[0], sources=(str(p), str(paths[0])))
             if differ:
-                got = ", ".join(f"{k}={_shared(cfg, k)!r} vs {_shared(configs[0], k)!r}" for k in differ)
+                got = ", ".join(f"{k}={theirs!r} vs {first!r}" for k, (theirs, first) in differ.items())
                 raise InputError(f"its front end or labelling differs from {paths[0].name}'s ({got})",
                                  "rebuild it with the same grid, equaliser, refine and labelling keys", str(p))
         for p, f in zip(paths, files):
@@ -130,7 +149,8 @@ def merge_datasets(paths, out) -> Path:
             sources.append(dict(file=p.name, config=cfg, rows=int(n), scene_offset=offset, n_scenes=span,
                                 code_version=str(f.attrs.get("code_version", ""))))
             offset += span
-        merged_cfg = {k: _shared(configs[0], k) for k in SHARED_KEYS}
+        spec, labels = recipe_of(configs[0], str(paths[0]))
+        merged_cfg = {**spec.to_dict(), **labels}
         merged_cfg.update(n_scenes=offset, sources=sources)
         tmp = out.with_name(out.name + ".partial")
         try:

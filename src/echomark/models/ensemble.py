@@ -24,8 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset.build import SWITCHES
-from ..dataset.merge import SHARED_KEYS, _shared
+from ..dataset.merge import recipe_differences
 from ..errors import InputError
 from ..inference import _read_config
 
@@ -59,13 +58,6 @@ def _member_record(name: str, cfg: dict) -> dict:
     return rec
 
 
-def _front_end(cfg: dict) -> dict:
-    """The training data's front end and labelling: the keys a dataset merge checks too
-    (:data:`echomark.dataset.merge.SHARED_KEYS`); a switch an older build recorded as None was off."""
-    made = cfg.get("data_config") or {}
-    return {k: bool(_shared(made, k)) if k in SWITCHES else _shared(made, k) for k in SHARED_KEYS}
-
-
 def _check_members(members, configs, names) -> None:
     if len(members) < 2:
         raise InputError(f"an ensemble needs at least two member runs, got {len(members)}",
@@ -83,13 +75,15 @@ def _check_members(members, configs, names) -> None:
         if cfg.get("task") not in ("classify", "orient", "multitask"):
             raise InputError(f"config.json has no training task ({cfg.get('task')!r})",
                              "give folders written by `echomark train`", str(m))
-    fields = [{**{k: c.get(k) for k in MUST_AGREE}, **{f"data_config.{k}": v for k, v in _front_end(c).items()}}
-              for c in configs]
-    for m, name, f in zip(members[1:], names[1:], fields[1:]):
-        differ = [k for k in f if json.dumps(f[k], sort_keys=True) != json.dumps(fields[0][k], sort_keys=True)]
+    for m, name, c in zip(members[1:], names[1:], configs[1:]):
+        differ = {k: (c.get(k), configs[0].get(k)) for k in MUST_AGREE
+                  if json.dumps(c.get(k), sort_keys=True) != json.dumps(configs[0].get(k), sort_keys=True)}
+        if not differ:  # the training data's front end and labelling, as a dataset merge compares them
+            differ = {f"data_config.{k}": v for k, v in recipe_differences(
+                c.get("data_config") or {}, configs[0].get("data_config") or {}, sources=(str(m), str(members[0]))).items()}
         if differ:
-            k = differ[0]
-            raise InputError(f"the members differ in {k!r}: {name} has {f[k]!r}, {names[0]} {fields[0][k]!r}",
+            k, (theirs, first) = next(iter(differ.items()))
+            raise InputError(f"the members differ in {k!r}: {name} has {theirs!r}, {names[0]} {first!r}",
                              "ensemble only runs trained for the same task on data from the same front end "
                              "(e.g. other seeds)", str(m))
     if configs[0].get("task") == "orient":

@@ -28,6 +28,7 @@ from .._version import __version__, code_version
 from ..dataset import load_dataset
 from ..errors import InputError
 from ..features.context import CONTEXT_SETS, context_of_rows, context_set
+from ..frontend import FrontEndSpec
 from ..schema import COCHLEOGRAM_SHAPE, EMPTY, N_CLASSES, ORIENTATION_SCALE_DEG, TASKS
 from .calibrate import PRIOR_CORRECTION, choose_offsets, fit_temperature
 
@@ -334,6 +335,8 @@ class _Training:
                                  context=len(cfg.context_features or ())).to(memory_format=torch.channels_last)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(self.weights, dtype=torch.float32))
+        # the data's front-end recipe is what the detector runs the model with: a bad one fails now
+        FrontEndSpec.from_dict(tr["config"], source=str(data_path))
         self.config = dict(asdict(cfg), data=str(data_path), data_config=tr["config"], class_names=tr["class_names"],
                            class_weights=self.weights.tolist(), echomark_version=__version__, input_shape=list(COCHLEOGRAM_SHAPE),
                            precision="bf16" if self.use_bf16 else "fp32", torch_version=torch.__version__,
