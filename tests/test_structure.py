@@ -109,8 +109,7 @@ def test_importing_the_sensor_layer_loads_nothing_above_it():
     (r"^\s*DISH_RADII_MM\s*(:[^=]*)?=", "schema.py"),
     (r"^\s*class DishShape\b", "catalogue.py"),
     # strict: once the sensor layer imports these from the schema, this passes and the mark must go
-    pytest.param(r"^\s*(PDM_FS_HZ|PCM_FS_HZ|AIR_TEMPERATURE_C)\s*=", "schema.py", marks=pytest.mark.xfail(
-        strict=True, reason="sensor/pdm.py and sensor/call.py still define them")),
+    (r"^\s*(PDM_FS_HZ|PCM_FS_HZ|AIR_TEMPERATURE_C)\s*=", "schema.py"),
 ])
 def test_each_fact_is_defined_once(pattern, home):
     where = [str(p.relative_to(SRC)) for _, p in _modules() if re.search(pattern, p.read_text(), re.M)]

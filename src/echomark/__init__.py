@@ -5,8 +5,8 @@ does not pull in the detector, ONNX Runtime or the simulator.
 
 Layers, each importing only from those before it (``tests/test_structure.py`` checks it):
 
-1. base: ``errors``, ``schema`` (classes, tolerances), ``_version``, ``_timing``, ``_threads``,
-   ``_runs``, ``_cluster``, ``_json``
+1. base: ``errors``, ``schema`` (classes, tolerances, rates, the default air), ``catalogue``
+   (the dishes' dimensions), ``_version``, ``_timing``, ``_threads``, ``_runs``, ``_cluster``, ``_json``
 2. ``sensor`` (geometry, call, PDM decoding, recordings)
 3. ``dsp`` and ``features`` (beamforming, envelope, peaks, side lobes; gammatone cochleograms)
 4. ``frontend`` (recording -> echo candidates -> cochleograms) and ``simulate`` (scenes, physics)
@@ -17,7 +17,10 @@ Layers, each importing only from those before it (``tests/test_structure.py`` ch
 8. ``stream`` (the live sensor: frames off a link, detected in real time)
 9. ``cli``, ``__main__`` and this package face
 
-Packages of one layer do not import each other, except in layers 1 and 9.
+Packages of one layer do not import each other, except in layers 1 and 9. The run-time path
+(``frontend``, ``inference``, ``detect``, ``ros2``, ``stream``, ``localize``) imports nothing of
+``simulate``, ``dataset`` or ``models``; ``stream.sensor_sim`` and ``localize.rendered`` are the
+simulator's tools among them.
 """
 
 from __future__ import annotations

@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..schema import PDM_FS_HZ
 from . import messages as m
 
 TOPICS = {"landmarks": "/echomark/landmarks", "echoes": "/echomark/echoes",
           "energyscape": "/echomark/energyscape", "raw": "/echomark/raw", "tf_static": "/tf_static"}
 TOPIC_TYPES = {"landmarks": m.DETECTIONS_TYPE, "echoes": m.ECHOES_TYPE, "energyscape": m.ENERGYSCAPE_TYPE,
                "raw": m.RAW_FRAME_TYPE, "tf_static": m.TF_TYPE}
-PDM_RATE_HZ = 4.5e6
+PDM_RATE_HZ = PDM_FS_HZ  # what the raw frames record as their rate
 #: seconds between flushes of a log being written (see :class:`McapLog`)
 FLUSH_EVERY_S = 1.0
 

@@ -9,10 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..schema import same_rate
-
-#: air temperatures (degC) a sensor works in; outside them a temperature is an input error
-AIR_TEMPERATURE_C = (-60.0, 80.0)
+from ..schema import AIR_TEMPERATURE_C, same_rate  # noqa: F401 (AIR_TEMPERATURE_C: importable from here)
 #: a call's duration, ms: at least a few periods of its lowest frequency, at most a whole record
 CALL_MS_RANGE = (0.05, 20.0)
 

@@ -26,10 +26,10 @@ import numpy as np
 from scipy import signal
 
 from ..errors import InputError
+from ..schema import PCM_FS_HZ, PDM_FS_HZ  # noqa: F401 (importable from here, where they always were)
 
-PDM_FS_HZ = 4.5e6
 DECIMATION = 10
-PCM_FS_HZ = PDM_FS_HZ / DECIMATION
+assert PDM_FS_HZ / DECIMATION == PCM_FS_HZ  # the decoder's filters are designed for this ratio
 # The file format (words, serial frames, .bin files) lives in pdm_file; its names stay
 # importable from here, where they always were.
 from .pdm_file import (DEFAULT_WORDS, N_BITS, SERIAL_FOOTER, SERIAL_HEADER, WORD_BLOCK,  # noqa: E402,F401
