@@ -112,7 +112,6 @@ def merge_datasets(paths, out) -> Path:
 
     (tests/test_dataset.py runs it on two small builds).
     """
-    import h5py
 
     paths = [Path(p) for p in paths]
     out = Path(out)
