@@ -160,7 +160,9 @@ def test_serial_source_reads_frames_through_pyserial():
         # a loop-back port: what is written is read (its buffer is small: write from another thread)
         threading.Thread(target=src._handle.write, args=(_frame(0) + _frame(1),), daemon=True).start()
         parser, out, t0 = FrameParser(frame_words=SMALL), [], time.monotonic()
-        while len(out) < 2 and time.monotonic() - t0 < 5:
+        # pyserial's loop:// queues and reads byte by byte (seconds for two frames on a loaded machine):
+        # the deadline only ends a broken read, the loop ends when both frames are in
+        while len(out) < 2 and time.monotonic() - t0 < 30:
             data = src.read()
             if data:
                 out += parser.feed(data)
