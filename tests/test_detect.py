@@ -232,6 +232,7 @@ def test_the_models_decision_offsets_are_applied_and_validated(tmp_path, scenes)
 
 
 @pytest.mark.parametrize("name", ["robot", "paper"])
+@pytest.mark.slow
 def test_landmark_positions_refer_to_the_rim_and_their_covariance_fits_the_errors(name, det, paper):
     """On fresh scenes (not those the bowl offset and error model were measured on, 2000-2149):
     the position of a dish found with the right class (the bowl offset is the class's) is the

@@ -543,6 +543,7 @@ def recording(tmp_path_factory):
 
 @_GENERATED
 @given(option=st.sampled_from(_OPTIONS), value=_NUMBER_TEXT, command=st.sampled_from(["echoes", "detect"]))
+@pytest.mark.slow
 def test_generated_numbers_for_every_numeric_option(recording, capsys, option, value, command):
     if option == "--min-confidence" and command == "echoes":
         command = "detect"
@@ -562,6 +563,7 @@ def test_generated_pairs_for_the_range_and_call_options(recording, capsys, optio
 
 @_GENERATED
 @given(kind=st.sampled_from(["2d", "3d", "4d", "", "2D"]), n=st.integers(min_value=-5, max_value=10**7))
+@pytest.mark.slow
 def test_generated_grids(recording, capsys, kind, n):
     _run_generated("generated", ["echoes", recording, f"--grid={kind}:{n}", "--json"], "--grid", capsys)
 

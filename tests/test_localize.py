@@ -78,6 +78,7 @@ def test_without_landmarks_the_estimate_is_the_odometry():
 
 
 @pytest.mark.parametrize("path", ["figure8", "corridor"])
+@pytest.mark.slow
 def test_gtsam_smoother_estimates_the_odometry_biases(path):
     """iSAM2 with the odometry's scale errors as variables: on the demo's biased odometry the
     smoothed ATE is about 2 cm, no association is wrong, and the biases come out near the
