@@ -134,8 +134,8 @@ def test_no_bare_class_counts_or_orientation_scale_in_the_code():
 #: files that still write a shared fact of the schema (the sensor's 450 kHz / 4.5 MHz, the default
 #: 20 degC air) as a number; each is to import it instead. Only ever remove names from this list.
 FACT_LITERALS_PENDING = {
-    "cli/live.py", "cli/physics.py", "features/gammatone.py", "frontend.py", "inference.py",
-    "localize/rendered.py", "models/train.py", "ros2/mcap_log.py", "sensor/call.py", "sensor/pdm.py",
+    "features/gammatone.py", "frontend.py", "inference.py",
+    "localize/rendered.py", "models/train.py", "ros2/mcap_log.py", "sensor/call.py",
     "sensor/recording.py", "simulate/po.py", "simulate/points.py", "simulate/propagation.py",
     "simulate/scene.py", "simulate/target_strength.py", "stream/live.py", "stream/ros2_node.py",
 }

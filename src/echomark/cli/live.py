@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import EchomarkError, InputError
-from ..sensor.call import AIR_TEMPERATURE_C
+from ..schema import AIR_TEMPERATURE_C, DEFAULT_TEMPERATURE_C
 from ._common import (
     _add_detector_rule_options, _detector, _front_end_options, _geometry, _grid, _number, _on_main_thread,
     _output, _parse_range_window,
@@ -70,7 +70,7 @@ def cmd_stream(args) -> int:
             signal.signal(sig, terminate)
     try:
         live = LiveDetector(det, json_out=sys.stdout if args.json else None, mcap=log,
-                            temperature_c=20.0 if args.temperature_c is None else args.temperature_c,
+                            temperature_c=DEFAULT_TEMPERATURE_C if args.temperature_c is None else args.temperature_c,
                             geometry=_geometry(args), text_out=sys.stderr if not args.json else None,
                             on_result=view, warn_out=sys.stderr, source_name=args.source)
         if not args.json:

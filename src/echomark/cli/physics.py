@@ -7,8 +7,9 @@ import json
 
 import numpy as np
 
+from ..catalogue import PAPER_CUT
 from ..errors import InputError
-from ..sensor.call import AIR_TEMPERATURE_C
+from ..schema import AIR_TEMPERATURE_C, DEFAULT_TEMPERATURE_C
 from ._common import _check_scheduler, _number, _output, _scheduler
 
 
@@ -80,7 +81,7 @@ def add_parsers(command, sub) -> None:
     what.add_argument("--sphere-radius-mm", type=_number(0.1, 500.0),
                       help="a rigid sphere (also prints the exact modal series)")
     what.add_argument("--mesh", help="any mesh file trimesh reads (STL, OBJ, PLY)")
-    t.add_argument("--cut", type=_number(0.05, 0.95), default=0.66, help="dish cut factor")
+    t.add_argument("--cut", type=_number(0.05, 0.95), default=PAPER_CUT, help="dish cut factor")
     t.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
     t.add_argument("--mesh-units", choices=["mm", "m"], default="mm", help="units of the --mesh file")
     t.add_argument("--freq-khz", type=_parse_freq_khz, required=True, help="START:STOP:STEP in kHz, e.g. 20:80:1")
@@ -88,7 +89,8 @@ def add_parsers(command, sub) -> None:
                    help="angle from the object's axis, about the vertical")
     t.add_argument("--orders", type=_number(1, 10, whole=True), help="reflection orders (unset: 3 for dishes, 1 otherwise)")
     t.add_argument("--element-mm", type=_number(0.1, 20.0), default=1.5, help="mesh element size of a dish")
-    t.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), default=20.0, help="air temperature (speed of sound)")
+    t.add_argument("--temperature-c", type=_number(*AIR_TEMPERATURE_C), default=DEFAULT_TEMPERATURE_C,
+                   help="air temperature (speed of sound)")
     t.add_argument("--json", action="store_true", help="JSON with lists freq_hz and ts_db")
 
     m = command("simulate", "simulate scenes (a landmark on a tripod in a cluttered room) to files", cmd_simulate)
@@ -109,7 +111,7 @@ def add_parsers(command, sub) -> None:
     d = command("dish", "write a dish landmark as a mesh (STL/OBJ/PLY, millimetres) for printing", cmd_dish)
     d.add_argument("--radius-mm", type=_number(1.0, 500.0), required=True,
                    help="sphere radius (the paper's classes: 10..55)")
-    d.add_argument("--cut", type=_number(0.05, 0.95), default=0.66,
+    d.add_argument("--cut", type=_number(0.05, 0.95), default=PAPER_CUT,
                    help="cut factor: the cap's depth over the sphere's diameter")
     d.add_argument("--no-backplate", action="store_true", help="the dish alone, without its backplate")
     d.add_argument("--square-plate", action="store_true", help="a square backplate instead of a round one")
