@@ -107,3 +107,33 @@ def test_dish_export_for_printing(tmp_path, capsys):
     span = s.vertices.max(axis=0) - s.vertices.min(axis=0)
     assert span[1] == pytest.approx(2 * 0.0194, abs=0.002)  # the round plate: opening radius + 10 mm
     assert main(["dish", "--radius-mm", "10", "--out", str(tmp_path / "d.txt")]) == 2
+
+
+def test_printed_angles_have_no_negative_zero_and_help_names_a_default_once():
+    from types import SimpleNamespace
+
+    from echomark.cli._common import _landmark_line
+    from echomark.cli import build_parser
+
+    lm = SimpleNamespace(class_name="R30", radius_mm=30.0, range_m=1.5, azimuth_deg=-0.04, elevation_deg=-0.02,
+                         orientation_deg=-0.01, confidence=0.9, snr_db=20.0, low_confidence=False, ghost=False)
+    line = _landmark_line(lm)
+    assert "azimuth   +0.0 deg" in line and "elevation  +0.0 deg" in line and "orientation  +0.0 deg" in line
+    assert "-0.0" not in line
+    lm.azimuth_deg = -0.06  # a real negative angle keeps its sign
+    assert "azimuth   -0.1 deg" in _landmark_line(lm)
+    sub = next(a for a in build_parser()._actions if hasattr(a, "choices") and a.choices and "localize" in a.choices)
+    text = sub.choices["localize"].format_help()
+    options = text[text.index("options:"):]
+    model_help = " ".join(options[options.index("--model MODEL"):].split("--min-confidence")[0].split())
+    assert model_help.count("default") == 1 and "(default: robot," in model_help, model_help
+
+
+def test_evaluate_names_its_report_without_a_doubled_slash(tmp_path, capsys, monkeypatch):
+    import echomark.models.evaluate as ev
+
+    monkeypatch.setattr(ev, "evaluate", lambda model, data, out, split: {"n": 3, "accuracy": 1.0, "empty_accuracy": None})
+    assert main(["evaluate", "--data", str(tmp_path / "d.h5"), "--model", str(tmp_path), "--out",
+                 f"{tmp_path}/rep/"]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {tmp_path}/rep/report.json and report.md" in out and "//" not in out

@@ -21,7 +21,8 @@ class _Help(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
-        if default in (None, False, argparse.SUPPRESS) or "%(default)" in text or not action.option_strings:
+        if default in (None, False, argparse.SUPPRESS) or "%(default)" in text or "(default:" in text \
+                or not action.option_strings:  # a help that names its default already is not told it twice
             return text
         shown = ":".join(f"{v:g}" for v in default) if isinstance(default, tuple) and all(
             isinstance(v, float) for v in default) else ",".join(map(str, default)) if isinstance(default, tuple) else default
@@ -342,10 +343,10 @@ def _detector(args, front_end_options: dict | None = None, *, ghosts: str | None
 
 def _landmark_line(lm, unsigned: bool = False) -> str:
     o = "   -" if lm.orientation_deg is None else (f"|{lm.orientation_deg:4.1f}|" if unsigned else
-                                                  f"{lm.orientation_deg:+5.1f}")
+                                                  f"{lm.orientation_deg:+z5.1f}")
     flag = ("  (low confidence)" if lm.low_confidence else "") + ("  (floor ghost)" if lm.ghost else "")
-    return (f"{lm.class_name:>5} {lm.radius_mm:5.0f} mm  range {lm.range_m:5.2f} m  azimuth {lm.azimuth_deg:+6.1f} deg  "
-            f"elevation {lm.elevation_deg:+5.1f} deg  orientation {o} deg  confidence {100 * lm.confidence:5.1f} %  "
+    return (f"{lm.class_name:>5} {lm.radius_mm:5.0f} mm  range {lm.range_m:5.2f} m  azimuth {lm.azimuth_deg:+z6.1f} deg  "
+            f"elevation {lm.elevation_deg:+z5.1f} deg  orientation {o} deg  confidence {100 * lm.confidence:5.1f} %  "
             f"SNR {lm.snr_db:4.1f} dB{flag}")
 
 

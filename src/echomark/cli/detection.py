@@ -92,8 +92,8 @@ def cmd_demo(args) -> int:
           f"{scene.temperature_c:.1f} C")
     for i, t in enumerate(d.true_landmarks):
         print(("truth:    " if i == 0 else "          ") + f" {t['class_name']:>5} {t['radius_mm']:5.0f} mm  range "
-              f"{t['range_m']:5.2f} m  azimuth {t['azimuth_deg']:+6.1f} deg  elevation {t['elevation_deg']:+5.1f} deg  "
-              f"orientation {t['orientation_deg']:+5.1f} deg")
+              f"{t['range_m']:5.2f} m  azimuth {t['azimuth_deg']:+z6.1f} deg  elevation {t['elevation_deg']:+z5.1f} deg  "
+              f"orientation {t['orientation_deg']:+z5.1f} deg")
     if not d.landmarks:
         print("detected:  nothing")
     for i, lm in enumerate(d.landmarks):

@@ -80,7 +80,7 @@ def cmd_example(args) -> int:
             np.save(tmp, rec.signals)
     print(f"wrote {out}: point reflectors at")
     for r in reflectors:
-        print(f"  range {r.range_m:.3f} m, azimuth {r.azimuth_deg:+.1f} deg, elevation {r.elevation_deg:+.1f} deg")
+        print(f"  range {r.range_m:.3f} m, azimuth {r.azimuth_deg:+z.1f} deg, elevation {r.elevation_deg:+z.1f} deg")
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from pathlib import Path
 
 from ._common import _number, _output
 
@@ -81,7 +82,7 @@ def cmd_evaluate(args) -> int:
             parts.append(f"empty {100 * rep['empty_accuracy']:.1f} %")
     if rep.get("orientation_rmse_deg") is not None:
         parts.append(f"orientation RMSE {rep['orientation_rmse_deg']:.2f} deg")
-    print(f"wrote {args.out}/report.json and report.md: " + ", ".join(parts))
+    print(f"wrote {Path(args.out) / 'report.json'} and report.md: " + ", ".join(parts))
     return 0
 
 
