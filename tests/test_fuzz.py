@@ -17,7 +17,6 @@ import json
 import math
 import os
 import re
-import signal
 from collections import Counter
 from pathlib import Path
 
@@ -27,35 +26,14 @@ import pytest
 
 from echomark.cli import main
 
+from _harness import run_command
+
 LIMIT_S = 60
-
-
-class Hang(Exception):
-    pass
-
-
-def _alarm(signum, frame):
-    raise Hang()
 
 
 def run(argv, capsys):
     """(rc, stdout, stderr, kind of failure or None) of one in-process command."""
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(LIMIT_S)
-    try:
-        rc = main([str(a) for a in argv])
-        kind = None
-    except Hang:
-        rc, kind = None, "hang"
-    except SystemExit as exc:  # argparse: usage error, exit 2
-        rc, kind = exc.code, None
-    except BaseException as exc:  # noqa: BLE001 - the oracle: nothing may escape
-        rc, kind = None, f"traceback: {type(exc).__name__}: {str(exc)[:200]}"
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-    out = capsys.readouterr()
-    return rc, out.out, out.err, kind
+    return run_command(argv, capsys, LIMIT_S)[:4]
 
 
 def _numbers(obj):

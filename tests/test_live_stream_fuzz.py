@@ -23,16 +23,15 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import socket
 import struct
 import threading
-import time
 
 import numpy as np
 import pytest
 
-from echomark import cli
+
+from _harness import run_command
 from echomark.sensor.pdm_file import build_serial_frame
 from echomark.stream import live, runner
 from echomark.stream.framing import HEADER_BYTES
@@ -44,14 +43,6 @@ STALL = ["--stall-timeout-s", "0.4"]
 BASE = ["--frame-words", str(WORDS), "--json"]
 
 
-class Hang(Exception):
-    pass
-
-
-def _alarm(signum, frame):
-    raise Hang()
-
-
 @pytest.fixture(autouse=True)
 def _no_warm_up(monkeypatch):
     # the warm-up only keeps the first frames from being dropped; 1.7 s a run is too much here
@@ -60,22 +51,7 @@ def _no_warm_up(monkeypatch):
 
 def run(argv, capsys):
     """(rc, stdout, stderr, kind of failure or None, seconds) of one in-process command."""
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(LIMIT_S)
-    t0 = time.monotonic()
-    try:
-        rc, kind = cli.main([str(a) for a in argv]), None
-    except Hang:
-        rc, kind = None, "hang"
-    except SystemExit as exc:
-        rc, kind = exc.code, None
-    except BaseException as exc:  # noqa: BLE001 - the oracle: nothing may escape
-        rc, kind = None, f"traceback: {type(exc).__name__}: {exc}"
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-    out = capsys.readouterr()
-    return rc, out.out, out.err, kind, time.monotonic() - t0
+    return run_command(argv, capsys, LIMIT_S)
 
 
 def check(rc, out, err, kind, needle=None) -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import signal
 import time
 import tracemalloc
 from pathlib import Path
@@ -27,38 +26,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from echomark.cli import main
+
+from _harness import run_command
 from echomark.errors import InputError
 
 LIMIT_S = 15
 BIG = "9" * 400  # a JSON integer no float can hold
 
 
-class Hang(Exception):
-    pass
-
-
-def _alarm(signum, frame):
-    raise Hang()
-
-
 def run(argv, capsys, limit_s: int = LIMIT_S):
     """(rc, stdout, stderr, kind of failure or None) of one in-process command."""
-    old = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(limit_s)
-    try:
-        rc, kind = main([str(a) for a in argv]), None
-    except Hang:
-        rc, kind = None, "hang"
-    except SystemExit as exc:
-        rc, kind = exc.code, None
-    except BaseException as exc:  # noqa: BLE001 - the oracle: nothing may escape
-        rc, kind = None, f"traceback: {type(exc).__name__}: {str(exc)[:200]}"
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-    out = capsys.readouterr()
-    return rc, out.out, out.err, kind
+    return run_command(argv, capsys, limit_s)[:4]
 
 
 def check(rc, out, err, kind, *, needle=None, ok=None) -> str | None:
